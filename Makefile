@@ -1,0 +1,34 @@
+# The README's two commands: `make test` and `make demo`. Each builds .venv on first use.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+# torch from this machine's disk (CPU build); an unpinned torch would pull a multi-GB CUDA build.
+TORCH   := torch==2.13.0
+DATA    ?= data
+
+.PHONY: test demo lint bench clean venv
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q $(TORCH)
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check labkit calib chinet eval tests
+
+demo: $(STAMP)
+	$(BIN)/python -m labkit.demo --data-root $(DATA)
+
+bench: $(STAMP)
+	$(BIN)/python -m eval.bench all
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,43 @@
+"""``chinet-train``: train ChiNet's three stages on a dataset in the labkit layout."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+from chinet import ChiNetError
+from labkit.clitools import configure_logging, run_cli
+from labkit.errors import LabkitError
+
+
+def build_train_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="chinet-train",
+        description="Train ChiNet (CNN on RGB+thermal, LSTM over time) in three stages: "
+                    "1 viewsphere classification + range, 2 6D pose regression, "
+                    "3 keypoint reprojection refinement.")
+    ap.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
+    ap.add_argument("--train", default="00,01,02", help="training sequences (default 00,01,02)")
+    ap.add_argument("--config", default="cpu", help="tiny | cpu | paper, or a YAML file")
+    ap.add_argument("--stages", default="1,2,3", help="stages to run (default 1,2,3)")
+    ap.add_argument("--modality", default="rgbt", choices=["rgbt", "rgb", "lwir"])
+    ap.add_argument("--arch", default="drcnn", choices=["drcnn", "cnn"])
+    ap.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
+    ap.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def _train(argv: Sequence[str] | None) -> int:
+    args = build_train_parser().parse_args(argv)
+    configure_logging(args.verbose)
+    raise ChiNetError("training is not available in this version yet (issue 7: ChiNet)")
+
+
+def train_main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("chinet-train", _train, argv, errors=(ChiNetError, LabkitError))
+
+
+if __name__ == "__main__":
+    raise SystemExit(train_main())

@@ -1,0 +1,81 @@
+"""Benchmarks (not tests): ``python -m eval.bench NAME``; figures go to docs/benchmarks.md.
+
+Each benchmark prints what it measured, the machine, and the date, in one block that can be
+pasted into docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def _rate(fn: Callable[[], object], n: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - t0)
+
+
+def bench_render(n: int = 100) -> dict[str, float]:
+    """Frames per second of the renderer for jason1.obj at 744x490 (distorted camera)."""
+    from labkit.cad import load_cad
+    from labkit.camera import Camera
+    from labkit.render import Light, Renderer, look_at
+
+    cam = Camera(744, 490, [[800, 0, 371.5], [0, 800, 244.5], [0, 0, 1]],
+                 [-0.25, 0.1, 0.0005, -0.0003, -0.02])
+    model = load_cad("jason1.obj")
+    with Renderer(cam) as r:
+        r.add_object("target", model)
+        r.set_lights([Light("directional", np.eye(4))])
+        angles = iter(np.linspace(0, 20 * np.pi, 100 * n))
+
+        def pose():
+            a = next(angles)
+            return {"target": look_at([2.5 * np.sin(a), -2.5 * np.cos(a), 0.8], [0, 0, 0.3])}
+
+        return {
+            "mask_fps": _rate(lambda: r.render(pose()), n),
+            "colour_depth_fps": _rate(lambda: r.render(pose(), colour=True), n),
+            "colour_depth_parts_fps": _rate(lambda: r.render(pose(), colour=True, parts=True),
+                                            n),
+        }
+
+
+BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {"render": bench_render}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__)
+    ap.add_argument("name", choices=[*BENCHMARKS, "all"])
+    args = ap.parse_args(argv)
+    names = list(BENCHMARKS) if args.name == "all" else [args.name]
+    print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
+    for name in names:
+        for key, value in BENCHMARKS[name]().items():
+            print(f"{name}.{key}: {value:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,116 @@
+"""The ``labkit`` command: a thin layer over the library; each subcommand parses, calls, prints.
+
+Subcommands grow with the toolkit (synth, calibrate, ingest, align, mask, score come with
+their issues); ``render`` draws a CAD model at a pose.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from labkit.clitools import configure_logging, run_cli
+from labkit.errors import LabkitError
+
+
+def _parse_floats(text: str, n: int, what: str) -> np.ndarray:
+    try:
+        vals = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise LabkitError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+    if vals.size != n:
+        raise LabkitError(f"{what}: expected {n} comma-separated numbers, got {vals.size}")
+    if not np.isfinite(vals).all():
+        raise LabkitError(f"{what}: values must be finite, got {text!r}")
+    return vals
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import cv2
+
+    from labkit import geometry as geo
+    from labkit.cad import load_cad
+    from labkit.camera import Camera
+    from labkit.dataset import read_calib
+    from labkit.fileio import write_image
+    from labkit.render import Light, Renderer, look_at
+
+    model = load_cad(args.cad, units=args.cad_units)
+    if args.calib:
+        camera = read_calib(args.calib).camera(args.camera)
+    else:
+        fx = args.fx
+        camera = Camera(args.width, args.height,
+                        [[fx, 0, (args.width - 1) / 2], [0, fx, (args.height - 1) / 2], [0, 0, 1]])
+    if args.pose:
+        v = _parse_floats(args.pose, 7, "--pose tx,ty,tz,qw,qx,qy,qz")
+        if abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
+            raise LabkitError(f"--pose: quaternion norm {np.linalg.norm(v[3:]):.4f} is not 1")
+        T_ct = geo.pose_to_transform(v[:3], v[3:])
+    else:
+        centre = model.bounds.mean(0)
+        az, el = np.radians(args.azimuth), np.radians(args.elevation)
+        eye = centre + args.distance * np.array([np.cos(el) * np.sin(az),
+                                                 -np.cos(el) * np.cos(az), np.sin(el)])
+        T_ct = look_at(eye, centre)
+    with Renderer(camera, supersample=2.0) as renderer:
+        renderer.add_object("target", model)
+        key = geo.make_transform(geo.axis_angle_to_matrix(np.array([-0.5, -0.6, 0.0])),
+                                 np.zeros(3))
+        renderer.set_lights([Light("directional", key, intensity=4.0)])
+        out = renderer.render({"target": T_ct}, colour=True)
+    if not out.mask.any():
+        raise LabkitError(f"{model.path}: the model is not in view at this pose "
+                          "(check --cad-units and the pose)")
+    write_image(args.out, cv2.cvtColor(out.colour, cv2.COLOR_RGB2BGR))
+    print(f"wrote {args.out} ({camera.width}x{camera.height}, "
+          f"{100 * out.mask.mean():.1f}% of pixels on the model)")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="labkit",
+        description="Turn a visible-thermal motion-capture laboratory capture into a "
+                    "training-ready spacecraft pose dataset.")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print progress details")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    r = sub.add_parser("render", help="draw a CAD model at a pose into a camera (PNG)",
+                       description="Render a CAD model headless. The pose is either explicit "
+                       "(--pose, T_ct: target in camera, OpenCV axes) or a viewpoint around "
+                       "the model (--distance/--azimuth/--elevation).")
+    r.add_argument("--cad", default="jason1.obj",
+                   help="OBJ file, or a shipped model name (default: jason1.obj)")
+    r.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                   help="unit of the OBJ coordinates (default: m)")
+    r.add_argument("--out", type=Path, required=True, help="output PNG")
+    r.add_argument("--calib", type=Path, help="calib.yaml to take the camera from")
+    r.add_argument("--camera", default="rgb", choices=["rgb", "lwir"],
+                   help="camera of --calib (default: rgb)")
+    r.add_argument("--width", type=int, default=744)
+    r.add_argument("--height", type=int, default=490)
+    r.add_argument("--fx", type=float, default=800.0, help="focal length in pixels")
+    r.add_argument("--pose", help="tx,ty,tz,qw,qx,qy,qz (m; camera-from-target)")
+    r.add_argument("--distance", type=float, default=3.0, help="viewpoint range (m)")
+    r.add_argument("--azimuth", type=float, default=30.0, help="viewpoint azimuth (deg)")
+    r.add_argument("--elevation", type=float, default=15.0, help="viewpoint elevation (deg)")
+    r.set_defaults(func=cmd_render)
+    return ap
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.verbose)
+    return args.func(args)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("labkit", _main, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,312 @@
+"""The on-disk dataset layout (docs/dataset.md): readers, writers and validation.
+
+A dataset is a folder such as ``data/CITY`` holding ``cad/``, ``calib/``, sequence folders
+(``00``, ``01``, ...), ``calib.yaml`` and, for simulated data, ``truth/``.  A sequence is
+addressed as ``CITY/03`` relative to a data root (``--data-root``, else ``$LABKIT_DATA``,
+else ``data``).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from labkit import geometry as geo
+from labkit.camera import Camera
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_path
+
+FRAMES_COLUMNS = ["frame", "t_rgb", "t_lwir", "rgb_file", "lwir_file"]
+POSES_COLUMNS = ["frame", "t", "tx", "ty", "tz", "qw", "qx", "qy", "qz", "valid"]
+MODALITIES = ("rgb", "lwir")
+UNIT_QUAT_TOL = 1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# Addressing
+# ---------------------------------------------------------------------------------------------
+def data_root(arg: str | Path | None = None) -> Path:
+    """The data root: the argument, else ``$LABKIT_DATA``, else ``data``."""
+    return Path(arg or os.environ.get("LABKIT_DATA") or "data")
+
+
+def resolve_sequence(spec: str, root: str | Path | None = None) -> tuple[Path, str]:
+    """``'CITY/03'`` -> (dataset folder, sequence name).  Raises if either is missing."""
+    parts = Path(spec).parts
+    if len(parts) < 2:
+        raise LabkitError(f"sequence {spec!r}: expected DATASET/SEQ, e.g. CITY/03")
+    dataset = data_root(root).joinpath(*parts[:-1])
+    seq = parts[-1]
+    if not dataset.is_dir():
+        raise LabkitError(f"{dataset}: no such dataset folder (data root {data_root(root)}; "
+                          "set --data-root or LABKIT_DATA)")
+    if not (dataset / seq).is_dir():
+        have = ", ".join(sequences(dataset)) or "none"
+        raise LabkitError(f"{dataset / seq}: no such sequence (sequences here: {have})")
+    return dataset, seq
+
+
+def sequences(dataset: str | Path) -> list[str]:
+    """Sequence folders of a dataset (those holding a frames.csv), sorted."""
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        return []
+    return sorted(p.name for p in dataset.iterdir()
+                  if p.is_dir() and p.name != "calib" and (p / "frames.csv").is_file())
+
+
+# ---------------------------------------------------------------------------------------------
+# frames.csv
+# ---------------------------------------------------------------------------------------------
+def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
+    if not path.is_file():
+        raise LabkitError(f"{path}: file not found")
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise LabkitError(f"{path}: not a readable CSV ({e})") from None
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise LabkitError(f"{path}: missing column(s) {', '.join(missing)}; expected "
+                          f"{','.join(columns)}")
+    return df
+
+
+def read_frames(path: str | Path) -> pd.DataFrame:
+    """frames.csv -> DataFrame with FRAMES_COLUMNS (times in seconds, camera clock)."""
+    path = Path(path)
+    df = _read_csv(path, FRAMES_COLUMNS)
+    for col in ("frame", "t_rgb", "t_lwir"):
+        vals = pd.to_numeric(df[col], errors="coerce")
+        bad = np.flatnonzero(~np.isfinite(vals.to_numpy(np.float64)))
+        if bad.size:
+            raise LabkitError(f"{path}: row {bad[0] + 2}: column {col} is not a finite number")
+        df[col] = vals
+    df["frame"] = df["frame"].astype(np.int64)
+    if not df["frame"].is_monotonic_increasing or df["frame"].duplicated().any():
+        raise LabkitError(f"{path}: frame indices must be unique and increasing")
+    return df
+
+
+def write_frames(path: str | Path, frames: pd.DataFrame) -> None:
+    """Write frames.csv atomically (FRAMES_COLUMNS, times with microsecond precision)."""
+    with atomic_path(path) as tmp:
+        frames[FRAMES_COLUMNS].to_csv(tmp, index=False, float_format="%.6f")
+
+
+def validate_sequence(seq_dir: str | Path, check_images: bool = True) -> pd.DataFrame:
+    """Check a sequence folder: frames.csv readable, every listed image present.
+
+    Returns the frames table.  Raises LabkitError naming the first problem.
+    """
+    seq_dir = Path(seq_dir)
+    if not seq_dir.is_dir():
+        raise LabkitError(f"{seq_dir}: sequence folder not found")
+    frames = read_frames(seq_dir / "frames.csv")
+    if check_images:
+        for mod in MODALITIES:
+            folder = seq_dir / mod
+            if not folder.is_dir():
+                raise LabkitError(f"{folder}: image folder not found")
+            on_disk = {p.name for p in folder.glob("*.png")}
+            listed = frames[f"{mod}_file"].map(lambda s: Path(str(s)).name)
+            missing = [f for f in listed if f not in on_disk]
+            if missing:
+                raise LabkitError(f"{folder}: {len(missing)} image(s) listed in frames.csv are "
+                                  f"missing, first {missing[0]} ({len(on_disk)} on disk, "
+                                  f"{len(frames)} listed)")
+    return frames
+
+
+# ---------------------------------------------------------------------------------------------
+# poses.csv
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class PoseTrack:
+    """Per-frame poses of one camera.  frame: (N,) int; t: (N,) s, camera clock;
+    T_ct: (N, 4, 4) camera-from-target (m); valid: (N,) bool."""
+
+    frame: np.ndarray
+    t: np.ndarray
+    T_ct: np.ndarray
+    valid: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+def read_poses(path: str | Path) -> PoseTrack:
+    """poses.csv (POSES_COLUMNS, quaternion w, x, y, z) -> PoseTrack.
+
+    Valid rows must have finite values and unit quaternions; invalid rows may hold NaN.
+    """
+    path = Path(path)
+    df = _read_csv(path, POSES_COLUMNS)
+    try:
+        arr = df[POSES_COLUMNS].to_numpy(np.float64)
+    except ValueError:
+        raise LabkitError(f"{path}: non-numeric values in pose columns") from None
+    valid = arr[:, 9] == 1
+    vals = arr[:, 1:9]
+    bad = np.flatnonzero(valid & ~np.isfinite(vals).all(1))
+    if bad.size:
+        raise LabkitError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}) is valid "
+                          "but has NaN; mark it valid=0 or fix it")
+    norms = np.linalg.norm(vals[:, 4:8], axis=1)
+    bad = np.flatnonzero(valid & (np.abs(norms - 1) > UNIT_QUAT_TOL))
+    if bad.size:
+        raise LabkitError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}): quaternion "
+                          f"norm {norms[bad[0]]:.4f} is not 1")
+    T = np.full((len(arr), 4, 4), np.nan)
+    ok = np.isfinite(vals).all(1) & (norms > 0)
+    T[ok] = geo.pose_to_transform(vals[ok, 1:4], vals[ok, 4:8])
+    return PoseTrack(arr[:, 0].astype(np.int64), arr[:, 1], T, valid)
+
+
+def write_poses(path: str | Path, track: PoseTrack) -> None:
+    """Write poses.csv atomically; quaternions with w >= 0, invalid rows keep what they have."""
+    finite = np.isfinite(track.T_ct).all((1, 2))
+    t = np.full((len(track), 3), np.nan)
+    q = np.full((len(track), 4), np.nan)
+    t[finite], q[finite] = geo.transform_to_pose(track.T_ct[finite])
+    df = pd.DataFrame({"frame": track.frame, "t": track.t, "tx": t[:, 0], "ty": t[:, 1],
+                       "tz": t[:, 2], "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+                       "valid": track.valid.astype(int)})
+    with atomic_path(path) as tmp:
+        df.to_csv(tmp, index=False, float_format="%.9f")
+
+
+# ---------------------------------------------------------------------------------------------
+# calib.yaml (OpenCV FileStorage YAML)
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class RigCalibration:
+    """The visible-thermal rig, as stored in calib.yaml.
+
+    rgb, lwir: the two cameras.  R_lwir_rgb (3, 3), t_lwir_rgb (3,) m: stereo extrinsics,
+    p_lwir = R_lwir_rgb @ p_rgb + t_lwir_rgb (OpenCV stereoCalibrate with rgb as camera 1).
+    Filled by ``labkit ingest`` (None until then):
+    time_offset (s): mocap clock minus camera clock, t_mocap = t_cam + time_offset
+    (+ time_drift * t_cam, drift dimensionless); T_rig_cam (4, 4): takes points from the
+    visible camera's optical frame into the CameraRig rigid-body frame; T_body_cad (4, 4):
+    takes points from the CAD frame into the Jason1 rigid-body frame.
+    lwir_lag (s): thermal exposure minus visible exposure (truth only; software sync).
+    """
+
+    rgb: Camera
+    lwir: Camera
+    R_lwir_rgb: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_lwir_rgb: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    time_offset: float | None = None
+    time_drift: float | None = None
+    T_rig_cam: np.ndarray | None = None
+    T_body_cad: np.ndarray | None = None
+    lwir_lag: float | None = None
+    extras: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def T_lwir_rgb(self) -> np.ndarray:
+        """(4, 4) transform from the visible camera frame to the thermal camera frame."""
+        return geo.make_transform(self.R_lwir_rgb, self.t_lwir_rgb)
+
+    def camera(self, modality: str) -> Camera:
+        if modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}")
+        return self.rgb if modality == "rgb" else self.lwir
+
+
+def write_calib(path: str | Path, calib: RigCalibration) -> None:
+    """Write calib.yaml atomically with cv2.FileStorage (readable by OpenCV and by us)."""
+    with atomic_path(path) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        for name in MODALITIES:
+            cam = calib.camera(name)
+            fs.startWriteStruct(name, cv2.FILE_NODE_MAP)
+            fs.write("width", cam.width)
+            fs.write("height", cam.height)
+            fs.write("K", cam.K)
+            fs.write("dist", cam.dist.reshape(1, -1))
+            fs.endWriteStruct()
+        fs.startWriteStruct("stereo", cv2.FILE_NODE_MAP)
+        fs.write("R_lwir_rgb", np.asarray(calib.R_lwir_rgb, np.float64))
+        fs.write("t_lwir_rgb", np.asarray(calib.t_lwir_rgb, np.float64).reshape(3, 1))
+        fs.endWriteStruct()
+        mocap = {k: getattr(calib, k) for k in ("time_offset", "time_drift", "T_rig_cam",
+                                                "T_body_cad", "lwir_lag")}
+        if any(v is not None for v in mocap.values()):
+            fs.startWriteStruct("mocap", cv2.FILE_NODE_MAP)
+            for k, v in mocap.items():
+                if v is not None:
+                    fs.write(k, np.asarray(v, np.float64) if np.ndim(v) else float(v))
+            fs.endWriteStruct()
+        if calib.extras:
+            fs.startWriteStruct("extras", cv2.FILE_NODE_MAP)
+            for k, v in calib.extras.items():
+                fs.write(k, float(v))
+            fs.endWriteStruct()
+        fs.release()
+
+
+def read_calib(path: str | Path) -> RigCalibration:
+    """Read calib.yaml; raises LabkitError naming the file and the missing or bad entry."""
+    path = Path(path)
+    if not path.is_file():
+        raise LabkitError(f"{path}: file not found (run `labkit calibrate` to make it)")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise LabkitError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
+    if not fs.isOpened():
+        raise LabkitError(f"{path}: cannot open as OpenCV YAML")
+
+    def mat(node, key, shape=None, required=True):
+        n = node.getNode(key)
+        if n.empty():
+            if required:
+                raise LabkitError(f"{path}: missing entry {node.name()}.{key}")
+            return None
+        m = n.mat() if n.isMap() else np.array(n.real())
+        if m is None or (shape is not None and m.size != int(np.prod(shape))):
+            raise LabkitError(f"{path}: entry {key} must have shape {shape}")
+        m = np.asarray(m, np.float64).reshape(shape) if shape else float(m)
+        if not np.isfinite(m).all():
+            raise LabkitError(f"{path}: entry {key} has NaN or infinity")
+        return m
+
+    cams = {}
+    for name in MODALITIES:
+        node = fs.getNode(name)
+        if node.empty():
+            raise LabkitError(f"{path}: missing camera section '{name}'")
+        dist = node.getNode("dist").mat()
+        if dist is None:
+            raise LabkitError(f"{path}: missing entry {name}.dist")
+        try:
+            cams[name] = Camera(int(node.getNode("width").real()),
+                                int(node.getNode("height").real()),
+                                mat(node, "K", (3, 3)), dist.ravel())
+        except LabkitError as e:
+            raise LabkitError(f"{path}: camera '{name}': {e}") from None
+    stereo = fs.getNode("stereo")
+    calib = RigCalibration(cams["rgb"], cams["lwir"])
+    if not stereo.empty():
+        calib.R_lwir_rgb = mat(stereo, "R_lwir_rgb", (3, 3))
+        calib.t_lwir_rgb = mat(stereo, "t_lwir_rgb", (3,))
+    mocap = fs.getNode("mocap")
+    if not mocap.empty():
+        for key in ("time_offset", "time_drift", "lwir_lag"):
+            n = mocap.getNode(key)
+            if not n.empty():
+                setattr(calib, key, float(n.real()))
+        calib.T_rig_cam = mat(mocap, "T_rig_cam", (4, 4), required=False)
+        calib.T_body_cad = mat(mocap, "T_body_cad", (4, 4), required=False)
+    extras = fs.getNode("extras")
+    if not extras.empty():
+        calib.extras = {k: float(extras.getNode(k).real()) for k in extras.keys()}
+    fs.release()
+    return calib

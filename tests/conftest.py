@@ -1,0 +1,32 @@
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+TEST_DATA = Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session")
+def jason1():
+    from labkit.cad import load_cad
+
+    return load_cad("jason1.obj")
+
+
+def run_cli(args, cwd=None, env=None):
+    """Run a console command in a subprocess; returns CompletedProcess (text)."""
+    import subprocess
+
+    full_env = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          cwd=cwd, env=full_env, timeout=600)
+
+
+from hypothesis import settings  # noqa: E402
+
+# CI machines are small and shared: no per-example deadlines (no test asserts a duration).
+settings.register_profile("ci", deadline=None, max_examples=60)
+settings.load_profile("ci")

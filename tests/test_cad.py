@@ -1,0 +1,76 @@
+"""The shipped Jason-1 model and loading of user models."""
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from labkit.cad import load_cad, shipped_cad_dir
+from labkit.errors import LabkitError
+
+
+def test_jason1_parts_scale_keypoints_and_markers(jason1):
+    assert set(jason1.part_names) == {"mli", "radiator", "solar_cell", "array_frame",
+                                      "antenna", "dish"}
+    lo, hi = jason1.bounds
+    span = hi[0] - lo[0]
+    # 1:4 scale of Jason-1: about 2 m wing tip to wing tip, bus 0.24 m wide, < 1 m tall.
+    assert 1.6 < span < 2.4
+    assert 0.5 < hi[2] - lo[2] < 1.0
+    assert 8 <= len(jason1.keypoints) <= 16
+    assert len(jason1.markers) == 5
+    d = np.linalg.norm(jason1.markers[:, None] - jason1.markers[None], axis=-1)
+    pairs = d[np.triu_indices(5, 1)]
+    assert np.min(np.diff(np.sort(pairs))) > 0.005  # asymmetric: all distances distinct
+
+
+def test_keypoints_are_salient_model_points(jason1):
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(jason1.mesh.vertices).query(jason1.keypoints)
+    assert dist.max() < 0.01  # each keypoint is (within 1 cm of) a corner of the mesh
+
+
+def test_cadgen_reproduces_shipped_files(tmp_path):
+    from labkit import cadgen
+
+    cadgen.main(["--out", str(tmp_path)])
+    for name in ("jason1.obj", "jason1.mtl", "keypoints.json", "markers.json"):
+        assert (tmp_path / name).read_text() == (shipped_cad_dir() / name).read_text(), name
+
+
+def test_units_mm_and_warning(tmp_path, caplog):
+    src = shipped_cad_dir()
+    obj = tmp_path / "model.obj"
+    lines = []
+    for ln in (src / "jason1.obj").read_text().splitlines():
+        if ln.startswith("v "):
+            x, y, z = (float(v) * 1000 for v in ln.split()[1:])
+            ln = f"v {x} {y} {z}"
+        lines.append(ln)
+    obj.write_text("\n".join(lines))
+    (tmp_path / "jason1.mtl").write_text((src / "jason1.mtl").read_text())
+    m = load_cad(obj, units="mm")
+    np.testing.assert_allclose(m.bounds, load_cad("jason1.obj").bounds, atol=1e-6)
+    with caplog.at_level(logging.WARNING):
+        load_cad(obj, units="m")
+    assert "check the units" in caplog.text
+
+
+@pytest.mark.parametrize("content", ["", "this is not an obj\n", "v 0 0 0\nv 1 0 0\n"])
+def test_corrupt_obj_is_a_clear_error(tmp_path, content):
+    p = tmp_path / "bad.obj"
+    p.write_text(content)
+    with pytest.raises(LabkitError, match="bad.obj"):
+        load_cad(p)
+
+
+def test_missing_cad_and_bad_keypoints(tmp_path):
+    with pytest.raises(LabkitError, match="no such CAD file"):
+        load_cad(tmp_path / "nope.obj")
+    obj = tmp_path / "m.obj"
+    obj.write_text((shipped_cad_dir() / "jason1.obj").read_text())
+    (tmp_path / "keypoints.json").write_text(json.dumps({"points": {"a": [0, 0]}}))
+    with pytest.raises(LabkitError, match="keypoints.json"):
+        load_cad(obj)
