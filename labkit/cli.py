@@ -71,6 +71,29 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_synth(args: argparse.Namespace) -> int:
+    from labkit.synth import synthesize
+
+    path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
+                      workers=args.workers, progress=not args.quiet)
+    print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
+          f"preview: {path / 'reports' / 'synth_preview.png'}")
+    return 0
+
+
+def cmd_score(args: argparse.Namespace) -> int:
+    import json
+
+    from labkit.fileio import write_text
+    from labkit.score import format_table, score
+
+    result = score(args.data)
+    print(format_table(result))
+    if args.json:
+        write_text(args.json, json.dumps(result, indent=2) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="labkit",
@@ -99,6 +122,27 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--azimuth", type=float, default=30.0, help="viewpoint azimuth (deg)")
     r.add_argument("--elevation", type=float, default=15.0, help="viewpoint elevation (deg)")
     r.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("synth", help="simulate a laboratory capture with exact truth",
+                       description="Write a simulated visible-thermal + motion-capture "
+                       "laboratory capture (calibration and rendezvous sequences 00-03, "
+                       "Motive CSV exports) and its exact answers in truth/.")
+    s.add_argument("--out", type=Path, default=Path("data"), help="data root (default data)")
+    s.add_argument("--preset", default="city", choices=["city", "mini"],
+                   help="city: the paper's sequences; mini: small, for tests")
+    s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
+    s.add_argument("--workers", type=int, help="render processes (default: all cores)")
+    s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_synth)
+
+    sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
+                        description="Compare calib.yaml, poses, masks and alignment of a "
+                        "simulated dataset with its truth/ (missing products are reported as "
+                        "missing).")
+    sc.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
+    sc.add_argument("--json", type=Path, help="also write the scores as JSON")
+    sc.set_defaults(func=cmd_score)
     return ap
 
 

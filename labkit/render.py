@@ -14,6 +14,10 @@ This module owns two things no other module may repeat:
   centre) and whose colour it averages, which biases depth and masks and blends part ids at
   edges.  We make that framebuffer single-sampled (``samples=0`` is plain storage in GL), so
   every buffer is sampled at pixel centres; ``supersample`` smooths colour edges instead.
+  Finally, pyrender keeps mesh and light nodes in sets, so the draw order of parts that share
+  a pose (and so which of two coplanar faces wins, and the order in which lights are summed)
+  changes from one process to the next; our scenes keep them in insertion order instead, so
+  a frame renders to the same bytes in any process.
 
 Lens distortion is applied exactly: the scene is rendered by an ideal pinhole camera with
 the same focal length over a margin that covers every distorted pixel, then resampled with
@@ -65,6 +69,26 @@ def _single_sample_storage(target, _samples, internal_format, width, height):
 
 _pyrender_renderer.glRenderbufferStorageMultisample = _single_sample_storage
 
+
+
+class _InsertionOrderedSet(dict):
+    """The part of the set interface pyrender's Scene uses, iterating in insertion order."""
+
+    def add(self, item) -> None:
+        self[item] = None
+
+    def remove(self, item) -> None:
+        del self[item]
+
+
+def _deterministic_scene(**kwargs) -> pyrender.Scene:
+    scene = pyrender.Scene(**kwargs)
+    for attr in ("_mesh_nodes", "_point_light_nodes", "_spot_light_nodes",
+                 "_directional_light_nodes"):
+        setattr(scene, attr, _InsertionOrderedSet.fromkeys(getattr(scene, attr)))
+    return scene
+
+
 # OpenCV camera frame -> OpenGL camera frame.
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -98,10 +122,11 @@ class Light:
     outer_cone: float = np.pi / 4
 
 
-def _material(rgb, metallic=0.0, roughness=0.6) -> pyrender.MetallicRoughnessMaterial:
+def _material(rgb, metallic=0.0, roughness=0.6,
+              emissive=(0.0, 0.0, 0.0)) -> pyrender.MetallicRoughnessMaterial:
     return pyrender.MetallicRoughnessMaterial(
         baseColorFactor=[*np.clip(rgb, 0, 1), 1.0], metallicFactor=metallic,
-        roughnessFactor=roughness, doubleSided=True)
+        roughnessFactor=roughness, emissiveFactor=list(emissive), doubleSided=True)
 
 
 class Renderer:
@@ -114,7 +139,7 @@ class Renderer:
     def __init__(self, camera: Camera, supersample: float = 1.0, znear: float = 0.02,
                  zfar: float = 100.0, ambient: float = 0.15):
         self.camera = camera
-        self._scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[ambient] * 3)
+        self._scene = _deterministic_scene(bg_color=[0, 0, 0, 0], ambient_light=[ambient] * 3)
         self._objects: dict[str, list[pyrender.Node]] = {}
         self._part_ids: dict[pyrender.Node, int] = {}
         self._light_nodes: list[pyrender.Node] = []
@@ -156,30 +181,30 @@ class Renderer:
 
     # -- scene -------------------------------------------------------------------------------
     def add_object(self, name: str, model: CadModel | trimesh.Trimesh,
-                   part_id_offset: int = 0, smooth: bool = False) -> None:
+                   part_id_offset: int = 0, smooth: bool = False,
+                   materials: dict[str, tuple] | None = None) -> None:
         """Register an object: a CadModel (one node per part, part ids 1.. + offset) or a
-        plain mesh (one node, id 1 + offset).  Its pose is given per render call."""
+        plain mesh (one node, id 1 + offset).  Its pose is given per render call.
+
+        materials: optional part name -> (rgb, metallic, roughness[, emissive rgb]) for
+        colour renders; parts not named keep the model's diffuse colour.
+        """
         if name in self._objects:
             raise ValueError(f"object {name!r} already added")
         if isinstance(model, trimesh.Trimesh):
-            items = [(1, model, np.full(3, 0.7))]
+            items = [("mesh", 1, model, np.full(3, 0.7))]
         else:
-            items = [(model.part_id(p), m, model.colours.get(p, np.full(3, 0.7)))
+            items = [(p, model.part_id(p), m, model.colours.get(p, np.full(3, 0.7)))
                      for p, m in model.parts.items()]
         nodes = []
-        for pid, mesh, rgb in items:
-            pm = pyrender.Mesh.from_trimesh(mesh, material=_material(rgb), smooth=smooth)
+        for part, pid, mesh, rgb in items:
+            spec = (materials or {}).get(part, (rgb,))
+            pm = pyrender.Mesh.from_trimesh(mesh, material=_material(*spec), smooth=smooth)
             node = pyrender.Node(mesh=pm, matrix=np.eye(4))
             self._scene.add_node(node)
             self._part_ids[node] = pid + part_id_offset
             nodes.append(node)
         self._objects[name] = nodes
-
-    def set_material(self, name: str, part_index: int, rgb, metallic=0.0, roughness=0.6):
-        """Replace the material of one part of an object (simulator appearance control)."""
-        node = self._objects[name][part_index]
-        for prim in node.mesh.primitives:
-            prim.material = _material(rgb, metallic, roughness)
 
     def set_lights(self, lights: list[Light]) -> None:
         """Replace the scene's lights (poses in the OpenCV camera frame)."""

@@ -1,0 +1,117 @@
+"""``labkit score``: compare whatever products a dataset has against its truth/.
+
+Pure comparison functions plus one table builder.  Keys are stable (scripts depend on them);
+a missing product gives None (JSON null), never an error.  Lengths mm, angles deg, times ms.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from labkit import geometry as geo
+from labkit.camera import Camera
+from labkit.dataset import read_calib, read_poses
+from labkit.errors import LabkitError
+from labkit.fileio import read_image
+
+
+def camera_errors(est: Camera, true: Camera) -> dict[str, float]:
+    """focal_err_pct (mean of fx, fy), pp_err_px, dist_err_px: the largest displacement over
+    the image between the estimated and the true distortion (both applied with the true K to
+    the true undistorted rays of a pixel grid)."""
+    focal = 100 * np.mean(np.abs(np.diag(est.K)[:2] / np.diag(true.K)[:2] - 1))
+    pp = float(np.linalg.norm(est.K[:2, 2] - true.K[:2, 2]))
+    u, v = np.meshgrid(np.linspace(0, true.width - 1, 40), np.linspace(0, true.height - 1, 30))
+    rays = true.undistort_pixels(np.stack([u.ravel(), v.ravel()], -1))
+    p = np.column_stack([rays, np.ones(len(rays))])
+    d = geo.project_points(p, true.K, est.dist) - geo.project_points(p, true.K, true.dist)
+    return {"focal_err_pct": float(focal), "pp_err_px": pp,
+            "dist_err_px": float(np.linalg.norm(d, axis=1).max())}
+
+
+def transform_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation error mm, rotation error deg) between (..., 4, 4) transforms."""
+    dt = np.linalg.norm(T_est[..., :3, 3] - T_true[..., :3, 3], axis=-1) * 1000
+    R = np.swapaxes(T_est[..., :3, :3], -1, -2) @ T_true[..., :3, :3]
+    return dt, np.degrees(geo.rotation_angle(R))
+
+
+def score(dataset: str | Path) -> dict:
+    """Nested dict of every score row (None where the product is missing)."""
+    dataset = Path(dataset)
+    truth_dir = dataset / "truth"
+    if not (truth_dir / "calib.yaml").is_file():
+        raise LabkitError(f"{dataset}: no truth/calib.yaml; `labkit score` needs a simulated "
+                          "dataset (labkit synth)")
+    truth = read_calib(truth_dir / "calib.yaml")
+    cam_keys = ("focal_err_pct", "pp_err_px", "dist_err_px", "rms_px")
+    out: dict = {"calib": {m: dict.fromkeys(cam_keys) for m in ("rgb", "lwir")},
+                 "sync": {"time_offset_err_ms": None},
+                 "handeye": dict.fromkeys(("rig_cam_trans_err_mm", "rig_cam_rot_err_deg",
+                                           "body_cad_trans_err_mm", "body_cad_rot_err_deg")),
+                 "poses": {}, "masks": {}, "align": {}}
+    out["calib"]["stereo"] = {"rot_err_deg": None, "trans_err_mm": None}
+    if (dataset / "calib.yaml").is_file():
+        est = read_calib(dataset / "calib.yaml")
+        for m in ("rgb", "lwir"):
+            out["calib"][m].update(camera_errors(est.camera(m), truth.camera(m)))
+            out["calib"][m]["rms_px"] = est.extras.get(f"{m}_rms_px")
+        dt, dr = transform_errors(est.T_lwir_rgb, truth.T_lwir_rgb)
+        out["calib"]["stereo"] = {"rot_err_deg": float(dr), "trans_err_mm": float(dt)}
+        if est.time_offset is not None:
+            out["sync"]["time_offset_err_ms"] = abs(est.time_offset - truth.time_offset) * 1e3
+        for key, attr in (("rig_cam", "T_rig_cam"), ("body_cad", "T_body_cad")):
+            if getattr(est, attr) is not None:
+                dt, dr = transform_errors(getattr(est, attr), getattr(truth, attr))
+                out["handeye"][f"{key}_trans_err_mm"] = float(dt)
+                out["handeye"][f"{key}_rot_err_deg"] = float(dr)
+    truth_seqs = sorted(p.name for p in truth_dir.iterdir()
+                        if p.name != "calib" and (p / "poses.csv").is_file())
+    for seq in truth_seqs:
+        row = dict.fromkeys(("trans_err_mm_mean", "trans_err_mm_median", "trans_err_mm_max",
+                             "rot_err_deg_mean", "rot_err_deg_median", "rot_err_deg_max",
+                             "invalid_frames"))
+        if (dataset / seq / "poses.csv").is_file():
+            est_p = read_poses(dataset / seq / "poses.csv")
+            true_p = read_poses(truth_dir / seq / "poses.csv")
+            if len(est_p) != len(true_p):
+                raise LabkitError(f"{dataset / seq / 'poses.csv'}: {len(est_p)} rows, truth has "
+                                  f"{len(true_p)}")
+            ok = est_p.valid
+            dt, dr = transform_errors(est_p.T_ct[ok], true_p.T_ct[ok])
+            if ok.any():
+                row.update(trans_err_mm_mean=float(dt.mean()),
+                           trans_err_mm_median=float(np.median(dt)),
+                           trans_err_mm_max=float(dt.max()), rot_err_deg_mean=float(dr.mean()),
+                           rot_err_deg_median=float(np.median(dr)),
+                           rot_err_deg_max=float(dr.max()))
+            row["invalid_frames"] = int((~ok).sum())
+        out["poses"][seq] = row
+        iou = []
+        for f in sorted((dataset / seq / "mask").glob("*.png")):
+            t = read_image(truth_dir / seq / "mask" / f.name) > 0
+            e = read_image(f) > 0
+            iou.append((t & e).sum() / max((t | e).sum(), 1))
+        out["masks"][seq] = ({"iou_mean": float(np.mean(iou)), "iou_min": float(np.min(iou))}
+                             if iou else {"iou_mean": None, "iou_min": None})
+        out["align"][seq] = {"err_px_median": None, "err_px_p95": None}
+    return out
+
+
+def format_table(result: dict) -> str:
+    """The score as a Markdown table: one row per leaf key."""
+    lines = ["| product | value |", "|---|---|"]
+
+    def walk(prefix, node):
+        for k, v in node.items():
+            key = f"{prefix}.{k}" if prefix else k
+            if isinstance(v, dict):
+                walk(key, v)
+            else:
+                val = "missing" if v is None else (f"{v:.4g}" if isinstance(v, float) else v)
+                lines.append(f"| {key} | {val} |")
+
+    walk("", result)
+    return "\n".join(lines)

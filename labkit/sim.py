@@ -1,0 +1,384 @@
+"""The simulated laboratory's physics: rig, scene, motion, and image formation.
+
+Pure functions and small dataclasses; :mod:`labkit.synth` does the I/O.  Frames:
+
+* ``M``: the motion-capture world (Motive's, Y up), metres.  The turntable spins about +Y.
+* ``cad``: the mock-up's CAD frame; ``body``: the Jason1 rigid body; ``rig``: the CameraRig
+  rigid body; ``cam``: the visible camera (OpenCV); ``lwir``: the thermal camera;
+  ``board``: the calibration target (OpenCV object-point frame: first inner corner at the
+  origin, x along columns, y along rows, z into the board).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import trimesh
+
+from labkit import geometry as geo
+from labkit.camera import Camera
+from labkit.render import look_at
+
+# ---------------------------------------------------------------------------------------------
+# Presets
+# ---------------------------------------------------------------------------------------------
+CITY_SEQUENCES = {  # name: (guidance, initial distance m, final distance m, revolutions, s)
+    "00": ("fixed", 3.8, 3.8, 2.0, 120.0),
+    "01": ("fixed", 1.1, 1.1, 2.0, 120.0),
+    "02": ("translation", 3.8, 1.1, 0.5, 30.0),
+    "03": ("translation", 3.8, 2.0, 0.5, 30.0),
+}
+SPIN_RATE = np.radians(6.0)  # rad/s, the City dataset's turntable
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of a simulated capture.  scale: image resolution factor; duration_scale: the
+    fraction of each sequence's length that is simulated (1.0 = the paper's), capped at
+    max_seconds."""
+
+    name: str
+    scale: float
+    rate_hz: float
+    duration_scale: float
+    calib_seconds: float
+    rgb_size: tuple[int, int] = (744, 490)
+    lwir_size: tuple[int, int] = (640, 512)
+    mocap_hz: float = 120.0
+    max_seconds: float = float("inf")
+
+
+PRESETS = {
+    "city": Preset("city", 1.0, 10.0, 1.0, 30.0),
+    "mini": Preset("mini", 0.5, 10.0, 0.1, 4.0, max_seconds=4.0),
+}
+
+
+def sequence_plan(preset: Preset) -> dict[str, tuple[str, float, float, float, float]]:
+    """Per sequence (guidance, d0, d1, revolutions, duration) under the preset.  A shortened
+    sequence keeps its distances and spin rate (so its revolutions shrink with it)."""
+    plan = {}
+    for name, (g, d0, d1, rev, length) in CITY_SEQUENCES.items():
+        dur = min(length * preset.duration_scale, preset.max_seconds)
+        plan[name] = (g, d0, d1, rev * dur / length, dur)
+    return plan
+
+
+# ---------------------------------------------------------------------------------------------
+# The rig (drawn per dataset)
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Rig:
+    """The true rig.  Cameras; T_lwir_rgb (4, 4); lwir_lag (s) thermal minus visible
+    exposure; jitter (s) per-frame std of either exposure time; time_offset (s),
+    t_mocap = t_cam + time_offset; T_rig_cam, T_body_cad (4, 4); rig markers (cam frame)."""
+
+    rgb: Camera
+    lwir: Camera
+    T_lwir_rgb: np.ndarray
+    lwir_lag: float
+    jitter: float
+    time_offset: float
+    rig_markers_cam: np.ndarray
+    T_rig_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
+    T_body_cad: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+def _scaled_camera(size, scale, fx, cx_off, cy_off, dist) -> Camera:
+    W, H = round(size[0] * scale), round(size[1] * scale)
+    f = fx * scale
+    K = [[f, 0, (W - 1) / 2 + cx_off * scale], [0, f * 1.0015, (H - 1) / 2 + cy_off * scale],
+         [0, 0, 1]]
+    return Camera(W, H, K, dist)
+
+
+def draw_rig(preset: Preset, rng: np.random.Generator) -> Rig:
+    """Draw a plausible visible-thermal rig: focal lengths within a few %, small principal
+    point offsets and distortion, 4-6 cm baseline, 0.3-1.5 deg relative rotation."""
+    rgb = _scaled_camera(preset.rgb_size, preset.scale, 820 * rng.uniform(0.98, 1.02),
+                         rng.uniform(-4, 4), rng.uniform(-4, 4),
+                         [-0.22 + rng.normal(0, 0.02), 0.12 + rng.normal(0, 0.02),
+                          rng.normal(0, 5e-4), rng.normal(0, 5e-4), -0.03])
+    lwir = _scaled_camera(preset.lwir_size, preset.scale, 700 * rng.uniform(0.98, 1.02),
+                          rng.uniform(-5, 5), rng.uniform(-5, 5),
+                          [-0.30 + rng.normal(0, 0.02), 0.15 + rng.normal(0, 0.02),
+                           rng.normal(0, 5e-4), rng.normal(0, 5e-4), -0.05])
+    axis = rng.normal(size=3)
+    angle = np.radians(rng.uniform(0.3, 1.5))
+    R = geo.axis_angle_to_matrix(axis / np.linalg.norm(axis) * angle)
+    centre = np.array([rng.uniform(0.04, 0.06), rng.normal(0, 0.003), rng.normal(0, 0.003)])
+    T_lwir_rgb = geo.make_transform(R, -R @ centre)
+    markers = np.array([[-0.18, -0.09, -0.08], [0.20, -0.10, -0.05],
+                        [0.05, -0.12, 0.16], [-0.10, -0.08, 0.21]])
+    return Rig(rgb, lwir, T_lwir_rgb, lwir_lag=rng.uniform(0.010, 0.030), jitter=0.002,
+               time_offset=rng.uniform(0.02, 0.08), rig_markers_cam=markers)
+
+
+def body_frame(markers_world: np.ndarray) -> np.ndarray:
+    """T_M_body of a rigid body as Motive defines it at creation: origin at the marker
+    centroid, axes aligned with the world's."""
+    return geo.make_transform(np.eye(3), markers_world.mean(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Motion
+# ---------------------------------------------------------------------------------------------
+TARGET_BASE = np.array([0.0, 1.0, 0.0])      # CAD origin (bus base) on the turntable, M frame
+TARGET_AIM = np.array([0.0, 1.3, 0.0])       # where the rig points, M frame
+R_M_CAD0 = geo.axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0]))  # cad z -> M y
+
+
+def T_M_cad(t: np.ndarray, spin0: float) -> np.ndarray:
+    """(N, 4, 4) mock-up pose on the turntable at times t (s, true time), spin about +Y."""
+    ang = spin0 + SPIN_RATE * np.asarray(t, np.float64)
+    R = geo.axis_angle_to_matrix(np.stack([np.zeros_like(ang), ang, np.zeros_like(ang)], -1))
+    return geo.make_transform(R @ R_M_CAD0, TARGET_BASE)
+
+
+def T_M_cam_approach(t: np.ndarray, d0: float, d1: float, duration: float,
+                     azimuth: float) -> np.ndarray:
+    """(N, 4, 4) visible-camera pose: on a horizontal straight line towards the target, from
+    range d0 to d1 over ``duration`` (constant range when d0 == d1), looking at the bus."""
+    u = np.clip(np.asarray(t, np.float64) / max(duration, 1e-9), 0.0, 1.0)
+    d = d0 + (d1 - d0) * u
+    direction = np.array([np.sin(azimuth), 0.0, np.cos(azimuth)])
+    out = np.empty((len(u), 4, 4))
+    for i, di in enumerate(d):
+        eye = TARGET_AIM + di * direction + np.array([0.0, 0.05, 0.0])
+        out[i] = geo.invert_transform(look_at(eye, TARGET_AIM, up=(0.0, 1.0, 0.0)))
+    return out
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A calibration target: chessboard inner corners cols x rows, square (m)."""
+
+    kind: str = "chessboard"
+    cols: int = 9
+    rows: int = 6
+    square: float = 0.06
+    margin: float = 0.04
+
+    def object_points(self) -> np.ndarray:
+        """(rows * cols, 3) inner corners in the board frame (m), OpenCV order (row-major)."""
+        g = np.mgrid[0:self.rows, 0:self.cols].reshape(2, -1).T
+        return np.column_stack([g[:, 1] * self.square, g[:, 0] * self.square,
+                                np.zeros(len(g))])
+
+    def markers(self) -> np.ndarray:
+        """(4, 3) mocap marker positions on the board's border (board frame, m); one corner
+        offset so the rigid body is not symmetric."""
+        s, m = self.square, self.margin
+        x0, y0 = -s - m / 2, -s - m / 2
+        x1, y1 = self.cols * s + m / 2, self.rows * s + m / 2
+        return np.array([[x0, y0, -0.01], [x1, y0, -0.01], [x1, y1, -0.01],
+                         [x0 + 0.12, y1, -0.01]])
+
+    def mesh_parts(self) -> dict[str, trimesh.Trimesh]:
+        """'dark' and 'light' squares (and border) as meshes, board frame, surface z = 0."""
+        s, m = self.square, self.margin
+        dark, light = [], []
+        for j in range(-1, self.rows):
+            for i in range(-1, self.cols):
+                box = trimesh.creation.box((s, s, 0.004))
+                box.apply_translation([(i + 0.5) * s, (j + 0.5) * s, 0.002])
+                (dark if (i + j) % 2 == 0 else light).append(box)
+        W, H = (self.cols + 1) * s + 2 * m, (self.rows + 1) * s + 2 * m
+        border = trimesh.creation.box((W, H, 0.004))
+        border.apply_translation([(self.cols - 1) * s / 2, (self.rows - 1) * s / 2, 0.0025])
+        light.append(border)
+        return {"dark": trimesh.util.concatenate(dark), "light": trimesh.util.concatenate(light)}
+
+
+def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(N, 4, 4) T_M_board of a target moved by hand in front of a static camera: smooth
+    random 6-DoF motion (sums of slow sinusoids), 0.9-1.6 m away, tilted up to ~35 deg,
+    swept so the corners reach the image borders."""
+    t = np.asarray(t, np.float64)
+
+    def wave(amp):
+        f = rng.uniform(0.04, 0.25, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        w = rng.uniform(0.5, 1.0, 3)
+        return amp * (w[None] * np.sin(2 * np.pi * f[None] * t[:, None] + ph[None])).sum(1) \
+            / w.sum()
+
+    x, y = wave(0.55), wave(0.32)
+    z = 1.25 + wave(0.35)
+    rx, ry, rz = wave(np.radians(55)), wave(np.radians(55)), wave(np.radians(25))
+    centre = np.array([(board.cols - 1) * board.square / 2, (board.rows - 1) * board.square / 2,
+                       0])
+    out = np.empty((len(t), 4, 4))
+    for i in range(len(t)):
+        R = geo.axis_angle_to_matrix(np.array([rx[i], ry[i], rz[i]]))
+        T_cam_board = geo.make_transform(R, np.array([x[i] * z[i] / 1.25, y[i] * z[i] / 1.25,
+                                                      z[i]]) - R @ centre)
+        out[i] = T_M_cam @ T_cam_board
+    return out
+
+
+def exposure_times(n: int, rate: float, rig: Rig, rng: np.random.Generator,
+                   t0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-clock exposure times (s) of n frames: software-triggered at ``rate`` with
+    per-frame jitter; the thermal camera lags by rig.lwir_lag."""
+    k = np.arange(n) / rate + t0
+    t_rgb = k + rng.normal(0, rig.jitter, n)
+    t_lwir = k + rig.lwir_lag + rng.normal(0, rig.jitter, n)
+    return t_rgb, t_lwir
+
+
+# ---------------------------------------------------------------------------------------------
+# The laboratory room
+# ---------------------------------------------------------------------------------------------
+ROOM_PARTS = ("floor", "walls", "stand", "tripods", "lights")
+
+
+def room_parts() -> dict[str, trimesh.Trimesh]:
+    """The laboratory in the M frame: 8 x 3.2 x 8 m room, turntable stand, six mocap tripods
+    with cameras, ceiling light panels, a few wall panels for texture."""
+    floor = trimesh.creation.box((8.0, 0.02, 8.0))
+    floor.apply_translation([0, -0.01, 0])
+    walls = []
+    for c, e in (([0, 1.6, -4], (8, 3.2, 0.05)), ([0, 1.6, 4], (8, 3.2, 0.05)),
+                 ([-4, 1.6, 0], (0.05, 3.2, 8)), ([4, 1.6, 0], (0.05, 3.2, 8)),
+                 ([0, 3.2, 0], (8, 0.05, 8))):
+        b = trimesh.creation.box(e)
+        b.apply_translation(c)
+        walls.append(b)
+    for c, e in (([-1.5, 1.4, -3.95], (1.2, 0.8, 0.02)), ([1.8, 1.0, -3.95], (0.6, 1.4, 0.02)),
+                 ([-3.95, 1.2, 1.0], (0.02, 1.0, 1.5))):
+        b = trimesh.creation.box(e)
+        b.apply_translation(c)
+        walls.append(b)
+    stand = trimesh.creation.cylinder(radius=0.12, height=0.95, sections=24)
+    stand.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    stand.apply_translation([0, 0.475, 0])
+    plate = trimesh.creation.cylinder(radius=0.25, height=0.04, sections=32)
+    plate.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    plate.apply_translation([0, 0.97, 0])
+    tripods = []
+    for k in range(6):
+        a = k * np.pi / 3 + 0.3
+        p = np.array([3.3 * np.cos(a), 0.0, 3.3 * np.sin(a)])
+        pole = trimesh.creation.cylinder(radius=0.02, height=2.4, sections=8)
+        pole.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        pole.apply_translation(p + [0, 1.2, 0])
+        head = trimesh.creation.box((0.12, 0.1, 0.15))
+        head.apply_translation(p + [0, 2.45, 0])
+        tripods += [pole, head]
+    lights = []
+    for x in (-2.0, 2.0):
+        for z in (-2.0, 2.0):
+            b = trimesh.creation.box((1.0, 0.02, 0.5))
+            b.apply_translation([x, 3.17, z])
+            lights.append(b)
+    cat = trimesh.util.concatenate
+    return {"floor": floor, "walls": cat(walls), "stand": cat([stand, plate]),
+            "tripods": cat(tripods), "lights": cat(lights)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Appearance
+# ---------------------------------------------------------------------------------------------
+# Visible: (rgb, metallic, roughness[, emissive]).
+VISIBLE_MATERIALS = {
+    "mli": ((0.85, 0.66, 0.25), 0.85, 0.30),
+    "radiator": ((0.90, 0.90, 0.88), 0.0, 0.50),
+    "solar_cell": ((0.05, 0.07, 0.22), 0.70, 0.15),
+    "array_frame": ((0.40, 0.40, 0.42), 0.3, 0.5),
+    "antenna": ((0.85, 0.85, 0.85), 0.0, 0.6),
+    "dish": ((0.92, 0.92, 0.90), 0.0, 0.5),
+    "floor": ((0.30, 0.30, 0.32), 0.0, 0.9),
+    "walls": ((0.55, 0.55, 0.58), 0.0, 0.95),
+    "stand": ((0.10, 0.10, 0.10), 0.2, 0.6),
+    "tripods": ((0.12, 0.12, 0.12), 0.3, 0.5),
+    "lights": ((1.0, 1.0, 1.0), 0.0, 1.0, (0.9, 0.9, 0.85)),
+    "dark": ((0.03, 0.03, 0.03), 0.0, 0.9),
+    "light": ((0.92, 0.92, 0.92), 0.0, 0.9),
+}
+# Thermal: (temperature K, emissivity in 8-14 um).  Heated bus, arrays near room temperature,
+# a heated calibration plate whose dark squares are high-emissivity paint on low-e aluminium.
+ROOM_K = 293.0
+THERMAL = {
+    "mli": (318.0, 0.65), "radiator": (306.0, 0.85), "solar_cell": (296.0, 0.85),
+    "array_frame": (295.0, 0.30), "antenna": (301.0, 0.90), "dish": (302.0, 0.90),
+    "floor": (292.0, 0.95), "walls": (293.0, 0.95), "stand": (294.0, 0.90),
+    "tripods": (297.0, 0.90), "lights": (312.0, 0.90),
+    "dark": (318.0, 0.95), "light": (318.0, 0.15),
+}
+
+
+def planck_band_radiance(T: np.ndarray, lo_um: float = 8.0, hi_um: float = 14.0) -> np.ndarray:
+    """In-band blackbody radiance (W m^-2 sr^-1) over [lo, hi] um at temperatures T (K)."""
+    h, c, k = 6.62607015e-34, 2.99792458e8, 1.380649e-23
+    lam = np.linspace(lo_um, hi_um, 241) * 1e-6
+    T = np.asarray(T, np.float64)[..., None]
+    spectral = 2 * h * c**2 / lam**5 / np.expm1(h * c / (lam * k * T))
+    return np.trapezoid(spectral, lam, axis=-1)
+
+
+@dataclass(frozen=True)
+class ThermalSensor:
+    """Counts = offset + responsivity * (L(T) - L(ROOM_K)) / dL/dT(ROOM_K), i.e. about
+    ``counts_per_k`` counts per kelvin near room temperature; 14-bit."""
+
+    counts_room: float = 6000.0
+    counts_per_k: float = 60.0
+    netd_k: float = 0.05
+    blur_sigma_px: float = 1.1
+    fpn_col: float = 4.0
+    fpn_row: float = 3.0
+    vignetting: float = 0.06
+    drift_counts: float = 25.0
+    drift_period_s: float = 90.0
+
+
+def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float]],
+                  sensor: ThermalSensor, fpn: tuple[np.ndarray, np.ndarray], t: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """(H, W) uint16 14-bit counts from a (H, W) part-id map.
+
+    Radiance per pixel = e B(T) + (1 - e) B(room) (low-emissivity parts reflect the room);
+    then optics blur, vignetting, temporal noise (NETD), row/column fixed-pattern noise and a
+    slow offset drift.  part_props: id -> (T K, emissivity); id 0 sees the room.
+    """
+    lut_T = np.zeros(int(part_map.max()) + 1)
+    lut_e = np.ones_like(lut_T)
+    lut_T[:] = ROOM_K
+    for pid, (T, e) in part_props.items():
+        if pid < len(lut_T):
+            lut_T[pid], lut_e[pid] = T, e
+    B = planck_band_radiance(np.array([ROOM_K, ROOM_K + 1.0]))
+    dB = B[1] - B[0]
+    L_lut = lut_e * planck_band_radiance(lut_T) + (1 - lut_e) * B[0]
+    radiance = L_lut[part_map]
+    counts = sensor.counts_room + sensor.counts_per_k * (radiance - B[0]) / dB
+    counts = cv2.GaussianBlur(counts.astype(np.float32), (0, 0), sensor.blur_sigma_px)
+    H, W = part_map.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    r2 = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+    counts = counts * (1 - sensor.vignetting * r2)
+    counts += rng.normal(0, sensor.netd_k * sensor.counts_per_k, counts.shape)
+    counts += fpn[0][None, :] + fpn[1][:, None]
+    counts += sensor.drift_counts * np.sin(2 * np.pi * t / sensor.drift_period_s)
+    return np.clip(np.round(counts), 0, 2**14 - 1).astype(np.uint16)
+
+
+def visible_image(colour: np.ndarray, sunlight: bool, rng: np.random.Generator,
+                  blur_sigma_px: float = 0.6) -> np.ndarray:
+    """(H, W, 3) uint8 RGB sensor image from a rendered colour image: exposure (bright
+    floodlight saturates glints; eclipse is dim), optics blur, vignetting, shot and read
+    noise, 8-bit quantisation."""
+    img = colour.astype(np.float32) / 255.0
+    img *= 1.35 if sunlight else 0.9
+    img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+    H, W = img.shape[:2]
+    yy, xx = np.mgrid[0:H, 0:W]
+    r2 = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
+    img *= (1 - 0.25 * r2)[..., None]
+    shot = rng.normal(0, 1, img.shape) * np.sqrt(np.clip(img, 0, None) / 400.0)
+    img = img + shot + rng.normal(0, 0.006, img.shape)
+    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)

@@ -1,0 +1,361 @@
+"""``labkit synth``: write a simulated laboratory capture (raw data + truth/) to disk.
+
+The physics is in :mod:`labkit.sim`; this module plans the captures, renders frames in a
+process pool (one pair of renderers per worker) and writes the dataset atomically.
+Every random draw comes from the seed: per-frame generators are keyed on (seed, capture,
+frame), so the output does not depend on how frames are spread over workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import yaml
+from tqdm import tqdm
+
+from labkit import geometry as geo
+from labkit import sim
+from labkit.cad import CadModel, load_cad, shipped_cad_dir
+from labkit.dataset import PoseTrack, RigCalibration, write_calib, write_frames, write_poses
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_dir, read_image, write_image
+from labkit.motive import RigidBodyTrack, write_motive_csv
+from labkit.render import Light, look_at
+
+log = logging.getLogger(__name__)
+
+ROOM_ID_OFFSET = 10
+BOARD_ID_OFFSET = 20
+MARKER_NOISE_M = 0.0002
+DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
+
+
+@dataclass
+class FrameTask:
+    """Everything a worker needs to render one frame pair (poses in the camera frames)."""
+
+    capture: str
+    index: int
+    t: float
+    sunlight: bool
+    T_rgb_room: np.ndarray
+    T_lwir_room: np.ndarray
+    T_rgb_target: np.ndarray | None
+    T_lwir_target: np.ndarray | None
+    T_rgb_board: np.ndarray | None
+    T_lwir_board: np.ndarray | None
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker side
+# ---------------------------------------------------------------------------------------------
+_STATE: dict = {}
+
+
+def _init_worker(config: dict) -> None:
+    from labkit.render import Renderer
+
+    cad = load_cad("jason1.obj")
+    room = CadModel(Path("room"), sim.room_parts())
+    board = CadModel(Path("board"), config["board"].mesh_parts())
+    renderers = {}
+    for mod in ("rgb", "lwir"):
+        r = Renderer(config[mod], ambient=0.12)
+        for name, model, off in (("target", cad, 0), ("room", room, ROOM_ID_OFFSET),
+                                 ("board", board, BOARD_ID_OFFSET)):
+            r.add_object(name, model, part_id_offset=off, materials=sim.VISIBLE_MATERIALS)
+        renderers[mod] = r
+    props = {}
+    for model, off in ((cad, 0), (room, ROOM_ID_OFFSET), (board, BOARD_ID_OFFSET)):
+        for p in model.part_names:
+            props[model.part_id(p) + off] = sim.THERMAL[p]
+    _STATE.update(config=config, renderers=renderers, props=props, n_target=len(cad.parts))
+
+
+def _lights(task: FrameTask, T_cam_room: np.ndarray) -> list[Light]:
+    """The floodlight: on the target (sunlight) or on a wall (eclipse)."""
+    if task.T_rgb_target is not None:
+        aim = task.T_rgb_target[:3, 3] + np.array([0.0, -0.3, 0.0])
+    else:
+        aim = np.array([0.0, 0.0, 1.5])
+    if task.sunlight:
+        pos = np.array([-0.9, -0.6, -0.3])
+        z = aim - pos
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T = geo.make_transform(np.stack([x, np.cross(z, x), z], 1), pos)
+        return [Light("spot", T, intensity=60.0, inner_cone=0.2, outer_cone=0.5)]
+    wall = geo.transform_points(T_cam_room, np.array([[-3.6, 1.8, 1.0]]))[0]
+    return [Light("point", geo.make_transform(np.eye(3), wall), intensity=25.0,
+                  colour=(1.0, 0.95, 0.85))]
+
+
+def _render_frame(task: FrameTask) -> str:
+    cfg = _STATE["config"]
+    rng = np.random.default_rng([cfg["seed"], cfg["capture_ids"][task.capture], task.index])
+    out = Path(cfg["root"]) / task.capture
+    name = f"{task.index:06d}.png"
+    r_rgb, r_lwir = _STATE["renderers"]["rgb"], _STATE["renderers"]["lwir"]
+    poses = {"room": task.T_rgb_room}
+    if task.T_rgb_target is not None:
+        poses["target"] = task.T_rgb_target
+    if task.T_rgb_board is not None:
+        poses["board"] = task.T_rgb_board
+    r_rgb.set_lights(_lights(task, task.T_rgb_room))
+    res = r_rgb.render(poses, colour=True, parts=True)
+    rgb = sim.visible_image(res.colour, task.sunlight, rng)
+    write_image(out / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), atomic=False)
+    poses = {"room": task.T_lwir_room}
+    if task.T_lwir_target is not None:
+        poses["target"] = task.T_lwir_target
+    if task.T_lwir_board is not None:
+        poses["board"] = task.T_lwir_board
+    res_l = r_lwir.render(poses, parts=True)
+    parts = res_l.parts.astype(np.int64)
+    parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
+    lwir = sim.thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng)
+    write_image(out / "lwir" / name, lwir, atomic=False)
+    if task.T_rgb_target is not None:
+        target = (res.parts >= 1) & (res.parts <= _STATE["n_target"])
+        truth = Path(cfg["root"]) / "truth" / task.capture
+        write_image(truth / "mask" / name, target.astype(np.uint8) * 255, atomic=False)
+        depth = np.where(target, np.round(res.depth / DEPTH_UNIT_M), 0)
+        write_image(truth / "depth" / name, np.clip(depth, 0, 65535).astype(np.uint16),
+                    atomic=False)
+    return name
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning
+# ---------------------------------------------------------------------------------------------
+def _rigid_body_from_markers(name: str, markers_body: np.ndarray, marker_names: list[str],
+                             T_M_body: np.ndarray, occluded: np.ndarray,
+                             rng: np.random.Generator) -> tuple[RigidBodyTrack, dict]:
+    """Noisy markers -> rigid-body pose by a rigid fit, as Motive solves it.  Returns the
+    track (NaN while occluded) and the labelled markers (measured, NaN while occluded)."""
+    n = len(T_M_body)
+    true_world = geo.transform_points(T_M_body, np.broadcast_to(markers_body,
+                                                                (n, *markers_body.shape)))
+    measured = true_world + rng.normal(0, MARKER_NOISE_M, true_world.shape)
+    pos = np.full((n, 3), np.nan)
+    quat = np.full((n, 4), np.nan)
+    expected = np.full_like(measured, np.nan)
+    for i in np.flatnonzero(~occluded):
+        T, _ = geo.rigid_fit(markers_body, measured[i])
+        pos[i], quat[i] = geo.transform_to_pose(T)
+        expected[i] = geo.transform_points(T, markers_body)
+    measured[occluded] = np.nan
+    track = RigidBodyTrack(name, pos, quat, {m: expected[:, k] for k, m in
+                                             enumerate(marker_names)})
+    labelled = {f"{name}:{m}": measured[:, k] for k, m in enumerate(marker_names)}
+    return track, labelled
+
+
+def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -> np.ndarray:
+    """(n,) bool: a few short dropouts (2-10 samples) and optionally one long gap (0.5-1 s)."""
+    occ = np.zeros(n, bool)
+    for _ in range(3):
+        s = rng.integers(0, max(n - 12, 1))
+        occ[s:s + rng.integers(2, 11)] = True
+    if long_gap and n > rate * 3:
+        length = int(rng.uniform(0.5, 1.0) * rate)
+        s = rng.integers(int(n * 0.3), int(n * 0.7))
+        occ[s:s + length] = True
+    return occ
+
+
+def synthesize(out: str | Path, preset: str = "city", seed: int = 0, name: str = "CITY",
+               workers: int | None = None, progress: bool = True) -> Path:
+    """Write a simulated capture to ``out/name`` and return that folder.
+
+    preset: 'city' (the paper's sequences at native resolution) or 'mini' (same structure,
+    half resolution, a tenth of the length, for tests).  Replaces an existing folder only
+    once the new one is complete.
+    """
+    if preset not in sim.PRESETS:
+        raise LabkitError(f"--preset must be one of {', '.join(sim.PRESETS)}, got {preset!r}")
+    P = sim.PRESETS[preset]
+    rng = np.random.default_rng(seed)
+    rig = sim.draw_rig(P, rng)
+    board = sim.BoardSpec()
+    dataset = Path(out) / name
+    mocap_dt = 1.0 / P.mocap_hz
+    # The rig during the calibration capture; rigid bodies are created there (axes = world).
+    T_M_cam_calib = geo.invert_transform(look_at([0.4, 1.3, 3.2], [0.4, 1.3, 0.0],
+                                                 up=(0.0, 1.0, 0.0)))
+    rig_markers_M = geo.transform_points(T_M_cam_calib, rig.rig_markers_cam)
+    rig.T_rig_cam = geo.invert_transform(sim.body_frame(rig_markers_M)) @ T_M_cam_calib
+    cad = load_cad("jason1.obj")
+    spin_create = rng.uniform(0, 2 * np.pi)
+    T_M_cad_create = sim.T_M_cad(np.array([0.0]), spin_create)[0]
+    rig.T_body_cad = geo.invert_transform(sim.body_frame(
+        geo.transform_points(T_M_cad_create, cad.markers))) @ T_M_cad_create
+    rig_marker_names = [f"Marker{i + 1}" for i in range(len(rig.rig_markers_cam))]
+    rig_markers_body = geo.transform_points(rig.T_rig_cam, rig.rig_markers_cam)
+    cad_markers_body = geo.transform_points(rig.T_body_cad, cad.markers)
+
+    plan = sim.sequence_plan(P)
+    captures = ["calib", *plan]
+    tasks: list[FrameTask] = []
+    T_lwir_rgb = rig.T_lwir_rgb
+    with atomic_dir(dataset) as tmp:
+        shutil.copytree(shipped_cad_dir(), tmp / "cad")
+        for cap_i, cap in enumerate(captures):
+            crng = np.random.default_rng([seed, 1000 + cap_i])
+            duration = P.calib_seconds if cap == "calib" else plan[cap][4]
+            n = max(int(round(duration * P.rate_hz)), 2)
+            t_rgb, t_lwir = sim.exposure_times(n, P.rate_hz, rig, crng, t0=1.0)
+            spin0 = crng.uniform(0, 2 * np.pi)
+            if cap == "calib":
+                def cam_at(t, T=T_M_cam_calib):
+                    return np.broadcast_to(T, (len(t), 4, 4)).copy()
+                board_seed = crng.integers(1 << 31)
+
+                def board_at(t, s=board_seed):
+                    return sim.board_motion(t, T_M_cam_calib, board, np.random.default_rng(s))
+            else:
+                g, d0, d1, _, dur = plan[cap]
+                az = crng.uniform(-0.4, 0.4)
+
+                def cam_at(t, d0=d0, d1=d1, dur=dur, az=az):
+                    return sim.T_M_cam_approach(np.asarray(t) - 1.0, d0, d1, dur, az)
+                board_at = None
+            T_M_rgb = cam_at(t_rgb)
+            T_M_rgb_at_lwir = cam_at(t_lwir)
+            T_rgb_M = geo.invert_transform(T_M_rgb)
+            T_lwir_M = T_lwir_rgb @ geo.invert_transform(T_M_rgb_at_lwir)
+            for mod in ("rgb", "lwir"):
+                (tmp / cap / mod).mkdir(parents=True)
+            if cap != "calib":
+                (tmp / "truth" / cap / "mask").mkdir(parents=True)
+                (tmp / "truth" / cap / "depth").mkdir(parents=True)
+                T_ct_rgb = T_rgb_M @ sim.T_M_cad(t_rgb, spin0)
+                T_ct_lwir = T_lwir_M @ sim.T_M_cad(t_lwir, spin0)
+                obj_rgb, obj_lwir = T_ct_rgb, T_ct_lwir
+            else:
+                obj_rgb = T_rgb_M @ board_at(t_rgb)
+                obj_lwir = T_lwir_M @ board_at(t_lwir)
+            frames = pd.DataFrame({"frame": np.arange(n), "t_rgb": t_rgb, "t_lwir": t_lwir,
+                                   "rgb_file": [f"rgb/{i:06d}.png" for i in range(n)],
+                                   "lwir_file": [f"lwir/{i:06d}.png" for i in range(n)]})
+            write_frames(tmp / cap / "frames.csv", frames)
+            truth_dir = tmp / "truth" / cap
+            truth_dir.mkdir(parents=True, exist_ok=True)
+            write_poses(truth_dir / "poses.csv",
+                        PoseTrack(np.arange(n), t_rgb, obj_rgb, np.ones(n, bool)))
+            write_poses(truth_dir / "poses_lwir.csv",
+                        PoseTrack(np.arange(n), t_lwir, obj_lwir, np.ones(n, bool)))
+            for i in range(n):
+                is_calib = cap == "calib"
+                tasks.append(FrameTask(
+                    cap, i, float(t_rgb[i]), sunlight=is_calib or i < n // 2,
+                    T_rgb_room=T_rgb_M[i], T_lwir_room=T_lwir_M[i],
+                    T_rgb_target=None if is_calib else obj_rgb[i],
+                    T_lwir_target=None if is_calib else obj_lwir[i],
+                    T_rgb_board=obj_rgb[i] if is_calib else None,
+                    T_lwir_board=obj_lwir[i] if is_calib else None))
+            # Motion capture: Motive time 0 is true time -time_offset; cover the frames.
+            tau = np.arange(0.0, t_rgb[-1] + rig.time_offset + 1.0, mocap_dt)
+            t_true = tau - rig.time_offset
+            T_M_rig = cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam)
+            bodies, labelled = [], {}
+            mrng = np.random.default_rng([seed, 2000 + cap_i])
+            track, lab = _rigid_body_from_markers(
+                "CameraRig", rig_markers_body, rig_marker_names, T_M_rig,
+                _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+            bodies.append(track)
+            labelled.update(lab)
+            if cap == "calib":
+                T_M_board = board_at(t_true)
+                bb = geo.invert_transform(sim.body_frame(
+                    geo.transform_points(T_M_board[0], board.markers())))
+                bb = bb @ T_M_board[0]  # T_bodyframe_board
+                track, lab = _rigid_body_from_markers(
+                    "CalibBoard", geo.transform_points(bb, board.markers()),
+                    [f"Marker{i + 1}" for i in range(4)], T_M_board @ geo.invert_transform(bb),
+                    _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+            else:
+                T_M_body = sim.T_M_cad(t_true, spin0) @ geo.invert_transform(rig.T_body_cad)
+                track, lab = _rigid_body_from_markers(
+                    "Jason1", cad_markers_body, cad.marker_names, T_M_body,
+                    _occlusions(len(tau), P.mocap_hz, mrng, long_gap=True), mrng)
+            bodies.append(track)
+            labelled.update(lab)
+            write_motive_csv(tmp / cap / "mocap.csv", tau, bodies, labelled, P.mocap_hz,
+                             take_name=f"Take {name} {cap}",
+                             start_time=f"2026-03-{12 + cap_i:02d} 02.15.40.000 PM")
+        board_doc = {"target": board.kind, "cols": board.cols, "rows": board.rows,
+                     "square": board.square, "units": "m", "rigid_body": "CalibBoard",
+                     "frame": "OpenCV object points: first inner corner at the origin, x "
+                              "along columns, y along rows, z into the board",
+                     "markers": {f"Marker{i + 1}": [round(float(v), 6) for v in m]
+                                 for i, m in enumerate(board.markers())}}
+        (tmp / "calib" / "board.yaml").write_text(yaml.safe_dump(board_doc, sort_keys=False))
+        truth = RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
+                               time_offset=rig.time_offset, time_drift=0.0,
+                               T_rig_cam=rig.T_rig_cam, T_body_cad=rig.T_body_cad,
+                               lwir_lag=rig.lwir_lag)
+        write_calib(tmp / "truth" / "calib.yaml", truth)
+        sensor = sim.ThermalSensor()
+        frng = np.random.default_rng([seed, 3000])
+        config = {"seed": seed, "root": str(tmp), "rgb": rig.rgb, "lwir": rig.lwir,
+                  "board": board, "sensor": sensor,
+                  "capture_ids": {c: i for i, c in enumerate(captures)},
+                  "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),
+                          frng.normal(0, sensor.fpn_row, rig.lwir.height))}
+        _run_tasks(tasks, config, workers, progress)
+        _preview(tmp, captures)
+    return dataset
+
+
+def _run_tasks(tasks: list[FrameTask], config: dict, workers: int | None,
+               progress: bool) -> None:
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    bar = tqdm(total=len(tasks), desc="synth", unit="pair", disable=not progress)
+    if workers == 1:
+        _init_worker(config)
+        try:
+            for t in tasks:
+                _render_frame(t)
+                bar.update()
+        finally:
+            for r in _STATE.pop("renderers").values():
+                r.close()
+    else:
+        with mp.get_context("spawn").Pool(workers, _init_worker, (config,)) as pool:
+            for _ in pool.imap_unordered(_render_frame, tasks, chunksize=4):
+                bar.update()
+    bar.close()
+
+
+def _preview(root: Path, captures: list[str]) -> None:
+    """reports/synth_preview.png: visible and thermal frames of each capture, side by side."""
+    tiles = []
+    for cap in captures:
+        frames = sorted((root / cap / "rgb").glob("*.png"))
+        pick = [frames[0], frames[len(frames) * 3 // 4]]
+        for f in pick:
+            rgb = read_image(f, cv2.IMREAD_COLOR)
+            lw = read_image(root / cap / "lwir" / f.name).astype(np.float32)
+            lo, hi = np.percentile(lw, [1, 99.5])
+            lw8 = np.clip((lw - lo) / max(hi - lo, 1) * 255, 0, 255).astype(np.uint8)
+            lw8 = cv2.resize(cv2.applyColorMap(lw8, cv2.COLORMAP_INFERNO),
+                             (rgb.shape[1], rgb.shape[0]))
+            tile = np.hstack([rgb, lw8])
+            cv2.putText(tile, f"{cap}/{f.stem}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (0, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    rows = [np.hstack(tiles[i:i + 2]) for i in range(0, len(tiles), 2)]
+    sheet = np.vstack(rows)
+    scale = min(1.0, 1600 / sheet.shape[1])
+    sheet = cv2.resize(sheet, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    write_image(root / "reports" / "synth_preview.png", sheet)
