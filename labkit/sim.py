@@ -11,6 +11,7 @@ Pure functions and small dataclasses; :mod:`labkit.synth` does the I/O.  Frames:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -336,6 +337,16 @@ class ThermalSensor:
     drift_period_s: float = 90.0
 
 
+@functools.lru_cache(maxsize=8)
+def _radius2(height: int, width: int) -> np.ndarray:
+    """(H, W) float32 squared distance from the image centre, 1 at the corners (cached: the
+    vignetting of every frame of a camera uses the same grid)."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    r2 = ((xx - width / 2) ** 2 + (yy - height / 2) ** 2) / ((width / 2) ** 2 + (height / 2) ** 2)
+    r2.setflags(write=False)
+    return r2
+
+
 def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float]],
                   sensor: ThermalSensor, fpn: tuple[np.ndarray, np.ndarray], t: float,
                   rng: np.random.Generator) -> np.ndarray:
@@ -357,10 +368,7 @@ def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float
     radiance = L_lut[part_map]
     counts = sensor.counts_room + sensor.counts_per_k * (radiance - B[0]) / dB
     counts = cv2.GaussianBlur(counts.astype(np.float32), (0, 0), sensor.blur_sigma_px)
-    H, W = part_map.shape
-    yy, xx = np.mgrid[0:H, 0:W]
-    r2 = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
-    counts = counts * (1 - sensor.vignetting * r2)
+    counts = counts * (1 - sensor.vignetting * _radius2(*part_map.shape))
     counts += rng.normal(0, sensor.netd_k * sensor.counts_per_k, counts.shape)
     counts += fpn[0][None, :] + fpn[1][:, None]
     counts += sensor.drift_counts * np.sin(2 * np.pi * t / sensor.drift_period_s)
@@ -375,10 +383,7 @@ def visible_image(colour: np.ndarray, sunlight: bool, rng: np.random.Generator,
     img = colour.astype(np.float32) / 255.0
     img *= 1.35 if sunlight else 0.9
     img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
-    H, W = img.shape[:2]
-    yy, xx = np.mgrid[0:H, 0:W]
-    r2 = ((xx - W / 2) ** 2 + (yy - H / 2) ** 2) / ((W / 2) ** 2 + (H / 2) ** 2)
-    img *= (1 - 0.25 * r2)[..., None]
+    img *= (1 - 0.25 * _radius2(*img.shape[:2]))[..., None]
     shot = rng.normal(0, 1, img.shape) * np.sqrt(np.clip(img, 0, None) / 400.0)
     img = img + shot + rng.normal(0, 0.006, img.shape)
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
