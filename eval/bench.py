@@ -62,7 +62,30 @@ def bench_render(n: int = 100) -> dict[str, float]:
         }
 
 
-BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {"render": bench_render}
+def bench_synth(seconds: float = 12.0) -> dict[str, float]:
+    """Frame pairs per second of ``labkit synth`` at the city preset's resolution, end to end
+    (planning, mocap export, rendering on all cores, PNG writing), on a capture shortened to
+    ``seconds`` per sequence and calibration capture."""
+    import dataclasses
+    import tempfile
+
+    from labkit import sim
+    from labkit.synth import synthesize
+
+    preset = dataclasses.replace(sim.PRESETS["city"], max_seconds=seconds,
+                                 calib_seconds=seconds)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        root = synthesize(tmp, preset=preset, progress=False)
+        elapsed = time.perf_counter() - t0
+        pairs = sum(1 for _ in root.glob("*/rgb/*.png"))
+    full = 3000 + 300  # city: 3000 sequence pairs + 30 s of calibration at 10 Hz
+    return {"pairs": pairs, "pairs_per_s": pairs / elapsed,
+            "city_minutes_estimate": full / (pairs / elapsed) / 60}
+
+
+BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {"render": bench_render,
+                                                         "synth": bench_synth}
 
 
 def main(argv=None) -> int:

@@ -102,7 +102,7 @@ class RenderResult:
     object.  parts: (H, W) uint16 part id (0 background) or None.
     """
 
-    depth: np.ndarray
+    depth: np.ndarray | None
     mask: np.ndarray
     colour: np.ndarray | None = None
     parts: np.ndarray | None = None
@@ -255,19 +255,24 @@ class Renderer:
         return np.where(cover > 0.999, lin, near).astype(np.float32)
 
     def render(self, poses: dict[str, np.ndarray], colour: bool = False,
-               parts: bool = False) -> RenderResult:
+               parts: bool = False, depth: bool = True) -> RenderResult:
         """Render the objects named in ``poses`` (T_cam_obj, (4, 4), m); others are hidden.
 
-        Depth and mask always; colour and the part map on request (each is one more pass).
+        Depth and mask by default; colour and the part map on request.  Each is one GL pass,
+        except that colour brings depth along; ``depth=False`` with ``parts=True`` skips the
+        depth pass (the mask then comes from the part map, depth is None).
         """
+        if not (depth or parts or colour):
+            raise ValueError("render nothing? ask for depth, colour or parts")
         self._set_poses(poses)
+        col = depth_map = None
         if colour:
-            rgb, depth = self._gl.render(self._scene)
+            rgb, raw_depth = self._gl.render(self._scene)
             col = self._remap(rgb, nearest=False)
-        else:
-            depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-            col = None
-        depth = self._remap_depth(np.asarray(depth, np.float32))
+        elif depth:
+            raw_depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        if colour or depth:
+            depth_map = self._remap_depth(np.asarray(raw_depth, np.float32))
         part_map = None
         if parts:
             seg_map = {n: self._seg_colour(i) for n, i in self._part_ids.items()
@@ -276,7 +281,8 @@ class Renderer:
                                      seg_node_map=seg_map)
             seg = self._remap(np.ascontiguousarray(seg), nearest=True).astype(np.uint16)
             part_map = seg[..., 0] | (seg[..., 1] << 8)
-        return RenderResult(depth=depth, mask=depth > 0, colour=col, parts=part_map)
+        mask = depth_map > 0 if depth_map is not None else part_map > 0
+        return RenderResult(depth=depth_map, mask=mask, colour=col, parts=part_map)
 
     @staticmethod
     def _seg_colour(pid: int) -> tuple[int, int, int]:

@@ -369,7 +369,8 @@ def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float
     counts = sensor.counts_room + sensor.counts_per_k * (radiance - B[0]) / dB
     counts = cv2.GaussianBlur(counts.astype(np.float32), (0, 0), sensor.blur_sigma_px)
     counts = counts * (1 - sensor.vignetting * _radius2(*part_map.shape))
-    counts += rng.normal(0, sensor.netd_k * sensor.counts_per_k, counts.shape)
+    counts += np.float32(sensor.netd_k * sensor.counts_per_k) * rng.standard_normal(
+        counts.shape, dtype=np.float32)
     counts += fpn[0][None, :] + fpn[1][:, None]
     counts += sensor.drift_counts * np.sin(2 * np.pi * t / sensor.drift_period_s)
     return np.clip(np.round(counts), 0, 2**14 - 1).astype(np.uint16)
@@ -380,10 +381,10 @@ def visible_image(colour: np.ndarray, sunlight: bool, rng: np.random.Generator,
     """(H, W, 3) uint8 RGB sensor image from a rendered colour image: exposure (bright
     floodlight saturates glints; eclipse is dim), optics blur, vignetting, shot and read
     noise, 8-bit quantisation."""
-    img = colour.astype(np.float32) / 255.0
-    img *= 1.35 if sunlight else 0.9
+    img = colour.astype(np.float32) * np.float32((1.35 if sunlight else 0.9) / 255.0)
     img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
     img *= (1 - 0.25 * _radius2(*img.shape[:2]))[..., None]
-    shot = rng.normal(0, 1, img.shape) * np.sqrt(np.clip(img, 0, None) / 400.0)
-    img = img + shot + rng.normal(0, 0.006, img.shape)
+    # Shot noise (variance proportional to the signal) and read noise in one draw.
+    sigma = np.sqrt(np.maximum(img, 0) * np.float32(1 / 400.0) + np.float32(0.006**2))
+    img += sigma * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)

@@ -119,7 +119,7 @@ def _render_frame(task: FrameTask) -> str:
         poses["target"] = task.T_lwir_target
     if task.T_lwir_board is not None:
         poses["board"] = task.T_lwir_board
-    res_l = r_lwir.render(poses, parts=True)
+    res_l = r_lwir.render(poses, parts=True, depth=False)
     parts = res_l.parts.astype(np.int64)
     parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
     lwir = sim.thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng)
@@ -173,17 +173,21 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
     return occ
 
 
-def synthesize(out: str | Path, preset: str = "city", seed: int = 0, name: str = "CITY",
+def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
+               name: str = "CITY",
                workers: int | None = None, progress: bool = True) -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
-    preset: 'city' (the paper's sequences at native resolution) or 'mini' (same structure,
-    half resolution, a tenth of the length, for tests).  Replaces an existing folder only
-    once the new one is complete.
+    preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
+    half resolution, a few seconds per sequence, for tests), or a :class:`sim.Preset`.
+    Replaces an existing folder only once the new one is complete.
     """
-    if preset not in sim.PRESETS:
+    if isinstance(preset, sim.Preset):
+        P = preset
+    elif preset in sim.PRESETS:
+        P = sim.PRESETS[preset]
+    else:
         raise LabkitError(f"--preset must be one of {', '.join(sim.PRESETS)}, got {preset!r}")
-    P = sim.PRESETS[preset]
     rng = np.random.default_rng(seed)
     rig = sim.draw_rig(P, rng)
     board = sim.BoardSpec()
