@@ -62,10 +62,11 @@ def bench_render(n: int = 100) -> dict[str, float]:
         }
 
 
-def bench_synth(seconds: float = 12.0) -> dict[str, float]:
+def bench_synth(seconds: float = 8.0) -> dict[str, float]:
     """Frame pairs per second of ``labkit synth`` at the city preset's resolution, end to end
-    (planning, mocap export, rendering on all cores, PNG writing), on a capture shortened to
-    ``seconds`` per sequence and calibration capture."""
+    (planning, mocap export, rendering on all cores, PNG writing, pool start-up), on a capture
+    shortened to ``seconds`` per sequence and calibration capture, for the default 2x
+    supersampled images and for single-sampled ones."""
     import dataclasses
     import tempfile
 
@@ -74,28 +75,50 @@ def bench_synth(seconds: float = 12.0) -> dict[str, float]:
 
     preset = dataclasses.replace(sim.PRESETS["city"], max_seconds=seconds,
                                  calib_seconds=seconds)
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        root = synthesize(tmp, preset=preset, progress=False)
-        elapsed = time.perf_counter() - t0
-        pairs = sum(1 for _ in root.glob("*/rgb/*.png"))
     full = 3000 + 300  # city: 3000 sequence pairs + 30 s of calibration at 10 Hz
-    return {"pairs": pairs, "pairs_per_s": pairs / elapsed,
-            "city_minutes_estimate": full / (pairs / elapsed) / 60}
+    out = {}
+    for ss in (2, 1):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            root = synthesize(tmp, preset=preset, progress=False, supersample=ss)
+            elapsed = time.perf_counter() - t0
+            pairs = sum(1 for _ in root.glob("*/rgb/*.png"))
+        out[f"supersample{ss}_pairs_per_s"] = pairs / elapsed
+        out[f"supersample{ss}_city_minutes"] = full / (pairs / elapsed) / 60
+    return out
 
 
-BENCHMARKS: dict[str, Callable[[], dict[str, float]]] = {"render": bench_render,
-                                                         "synth": bench_synth}
+def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
+    """Seconds for dataset-mode ``labkit calibrate`` (detection on all cores, calibration,
+    report, plots) on an existing capture, by default the city preset's."""
+    from pathlib import Path
+
+    from calib.pipeline import calibrate_dataset
+
+    if not (Path(data) / "calib").is_dir():
+        raise SystemExit(f"{data}: no calibration capture; run `labkit synth --out "
+                         f"{Path(data).parent}` first (or pass --data)")
+    t0 = time.perf_counter()
+    report = calibrate_dataset(data, progress=False)
+    return {"seconds": time.perf_counter() - t0,
+            "rgb_views": len(report["rgb"]["per_view_rms_px"]),
+            "lwir_views": len(report["lwir"]["per_view_rms_px"])}
+
+
+BENCHMARKS: dict[str, Callable[..., dict[str, float]]] = {
+    "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__)
     ap.add_argument("name", choices=[*BENCHMARKS, "all"])
+    ap.add_argument("--data", default="data/CITY", help="dataset for calibrate (and later)")
     args = ap.parse_args(argv)
     names = list(BENCHMARKS) if args.name == "all" else [args.name]
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
-        for key, value in BENCHMARKS[name]().items():
+        kwargs = {"data": args.data} if name in ("calibrate",) else {}
+        for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value:.2f}")
     return 0
 

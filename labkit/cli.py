@@ -75,7 +75,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from labkit.synth import synthesize
 
     path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
-                      workers=args.workers, progress=not args.quiet)
+                      workers=args.workers, progress=not args.quiet,
+                      supersample=args.supersample)
     print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
           f"preview: {path / 'reports' / 'synth_preview.png'}")
     return 0
@@ -91,6 +92,53 @@ def cmd_score(args: argparse.Namespace) -> int:
     print(format_table(result))
     if args.json:
         write_text(args.json, json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from calib import pipeline
+
+    progress = not args.quiet
+    if args.export and not args.data:
+        raise LabkitError("--export works in dataset mode (--data)")
+    if args.data:
+        if args.cam0 or args.cam1 or args.target:
+            raise LabkitError("--data (dataset mode) takes no --cam0/--cam1/--target")
+        report = pipeline.calibrate_dataset(args.data, rational=args.rational,
+                                            max_views=args.max_views, workers=args.workers,
+                                            progress=progress)
+        out = args.data / "calib.yaml"
+        for name in ("rgb", "lwir"):
+            r = report[name]
+            print(f"{name}: RMS {r['rms_px']:.3f} px over {len(r['per_view_rms_px'])} views "
+                  f"({len(r['rejected_views'])} rejected), fx {r['K'][0][0]:.2f} "
+                  f"+- {r['std']['fx']:.2f}")
+        st = report["stereo"]
+        print(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS {st['rms_px']:.3f} px "
+              f"({st['method']})")
+    else:
+        if not (args.cam0 and args.target and args.out):
+            raise LabkitError("generic mode needs --cam0 GLOB --target SPEC --out FILE "
+                              "(or --data DATASET)")
+        report = pipeline.calibrate_generic(args.cam0, args.target, args.out, args.cam1,
+                                            rational=args.rational,
+                                            thermal=(args.thermal0, args.thermal1),
+                                            workers=args.workers, progress=progress)
+        out = args.out
+        for name in ("cam0", "cam1"):
+            if name in report:
+                print(f"{name}: RMS {report[name]['rms_px']:.3f} px over "
+                      f"{len(report[name]['per_view_rms_px'])} views")
+        if "stereo" in report:
+            print(f"stereo: |T| {report['stereo']['baseline']:.4f}, RMS "
+                  f"{report['stereo']['rms_px']:.3f} px")
+    if args.export:
+        from calib.export import export
+        from labkit.dataset import read_calib
+
+        for p in export(read_calib(out), args.export, out.parent / "reports" / "calib"):
+            print(f"wrote {p}")
+    print(f"wrote {out}")
     return 0
 
 
@@ -133,8 +181,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
     s.add_argument("--workers", type=int, help="render processes (default: all cores)")
+    s.add_argument("--supersample", type=int, default=2,
+                   help="render images at this factor and integrate each pixel (default 2; "
+                   "1 is ~3x faster with pixel-snapped edges)")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
+
+    c = sub.add_parser("calibrate", help="calibrate the visible-thermal camera pair",
+                       description="Dataset mode (--data): calibrate from DATASET/calib "
+                       "(frames.csv, board.yaml, rgb/, lwir/) and write DATASET/calib.yaml, "
+                       "calib_report.json and reports/calib/. Generic mode: --cam0 GLOB "
+                       "[--cam1 GLOB] --target SPEC --out FILE. Target specs: "
+                       "chessboard:COLSxROWS:SQUARE (inner corners), circles:COLSxROWS:SPACING, "
+                       "acircles:COLSxROWS:SPACING, charuco:COLSxROWS:SQUARE:MARKER:DICT.")
+    c.add_argument("--data", type=Path, help="dataset folder (dataset mode)")
+    c.add_argument("--cam0", help="image glob of the first camera (quote it)")
+    c.add_argument("--cam1", help="image glob of the second camera (stereo)")
+    c.add_argument("--target", help="target spec, e.g. chessboard:9x6:0.025")
+    c.add_argument("--out", type=Path, help="output YAML (generic mode)")
+    c.add_argument("--thermal0", action="store_true", help="cam0 is thermal (generic mode)")
+    c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
+    c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
+    c.add_argument("--max-views", type=int, default=40, help="views per camera (dataset mode)")
+    c.add_argument("--export", choices=["kalibr", "ros"], help="also write Kalibr or ROS YAML")
+    c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    c.set_defaults(func=cmd_calibrate)
 
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "
@@ -153,7 +225,9 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("labkit", _main, argv)
+    from calib import CalibError
+
+    return run_cli("labkit", _main, argv, errors=(LabkitError, CalibError))
 
 
 if __name__ == "__main__":

@@ -220,12 +220,16 @@ class RigCalibration:
         return self.rgb if modality == "rgb" else self.lwir
 
 
-def write_calib(path: str | Path, calib: RigCalibration) -> None:
-    """Write calib.yaml atomically with cv2.FileStorage (readable by OpenCV and by us)."""
+def write_calib(path: str | Path, calib: RigCalibration,
+                names: tuple[str, str] = MODALITIES) -> None:
+    """Write calib.yaml atomically with cv2.FileStorage (readable by OpenCV and by us).
+
+    ``names`` renames the two camera sections (generic two-camera calibrations write
+    cam0/cam1); the dataset layout uses the default rgb/lwir.
+    """
     with atomic_path(path) as tmp:
         fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
-        for name in MODALITIES:
-            cam = calib.camera(name)
+        for name, cam in zip(names, (calib.rgb, calib.lwir), strict=True):
             fs.startWriteStruct(name, cv2.FILE_NODE_MAP)
             fs.write("width", cam.width)
             fs.write("height", cam.height)
@@ -233,8 +237,9 @@ def write_calib(path: str | Path, calib: RigCalibration) -> None:
             fs.write("dist", cam.dist.reshape(1, -1))
             fs.endWriteStruct()
         fs.startWriteStruct("stereo", cv2.FILE_NODE_MAP)
-        fs.write("R_lwir_rgb", np.asarray(calib.R_lwir_rgb, np.float64))
-        fs.write("t_lwir_rgb", np.asarray(calib.t_lwir_rgb, np.float64).reshape(3, 1))
+        fs.write(f"R_{names[1]}_{names[0]}", np.asarray(calib.R_lwir_rgb, np.float64))
+        fs.write(f"t_{names[1]}_{names[0]}",
+                 np.asarray(calib.t_lwir_rgb, np.float64).reshape(3, 1))
         fs.endWriteStruct()
         mocap = {k: getattr(calib, k) for k in ("time_offset", "time_drift", "T_rig_cam",
                                                 "T_body_cad", "lwir_lag")}

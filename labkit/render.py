@@ -167,7 +167,13 @@ class Renderer:
         f = camera.K[0, 0] * supersample
         fy = camera.K[1, 1] * supersample
         margin = 2.0
-        x0, y0 = xy[:, 0].min() * f - margin, xy[:, 1].min() * fy - margin
+        # The pinhole principal point sits a whole number of pixels from the (scaled) output
+        # one, so near the optical axis the maps hit pixel centres and nearest-neighbour
+        # sampling of masks and part ids is unbiased.
+        cx = camera.K[0, 2] * supersample
+        cy = camera.K[1, 2] * supersample
+        x0 = -(cx + np.ceil(-xy[:, 0].min() * f + margin - cx))
+        y0 = -(cy + np.ceil(-xy[:, 1].min() * fy + margin - cy))
         x1, y1 = xy[:, 0].max() * f + margin, xy[:, 1].max() * fy + margin
         Wr, Hr = int(np.ceil(x1 - x0)) + 1, int(np.ceil(y1 - y0)) + 1
         if Wr * Hr > 64e6:

@@ -53,7 +53,7 @@ class Preset:
 
 PRESETS = {
     "city": Preset("city", 1.0, 10.0, 1.0, 30.0),
-    "mini": Preset("mini", 0.5, 10.0, 0.1, 4.0, max_seconds=4.0),
+    "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
 }
 
 
@@ -196,7 +196,7 @@ class BoardSpec:
 def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
                  rng: np.random.Generator) -> np.ndarray:
     """(N, 4, 4) T_M_board of a target moved by hand in front of a static camera: smooth
-    random 6-DoF motion (sums of slow sinusoids), 0.9-1.6 m away, tilted up to ~35 deg,
+    random 6-DoF motion (sums of slow sinusoids), 0.9-1.5 m away, tilted up to ~35 deg,
     swept so the corners reach the image borders."""
     t = np.asarray(t, np.float64)
 
@@ -207,8 +207,9 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
         return amp * (w[None] * np.sin(2 * np.pi * f[None] * t[:, None] + ph[None])).sum(1) \
             / w.sum()
 
-    x, y = wave(0.55), wave(0.32)
-    z = 1.25 + wave(0.35)
+    # Sweeps sized so the whole board still fits when it reaches the image corners.
+    x, y = wave(0.34), wave(0.21)
+    z = 1.2 + wave(0.3)
     rx, ry, rz = wave(np.radians(55)), wave(np.radians(55)), wave(np.radians(25))
     centre = np.array([(board.cols - 1) * board.square / 2, (board.rows - 1) * board.square / 2,
                        0])
@@ -347,14 +348,26 @@ def _radius2(height: int, width: int) -> np.ndarray:
     return r2
 
 
+def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
+    """Average ``factor`` x ``factor`` blocks: a render at ``Camera.scaled(factor)`` becomes
+    the sensor image, each pixel integrating the light over its area (edges antialiased,
+    pixel centres kept)."""
+    if factor == 1:
+        return img
+    h, w = img.shape[0] // factor, img.shape[1] // factor
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+
+
 def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float]],
                   sensor: ThermalSensor, fpn: tuple[np.ndarray, np.ndarray], t: float,
-                  rng: np.random.Generator) -> np.ndarray:
-    """(H, W) uint16 14-bit counts from a (H, W) part-id map.
+                  rng: np.random.Generator, supersample: int = 1) -> np.ndarray:
+    """(H, W) uint16 14-bit counts from a (s H, s W) part-id map rendered at ``supersample``
+    s times the sensor resolution.
 
-    Radiance per pixel = e B(T) + (1 - e) B(room) (low-emissivity parts reflect the room);
-    then optics blur, vignetting, temporal noise (NETD), row/column fixed-pattern noise and a
-    slow offset drift.  part_props: id -> (T K, emissivity); id 0 sees the room.
+    Radiance per sub-pixel = e B(T) + (1 - e) B(room) (low-emissivity parts reflect the
+    room), integrated over each pixel; then optics blur, vignetting, temporal noise (NETD),
+    row/column fixed-pattern noise and a slow offset drift.  part_props: id -> (T K,
+    emissivity); ids not listed see the room.
     """
     lut_T = np.zeros(int(part_map.max()) + 1)
     lut_e = np.ones_like(lut_T)
@@ -365,10 +378,10 @@ def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float
     B = planck_band_radiance(np.array([ROOM_K, ROOM_K + 1.0]))
     dB = B[1] - B[0]
     L_lut = lut_e * planck_band_radiance(lut_T) + (1 - lut_e) * B[0]
-    radiance = L_lut[part_map]
+    radiance = area_downsample(L_lut.astype(np.float32)[part_map], supersample)
     counts = sensor.counts_room + sensor.counts_per_k * (radiance - B[0]) / dB
     counts = cv2.GaussianBlur(counts.astype(np.float32), (0, 0), sensor.blur_sigma_px)
-    counts = counts * (1 - sensor.vignetting * _radius2(*part_map.shape))
+    counts = counts * (1 - sensor.vignetting * _radius2(*counts.shape))
     counts += np.float32(sensor.netd_k * sensor.counts_per_k) * rng.standard_normal(
         counts.shape, dtype=np.float32)
     counts += fpn[0][None, :] + fpn[1][:, None]

@@ -36,6 +36,11 @@ ROOM_ID_OFFSET = 10
 BOARD_ID_OFFSET = 20
 MARKER_NOISE_M = 0.0002
 DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
+# Images are rendered at twice the sensor resolution and integrated over each pixel by
+# default: without that, edges snap to the pixel grid and detected target corners carry
+# ~0.4 px of bias (in the blurry thermal image).  Truth masks and depth are point-sampled at
+# pixel centres by a sensor-resolution renderer, the renderer `labkit mask` uses.
+SUPERSAMPLE = 2
 
 
 @dataclass
@@ -67,8 +72,10 @@ def _init_worker(config: dict) -> None:
     room = CadModel(Path("room"), sim.room_parts())
     board = CadModel(Path("board"), config["board"].mesh_parts())
     renderers = {}
-    for mod in ("rgb", "lwir"):
-        r = Renderer(config[mod], ambient=0.12)
+    ss = config["supersample"]
+    for mod, cam in (("rgb", config["rgb"].scaled(ss)), ("lwir", config["lwir"].scaled(ss)),
+                     ("truth", config["rgb"])):
+        r = Renderer(cam, ambient=0.12)
         for name, model, off in (("target", cad, 0), ("room", room, ROOM_ID_OFFSET),
                                  ("board", board, BOARD_ID_OFFSET)):
             r.add_object(name, model, part_id_offset=off, materials=sim.VISIBLE_MATERIALS)
@@ -111,8 +118,9 @@ def _render_frame(task: FrameTask) -> str:
     if task.T_rgb_board is not None:
         poses["board"] = task.T_rgb_board
     r_rgb.set_lights(_lights(task, task.T_rgb_room))
-    res = r_rgb.render(poses, colour=True, parts=True)
-    rgb = sim.visible_image(res.colour, task.sunlight, rng)
+    res = r_rgb.render(poses, colour=True)
+    colour = sim.area_downsample(res.colour.astype(np.float32), cfg["supersample"])
+    rgb = sim.visible_image(colour, task.sunlight, rng)
     write_image(out / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), atomic=False)
     poses = {"room": task.T_lwir_room}
     if task.T_lwir_target is not None:
@@ -122,13 +130,16 @@ def _render_frame(task: FrameTask) -> str:
     res_l = r_lwir.render(poses, parts=True, depth=False)
     parts = res_l.parts.astype(np.int64)
     parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
-    lwir = sim.thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng)
+    lwir = sim.thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng,
+                             cfg["supersample"])
     write_image(out / "lwir" / name, lwir, atomic=False)
     if task.T_rgb_target is not None:
-        target = (res.parts >= 1) & (res.parts <= _STATE["n_target"])
+        poses = {"room": task.T_rgb_room, "target": task.T_rgb_target}
+        res_t = _STATE["renderers"]["truth"].render(poses, parts=True)
+        target = (res_t.parts >= 1) & (res_t.parts <= _STATE["n_target"])
         truth = Path(cfg["root"]) / "truth" / task.capture
         write_image(truth / "mask" / name, target.astype(np.uint8) * 255, atomic=False)
-        depth = np.where(target, np.round(res.depth / DEPTH_UNIT_M), 0)
+        depth = np.where(target, np.round(res_t.depth / DEPTH_UNIT_M), 0)
         write_image(truth / "depth" / name, np.clip(depth, 0, 65535).astype(np.uint16),
                     atomic=False)
     return name
@@ -174,14 +185,18 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
 
 
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
-               name: str = "CITY",
-               workers: int | None = None, progress: bool = True) -> Path:
+               name: str = "CITY", workers: int | None = None, progress: bool = True,
+               supersample: int = SUPERSAMPLE) -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
     preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
     half resolution, a few seconds per sequence, for tests), or a :class:`sim.Preset`.
-    Replaces an existing folder only once the new one is complete.
+    supersample: images are rendered at this factor of the sensor resolution and integrated
+    over each pixel (1 is about 3x faster, with pixel-snapped edges).  Replaces an existing
+    folder only once the new one is complete.
     """
+    if supersample not in (1, 2, 3, 4):
+        raise LabkitError(f"--supersample must be 1 to 4, got {supersample}")
     if isinstance(preset, sim.Preset):
         P = preset
     elif preset in sim.PRESETS:
@@ -312,6 +327,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
         sensor = sim.ThermalSensor()
         frng = np.random.default_rng([seed, 3000])
         config = {"seed": seed, "root": str(tmp), "rgb": rig.rgb, "lwir": rig.lwir,
+                  "supersample": supersample,
                   "board": board, "sensor": sensor,
                   "capture_ids": {c: i for i, c in enumerate(captures)},
                   "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),

@@ -16,6 +16,23 @@ def jason1():
     return load_cad("jason1.obj")
 
 
+@pytest.fixture(scope="session")
+def mini(tmp_path_factory):
+    """The simulator's mini dataset (seed 3), made once per test session.  Tests only read
+    it; a test that writes products works on a copy (``mini_copy``)."""
+    from labkit.synth import synthesize
+
+    return synthesize(tmp_path_factory.mktemp("synth"), preset="mini", seed=3, workers=2,
+                      progress=False)
+
+
+@pytest.fixture
+def mini_copy(mini, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(mini, tmp_path / "CITY"))
+
+
 def run_cli(args, cwd=None, env=None):
     """Run a console command in a subprocess; returns CompletedProcess (text)."""
     import subprocess

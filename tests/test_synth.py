@@ -14,12 +14,6 @@ from labkit.render import Renderer
 from labkit.synth import synthesize
 
 
-@pytest.fixture(scope="module")
-def mini(tmp_path_factory):
-    return synthesize(tmp_path_factory.mktemp("synth"), preset="mini", seed=3, workers=2,
-                      progress=False)
-
-
 def _digest(root):
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}

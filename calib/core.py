@@ -1,0 +1,250 @@
+"""Calibration math: pure functions on arrays (no file I/O).
+
+Views are keyed by an id (a frame index or a file stem); each view holds (N, 3) float32
+target points (board frame) and their (N, 2) float32 pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from calib import CalibError
+from labkit import geometry as geo
+from labkit.camera import Camera
+
+log = logging.getLogger(__name__)
+
+View = tuple[np.ndarray, np.ndarray]  # (object points (N, 3), image points (N, 2))
+MIN_VIEWS = 6
+MIN_POINTS = 6
+
+
+@dataclass
+class MonoCalibration:
+    """One camera.  rms: overall reprojection RMS (px); std: standard deviations of
+    (fx, fy, cx, cy, k1, k2, p1, p2, k3[, k4, k5, k6]); per_view_rms: id -> px; poses:
+    id -> T_cam_board (4, 4) of the used views; rejected: id -> reason."""
+
+    camera: Camera
+    rms: float
+    std: np.ndarray
+    per_view_rms: dict
+    poses: dict
+    rejected: dict = field(default_factory=dict)
+
+
+@dataclass
+class StereoCalibration:
+    """T_lwir_rgb as R (3, 3), t (3,): p_cam1 = R p_cam0 + t.  rms (px) over both cameras;
+    per_view_rms: id -> px; method: how it was solved."""
+
+    R: np.ndarray
+    t: np.ndarray
+    rms: float
+    per_view_rms: dict
+    views: list
+    method: str
+
+
+def _flags(rational: bool) -> int:
+    return cv2.CALIB_RATIONAL_MODEL if rational else 0
+
+
+def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
+                   reject_factor: float = 3.0, reject_floor_px: float = 0.5,
+                   min_views: int = MIN_VIEWS) -> MonoCalibration:
+    """Intrinsics by ``cv2.calibrateCameraExtended`` with iterative outlier rejection: while
+    the worst view's RMS exceeds max(reject_factor x median, reject_floor_px), drop it and
+    recalibrate.  size: (width, height).  Raises CalibError below ``min_views`` views."""
+    views = {k: v for k, v in views.items() if len(v[0]) >= MIN_POINTS}
+    rejected: dict = {}
+    while True:
+        if len(views) < min_views:
+            raise CalibError(f"only {len(views)} usable views (at least {min_views} needed): "
+                             "capture more views of the whole target")
+        keys = list(views)
+        obj = [views[k][0].astype(np.float32) for k in keys]
+        img = [views[k][1].astype(np.float32).reshape(-1, 1, 2) for k in keys]
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+        rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
+            obj, img, size, None, None, flags=_flags(rational), criteria=crit)
+        per_view = per_view.ravel()
+        worst = int(np.argmax(per_view))
+        limit = max(reject_factor * float(np.median(per_view)), reject_floor_px)
+        if per_view[worst] <= limit:
+            break
+        reason = (f"view RMS {per_view[worst]:.3f} px > {limit:.3f} px "
+                  f"({reject_factor:g} x median {np.median(per_view):.3f} px)")
+        log.info("rejected view %s: %s", keys[worst], reason)
+        rejected[keys[worst]] = reason
+        del views[keys[worst]]
+    n_dist = 8 if rational else 5
+    cam = Camera(size[0], size[1], K, dist.ravel()[:n_dist])
+    poses = {k: geo.make_transform(cv2.Rodrigues(r)[0], t.ravel())
+             for k, r, t in zip(keys, rvecs, tvecs, strict=True)}
+    std = std_in.ravel()[: 4 + n_dist]
+    return MonoCalibration(cam, float(rms), std, dict(zip(keys, per_view.tolist(), strict=True)),
+                           poses, rejected)
+
+
+def board_pose(camera: Camera, view: View) -> np.ndarray:
+    """T_cam_board (4, 4) of one view by PnP (iterative, from the SQPnP solution)."""
+    obj, img = view
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        raise CalibError("PnP failed on a view")
+    _, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, rvec, tvec, True,
+                                 cv2.SOLVEPNP_ITERATIVE)
+    return geo.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+
+
+def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray:
+    """Pose at time t from 2 or 3 samples (k, 4, 4) at ``times``: linear/SLERP for 2,
+    quadratic (Lagrange, rotation in rotation-vector space about the middle sample) for 3."""
+    times = np.asarray(times, np.float64)
+    if len(times) == 2:
+        u = (t - times[0]) / (times[1] - times[0])
+        p0, q0 = geo.transform_to_pose(poses[0])
+        p1, q1 = geo.transform_to_pose(poses[1])
+        return geo.pose_to_transform(p0 + u * (p1 - p0), geo.slerp(q0, q1, u))
+    ref = poses[len(poses) // 2, :3, :3]
+    rv = geo.matrix_to_axis_angle(ref.T @ poses[:, :3, :3])
+    w = np.array([np.prod([(t - times[j]) / (times[i] - times[j])
+                           for j in range(len(times)) if j != i]) for i in range(len(times))])
+    R = ref @ geo.axis_angle_to_matrix(w @ rv)
+    return geo.make_transform(R, w @ poses[:, :3, 3])
+
+
+def stereo_fixed_intrinsics(cam0: Camera, cam1: Camera, views0: dict, views1: dict
+                            ) -> StereoCalibration:
+    """Extrinsics with both intrinsics fixed (``cv2.stereoCalibrateExtended``) over the
+    views both cameras saw (common point ids).  Cameras may differ in resolution."""
+    keys = [k for k in views0 if k in views1]
+    obj, img0, img1, used = [], [], [], []
+    for k in keys:
+        (o0, i0), (o1, i1) = views0[k], views1[k]
+        common, a, b = np.intersect1d(_ids(o0), _ids(o1), return_indices=True)
+        if len(common) < MIN_POINTS:
+            continue
+        obj.append(o0[a].astype(np.float32))
+        img0.append(i0[a].astype(np.float32).reshape(-1, 1, 2))
+        img1.append(i1[b].astype(np.float32).reshape(-1, 1, 2))
+        used.append(k)
+    if len(used) < 3:
+        raise CalibError(f"only {len(used)} views seen by both cameras at once (3 needed)")
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    res = cv2.stereoCalibrateExtended(obj, img0, img1, cam0.K, cam0.dist, cam1.K, cam1.dist,
+                                      cam0.size, np.eye(3), np.zeros((3, 1)),
+                                      flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+    rms, R, T, per_view = res[0], res[5], res[6], res[11]
+    per_view = np.sqrt((np.asarray(per_view) ** 2).mean(1))
+    return StereoCalibration(R, T.ravel(), float(rms), dict(zip(used, per_view.tolist(),
+                                                                strict=True)),
+                             used, "cv2.stereoCalibrate (intrinsics fixed)")
+
+
+def _ids(obj: np.ndarray) -> np.ndarray:
+    """Stable ids of object points (their rounded coordinates), to match partial views."""
+    return np.round(obj[:, 0] * 1e5).astype(np.int64) * 1_000_003 + \
+        np.round(obj[:, 1] * 1e5).astype(np.int64)
+
+
+def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
+                              init: StereoCalibration, refine_intrinsics: bool = True
+                              ) -> tuple[StereoCalibration, Camera]:
+    """Refine T_cam1_cam0 when the two cameras exposed at different times.
+
+    board_in_cam0: id -> T_cam0_board (4, 4) *at camera 1's exposure time* (interpolated from
+    neighbouring camera-0 frames by the caller); views1: id -> camera-1 view.  Minimises the
+    camera-1 reprojection error (robust soft-L1 loss) from ``init``.  With
+    ``refine_intrinsics`` camera 1's intrinsics are refined jointly: the board poses from
+    camera 0 then fix camera 1's scale, which its own views determine less well (a 1 % focal
+    error is 1 % of the board distance in depth).  Returns the solution and camera 1.
+    """
+    keys = [k for k in views1 if k in board_in_cam0]
+    if len(keys) < 3:
+        raise CalibError(f"only {len(keys)} views for the motion-compensated stereo solve")
+    P = np.concatenate([geo.transform_points(board_in_cam0[k], views1[k][0].astype(np.float64))
+                        for k in keys])
+    uv = np.concatenate([views1[k][1].astype(np.float64) for k in keys])
+    n_dist = cam1.dist.size
+
+    def unpack(x):
+        T = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+        if not refine_intrinsics:
+            return T, cam1.K, cam1.dist
+        K = np.array([[x[6], 0, x[8]], [0, x[7], x[9]], [0, 0, 1.0]])
+        return T, K, x[10:10 + n_dist]
+
+    def residual(x):
+        T, K, dist = unpack(x)
+        return (geo.project_points(geo.transform_points(T, P), K, dist) - uv).ravel()
+
+    x0 = np.concatenate([geo.matrix_to_axis_angle(init.R), init.t])
+    if refine_intrinsics:
+        x0 = np.concatenate([x0, cam1.K[[0, 1, 0, 1], [0, 1, 2, 2]], cam1.dist])
+    sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0, x_scale="jac")
+    T, K, dist = unpack(sol.x)
+    r = sol.fun.reshape(-1, 2)
+    sizes = np.cumsum([0] + [len(views1[k][0]) for k in keys])
+    per_view = {k: float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
+                for i, k in enumerate(keys)}
+    method = ("motion-compensated least squares (camera-0 board poses interpolated to "
+              "camera-1 exposure times" + (", camera-1 intrinsics refined)" if
+                                           refine_intrinsics else ")"))
+    return (StereoCalibration(T[:3, :3], T[:3, 3], float(np.sqrt((r**2).sum(1).mean())),
+                              per_view, keys, method),
+            Camera(cam1.width, cam1.height, K, dist))
+
+
+def select_diverse_views(poses: dict, corners: dict, size: tuple[int, int], count: int
+                         ) -> list:
+    """Greedy farthest-point selection of ``count`` views, balancing pose diversity (board
+    normal direction and distance) and image coverage (new 8x6 grid cells reached).
+
+    poses: id -> T_cam_board; corners: id -> (N, 2) pixels.  Returns the chosen ids.
+    """
+    keys = list(poses)
+    if len(keys) <= count:
+        return keys
+    feats = np.array([np.concatenate([poses[k][:3, 2], [np.log(poses[k][2, 3])]])
+                      for k in keys])
+    cells = []
+    for k in keys:
+        c = corners[k]
+        gx = np.clip((c[:, 0] / size[0] * 8).astype(int), 0, 7)
+        gy = np.clip((c[:, 1] / size[1] * 6).astype(int), 0, 5)
+        cells.append(set((gy * 8 + gx).tolist()))
+    chosen = [int(np.argmax([len(c) for c in cells]))]
+    covered = set(cells[chosen[0]])
+    dmin = np.linalg.norm(feats - feats[chosen[0]], axis=1)
+    while len(chosen) < count:
+        gain = np.array([len(c - covered) for c in cells], np.float64)
+        score = dmin / (dmin.max() + 1e-12) + 0.5 * gain / max(gain.max(), 1.0)
+        score[chosen] = -1
+        i = int(np.argmax(score))
+        chosen.append(i)
+        covered |= cells[i]
+        dmin = np.minimum(dmin, np.linalg.norm(feats - feats[i], axis=1))
+    return [keys[i] for i in chosen]
+
+
+def coverage(corners: list[np.ndarray], size: tuple[int, int], grid=(8, 6)) -> dict:
+    """Fraction of a grid over the image that corners reached, and how close they came to
+    each border (px)."""
+    pts = np.concatenate(corners) if corners else np.zeros((0, 2))
+    gx = np.clip((pts[:, 0] / size[0] * grid[0]).astype(int), 0, grid[0] - 1)
+    gy = np.clip((pts[:, 1] / size[1] * grid[1]).astype(int), 0, grid[1] - 1)
+    hits = np.zeros(grid[::-1], int)
+    np.add.at(hits, (gy, gx), 1)
+    margin = {"left": float(pts[:, 0].min()) if len(pts) else float("nan"),
+              "right": float(size[0] - 1 - pts[:, 0].max()) if len(pts) else float("nan"),
+              "top": float(pts[:, 1].min()) if len(pts) else float("nan"),
+              "bottom": float(size[1] - 1 - pts[:, 1].max()) if len(pts) else float("nan")}
+    return {"cells_fraction": float((hits > 0).mean()), "border_margin_px": margin,
+            "heatmap": hits.tolist()}

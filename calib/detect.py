@@ -1,0 +1,161 @@
+"""Target detection in visible and thermal images.
+
+Thermal images are low contrast, blurry, 14/16-bit and often polarity-inverted (a heated
+target's dark paint is the warm part).  :func:`detect` tries a documented chain of
+preprocessing paths in order and reports which one found the target:
+
+1. ``raw``      : the image, robustly normalised to 8 bit (1st-99.5th percentile)
+2. ``inverted`` : the same, inverted (warm squares/circles appear dark)
+3. ``clahe``    : CLAHE on the normalised image (local contrast)
+4. ``clahe-inv``: CLAHE, inverted
+5. ``up2``, ``up2-inv``: 2x upsampled CLAHE image for small sensors (corners scaled back)
+
+Visible images usually stop at ``raw``.  Chessboard corners come back in a canonical order
+(the first inner square is the dark one in the image as recorded, see
+:func:`canonical_chessboard_order`), so a thermal target of inverted polarity comes back
+half a turn from the visible one; the stereo solver tests and records that.
+
+Chessboards use ``findChessboardCornersSB`` first, then the classic detector refined with
+``cornerSubPix``; circle grids use ``findCirclesGrid`` with a blob detector for dark circles
+(the inverted paths turn warm, bright circles dark); ChArUco uses OpenCV's aruco module and
+accepts partial boards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calib.targets import Target
+
+
+@dataclass
+class Detection:
+    """Target points found in one image.  corners: (N, 2) float32 pixels; ids: (N,) indices
+    into ``Target.object_points()``; path: the preprocessing path that found them."""
+
+    corners: np.ndarray
+    ids: np.ndarray
+    path: str
+
+
+def to_uint8(image: np.ndarray, lo_pct: float = 1.0, hi_pct: float = 99.5) -> np.ndarray:
+    """Any-depth image (colour or mono) -> 8-bit mono by robust percentile stretching."""
+    img = image
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.dtype == np.uint8 else img.mean(2)
+    if img.dtype == np.uint8:
+        return img
+    img = img.astype(np.float32)
+    lo, hi = np.percentile(img, [lo_pct, hi_pct])
+    return np.clip((img - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
+
+
+def _paths(gray8: np.ndarray, thermal: bool):
+    yield "raw", gray8, 1.0
+    if not thermal:
+        return
+    yield "inverted", 255 - gray8, 1.0
+    clahe = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray8)
+    yield "clahe", clahe, 1.0
+    yield "clahe-inv", 255 - clahe, 1.0
+    if max(gray8.shape) < 1000:
+        up = cv2.resize(clahe, None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC)
+        yield "up2", up, 2.0
+        yield "up2-inv", 255 - up, 2.0
+
+
+def _chessboard(gray: np.ndarray, target: Target) -> np.ndarray | None:
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
+    ok, corners = cv2.findChessboardCornersSB(gray, target.pattern_size, flags=flags)
+    if ok:
+        return corners.reshape(-1, 2)
+    ok, corners = cv2.findChessboardCorners(
+        gray, target.pattern_size,
+        flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
+    return cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), crit).reshape(-1, 2)
+
+
+def _square_mean(gray: np.ndarray, quad: np.ndarray) -> float:
+    """Mean intensity inside the quadrilateral of 4 corner pixels (shrunk towards its centre
+    so the blurred edges do not count)."""
+    c = quad.mean(0)
+    poly = np.round(c + 0.5 * (quad - c)).astype(np.int32)
+    mask = np.zeros(gray.shape, np.uint8)
+    cv2.fillConvexPoly(mask, poly, 1)
+    return float(gray[mask > 0].mean()) if mask.any() else 0.0
+
+
+def canonical_chessboard_order(gray: np.ndarray, corners: np.ndarray, target: Target
+                               ) -> np.ndarray:
+    """Order chessboard corners so the first inner square (corners 0, 1, cols, cols+1) is
+    the darker of it and the last one: detectors may start from either end of the board,
+    and a polarity-inverted (thermal) image starts them from the other.  A board whose
+    pattern is symmetric under a half turn (both square counts odd) keeps its order."""
+    c, n = target.cols, len(corners)
+    if (c + 1) % 2 == 1 and (target.rows + 1) % 2 == 1:
+        return corners
+    first = _square_mean(gray, corners[[0, 1, c + 1, c]])
+    last = _square_mean(gray, corners[[n - 1, n - 2, n - 2 - c, n - 1 - c]])
+    return corners[::-1].copy() if first > last else corners
+
+
+def _circles(gray: np.ndarray, target: Target) -> np.ndarray | None:
+    params = cv2.SimpleBlobDetector_Params()
+    params.filterByColor = True
+    params.blobColor = 0  # dark circles; the inverted paths cover warm (bright) ones
+    params.minArea = 8
+    params.maxArea = gray.shape[0] * gray.shape[1] / 20
+    params.filterByCircularity = True
+    params.minCircularity = 0.6
+    params.filterByConvexity = False
+    params.filterByInertia = True
+    params.minInertiaRatio = 0.2
+    detector = cv2.SimpleBlobDetector_create(params)
+    flags = cv2.CALIB_CB_ASYMMETRIC_GRID if target.kind == "acircles" else \
+        cv2.CALIB_CB_SYMMETRIC_GRID
+    ok, centres = cv2.findCirclesGrid(gray, target.pattern_size,
+                                      flags=flags | cv2.CALIB_CB_CLUSTERING,
+                                      blobDetector=detector)
+    if not ok:
+        ok, centres = cv2.findCirclesGrid(gray, target.pattern_size, flags=flags,
+                                          blobDetector=detector)
+    return centres.reshape(-1, 2) if ok else None
+
+
+def _charuco(gray: np.ndarray, target: Target) -> tuple[np.ndarray, np.ndarray] | None:
+    detector = cv2.aruco.CharucoDetector(target.charuco_board())
+    corners, ids, _, _ = detector.detectBoard(gray)
+    if ids is None or len(ids) < 6:
+        return None
+    return corners.reshape(-1, 2), ids.ravel()
+
+
+def detect(image: np.ndarray, target: Target, thermal: bool = False) -> Detection | None:
+    """Find the target in one image (any bit depth, colour or mono); None if not found."""
+    gray8 = to_uint8(image)
+    n_all = len(target.object_points())
+    for name, img, scale in _paths(gray8, thermal):
+        if target.kind == "charuco":
+            found = _charuco(img, target)
+            if found is None:
+                continue
+            corners, ids = found
+        else:
+            corners = _chessboard(img, target) if target.kind == "chessboard" \
+                else _circles(img, target)
+            if corners is None:
+                continue
+            ids = np.arange(n_all)
+        if scale != 1.0:
+            # Pixel centres: u = (u_up + 0.5) / s - 0.5.
+            corners = (corners + 0.5) / scale - 0.5
+        if target.kind == "chessboard":
+            corners = canonical_chessboard_order(gray8, corners, target)
+        return Detection(corners.astype(np.float32), ids.astype(np.int32), name)
+    return None

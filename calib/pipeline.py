@@ -1,0 +1,332 @@
+"""``labkit calibrate``: read images, detect, calibrate, write calib.yaml and the report.
+
+Dataset mode reads a dataset's calib/ capture (frames.csv, board.yaml, rgb/, lwir/);
+generic mode takes image globs and a target spec.  The math is in :mod:`calib.core`.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from calib import CalibError, core
+from calib.detect import Detection, detect
+from calib.targets import Target, parse_target, read_board_yaml
+from labkit.camera import Camera
+from labkit.dataset import RigCalibration, read_frames, write_calib
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_path, read_image, write_text
+
+log = logging.getLogger(__name__)
+
+MAX_VIEWS = 40
+
+
+# ---------------------------------------------------------------------------------------------
+# Detection over many images
+# ---------------------------------------------------------------------------------------------
+def _detect_one(args) -> tuple[str, Detection | None, str | None, tuple[int, int] | None]:
+    path, target, thermal = args
+    try:
+        img = read_image(path)
+    except LabkitError as e:
+        return path, None, str(e), None
+    return path, detect(img, target, thermal), None, (img.shape[1], img.shape[0])
+
+
+def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | None = None,
+               desc: str = "detect", progress: bool = True) -> dict:
+    """Detect the target in every image, in parallel.  Returns path -> dict(detection,
+    error, size); unreadable images get an error instead of stopping the run."""
+    jobs = [(str(p), target, thermal) for p in paths]
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    out = {}
+    bar = tqdm(total=len(jobs), desc=desc, unit="img", disable=not progress)
+    if workers == 1:
+        results = map(_detect_one, jobs)
+    else:
+        pool = ProcessPoolExecutor(workers)
+        results = pool.map(_detect_one, jobs, chunksize=2)
+    try:
+        for path, det, err, size in results:
+            out[path] = {"detection": det, "error": err, "size": size}
+            bar.update()
+    finally:
+        bar.close()
+        if workers > 1:
+            pool.shutdown()
+    return out
+
+
+def _views(target: Target, detections: dict, keys: dict) -> dict:
+    """key -> (object points, image points) for every image where the target was found."""
+    obj_all = target.object_points()
+    views = {}
+    for path, key in keys.items():
+        det = detections.get(path, {}).get("detection")
+        if det is not None:
+            views[key] = (obj_all[det.ids], det.corners)
+    return views
+
+
+def _image_size(detections: dict, what: str) -> tuple[int, int]:
+    sizes = {d["size"] for d in detections.values() if d["size"] is not None}
+    if not sizes:
+        raise CalibError(f"{what}: no readable images")
+    if len(sizes) > 1:
+        raise CalibError(f"{what}: images of different sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def _warn_coverage(name: str, cov: dict, size: tuple[int, int]) -> list[str]:
+    warnings = []
+    m = cov["border_margin_px"]
+    far = [side for side, v in m.items() if v > 0.1 * min(size)]
+    if far:
+        warnings.append(f"{name}: corners never come within 10% of the {', '.join(far)} "
+                        "border(s); distortion there is extrapolated: add views near the edges")
+    if cov["cells_fraction"] < 0.6:
+        warnings.append(f"{name}: corners reach only {100 * cov['cells_fraction']:.0f}% of "
+                        "the image (8x6 grid)")
+    for w in warnings:
+        log.warning(w)
+    return warnings
+
+
+def _mono(name: str, views: dict, size, rational: bool, max_views: int) -> tuple:
+    first = core.calibrate_mono(dict(views), size, rational)
+    chosen = core.select_diverse_views(first.poses, {k: views[k][1] for k in first.poses},
+                                       size, max_views)
+    mono = core.calibrate_mono({k: views[k] for k in chosen}, size, rational)
+    mono.rejected = {**first.rejected, **mono.rejected}
+    if len(views) < 15:
+        log.warning("%s: only %d usable views; 15 or more give stable intrinsics", name,
+                    len(views))
+    return mono, chosen
+
+
+def _mono_report(mono: core.MonoCalibration, chosen: list, detections: dict, names: dict,
+                 size) -> dict:
+    cam = mono.camera
+    labels = ["fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"]
+    cov = core.coverage([detections[p]["detection"].corners for p, k in names.items()
+                         if k in mono.per_view_rms], size)
+    return {
+        "image_size": list(size), "K": cam.K.tolist(), "dist": cam.dist.tolist(),
+        "rms_px": mono.rms, "std": dict(zip(labels, mono.std.tolist(), strict=False)),
+        "per_view_rms_px": {str(k): v for k, v in mono.per_view_rms.items()},
+        "selected_views": [str(k) for k in chosen],
+        "rejected_views": {str(k): v for k, v in mono.rejected.items()},
+        "coverage": cov,
+        "detection": {Path(p).name: (d["detection"].path if d["detection"] else
+                                     ("unreadable: " + d["error"] if d["error"] else
+                                      "not found"))
+                      for p, d in detections.items()},
+    }
+
+
+def _half_turn(view):
+    """The same detection with the board numbered from its other end."""
+    obj, img = view
+    return obj, img[::-1].copy()
+
+
+def _stereo_with_polarity(cam0, cam1, views0, views1, target: Target):
+    """Stereo with intrinsics fixed, trying camera 1's corners as detected and half a turn
+    round (a polarity-inverted thermal chessboard is numbered from the other end).  Returns
+    the better solution and whether camera 1 was turned."""
+    as_is = core.stereo_fixed_intrinsics(cam0, cam1, views0, views1)
+    if target.kind != "chessboard":
+        return as_is, False
+    turned = core.stereo_fixed_intrinsics(cam0, cam1, views0,
+                                          {k: _half_turn(v) for k, v in views1.items()})
+    return (turned, True) if turned.rms < as_is.rms else (as_is, False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset mode
+# ---------------------------------------------------------------------------------------------
+def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int | None = None,
+                      max_views: int = MAX_VIEWS, workers: int | None = None,
+                      progress: bool = True, plots: bool = True, joint: bool = True) -> dict:
+    """Calibrate the rig from ``dataset/calib`` and write ``dataset/calib.yaml``,
+    ``dataset/calib_report.json`` and ``dataset/reports/calib/*.png``.  Returns the report.
+
+    Every ``stride``-th frame is searched for the target (default: about 100 frames in
+    all); up to ``max_views`` diverse views
+    per camera are calibrated.  Stereo pairs are frames of the same frames.csv row; the
+    thermal exposure is later than the visible one (software sync), so the visible board
+    pose is interpolated to the thermal exposure time before the stereo solve.  With
+    ``joint`` (default) the thermal intrinsics are refined in that solve too.
+    """
+    dataset = Path(dataset)
+    cap = dataset / "calib"
+    if not cap.is_dir():
+        raise CalibError(f"{cap}: no calibration capture folder (expected calib/ with rgb/, "
+                         "lwir/, frames.csv, board.yaml)")
+    target, _, _ = read_board_yaml(cap / "board.yaml")
+    frames = read_frames(cap / "frames.csv")
+    stride = stride or max(1, len(frames) // 100)
+    idx = np.arange(0, len(frames), max(stride, 1))
+    rgb_paths = {str(cap / frames.rgb_file[i]): int(frames.frame[i]) for i in idx}
+    det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress)
+    found = {rgb_paths[p] for p, d in det_rgb.items() if d["detection"] is not None}
+    row_of = {int(f): i for i, f in enumerate(frames.frame)}
+    lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(found)}
+    det_lwir = detect_all(list(lwir_paths), target, True, workers, "detect lwir", progress)
+    size_rgb = _image_size(det_rgb, f"{cap / 'rgb'}")
+    size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
+    views_rgb = _views(target, det_rgb, rgb_paths)
+    views_lwir = _views(target, det_lwir, lwir_paths)
+    if size_lwir is None or not views_lwir:
+        raise CalibError(f"{cap / 'lwir'}: the target was not found in any thermal image "
+                         "where the visible camera saw it")
+    mono_rgb, chosen_rgb = _mono("rgb", views_rgb, size_rgb, rational, max_views)
+    mono_lwir, chosen_lwir = _mono("lwir", views_lwir, size_lwir, rational, max_views)
+    init, lwir_inverted = _stereo_with_polarity(mono_rgb.camera, mono_lwir.camera, views_rgb,
+                                                views_lwir, target)
+    if lwir_inverted:
+        views_lwir = {k: _half_turn(v) for k, v in views_lwir.items()}
+    # Visible board poses around each stereo frame, interpolated to the thermal exposure.
+    t_rgb = frames.t_rgb.to_numpy()
+    t_lwir = frames.t_lwir.to_numpy()
+    neighbours = sorted({f + d for f in init.views for d in (-1, 1)
+                         if 0 <= row_of.get(f, -10) + d < len(frames)} - set(views_rgb))
+    extra_paths = {str(cap / frames.rgb_file[row_of[f]]): f for f in neighbours
+                   if f in row_of}
+    det_extra = detect_all(list(extra_paths), target, False, workers, "detect rgb (stereo)",
+                           progress)
+    all_rgb = {**views_rgb, **_views(target, det_extra, extra_paths)}
+    board_at_lwir = {}
+    for f in init.views:
+        r = row_of[f]
+        near = [f2 for f2 in (f - 1, f, f + 1) if f2 in all_rgb and f2 in row_of]
+        if len(near) < 2 or f not in near:
+            continue
+        T = np.stack([core.board_pose(mono_rgb.camera, all_rgb[f2]) for f2 in near])
+        board_at_lwir[f] = core.interpolate_pose(t_rgb[[row_of[f2] for f2 in near]], T,
+                                                 t_lwir[r])
+    stereo, lwir_cam = init, mono_lwir.camera
+    if len(board_at_lwir) >= 3:
+        stereo, lwir_cam = core.stereo_motion_compensated(mono_lwir.camera, board_at_lwir,
+                                                          views_lwir, init,
+                                                          refine_intrinsics=joint)
+    else:
+        log.warning("too few consecutive visible detections to compensate the board motion "
+                    "between the two exposures; using the uncompensated stereo solution")
+    calib = RigCalibration(mono_rgb.camera, lwir_cam, stereo.R, stereo.t,
+                           extras={"rgb_rms_px": mono_rgb.rms, "lwir_rms_px": mono_lwir.rms,
+                                   "stereo_rms_px": stereo.rms})
+    report = {
+        "target": vars(target),
+        "rgb": _mono_report(mono_rgb, chosen_rgb, det_rgb, rgb_paths, size_rgb),
+        "lwir": _mono_report(mono_lwir, chosen_lwir, det_lwir, lwir_paths, size_lwir),
+        "stereo": {"R_lwir_rgb": stereo.R.tolist(), "t_lwir_rgb": stereo.t.tolist(),
+                   "baseline_m": float(np.linalg.norm(stereo.t)), "rms_px": stereo.rms,
+                   "method": stereo.method, "views": [str(v) for v in stereo.views],
+                   "lwir_target_polarity": "inverted" if lwir_inverted else "same",
+                   "lwir_K_mono": mono_lwir.camera.K.tolist(),
+                   "lwir_dist_mono": mono_lwir.camera.dist.tolist(),
+                   "uncompensated": {"R_lwir_rgb": init.R.tolist(),
+                                     "t_lwir_rgb": init.t.tolist(), "rms_px": init.rms},
+                   "per_view_rms_px": {str(k): v for k, v in stereo.per_view_rms.items()}},
+    }
+    report["warnings"] = (_warn_coverage("rgb", report["rgb"]["coverage"], size_rgb) +
+                          _warn_coverage("lwir", report["lwir"]["coverage"], size_lwir))
+    write_calib(dataset / "calib.yaml", calib)
+    write_text(dataset / "calib_report.json", json.dumps(report, indent=2) + "\n")
+    if plots:
+        from calib import report as plots_mod
+
+        plots_mod.write_plots(dataset / "reports" / "calib", calib, report,
+                              mono={"rgb": (mono_rgb, views_rgb), "lwir": (mono_lwir,
+                                                                          views_lwir)},
+                              pair=(read_image(cap / frames.rgb_file[row_of[init.views[0]]]),
+                                    read_image(cap / frames.lwir_file[row_of[init.views[0]]])))
+    return report
+
+
+# ---------------------------------------------------------------------------------------------
+# Generic mode
+# ---------------------------------------------------------------------------------------------
+def _expand(pattern: str) -> list[str]:
+    paths = sorted(glob.glob(pattern))
+    if not paths:
+        raise CalibError(f"{pattern}: no files match")
+    return paths
+
+
+def _pair_keys(paths0: list[str], paths1: list[str]) -> tuple[dict, dict]:
+    """Stereo pairing: identical file stems if both sides share them, else sorted order."""
+    stems0 = {Path(p).stem: p for p in paths0}
+    stems1 = {Path(p).stem: p for p in paths1}
+    if set(stems0) == set(stems1):
+        return {p: s for s, p in stems0.items()}, {p: s for s, p in stems1.items()}
+    if len(paths0) != len(paths1):
+        raise CalibError(f"cannot pair the cameras' images: {len(paths0)} vs {len(paths1)} "
+                         "files and different file names")
+    return {p: i for i, p in enumerate(paths0)}, {p: i for i, p in enumerate(paths1)}
+
+
+def write_camera_yaml(path: Path, cam: Camera, rms: float) -> None:
+    """One camera in the layout of OpenCV's calibration sample (FileStorage YAML)."""
+    with atomic_path(path) as tmp:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
+        fs.write("image_width", cam.width)
+        fs.write("image_height", cam.height)
+        fs.write("camera_matrix", cam.K)
+        fs.write("distortion_coefficients", cam.dist.reshape(1, -1))
+        fs.write("avg_reprojection_error", rms)
+        fs.release()
+
+
+def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | None = None,
+                      rational: bool = False, thermal: tuple[bool, bool] = (False, False),
+                      workers: int | None = None, progress: bool = True,
+                      max_views: int = 1000) -> dict:
+    """Calibrate one camera (``cam0``) or a pair (``cam0``, ``cam1``) from image globs.
+
+    One camera: ``out`` gets image_width/height, camera_matrix, distortion_coefficients.
+    Two: the calib.yaml schema with sections cam0/cam1 and stereo R, t (p1 = R p0 + t).
+    A report JSON is written beside ``out``.  Returns the report.
+    """
+    target = parse_target(target_spec)
+    out = Path(out)
+    paths0 = _expand(cam0)
+    paths1 = _expand(cam1) if cam1 else []
+    keys0, keys1 = _pair_keys(paths0, paths1) if cam1 else ({p: Path(p).stem for p in paths0},
+                                                           {})
+    det0 = detect_all(paths0, target, thermal[0], workers, "detect cam0", progress)
+    size0 = _image_size(det0, cam0)
+    views0 = _views(target, det0, keys0)
+    mono0, chosen0 = _mono("cam0", views0, size0, rational, max_views)
+    report = {"target": vars(target), "cam0": _mono_report(mono0, chosen0, det0, keys0, size0)}
+    report["warnings"] = _warn_coverage("cam0", report["cam0"]["coverage"], size0)
+    if not cam1:
+        write_camera_yaml(out, mono0.camera, mono0.rms)
+    else:
+        det1 = detect_all(paths1, target, thermal[1], workers, "detect cam1", progress)
+        size1 = _image_size(det1, cam1)
+        views1 = _views(target, det1, keys1)
+        mono1, chosen1 = _mono("cam1", views1, size1, rational, max_views)
+        stereo, _ = _stereo_with_polarity(mono0.camera, mono1.camera, views0, views1, target)
+        report["cam1"] = _mono_report(mono1, chosen1, det1, keys1, size1)
+        report["warnings"] += _warn_coverage("cam1", report["cam1"]["coverage"], size1)
+        report["stereo"] = {"R": stereo.R.tolist(), "t": stereo.t.tolist(),
+                            "baseline": float(np.linalg.norm(stereo.t)), "rms_px": stereo.rms,
+                            "views": [str(v) for v in stereo.views], "method": stereo.method}
+        write_calib(out, RigCalibration(mono0.camera, mono1.camera, stereo.R, stereo.t,
+                                        extras={"cam0_rms_px": mono0.rms,
+                                                "cam1_rms_px": mono1.rms,
+                                                "stereo_rms_px": stereo.rms}),
+                    names=("cam0", "cam1"))
+    write_text(out.with_name(out.stem + "_report.json"), json.dumps(report, indent=2) + "\n")
+    return report

@@ -1,0 +1,137 @@
+"""Calibration: real OpenCV sample images, the simulator's truth, and bad input."""
+
+import glob
+import json
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from calib import CalibError
+from calib.detect import detect
+from calib.pipeline import calibrate_dataset, calibrate_generic
+from calib.targets import parse_target
+from labkit.dataset import read_calib
+from labkit.score import score
+from tests.conftest import TEST_DATA, run_cli
+
+STEREO = TEST_DATA / "opencv_stereo"
+
+
+def test_target_specs():
+    t = parse_target("chessboard:9x6:0.025")
+    assert (t.cols, t.rows, t.size) == (9, 6, 0.025)
+    obj = t.object_points()
+    assert obj.shape == (54, 3) and obj[1, 0] == pytest.approx(0.025) and obj[9, 1] > 0
+    a = parse_target("acircles:4x11:0.04").object_points()
+    assert a.shape == (44, 3) and a[4, 0] == pytest.approx(0.04)  # second row offset
+    c = parse_target("charuco:5x7:0.04:0.03:DICT_4X4_50")
+    assert c.object_points().shape == (24, 3)
+    for bad in ("chessboard:9x6", "box:9x6:1", "chessboard:9y6:1", "chessboard:1x6:1",
+                "charuco:5x7:0.04:0.05:DICT_4X4_50", "chessboard:9x6:-1"):
+        with pytest.raises(CalibError):
+            parse_target(bad)
+
+
+def _plain_opencv_rms(pattern: str) -> float:
+    """Calibration RMS as OpenCV's own sample computes it (classic detector + cornerSubPix)."""
+    obj = parse_target("chessboard:9x6:1.0").object_points()
+    objs, imgs = [], []
+    for f in sorted(glob.glob(pattern)):
+        g = cv2.imread(f, cv2.IMREAD_GRAYSCALE)
+        ok, c = cv2.findChessboardCorners(g, (9, 6))
+        assert ok
+        c = cv2.cornerSubPix(g, c, (11, 11), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        objs.append(obj)
+        imgs.append(c)
+    return cv2.calibrateCamera(objs, imgs, (640, 480), None, None)[0]
+
+
+def test_real_opencv_stereo_pairs(tmp_path):
+    out = tmp_path / "calib.yaml"
+    report = calibrate_generic(str(STEREO / "left*.jpg"), "chessboard:9x6:1.0", out,
+                               str(STEREO / "right*.jpg"), progress=False)
+    for cam, side in (("cam0", "left"), ("cam1", "right")):
+        det = report[cam]["detection"]
+        assert len(det) == 13 and all(v == "raw" for v in det.values())
+        # Our corners (findChessboardCornersSB) fit at least as well as OpenCV's sample.
+        assert report[cam]["rms_px"] <= _plain_opencv_rms(str(STEREO / f"{side}*.jpg")) + 0.05
+    assert len(report["stereo"]["views"]) == 13
+    assert report["stereo"]["baseline"] == pytest.approx(3.35, abs=0.05)
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("cam0").getNode("K").mat().shape == (3, 3)
+    assert np.linalg.norm(fs.getNode("stereo").getNode("t_cam1_cam0").mat()) == \
+        pytest.approx(3.35, abs=0.05)
+
+
+def test_one_camera_generic_mode_and_corrupt_images(tmp_path):
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    for f in sorted(STEREO.glob("left*.jpg")):
+        (imgs / f.name).write_bytes(f.read_bytes())
+    (imgs / "left99.jpg").write_bytes(b"not a jpeg")
+    out = tmp_path / "left.yaml"
+    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(imgs / "*.jpg"), "--target",
+                 "chessboard:9x6:1.0", "--out", str(out), "-q"])
+    assert r.returncode == 0, r.stderr
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    assert fs.getNode("camera_matrix").mat()[0, 0] > 0
+    report = json.loads((tmp_path / "left_report.json").read_text())
+    assert report["cam0"]["detection"]["left99.jpg"].startswith("unreadable")
+
+
+def test_too_few_views_is_an_error_and_writes_nothing(tmp_path):
+    out = tmp_path / "x.yaml"
+    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(STEREO / "left0[1-3].jpg"),
+                 "--target", "chessboard:9x6:1.0", "--out", str(out), "-q"])
+    assert r.returncode == 2 and "usable views" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists()
+    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(tmp_path / "*.png"), "--target",
+                 "chessboard:9x6:1.0", "--out", str(out)])
+    assert r.returncode == 2 and "no files match" in r.stderr
+
+
+def test_canonical_order_survives_a_half_turn():
+    img = cv2.imread(str(STEREO / "left01.jpg"))
+    t = parse_target("chessboard:9x6:1.0")
+    a = detect(img, t).corners
+    b = detect(cv2.rotate(img, cv2.ROTATE_180), t).corners
+    h, w = img.shape[:2]
+    b_back = np.column_stack([w - 1 - b[:, 0], h - 1 - b[:, 1]])
+    np.testing.assert_allclose(b_back, a, atol=0.5)
+
+
+def test_thermal_target_detected_with_reported_paths(mini):
+    t = parse_target("chessboard:9x6:0.06")
+    paths = []
+    for f in sorted((mini / "calib" / "lwir").glob("*.png"))[::8]:
+        d = detect(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), t, thermal=True)
+        paths.append(d.path if d else None)
+    assert sum(p is not None for p in paths) >= 4
+
+
+def test_dataset_mode_against_truth(mini_copy):
+    report = calibrate_dataset(mini_copy, progress=False)
+    assert report["stereo"]["lwir_target_polarity"] == "inverted"
+    s = score(mini_copy)
+    # mini is half resolution with 8 s of capture, so its bounds are looser than the city
+    # preset's (docs/calibration.md has those figures).
+    assert s["calib"]["rgb"]["focal_err_pct"] < 0.5
+    assert s["calib"]["rgb"]["pp_err_px"] < 3.0
+    assert s["calib"]["rgb"]["rms_px"] < 0.3
+    assert s["calib"]["lwir"]["focal_err_pct"] < 1.5
+    assert s["calib"]["lwir"]["rms_px"] < 0.5
+    assert s["calib"]["stereo"]["rot_err_deg"] < 0.5
+    assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
+    for png in ("per_view_error", "residuals", "coverage", "rectified_pair"):
+        assert (mini_copy / "reports" / "calib" / f"{png}.png").is_file()
+    calib = read_calib(mini_copy / "calib.yaml")
+    from calib.export import export
+
+    chain = yaml.safe_load(export(calib, "kalibr", mini_copy / "k")[0].read_text())
+    assert chain["cam0"]["intrinsics"][0] == pytest.approx(calib.rgb.K[0, 0])
+    np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
+    info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[1].read_text())
+    assert info["image_width"] == calib.lwir.width
