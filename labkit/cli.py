@@ -142,6 +142,47 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from labkit.ingest import IngestOptions, ingest
+
+    opts = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
+                         export_tum=args.export == "tum",
+                         sequences=[args.seq] if args.seq else None, workers=args.workers,
+                         progress=not args.quiet)
+    r = ingest(args.data, opts)
+    std = r["time_offset_std_s"]
+    print(f"time offset (mocap - camera): {1000 * r['time_offset_s']:.2f} ms"
+          + (f" +- {1000 * std:.2f} ms" if std == std else " (given)")
+          + f"; hand-eye RMS {r['sync_rms_px']:.3f} px over {r['sync_views']} board views")
+    if "cv2_hand_eye_difference" in r:
+        d = r["cv2_hand_eye_difference"]
+        print(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
+              f"{d['rot_deg']:.3f} deg")
+    for s, v in r["sequences"].items():
+        print(f"{s}: {v['frames']} frames, {v['invalid_frames']} invalid "
+              f"-> {args.data / s / 'poses.csv'}")
+    return 0
+
+
+def cmd_mocap_info(args: argparse.Namespace) -> int:
+    from labkit.motive import read_motive_csv
+
+    take = read_motive_csv(args.file)
+    h = take.header
+    print(f"{args.file}: Motive {h.get('Format Version', '?')}, {len(take.time)} frames at "
+          f"{take.frame_rate:g} Hz ({take.time[-1] - take.time[0]:.2f} s), units "
+          f"{h.get('Length Units', '?')}, rotations {h.get('Rotation Type', '?')}, "
+          f"capture start {h.get('Capture Start Time', '?')!r}")
+    for name, b in take.rigid_bodies.items():
+        ok = b.valid
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], (~ok).astype(int), [0]])))
+        gaps = (edges[1::2] - edges[::2]) / take.frame_rate
+        print(f"  rigid body {name}: {len(b.markers)} markers, {100 * ok.mean():.1f}% tracked, "
+              f"{len(gaps)} gaps" + (f" (longest {gaps.max():.3f} s)" if len(gaps) else ""))
+    print(f"  labelled markers: {len(take.markers)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="labkit",
@@ -207,6 +248,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=cmd_calibrate)
+
+    ig = sub.add_parser("ingest", help="mocap -> time offset, hand-eye, per-frame poses",
+                        description="Solve the mocap-to-camera time offset and T_rig_cam from "
+                        "the calibration capture, T_body_cad from the mock-up's markers, then "
+                        "write SS/poses.csv and SS/poses_lwir.csv for every sequence.")
+    ig.add_argument("--data", type=Path, required=True, help="dataset folder")
+    ig.add_argument("--seq", help="only this sequence (e.g. 03)")
+    ig.add_argument("--time-offset", type=float,
+                    help="known offset t_mocap - t_cam (s), e.g. with hardware sync")
+    ig.add_argument("--max-gap", type=float, default=0.1,
+                    help="longest mocap gap interpolated across (s, default 0.1)")
+    ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")
+    ig.add_argument("--workers", type=int, help="detection processes (default: all cores)")
+    ig.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    ig.set_defaults(func=cmd_ingest)
+
+    mo = sub.add_parser("mocap", help="motion-capture file tools")
+    mo_sub = mo.add_subparsers(dest="mocap_command", metavar="ACTION", required=True)
+    info = mo_sub.add_parser("info", help="rigid bodies, markers, rate, units, gaps")
+    info.add_argument("file", type=Path, help="Motive CSV export")
+    info.set_defaults(func=cmd_mocap_info)
 
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "

@@ -184,6 +184,10 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     types, names = head_rows[r_type], head_rows[r_name]
     axes = head_rows[r_frame]
     ncol = len(axes)
+    for r in range(r_type, r_frame):
+        if len(head_rows[r]) != ncol:
+            raise LabkitError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
+                              f"Frame line has {ncol}: the columns cannot be assigned")
     body = [ln for ln in lines[r_frame + 1:] if ln.strip()]
     rows = list(csv.reader(body))
     if rows and len(rows[-1]) < ncol:
@@ -199,6 +203,12 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
                        dtype=np.float64).reshape(len(rows), ncol)
     except ValueError as e:
         raise LabkitError(f"{path}: non-numeric cell in the data ({e})") from None
+    if np.isinf(arr).any():
+        i = int(np.argwhere(np.isinf(arr))[0, 0])
+        raise LabkitError(f"{path}: line {r_frame + 2 + i} has an infinite value")
+    bad = np.flatnonzero(~np.isfinite(arr[:, :2]).all(1))
+    if bad.size:
+        raise LabkitError(f"{path}: line {r_frame + 2 + bad[0]} has no frame number or time")
     bodies: dict[str, RigidBodyTrack] = {}
     markers: dict[str, np.ndarray] = {}
     c = 2
@@ -207,7 +217,15 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
         name = names[c].strip() if c < len(names) else ""
         if kind == "Rigid Body" and axes[c:c + 7] == ["X", "Y", "Z", "W", "X", "Y", "Z"]:
             q = arr[:, c:c + 4][:, [3, 0, 1, 2]]
-            bodies[name] = RigidBodyTrack(name, arr[:, c + 4:c + 7] * scale, q)
+            norm = np.linalg.norm(q, axis=1)
+            bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
+            if bad.size:
+                raise LabkitError(f"{path}: line {r_frame + 2 + bad[0]}: rigid body {name!r} "
+                                  f"has a quaternion of norm {norm[bad[0]]:.4f}, not 1")
+            pos = arr[:, c + 4:c + 7] * scale
+            lost = ~(np.isfinite(q).all(1) & np.isfinite(pos).all(1))
+            q[lost], pos[lost] = np.nan, np.nan  # a partly blank row is an occlusion
+            bodies[name] = RigidBodyTrack(name, pos, q)
             c += 7
         elif kind in ("Rigid Body Marker", "Marker") and axes[c:c + 3] == ["X", "Y", "Z"]:
             pos = arr[:, c:c + 3] * scale

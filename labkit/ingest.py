@@ -1,0 +1,370 @@
+"""``labkit ingest``: motion capture -> time offset, hand-eye, and a pose for every frame.
+
+Frames (docs/dataset.md): ``M`` mocap world; ``rig`` the CameraRig rigid body; ``cam`` the
+visible camera; ``bb`` the CalibBoard rigid body; ``board`` the target's object-point frame;
+``body`` the Jason1 rigid body; ``cad`` the CAD frame.  Clocks: t_mocap = t_cam + offset.
+
+    T_cam_board(t) = inv(T_M_rig(t + d) T_rig_cam) T_M_bb(t + d) T_bb_board   (calibration)
+    T_ct(t)        = inv(T_M_rig(t + d) T_rig_cam) T_M_body(t + d) T_body_cad (sequences)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from labkit import geometry as geo
+from labkit import mocap as mc
+from labkit.cad import load_cad
+from labkit.dataset import PoseTrack, read_calib, read_frames, sequences, write_calib, write_poses
+from labkit.errors import LabkitError
+from labkit.fileio import write_text
+from labkit.motive import MotiveTake, RigidBodyTrack, read_motive_csv
+
+log = logging.getLogger(__name__)
+
+RIG_BODY = "CameraRig"
+TARGET_BODY = "Jason1"
+
+
+@dataclass
+class IngestOptions:
+    """max_gap (s): longest mocap gap interpolated across; smooth_s (s): Savitzky-Golay
+    window applied to rigid-body tracks; max_offset (s): coarse search range;
+    time_offset: a known offset (s), skipping its estimation."""
+
+    max_gap: float = 0.1
+    smooth_s: float = 0.25
+    max_offset: float = 1.0
+    time_offset: float | None = None
+    export_tum: bool = False
+    sequences: list[str] | None = None
+    workers: int | None = None
+    progress: bool = True
+
+
+@dataclass
+class SyncResult:
+    time_offset: float
+    time_offset_std: float
+    coarse_offset: float | None
+    T_rig_cam: np.ndarray
+    rms_px: float
+    per_view_rms_px: list[float]
+    T_rig_cam_cv2: np.ndarray | None
+    curve: tuple[np.ndarray, np.ndarray] | None = None
+    views: int = 0
+    extras: dict = field(default_factory=dict)
+
+
+def _marker_array(body: RigidBodyTrack) -> np.ndarray:
+    if not body.markers:
+        raise LabkitError(f"rigid body {body.name!r} has no 'Rigid Body Marker' columns: "
+                          "export them from Motive (Rigid Body Markers: on)")
+    return np.stack([body.markers[k] for k in body.markers], axis=1)  # (N, K, 3)
+
+
+def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
+                  stride: int = 10) -> tuple[np.ndarray, float]:
+    """T_body_model (4, 4): from a rigid body's exported marker positions and the same
+    markers' coordinates in a model frame (board.yaml, cad/markers.json), robustly averaged
+    over frames.  Returns it and the fit RMS (m).  Units that disagree show up as a large
+    RMS and are refused."""
+    pts = _marker_array(body)
+    T_M_body = body.T_world_body
+    ok = np.flatnonzero(mc.valid_rows(T_M_body) & np.isfinite(pts).all((1, 2)))
+    if len(ok) == 0:
+        raise LabkitError(f"rigid body {body.name!r}: no frame with all markers seen")
+    if pts.shape[1] < len(model_markers):
+        raise LabkitError(f"{what}: {len(model_markers)} markers in the model but rigid body "
+                          f"{body.name!r} has {pts.shape[1]}")
+    perm = mc.match_markers(model_markers, pts[ok[0]])
+    estimates, rms = [], []
+    for i in ok[::stride]:
+        T, _ = geo.rigid_fit(model_markers, pts[i, perm])
+        rms.append(np.sqrt(np.mean(np.sum((geo.transform_points(T, model_markers)
+                                           - pts[i, perm]) ** 2, 1))))
+        estimates.append(geo.invert_transform(T_M_body[i]) @ T)
+    fit_rms = float(np.median(rms))
+    spread = float(np.linalg.norm(model_markers - model_markers.mean(0), axis=1).mean())
+    if fit_rms > 0.05 * spread + 0.003:
+        ratio = np.linalg.norm(pts[ok[0], perm] - pts[ok[0], perm].mean(0), axis=1).mean() / \
+            max(spread, 1e-9)
+        raise LabkitError(f"{what}: the model's markers do not fit rigid body {body.name!r} "
+                          f"(RMS {1000 * fit_rms:.1f} mm; the mocap markers are {ratio:.3g}x "
+                          "the model's size): check the units of both")
+    T, _ = mc.mean_transform(np.stack(estimates))
+    return T, fit_rms
+
+
+def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
+    from calib.core import board_pose
+    from calib.pipeline import _views, detect_all
+
+    cap = dataset / "calib"
+    stride = max(1, len(frames) // 150)
+    idx = np.arange(0, len(frames), stride)
+    paths = {str(cap / frames.rgb_file[i]): int(i) for i in idx}
+    det = detect_all(list(paths), target, False, options.workers, "detect board",
+                     options.progress)
+    views = _views(target, det, paths)
+    if len(views) < 6:
+        raise LabkitError(f"{cap}: the board was found in only {len(views)} visible frames "
+                          "(at least 6 needed for the time offset and hand-eye)")
+    rows = np.array(sorted(views))
+    T_cam_board = np.stack([board_pose(calib.rgb, views[r]) for r in rows])
+    return rows, views, T_cam_board
+
+
+def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
+               t_m: np.ndarray, T_M_rig: np.ndarray, T_M_board: np.ndarray,
+               options: IngestOptions) -> SyncResult:
+    """Time offset and T_rig_cam from board views (t_cam (V,), camera-frame board poses,
+    detections) against mocap tracks on the mocap clock (t_m)."""
+    coarse, curve = None, None
+    if options.time_offset is None:
+        tc, w_cam = mc.angular_speed(t_cam, T_cam_board)
+        tm, w_m = mc.angular_speed(t_m, T_M_board)
+        # The rig is static during the calibration capture, so the board's angular speed is
+        # the same in both frames.
+        coarse, offs, corr = mc.coarse_time_offset(tc, w_cam, tm, w_m, options.max_offset,
+                                                   0.002)
+        curve = (offs, corr)
+        d0 = coarse
+    else:
+        d0 = options.time_offset
+
+    def tracks(d):
+        Tr, ok_r = mc.interpolate_poses(t_m, T_M_rig, t_cam + d, options.max_gap)
+        Tb, ok_b = mc.interpolate_poses(t_m, T_M_board, t_cam + d, options.max_gap)
+        return Tr, Tb, ok_r & ok_b
+
+    Tr, Tb, ok = tracks(d0)
+    if ok.sum() < 6:
+        raise LabkitError("fewer than 6 board views have motion capture of both the rig and "
+                          "the board around them: does mocap.csv cover the capture?")
+    X0, _ = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
+                              geo.invert_transform(T_cam_board[ok]))
+    if np.linalg.norm(X0[:3, 3]) > 2.0:
+        raise LabkitError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
+                          "CameraRig rigid body: implausible for a rig; check the units of "
+                          "mocap.csv and board.yaml")
+    P = [v[0].astype(np.float64) for v in views]
+    uv = [v[1].astype(np.float64) for v in views]
+    fit_offset = options.time_offset is None
+
+    def residual(x):
+        X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+        d = x[6] if fit_offset else d0
+        Tr_, Tb_, ok_ = tracks(d)
+        res = []
+        for i in range(len(P)):
+            if not ok_[i]:
+                res.append(np.zeros(2 * len(P[i])))
+                continue
+            T_cb = geo.invert_transform(Tr_[i] @ X) @ Tb_[i]
+            res.append((camera.project(geo.transform_points(T_cb, P[i])) - uv[i]).ravel())
+        return np.concatenate(res)
+
+    x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3]] +
+                        ([[d0]] if fit_offset else []))
+    sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
+                        diff_step=np.r_[np.full(6, 1e-6), [1e-4]][:len(x0)])
+    X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
+    d = float(sol.x[6]) if fit_offset else float(d0)
+    r = sol.fun.reshape(-1, 2)
+    dof = max(len(sol.fun) - len(sol.x), 1)
+    std = float("nan")
+    if fit_offset:
+        cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
+        std = float(np.sqrt(cov[6, 6]))
+    sizes = np.cumsum([0] + [len(p) for p in P])
+    per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
+                for i in range(len(P))]
+    return SyncResult(d, std, coarse, X, float(np.sqrt((r**2).sum(1).mean())), per_view,
+                      _cv2_hand_eye(T_cam_board, *tracks(d)), curve, len(P))
+
+
+def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
+    """Cross-check with cv2.calibrateRobotWorldHandEye for a static rig: the board plays the
+    'camera', the camera plays the 'world', the mocap world is the 'base' and the board's
+    rigid body the 'gripper' (T_board_cam T_cam_M = T_board_bb T_bb_M).  Returns T_rig_cam."""
+    ok = ok & mc.valid_rows(T_cam_board)
+    if ok.sum() < 3:
+        return None
+    A = geo.invert_transform(T_cam_board[ok])          # world2cam: T_board_cam
+    B = geo.invert_transform(T_M_board[ok])            # base2gripper: T_board_M
+    def split(T):
+        return ([np.ascontiguousarray(x[:3, :3]) for x in T],
+                [x[:3, 3].reshape(3, 1).copy() for x in T])
+
+    try:
+        R_bw, t_bw, _, _ = cv2.calibrateRobotWorldHandEye(*split(A), *split(B))
+    except cv2.error as e:
+        log.warning("cv2.calibrateRobotWorldHandEye failed (%s); no cross-check", e.msg)
+        return None
+    T_cam_M = geo.make_transform(R_bw, np.asarray(t_bw).ravel())
+    T_M_rig, _ = mc.mean_transform(T_M_rig[ok])
+    return geo.invert_transform(T_M_rig) @ geo.invert_transform(T_cam_M)
+
+
+def _camera_track(take: MotiveTake, t_cam: np.ndarray, d: float, X: np.ndarray,
+                  T_body_cad: np.ndarray, options: IngestOptions, what: str):
+    rig = take.rigid_body(RIG_BODY)
+    body = take.rigid_body(TARGET_BODY)
+    t_m = take.time
+    T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
+    T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
+    tq = t_cam + d
+    if tq.max() < t_m.min() or tq.min() > t_m.max():
+        raise LabkitError(f"{what}: the mocap covers {t_m.min():.2f}-{t_m.max():.2f} s but the "
+                          f"frames need {tq.min():.2f}-{tq.max():.2f} s (mocap clock): wrong "
+                          "file, or a wrong --time-offset?")
+    Tr, ok_r = mc.interpolate_poses(t_m, T_rig, tq, options.max_gap)
+    Tb, ok_b = mc.interpolate_poses(t_m, T_body, tq, options.max_gap)
+    ok = ok_r & ok_b
+    T = np.full((len(tq), 4, 4), np.nan)
+    T[ok] = geo.invert_transform(Tr[ok] @ X) @ Tb[ok] @ T_body_cad
+    return T, ok
+
+
+def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
+    """Solve the time offset and hand-eye transforms, then write every sequence's
+    poses.csv and poses_lwir.csv, calib.yaml's mocap section, reports/ingest/ and
+    ingest_report.json.  Returns the report."""
+    from calib.targets import read_board_yaml
+
+    options = options or IngestOptions()
+    dataset = Path(dataset)
+    calib = read_calib(dataset / "calib.yaml")
+    target, board_markers, board_body = read_board_yaml(dataset / "calib" / "board.yaml")
+    if not board_markers:
+        raise LabkitError(f"{dataset / 'calib' / 'board.yaml'}: no 'markers' (the board's mocap "
+                          "marker positions in the board frame) to tie it to the mocap")
+    model = np.stack(list(board_markers.values()))
+    frames = read_frames(dataset / "calib" / "frames.csv")
+    take = read_motive_csv(dataset / "calib" / "mocap.csv")
+    rig, board = take.rigid_body(RIG_BODY), take.rigid_body(board_body)
+    T_bb_board, board_fit = body_to_model(board, model, str(dataset / "calib" / "board.yaml"))
+    T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
+    T_M_board = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s) @ T_bb_board
+    rows, views, T_cam_board = _board_views(dataset, calib, target, frames, options)
+    t_cam = frames.t_rgb.to_numpy()[rows]
+    sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
+                      T_M_rig, T_M_board, options)
+
+    cad = load_cad(dataset / "cad" / "jason1.obj") if (dataset / "cad" / "jason1.obj").is_file() \
+        else None
+    if cad is None or len(cad.markers) == 0:
+        raise LabkitError(f"{dataset / 'cad'}: need jason1.obj and markers.json (the mock-up's "
+                          "marker positions in the CAD frame) for T_body_cad")
+    seqs = options.sequences or sequences(dataset)
+    estimates = []
+    takes = {}
+    for s in seqs:
+        takes[s] = read_motive_csv(dataset / s / "mocap.csv")
+        T, _ = body_to_model(takes[s].rigid_body(TARGET_BODY), cad.markers,
+                             str(dataset / "cad" / "markers.json"))
+        estimates.append(T)
+    T_body_cad, _ = mc.mean_transform(np.stack(estimates))
+
+    report = {"time_offset_s": sync.time_offset, "time_offset_std_s": sync.time_offset_std,
+              "coarse_time_offset_s": sync.coarse_offset, "sync_rms_px": sync.rms_px,
+              "sync_views": sync.views, "board_marker_fit_rms_m": board_fit,
+              "T_rig_cam": sync.T_rig_cam.tolist(),
+              "T_rig_cam_cv2_calibrateRobotWorldHandEye":
+                  None if sync.T_rig_cam_cv2 is None else sync.T_rig_cam_cv2.tolist(),
+              "T_body_cad": T_body_cad.tolist(), "sequences": {}}
+    if sync.T_rig_cam_cv2 is not None:
+        dt = np.linalg.norm(sync.T_rig_cam_cv2[:3, 3] - sync.T_rig_cam[:3, 3])
+        dr = geo.rotation_angle(sync.T_rig_cam_cv2[:3, :3].T @ sync.T_rig_cam[:3, :3])
+        report["cv2_hand_eye_difference"] = {"trans_mm": float(1000 * dt),
+                                             "rot_deg": float(np.degrees(dr))}
+    tracks = {}
+    for s in seqs:
+        fr = read_frames(dataset / s / "frames.csv")
+        what = str(dataset / s / "mocap.csv")
+        T_rgb, ok_rgb = _camera_track(takes[s], fr.t_rgb.to_numpy(), sync.time_offset,
+                                      sync.T_rig_cam, T_body_cad, options, what)
+        T_lw, ok_lw = _camera_track(takes[s], fr.t_lwir.to_numpy(), sync.time_offset,
+                                    sync.T_rig_cam, T_body_cad, options, what)
+        T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
+        if not ok_rgb.any():
+            raise LabkitError(f"{what}: no frame of sequence {s} has motion capture of both "
+                              f"{RIG_BODY} and {TARGET_BODY}")
+        tracks[s] = (PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb),
+                     PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw))
+        report["sequences"][s] = {"frames": int(len(fr)), "invalid_frames": int((~ok_rgb).sum()),
+                                  "invalid_frames_lwir": int((~ok_lw).sum())}
+    # Everything is solved: write.
+    calib.time_offset, calib.time_drift = sync.time_offset, 0.0
+    calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
+    write_calib(dataset / "calib.yaml", calib)
+    for s, (trk, trk_l) in tracks.items():
+        write_poses(dataset / s / "poses.csv", trk)
+        write_poses(dataset / s / "poses_lwir.csv", trk_l)
+        if options.export_tum:
+            from labkit.trajectory import write_tum
+
+            write_tum(dataset / s / "poses.tum", trk)
+            write_tum(dataset / s / "poses_lwir.tum", trk_l)
+    write_text(dataset / "ingest_report.json", json.dumps(report, indent=2) + "\n")
+    _plots(dataset / "reports" / "ingest", sync, tracks)
+    return report
+
+
+def _plots(folder: Path, sync: SyncResult, tracks: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from labkit.fileio import atomic_path
+
+    def save(fig, name):
+        with atomic_path(folder / name) as tmp:
+            fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+
+    if sync.curve is not None:
+        fig, ax = plt.subplots(figsize=(7, 3))
+        ax.plot(sync.curve[0] * 1000, sync.curve[1])
+        ax.axvline(sync.time_offset * 1000, color="r", ls="--",
+                   label=f"fine {1000 * sync.time_offset:.2f} ms")
+        ax.set_xlabel("mocap - camera offset (ms)")
+        ax.set_ylabel("angular speed correlation")
+        ax.legend()
+        save(fig, "offset_search.png")
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.bar(range(len(sync.per_view_rms_px)), sync.per_view_rms_px)
+    ax.set_xlabel("board view")
+    ax.set_ylabel("reprojection RMS (px)")
+    ax.set_title("hand-eye + time offset residuals per view")
+    save(fig, "handeye_residuals.png")
+    for s, (trk, _) in tracks.items():
+        fig, axes = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
+        t = trk.t - trk.t[0]
+        rng = np.linalg.norm(trk.T_ct[:, :3, 3], axis=1)
+        ang = np.full(len(trk), np.nan)
+        ok = trk.valid
+        if ok.any():
+            R0 = trk.T_ct[np.flatnonzero(ok)[0], :3, :3]
+            ang[ok] = np.degrees(geo.rotation_angle(np.swapaxes(R0, 0, 1) @ trk.T_ct[ok, :3, :3]))
+        axes[0].plot(t, rng)
+        axes[0].set_ylabel("range (m)")
+        axes[1].plot(t, ang)
+        axes[1].set_ylabel("rotation from first frame (deg)")
+        axes[1].set_xlabel("time (s)")
+        for ax in axes:
+            bad = ~ok
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], bad.astype(int), [0]])))
+            for a, b in zip(edges[::2], edges[1::2], strict=True):
+                ax.axvspan(t[a], t[min(b, len(t) - 1)], color="r", alpha=0.2)
+        axes[0].set_title(f"sequence {s}: invalid spans shaded")
+        save(fig, f"trajectory_{s}.png")

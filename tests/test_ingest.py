@@ -1,0 +1,222 @@
+"""Motion capture: the Motive reader (real export, fuzzing), mocap math, and labkit ingest."""
+
+import shutil
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation, Slerp
+
+from labkit import geometry as geo
+from labkit import mocap as mc
+from labkit.dataset import PoseTrack, RigCalibration, read_calib, read_poses, write_calib
+from labkit.errors import LabkitError
+from labkit.motive import read_motive_csv
+from labkit.score import score
+from labkit.trajectory import read_pose_csv, read_tum, write_tum
+from tests.conftest import TEST_DATA, run_cli
+
+REAL = TEST_DATA / "motive" / "rofunc_take_2023-03-29_head.csv"
+
+
+def test_real_motive_export_head():
+    take = read_motive_csv(REAL)
+    assert list(take.rigid_bodies) == ["Left", "Right", "Box"]
+    assert len(take.time) == 4 and take.frame_rate == 120.0
+    assert take.header["Capture Start Time"].endswith("下午")  # kept as text
+    left = take.rigid_body("Left")
+    # First data row: X,Y,Z,W = 0.032550, 0.490528, 0.814384, 0.308385; position in mm.
+    np.testing.assert_allclose(left.quat[0], [0.308385, 0.032550, 0.490528, 0.814384])
+    np.testing.assert_allclose(left.position[0], [-0.07961071, 0.8231225, 0.21248242])
+    assert set(left.markers) == {"Marker1", "Marker2", "Marker3", "Marker4"}
+    assert len(take.markers) == 12
+    with pytest.raises(LabkitError, match="rigid bodies: Left, Right, Box"):
+        take.rigid_body("Jason1")
+
+
+LINES = REAL.read_text(encoding="utf-8").splitlines()
+
+
+@given(st.integers(0, len(LINES) - 1), st.integers(0, 200), st.sampled_from(
+    ["", "x", "1e309", "nan", "-", '"', ",", "Centimeters", "Meters", "Feet", "Euler", "XYZ",
+     "Frame", "Rigid Body", "3.5"]),
+    st.sampled_from(["replace", "insert", "delete", "truncate"]))
+def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, value, op):
+    rows = [ln.split(",") for ln in LINES]
+    r = rows[line]
+    c = min(cell, len(r) - 1)
+    if op == "replace":
+        r[c] = value
+    elif op == "insert":
+        r.insert(c, value)
+    elif op == "delete":
+        del r[c]
+    else:
+        rows[line] = r[:c]
+    path = tmp_path_factory.mktemp("fuzz") / "take.csv"
+    path.write_text("\n".join(",".join(x) for x in rows), encoding="utf-8")
+    try:
+        take = read_motive_csv(path)
+    except LabkitError as e:
+        assert str(path) in str(e)
+        return
+    # A parse that succeeds agrees with the clean parse on every data row the mutation left
+    # alone, in the unit the (possibly mutated) header states.
+    units = {"Millimeters": 1e-3, "Centimeters": 1e-2, "Meters": 1.0}
+    scale = units[take.header["Length Units"]] / 1e-3
+    assert np.isfinite(take.time).all()
+    data_row = line - 7
+    keep = [i for i in range(len(CLEAN.time)) if i != data_row][:len(take.time)]
+    for name, b in take.rigid_bodies.items():
+        if name not in CLEAN.rigid_bodies:
+            continue
+        ref = CLEAN.rigid_bodies[name]
+        k = [i for i in keep if i < len(b.position)]
+        np.testing.assert_allclose(b.position[k], ref.position[k] * scale, rtol=1e-9)
+        np.testing.assert_allclose(b.quat[k], ref.quat[k], rtol=1e-9)
+
+
+CLEAN = read_motive_csv(REAL)
+
+
+def test_interpolation_never_crosses_gaps_and_matches_scipy():
+    t = np.arange(0, 2, 1 / 120)
+    rv = np.stack([np.zeros_like(t), 0.5 * t, 0.1 * t], 1)
+    T = geo.make_transform(geo.axis_angle_to_matrix(rv), np.stack([t, -t, 2 * t], 1))
+    T[50:100] = np.nan  # a 0.42 s gap
+    T[150:152] = np.nan  # a short dropout
+    q = np.linspace(0, 1.9, 300)
+    Tq, ok = mc.interpolate_poses(t, T, q, max_gap=0.1)
+    in_gap = (q > t[49]) & (q < t[100])
+    assert not ok[in_gap].any()
+    assert ok[(q > t[152]) & (q < 1.9)].all() and ok[q < t[49]].all()
+    good = np.isfinite(T).all((1, 2))
+    ref = Slerp(t[good], Rotation.from_matrix(T[good, :3, :3]))(q[ok]).as_matrix()
+    np.testing.assert_allclose(Tq[ok, :3, :3], ref, atol=1e-9)
+    np.testing.assert_allclose(Tq[ok, :3, 3], np.stack([q[ok], -q[ok], 2 * q[ok]], 1),
+                               atol=1e-9)
+
+
+def test_smoothing_keeps_steady_motion_and_gaps():
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 3, 1 / 120)
+    ang = 0.1 * t
+    T_true = geo.make_transform(geo.axis_angle_to_matrix(np.stack([0 * t, ang, 0 * t], 1)),
+                                np.stack([0.05 * t, 0 * t, 1 + 0 * t], 1))
+    T = T_true.copy()
+    T[:, :3, 3] += rng.normal(0, 0.001, (len(t), 3))
+    T[100:130] = np.nan
+    S = mc.smooth_poses(t, T, 0.25)
+    assert np.isnan(S[100:130]).all()
+    ok = np.isfinite(S).all((1, 2))
+    err_raw = np.linalg.norm(T[ok, :3, 3] - T_true[ok, :3, 3], axis=1).mean()
+    err = np.linalg.norm(S[ok, :3, 3] - T_true[ok, :3, 3], axis=1).mean()
+    assert err < err_raw / 3
+    np.testing.assert_allclose(S[ok, :3, :3], T_true[ok, :3, :3], atol=1e-6)
+
+
+def test_coarse_offset_and_robust_mean_and_marker_matching():
+    t = np.arange(0, 20, 0.05)
+    sig = np.sin(0.7 * t) + 0.5 * np.sin(2.3 * t + 1)
+    d, _, _ = mc.coarse_time_offset(t, sig, t + 0.137, sig, max_offset=1.0, step=0.001)
+    assert d == pytest.approx(0.137, abs=0.002)
+    rng = np.random.default_rng(1)
+    T0 = geo.make_transform(geo.axis_angle_to_matrix(np.array([0.1, 0.2, 0.3])), [1, 2, 3])
+    noisy = np.stack([geo.make_transform(geo.axis_angle_to_matrix(rng.normal(0, 1e-3, 3)),
+                                         rng.normal(0, 1e-3, 3)) @ T0 for _ in range(30)])
+    noisy[:4, :3, 3] += 0.5  # outliers
+    T, keep = mc.mean_transform(noisy)
+    assert not keep[:4].any() and np.linalg.norm(T[:3, 3] - T0[:3, 3]) < 1e-3
+    model = rng.normal(size=(5, 3))
+    perm = np.array([3, 0, 4, 1, 2])
+    measured = np.empty_like(model)
+    measured[perm] = model @ geo.axis_angle_to_matrix(np.array([0.3, 0, 1])).T + 2
+    np.testing.assert_array_equal(mc.match_markers(model, measured), perm)
+
+
+def test_tum_and_pose_csv(tmp_path):
+    rng = np.random.default_rng(2)
+    T = geo.pose_to_transform(rng.normal(size=(4, 3)), geo.quat_normalize(rng.normal(size=(4, 4))))
+    write_tum(tmp_path / "a.tum", PoseTrack(np.arange(4), np.arange(4) * 0.1, T,
+                                            np.array([1, 1, 0, 1], bool)))
+    t, T2 = read_tum(tmp_path / "a.tum")
+    np.testing.assert_allclose(t, [0.0, 0.1, 0.3])
+    np.testing.assert_allclose(T2, T[[0, 1, 3]], atol=1e-8)
+    (tmp_path / "p.csv").write_text("t,x,y,z,qx,qy,qz,qw\n0,1000,0,0,0,0,0,1\n")
+    _, T3 = read_pose_csv(tmp_path / "p.csv", units="mm")
+    np.testing.assert_allclose(T3[0, :3, 3], [1, 0, 0])
+    (tmp_path / "b.csv").write_text("t,x,y,z,qx,qy,qz,qw\n0,1,0,0,0,0,0,2\n")
+    with pytest.raises(LabkitError, match="norm"):
+        read_pose_csv(tmp_path / "b.csv")
+
+
+def _truth_intrinsics(dataset):
+    """calib.yaml with the true cameras and stereo but no mocap results, so ingest is scored
+    on its own (calibration has its own tests)."""
+    t = read_calib(dataset / "truth" / "calib.yaml")
+    write_calib(dataset / "calib.yaml", RigCalibration(t.rgb, t.lwir, t.R_lwir_rgb,
+                                                       t.t_lwir_rgb))
+
+
+def test_ingest_against_truth(mini_copy):
+    from labkit.ingest import IngestOptions, ingest
+
+    _truth_intrinsics(mini_copy)
+    report = ingest(mini_copy, IngestOptions(progress=False, export_tum=True))
+    s = score(mini_copy)
+    assert s["sync"]["time_offset_err_ms"] < 1.0
+    assert report["time_offset_std_s"] < 0.001
+    assert s["handeye"]["rig_cam_trans_err_mm"] < 2.0
+    assert s["handeye"]["rig_cam_rot_err_deg"] < 0.1
+    assert s["handeye"]["body_cad_trans_err_mm"] < 1.0
+    assert s["handeye"]["body_cad_rot_err_deg"] < 0.05
+    for seq in ("00", "01", "02", "03"):
+        assert s["poses"][seq]["trans_err_mm_median"] < 5.0
+        assert s["poses"][seq]["rot_err_deg_median"] < 0.1
+    assert report["cv2_hand_eye_difference"]["trans_mm"] < 20
+    # Every frame whose mocap time falls in a long Jason1 gap is invalid.
+    from labkit.dataset import read_frames
+
+    calib = read_calib(mini_copy / "calib.yaml")
+    for seq in ("00", "01", "02", "03"):
+        take = read_motive_csv(mini_copy / seq / "mocap.csv")
+        lost = ~take.rigid_body("Jason1").valid
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], lost.astype(int), [0]])))
+        tq = read_frames(mini_copy / seq / "frames.csv").t_rgb.to_numpy() + calib.time_offset
+        poses = read_poses(mini_copy / seq / "poses.csv")
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if take.time[min(b, len(lost) - 1)] - take.time[max(a - 1, 0)] > 0.1:
+                inside = (tq > take.time[max(a - 1, 0)]) & (tq < take.time[min(b, len(lost) - 1)])
+                assert not poses.valid[inside].any()
+        assert (mini_copy / seq / "poses_lwir.csv").is_file()
+        assert (mini_copy / seq / "poses.tum").is_file()
+    assert (mini_copy / "reports" / "ingest" / "offset_search.png").is_file()
+
+
+def test_ingest_bad_input(mini_copy, tmp_path):
+    _truth_intrinsics(mini_copy)
+    mocap = mini_copy / "03" / "mocap.csv"
+    mocap.write_text(mocap.read_text().replace("Jason1", "Jason2"))
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "rigid bodies: CameraRig, Jason2" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (mini_copy / "00" / "poses.csv").exists()  # nothing half-written
+    board = mini_copy / "calib" / "board.yaml"
+    import yaml
+
+    doc = yaml.safe_load(board.read_text())
+    doc["markers"] = {k: [1000 * v for v in xyz] for k, xyz in doc["markers"].items()}
+    board.write_text(yaml.safe_dump(doc))
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "units" in r.stderr
+    shutil.rmtree(mini_copy / "calib.yaml", ignore_errors=True)
+    (mini_copy / "calib.yaml").unlink()
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "labkit calibrate" in r.stderr
+
+
+def test_mocap_info_cli():
+    r = run_cli(["labkit.cli", "mocap", "info", str(REAL)])
+    assert r.returncode == 0
+    assert "rigid body Left: 4 markers" in r.stdout and "120 Hz" in r.stdout
