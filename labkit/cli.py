@@ -183,6 +183,29 @@ def cmd_mocap_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_align(args: argparse.Namespace) -> int:
+    from labkit.align import align_dataset
+
+    rep = align_dataset(args.data, [args.seq] if args.seq else None, args.mode, args.distance,
+                        args.cad, args.cad_units, args.workers, not args.quiet)
+    for s, r in rep.items():
+        mi = r["mutual_information_mean"]
+        print(f"{s}: {r['frames']} frames aligned ({r['mode']}), mutual information "
+              f"{'n/a' if mi is None else f'{mi:.3f}'} -> {args.data / s / 'lwir_aligned'}")
+    return 0
+
+
+def cmd_mask(args: argparse.Namespace) -> int:
+    from labkit.mask import mask_dataset
+
+    rep = mask_dataset(args.data, args.cad, args.cad_units, [args.seq] if args.seq else None,
+                       args.dilate, args.workers, not args.quiet)
+    for s, r in rep.items():
+        print(f"{s}: {r['masked']} frames masked, {r['skipped']} skipped (invalid pose) "
+              f"-> {args.data / s / 'masked'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="labkit",
@@ -269,6 +292,36 @@ def build_parser() -> argparse.ArgumentParser:
     info = mo_sub.add_parser("info", help="rigid bodies, markers, rate, units, gaps")
     info.add_argument("file", type=Path, help="Motive CSV export")
     info.set_defaults(func=cmd_mocap_info)
+
+    al = sub.add_parser("align", help="resample thermal images onto the visible pixel grid",
+                        description="Write SS/lwir_aligned/ (16-bit), SS/align_report.json and "
+                        "reports/align/SS.png. depth: per-pixel with the CAD at the ground-truth "
+                        "poses (thermal exposure time included); plane: a plane at --distance; "
+                        "infinity: rotation only.")
+    al.add_argument("--data", type=Path, required=True, help="dataset folder")
+    al.add_argument("--seq", help="only this sequence")
+    al.add_argument("--mode", choices=["depth", "plane", "infinity"],
+                    help="default: depth where poses exist, else plane")
+    al.add_argument("--distance", type=float, default=2.0, help="plane distance (m)")
+    al.add_argument("--cad", help="CAD model (default: the dataset's cad/jason1.obj)")
+    al.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"])
+    al.add_argument("--workers", type=int, help="processes (default: all cores)")
+    al.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    al.set_defaults(func=cmd_align)
+
+    mk = sub.add_parser("mask", help="mask the laboratory background (render the CAD)",
+                        description="Render the CAD at SS/poses.csv into the visible camera: "
+                        "SS/mask/ (binary PNG), SS/masked/rgb/ and SS/masked/lwir/ (background "
+                        "set to deep space), SS/mask/skipped.csv, reports/mask/SS.png.")
+    mk.add_argument("--data", type=Path, required=True, help="dataset folder")
+    mk.add_argument("--cad", default=None,
+                    help="OBJ or shipped model name (default: the dataset's cad/jason1.obj)")
+    mk.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"])
+    mk.add_argument("--seq", help="only this sequence")
+    mk.add_argument("--dilate", type=int, default=0, help="grow the mask by N pixels")
+    mk.add_argument("--workers", type=int, help="processes (default: all cores)")
+    mk.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    mk.set_defaults(func=cmd_mask)
 
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "

@@ -38,6 +38,36 @@ def transform_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, floa
     return dt, np.degrees(geo.rotation_angle(R))
 
 
+def align_errors(dataset: Path, seq: str, truth) -> dict:
+    """Thermal sampling positions chosen by ``labkit align`` at sampled target pixels against
+    the true correspondences (truth depth and poses), in thermal pixels."""
+    samples_path = dataset / seq / "lwir_aligned" / "samples.npy"
+    if not samples_path.is_file():
+        return {"err_px_median": None, "err_px_p95": None}
+    from labkit.align import pixel_rays
+
+    samples = np.load(samples_path)
+    p_rgb_true = read_poses(dataset / "truth" / seq / "poses.csv")
+    p_lwir_true = read_poses(dataset / "truth" / seq / "poses_lwir.csv")
+    index = {int(f): i for i, f in enumerate(p_rgb_true.frame)}
+    rays = pixel_rays(truth.rgb)
+    errs = []
+    for f in np.unique(samples[:, 0]).astype(int):
+        sm = samples[samples[:, 0] == f]
+        depth = read_image(dataset / "truth" / seq / "depth" / f"{f:06d}.png").astype(float) * 1e-4
+        u, v = sm[:, 1].astype(int), sm[:, 2].astype(int)
+        z = depth[v, u]
+        ok = z > 0
+        i = index[f]
+        T = p_lwir_true.T_ct[i] @ geo.invert_transform(p_rgb_true.T_ct[i])
+        uv_true = truth.lwir.project(geo.transform_points(T, rays[v[ok], u[ok]] * z[ok, None]))
+        errs.append(np.linalg.norm(sm[ok, 3:5] - uv_true, axis=1))
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    if e.size == 0:
+        return {"err_px_median": None, "err_px_p95": None}
+    return {"err_px_median": float(np.median(e)), "err_px_p95": float(np.percentile(e, 95))}
+
+
 def score(dataset: str | Path) -> dict:
     """Nested dict of every score row (None where the product is missing)."""
     dataset = Path(dataset)
@@ -96,7 +126,7 @@ def score(dataset: str | Path) -> dict:
             iou.append((t & e).sum() / max((t | e).sum(), 1))
         out["masks"][seq] = ({"iou_mean": float(np.mean(iou)), "iou_min": float(np.min(iou))}
                              if iou else {"iou_mean": None, "iou_min": None})
-        out["align"][seq] = {"err_px_median": None, "err_px_p95": None}
+        out["align"][seq] = align_errors(dataset, seq, truth)
     return out
 
 

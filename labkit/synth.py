@@ -9,8 +9,6 @@ frame), so the output does not depend on how frames are spread over workers.
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +17,6 @@ import cv2
 import numpy as np
 import pandas as pd
 import yaml
-from tqdm import tqdm
 
 from labkit import geometry as geo
 from labkit import sim
@@ -28,6 +25,7 @@ from labkit.dataset import PoseTrack, RigCalibration, write_calib, write_frames,
 from labkit.errors import LabkitError
 from labkit.fileio import atomic_dir, read_image, write_image
 from labkit.motive import RigidBodyTrack, write_motive_csv
+from labkit.parallel import run_frames
 from labkit.render import Light, look_at
 
 log = logging.getLogger(__name__)
@@ -85,6 +83,11 @@ def _init_worker(config: dict) -> None:
         for p in model.part_names:
             props[model.part_id(p) + off] = sim.THERMAL[p]
     _STATE.update(config=config, renderers=renderers, props=props, n_target=len(cad.parts))
+
+
+def _close_worker() -> None:
+    for r in _STATE.pop("renderers").values():
+        r.close()
 
 
 def _lights(task: FrameTask, T_cam_room: np.ndarray) -> list[Light]:
@@ -332,29 +335,10 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
                   "capture_ids": {c: i for i, c in enumerate(captures)},
                   "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),
                           frng.normal(0, sensor.fpn_row, rig.lwir.height))}
-        _run_tasks(tasks, config, workers, progress)
+        run_frames(_init_worker, _render_frame, tasks, config, workers, "synth", "pair",
+                   progress, close=_close_worker)
         _preview(tmp, captures)
     return dataset
-
-
-def _run_tasks(tasks: list[FrameTask], config: dict, workers: int | None,
-               progress: bool) -> None:
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
-    bar = tqdm(total=len(tasks), desc="synth", unit="pair", disable=not progress)
-    if workers == 1:
-        _init_worker(config)
-        try:
-            for t in tasks:
-                _render_frame(t)
-                bar.update()
-        finally:
-            for r in _STATE.pop("renderers").values():
-                r.close()
-    else:
-        with mp.get_context("spawn").Pool(workers, _init_worker, (config,)) as pool:
-            for _ in pool.imap_unordered(_render_frame, tasks, chunksize=4):
-                bar.update()
-    bar.close()
 
 
 def _preview(root: Path, captures: list[str]) -> None:

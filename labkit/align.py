@@ -1,0 +1,220 @@
+"""``labkit align``: resample each thermal image onto the visible camera's pixel grid.
+
+Modes (maps give, for every visible pixel, where to sample the thermal image):
+
+* ``depth``: the target's depth rendered in the visible camera at the ground-truth pose;
+  each target pixel is back-projected, taken into the target frame with the visible pose
+  and into the thermal camera with the thermal pose *at the thermal exposure time*
+  (poses_lwir.csv: software sync means the cameras did not expose together), then
+  projected with the thermal intrinsics and distortion.  Other pixels use a fronto-parallel
+  plane at the target's range, through the stereo extrinsics.
+* ``plane``: every pixel on a fronto-parallel plane at ``--distance`` (homography).
+* ``infinity``: rotation only (the plane at infinity).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from labkit import geometry as geo
+from labkit.camera import Camera
+from labkit.dataset import read_calib, read_frames, read_poses, sequences
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_dir, read_image, write_image, write_text
+from labkit.parallel import run_frames
+
+log = logging.getLogger(__name__)
+
+MODES = ("depth", "plane", "infinity")
+SAMPLES_PER_FRAME = 300  # target pixels whose maps are kept for `labkit score`
+
+
+def pixel_rays(cam: Camera) -> np.ndarray:
+    """(H, W, 3) unit-depth rays (x/z, y/z, 1) of every pixel of a distorted camera."""
+    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64),
+                       np.arange(cam.height, dtype=np.float64))
+    xy = cam.undistort_pixels(np.stack([u.ravel(), v.ravel()], -1))
+    return np.concatenate([xy, np.ones((len(xy), 1))], 1).reshape(cam.height, cam.width, 3)
+
+
+def maps_from_points(p_lwir: np.ndarray, lwir: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) points in the thermal camera frame -> cv2.remap maps (float32)."""
+    uv = lwir.project(p_lwir.reshape(-1, 3)).reshape(*p_lwir.shape[:2], 2)
+    uv = np.nan_to_num(uv, nan=-1.0)
+    return uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32)
+
+
+def plane_points(rays: np.ndarray, T_lwir_rgb: np.ndarray, distance: float) -> np.ndarray:
+    """Thermal-frame points of the visible rays meeting the plane z = distance (m)."""
+    return geo.transform_points(T_lwir_rgb, (rays * distance).reshape(-1, 3)).reshape(
+        rays.shape)
+
+
+def infinity_points(rays: np.ndarray, T_lwir_rgb: np.ndarray) -> np.ndarray:
+    """Thermal-frame directions of the visible rays (rotation only)."""
+    return (rays.reshape(-1, 3) @ T_lwir_rgb[:3, :3].T).reshape(rays.shape)
+
+
+def depth_points(rays: np.ndarray, depth: np.ndarray, T_ct_rgb: np.ndarray,
+                 T_ct_lwir: np.ndarray, T_lwir_rgb: np.ndarray) -> np.ndarray:
+    """Thermal-frame points for every visible pixel: target pixels (depth > 0, m) follow the
+    target from the visible exposure to the thermal one; the rest lie on a plane at the
+    target's range, fixed in the room."""
+    z_plane = float(T_ct_rgb[2, 3])
+    pts = plane_points(rays, T_lwir_rgb, z_plane)
+    on = depth > 0
+    if on.any():
+        p_rgb = rays[on] * depth[on, None]
+        T = T_ct_lwir @ geo.invert_transform(T_ct_rgb)
+        pts[on] = geo.transform_points(T, p_rgb)
+    return pts
+
+
+def mutual_information(a: np.ndarray, b: np.ndarray, bins: int = 32) -> float:
+    """Mutual information (nats) of two equally shaped intensity samples."""
+    if a.size < 10:
+        return float("nan")
+    h, _, _ = np.histogram2d(a.ravel(), b.ravel(), bins=bins)
+    p = h / h.sum()
+    px, py = p.sum(1, keepdims=True), p.sum(0, keepdims=True)
+    nz = p > 0
+    return float((p[nz] * np.log(p[nz] / (px @ py)[nz])).sum())
+
+
+# ---------------------------------------------------------------------------------------------
+_W: dict = {}
+
+
+def _init(cfg: dict) -> None:
+    _W.update(cfg=cfg, rays=pixel_rays(cfg["rgb"]))
+    if cfg["mode"] == "depth":
+        from labkit.cad import load_cad
+        from labkit.render import Renderer
+
+        r = Renderer(cfg["rgb"])
+        r.add_object("target", load_cad(cfg["cad"], cfg["cad_units"]))
+        _W["renderer"] = r
+    elif cfg["mode"] == "plane":
+        _W["static"] = maps_from_points(plane_points(_W["rays"], cfg["T_lwir_rgb"],
+                                                     cfg["distance"]), cfg["lwir"])
+    else:
+        _W["static"] = maps_from_points(infinity_points(_W["rays"], cfg["T_lwir_rgb"]),
+                                        cfg["lwir"])
+
+
+def _close() -> None:
+    if "renderer" in _W:
+        _W.pop("renderer").close()
+
+
+def _align_frame(task: dict) -> dict:
+    cfg = _W["cfg"]
+    lwir = read_image(task["lwir_path"])
+    if lwir.shape[:2] != (cfg["lwir"].height, cfg["lwir"].width):
+        raise LabkitError(f"{task['lwir_path']}: image is {lwir.shape[1]}x{lwir.shape[0]}, "
+                          f"calib.yaml says {cfg['lwir'].width}x{cfg['lwir'].height}")
+    mask = None
+    if cfg["mode"] == "depth":
+        if task["T_rgb"] is None:
+            map_x, map_y = maps_from_points(plane_points(_W["rays"], cfg["T_lwir_rgb"],
+                                                         task["fallback_distance"]),
+                                            cfg["lwir"])
+        else:
+            depth = _W["renderer"].render({"target": task["T_rgb"]}).depth.astype(np.float64)
+            mask = depth > 0
+            map_x, map_y = maps_from_points(depth_points(_W["rays"], depth, task["T_rgb"],
+                                                         task["T_lwir"], cfg["T_lwir_rgb"]),
+                                            cfg["lwir"])
+    else:
+        map_x, map_y = _W["static"]
+    aligned = cv2.remap(lwir, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    write_image(Path(task["out"]) / task["name"], aligned, atomic=False)
+    out = {"frame": task["frame"], "mi": float("nan")}
+    rgb = read_image(task["rgb_path"], cv2.IMREAD_GRAYSCALE)
+    region = mask if mask is not None and mask.sum() > 50 else np.ones(rgb.shape, bool)
+    out["mi"] = mutual_information(rgb[region].astype(np.float64),
+                                   aligned[region].astype(np.float64))
+    if mask is not None and mask.any():
+        rng = np.random.default_rng(task["frame"])
+        vv, uu = np.nonzero(mask)
+        pick = rng.choice(len(uu), min(SAMPLES_PER_FRAME, len(uu)), replace=False)
+        out["samples"] = np.column_stack([uu[pick], vv[pick], map_x[vv[pick], uu[pick]],
+                                          map_y[vv[pick], uu[pick]]]).astype(np.float32)
+    if task["preview"]:
+        out["preview"] = (rgb, aligned)
+    return out
+
+
+def checker_blend(rgb_gray: np.ndarray, thermal: np.ndarray, tile: int = 40) -> np.ndarray:
+    """Checkerboard of the visible image and the aligned thermal one (8-bit, 3 channels)."""
+    from calib.detect import to_uint8
+
+    t8 = to_uint8(thermal)
+    yy, xx = np.mgrid[0:rgb_gray.shape[0], 0:rgb_gray.shape[1]]
+    checker = ((yy // tile + xx // tile) % 2).astype(bool)
+    vis = cv2.cvtColor(rgb_gray, cv2.COLOR_GRAY2BGR)
+    th = cv2.applyColorMap(t8, cv2.COLORMAP_INFERNO)
+    return np.where(checker[..., None], th, vis)
+
+
+def align_dataset(dataset: str | Path, seqs: list[str] | None = None, mode: str | None = None,
+                  distance: float = 2.0, cad: str | None = None, cad_units: str = "m",
+                  workers: int | None = None, progress: bool = True) -> dict:
+    """Write SS/lwir_aligned/ (16-bit), SS/align_report.json and reports/align/SS.png for
+    each sequence.  mode defaults to depth where poses and the CAD model exist."""
+    dataset = Path(dataset)
+    calib = read_calib(dataset / "calib.yaml")
+    seqs = seqs or sequences(dataset)
+    cad_path = cad or str(dataset / "cad" / "jason1.obj")
+    report = {}
+    for s in seqs:
+        seq = dataset / s
+        frames = read_frames(seq / "frames.csv")
+        have_poses = (seq / "poses.csv").is_file() and (seq / "poses_lwir.csv").is_file()
+        m = mode or ("depth" if have_poses else "plane")
+        if m not in MODES:
+            raise LabkitError(f"--mode must be one of {', '.join(MODES)}")
+        if m == "depth" and not have_poses:
+            raise LabkitError(f"{seq}: no poses.csv / poses_lwir.csv for --mode depth (run "
+                              "`labkit ingest`), or use --mode plane")
+        tasks = []
+        poses = read_poses(seq / "poses.csv") if m == "depth" else None
+        poses_l = read_poses(seq / "poses_lwir.csv") if m == "depth" else None
+        if poses is not None and len(poses) != len(frames):
+            raise LabkitError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
+        median_range = float(np.nanmedian(poses.T_ct[poses.valid, 2, 3])) \
+            if poses is not None and poses.valid.any() else distance
+        with atomic_dir(seq / "lwir_aligned") as out:
+            for i in range(len(frames)):
+                ok = poses is not None and poses.valid[i] and poses_l.valid[i]
+                tasks.append({"frame": int(frames.frame[i]), "name": Path(frames.lwir_file[i]).name,
+                              "lwir_path": str(seq / frames.lwir_file[i]),
+                              "rgb_path": str(seq / frames.rgb_file[i]), "out": str(out),
+                              "T_rgb": poses.T_ct[i] if ok else None,
+                              "T_lwir": poses_l.T_ct[i] if ok else None,
+                              "fallback_distance": median_range,
+                              "preview": i == len(frames) // 2})
+            cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
+                   "mode": m, "distance": distance, "cad": cad_path, "cad_units": cad_units}
+            results = run_frames(_init, _align_frame, tasks, cfg, workers, f"align {s}",
+                                 progress=progress, close=_close)
+        mi = np.array([r["mi"] for r in results])
+        samples = [np.column_stack([np.full(len(r["samples"]), r["frame"]), r["samples"]])
+                   for r in results if "samples" in r]
+        if samples:
+            np.save(seq / "lwir_aligned" / "samples.npy", np.concatenate(samples))
+        rep = {"mode": m, "frames": len(results),
+               "mutual_information_mean": float(np.nanmean(mi)) if np.isfinite(mi).any()
+               else None,
+               "mutual_information_note": "visible vs aligned thermal on the target (nats); "
+                                          "higher is better aligned; needs no truth"}
+        write_text(seq / "align_report.json", json.dumps(rep, indent=2) + "\n")
+        prev = next(r["preview"] for r in results if "preview" in r)
+        write_image(dataset / "reports" / "align" / f"{s}.png", checker_blend(*prev))
+        report[s] = rep
+    return report

@@ -1,0 +1,131 @@
+"""``labkit mask``: remove the laboratory, keep the spacecraft.
+
+The CAD model is rendered at each frame's ground-truth pose (SS/poses.csv) into the visible
+camera with its exact distortion.  The mask is applied to the visible image and to the
+aligned thermal image (SS/lwir_aligned/, from ``labkit align``); the background becomes deep
+space: black in the visible, ``COLD_SPACE_COUNTS`` in the thermal.  These are ChiNet's inputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from labkit.dataset import read_calib, read_frames, read_poses, sequences
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_dir, read_image, write_image, write_text
+from labkit.parallel import run_frames
+
+COLD_SPACE_COUNTS = 0  # 16-bit thermal value of the masked background (colder than anything)
+
+_W: dict = {}
+
+
+def _init(cfg: dict) -> None:
+    from labkit.cad import load_cad
+    from labkit.render import Renderer
+
+    r = Renderer(cfg["rgb"])
+    r.add_object("target", load_cad(cfg["cad"], cfg["cad_units"]))
+    _W.update(cfg=cfg, renderer=r)
+
+
+def _close() -> None:
+    _W.pop("renderer").close()
+
+
+def _mask_frame(task: dict) -> dict:
+    cfg = _W["cfg"]
+    rgb = read_image(task["rgb"], cv2.IMREAD_COLOR)
+    lwir = read_image(task["lwir"])
+    size = (cfg["rgb"].height, cfg["rgb"].width)
+    for img, path in ((rgb, task["rgb"]), (lwir, task["lwir"])):
+        if img.shape[:2] != size:
+            raise LabkitError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, the visible "
+                              f"camera in calib.yaml is {size[1]}x{size[0]}")
+    mask = _W["renderer"].render({"target": task["T"]}).mask
+    if cfg["dilate"] > 0:
+        k = 2 * cfg["dilate"] + 1
+        mask = cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    out = Path(task["out"])
+    write_image(Path(task["mask_out"]) / task["name"], mask.astype(np.uint8) * 255,
+                atomic=False)
+    write_image(out / "rgb" / task["name"], np.where(mask[..., None], rgb, 0).astype(np.uint8),
+                atomic=False)
+    write_image(out / "lwir" / task["name"],
+                np.where(mask, lwir, COLD_SPACE_COUNTS).astype(np.uint16), atomic=False)
+    return {"frame": task["frame"], "pixels": int(mask.sum()),
+            "preview": (rgb, mask, lwir) if task["preview"] else None}
+
+
+def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.ndarray:
+    """Raw visible | mask overlay | masked visible | masked thermal, side by side."""
+    from calib.detect import to_uint8
+
+    overlay = rgb.copy()
+    overlay[mask] = (0.5 * overlay[mask] + [0, 110, 0]).astype(np.uint8)
+    edges = cv2.Canny(mask.astype(np.uint8) * 255, 50, 150) > 0
+    overlay[edges] = (0, 255, 0)
+    masked = np.where(mask[..., None], rgb, 0).astype(np.uint8)
+    th = to_uint8(np.where(mask, lwir, COLD_SPACE_COUNTS).astype(np.float32), 1, 99.9)
+    th = cv2.applyColorMap(th, cv2.COLORMAP_INFERNO)
+    th[~mask] = 0
+    return np.hstack([rgb, overlay, masked, th])
+
+
+def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "m",
+                 seqs: list[str] | None = None, dilate: int = 0, workers: int | None = None,
+                 progress: bool = True) -> dict:
+    """Write SS/mask/ (with skipped.csv), SS/masked/rgb/, SS/masked/lwir/ and
+    reports/mask/SS.png for each sequence; returns counts per sequence."""
+    from labkit.cad import load_cad
+
+    dataset = Path(dataset)
+    calib = read_calib(dataset / "calib.yaml")
+    cad_path = cad or str(dataset / "cad" / "jason1.obj")
+    load_cad(cad_path, cad_units)  # fail here, once, if the model does not load
+    report = {}
+    for s in seqs or sequences(dataset):
+        seq = dataset / s
+        if not (seq / "poses.csv").is_file():
+            raise LabkitError(f"{seq / 'poses.csv'}: not found (run `labkit ingest`)")
+        if not (seq / "lwir_aligned").is_dir():
+            raise LabkitError(f"{seq / 'lwir_aligned'}: not found (run `labkit align`)")
+        frames = read_frames(seq / "frames.csv")
+        poses = read_poses(seq / "poses.csv")
+        if len(poses) != len(frames):
+            raise LabkitError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
+        valid = np.flatnonzero(poses.valid)
+        with atomic_dir(seq / "masked") as masked, atomic_dir(seq / "mask") as mask_dir:
+            for d in ("rgb", "lwir"):
+                (masked / d).mkdir()
+            tasks = [{"frame": int(frames.frame[i]), "name": Path(frames.rgb_file[i]).name,
+                      "rgb": str(seq / frames.rgb_file[i]),
+                      "lwir": str(seq / "lwir_aligned" / Path(frames.lwir_file[i]).name),
+                      "T": poses.T_ct[i], "out": str(masked), "mask_out": str(mask_dir),
+                      "preview": k == len(valid) // 2}
+                     for k, i in enumerate(valid)]
+            cfg = {"rgb": calib.rgb, "cad": cad_path, "cad_units": cad_units, "dilate": dilate}
+            results = run_frames(_init, _mask_frame, tasks, cfg, workers, f"mask {s}",
+                                 progress=progress, close=_close)
+            if tasks and not any(r["pixels"] for r in results):
+                raise LabkitError(f"{seq}: the CAD's silhouette never overlaps the image: wrong "
+                                  "--cad-units, or a wrong T_body_cad in calib.yaml?")
+            buf = io.StringIO()
+            w = csv.writer(buf)
+            w.writerow(["frame", "reason"])
+            for i in np.flatnonzero(~poses.valid):
+                w.writerow([int(frames.frame[i]), "pose valid=0 (mocap gap)"])
+            (mask_dir / "skipped.csv").write_text(buf.getvalue())
+        prev = next((r["preview"] for r in results if r["preview"] is not None), None)
+        if prev is not None:
+            write_image(dataset / "reports" / "mask" / f"{s}.png", contact_sheet(*prev))
+        report[s] = {"masked": len(results), "skipped": int((~poses.valid).sum()),
+                     "empty_masks": int(sum(r["pixels"] == 0 for r in results))}
+    write_text(dataset / "mask_report.json", json.dumps(report, indent=2) + "\n")
+    return report

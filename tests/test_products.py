@@ -1,0 +1,91 @@
+"""labkit align and labkit mask against the simulator's truth."""
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from labkit import geometry as geo
+from labkit.align import (align_dataset, depth_points, maps_from_points, pixel_rays,
+                          plane_points)
+from labkit.dataset import read_calib, read_poses
+from labkit.mask import mask_dataset
+from labkit.score import score
+from tests.conftest import run_cli
+
+
+def _with_truth_products(ds):
+    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
+    for s in ("00", "01", "02", "03"):
+        for f in ("poses.csv", "poses_lwir.csv"):
+            shutil.copy(ds / "truth" / s / f, ds / s / f)
+
+
+def test_align_and_mask_with_truth_poses(mini_copy):
+    _with_truth_products(mini_copy)
+    rep = align_dataset(mini_copy, progress=False)
+    assert all(r["mode"] == "depth" for r in rep.values())
+    mask_dataset(mini_copy, progress=False)
+    s = score(mini_copy)
+    for seq in ("00", "01", "02", "03"):
+        assert s["align"][seq]["err_px_median"] <= 0.5
+        assert s["align"][seq]["err_px_p95"] <= 1.5
+        assert s["masks"][seq]["iou_mean"] >= 0.995
+    img = cv2.imread(str(mini_copy / "03" / "masked" / "lwir" / "000000.png"),
+                     cv2.IMREAD_UNCHANGED)
+    mask = cv2.imread(str(mini_copy / "03" / "mask" / "000000.png"), 0) > 0
+    assert img.dtype == np.uint16 and (img[~mask] == 0).all() and img[mask].min() > 1000
+    assert (mini_copy / "reports" / "mask" / "03.png").is_file()
+    assert (mini_copy / "reports" / "align" / "03.png").is_file()
+    assert (mini_copy / "03" / "mask" / "skipped.csv").read_text().startswith("frame,reason")
+
+
+def test_depth_mode_beats_plane_at_close_range(mini):
+    """Sequence 01 is at 1.1 m: a plane at the target's range misplaces the arrays and the
+    instruments, the per-pixel depth does not (truth correspondences as reference)."""
+    truth = read_calib(mini / "truth" / "calib.yaml")
+    p_rgb = read_poses(mini / "truth" / "01" / "poses.csv")
+    p_lwir = read_poses(mini / "truth" / "01" / "poses_lwir.csv")
+    rays = pixel_rays(truth.rgb)
+    errs = {"depth": [], "plane": []}
+    for i in (0, 20, 39):
+        depth = cv2.imread(str(mini / "truth" / "01" / "depth" / f"{i:06d}.png"),
+                           cv2.IMREAD_UNCHANGED).astype(float) * 1e-4
+        on = depth > 0
+        T = p_lwir.T_ct[i] @ geo.invert_transform(p_rgb.T_ct[i])
+        true_uv = truth.lwir.project(geo.transform_points(T, rays[on] * depth[on, None]))
+        for mode, pts in (("depth", depth_points(rays, depth, p_rgb.T_ct[i], p_lwir.T_ct[i],
+                                                 truth.T_lwir_rgb)),
+                          ("plane", plane_points(rays, truth.T_lwir_rgb, p_rgb.T_ct[i][2, 3]))):
+            mx, my = maps_from_points(pts, truth.lwir)
+            errs[mode].append(np.hypot(mx[on] - true_uv[:, 0], my[on] - true_uv[:, 1]))
+    d, p = np.concatenate(errs["depth"]), np.concatenate(errs["plane"])
+    assert np.median(d) < 0.05 and np.median(p) > 5 * np.median(d)
+
+
+def test_bad_input(mini_copy):
+    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "labkit calibrate" in r.stderr  # no calib.yaml yet
+    _with_truth_products(mini_copy)
+    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "labkit align" in r.stderr
+    (mini_copy / "03" / "poses.csv").unlink()
+    r = run_cli(["labkit.cli", "align", "--data", str(mini_copy), "--seq", "03", "-q",
+                 "--mode", "depth"])
+    assert r.returncode == 2 and "labkit ingest" in r.stderr
+    assert not (mini_copy / "03" / "lwir_aligned").exists()
+    r = run_cli(["labkit.cli", "align", "--data", str(mini_copy), "--seq", "01", "-q"])
+    assert r.returncode == 0, r.stderr
+    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "--seq", "01", "-q",
+                 "--cad-units", "mm"])
+    assert r.returncode == 2 and "never overlaps" in r.stderr and "Traceback" not in r.stderr
+    assert not (mini_copy / "01" / "mask").exists()
+
+
+@pytest.mark.parametrize("mode", ["plane", "infinity"])
+def test_plane_and_infinity_modes_need_no_poses(mini_copy, mode):
+    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
+    rep = align_dataset(mini_copy, ["00"], mode=mode, distance=3.8, progress=False)
+    assert rep["00"]["mode"] == mode
+    assert len(list((mini_copy / "00" / "lwir_aligned").glob("*.png"))) == 40
