@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 
 from labkit import geometry as geo
-from labkit.align import (align_dataset, depth_points, maps_from_points, pixel_rays,
-                          plane_points)
+from labkit.align import align_dataset, depth_points, maps_from_points, pixel_rays, plane_points
 from labkit.dataset import read_calib, read_poses
 from labkit.mask import mask_dataset
 from labkit.score import score
