@@ -25,14 +25,35 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--arch", default="drcnn", choices=["drcnn", "cnn"])
     ap.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
     ap.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override a config entry, e.g. --set stage1.epochs=3 (repeatable)")
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
 
 def _train(argv: Sequence[str] | None) -> int:
+    from chinet.train import Trainer, load_config, stage_list
+
     args = build_train_parser().parse_args(argv)
     configure_logging(args.verbose)
-    raise ChiNetError("training is not available in this version yet (issue 7: ChiNet)")
+    overrides = {}
+    for item in args.set or []:
+        key, _, value = item.partition("=")
+        if not value:
+            raise ChiNetError(f"--set {item!r}: expected KEY=VALUE, e.g. stage1.epochs=3")
+        import yaml
+
+        overrides[key] = yaml.safe_load(value)
+    cfg = load_config(args.config, overrides)
+    trainer = Trainer(args.data, [s.strip() for s in args.train.split(",") if s.strip()], cfg,
+                      args.out, args.modality, args.arch, progress=not args.quiet)
+    result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
+    last = result["history"][-1] if result["history"] else {}
+    print(f"wrote {result['model']}"
+          + (f" (held-out: position {last['val_pos_m']:.3f} m, attitude "
+             f"{last['val_att_deg']:.2f} deg)" if "val_pos_m" in last else ""))
+    return 0
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:

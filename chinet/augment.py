@@ -1,0 +1,64 @@
+"""Online augmentation: photometric changes and camera-rotation perturbations.
+
+A rotation R_p of the camera about its centre moves every image point by the homography
+H = K R_p K^-1 and changes the label to T_ct' = R_p T_ct.  The warp uses the pinhole K of
+the network input (the small residual lens distortion is ignored for these small angles).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from labkit import geometry as geo
+
+
+def rotation_homography(K: np.ndarray, R_p: np.ndarray) -> np.ndarray:
+    """(3, 3) H = K R_p K^-1 of a pure camera rotation R_p."""
+    return K @ R_p @ np.linalg.inv(K)
+
+
+def perturb_rotation(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray,
+                     max_deg: float, rng: np.random.Generator):
+    """Warp both images by a random camera rotation (<= max_deg) and rotate the label."""
+    axis = rng.normal(size=3)
+    R_p = geo.axis_angle_to_matrix(axis / np.linalg.norm(axis) *
+                                   np.radians(rng.uniform(0, max_deg)))
+    H = rotation_homography(K, R_p)
+    size = (rgb.shape[1], rgb.shape[0])
+    rgb = cv2.warpPerspective(rgb, H, size, flags=cv2.INTER_LINEAR)
+    lwir = cv2.warpPerspective(lwir, H, size, flags=cv2.INTER_LINEAR)
+    return rgb, lwir, geo.make_transform(R_p, np.zeros(3)) @ T_ct
+
+
+def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator):
+    """Brightness/contrast, Gaussian blur, Gaussian noise and pixel dropout."""
+    rgb = rgb.astype(np.float32)
+    lwir = lwir.astype(np.float32)
+    b = cfg.get("brightness", 0.0)
+    c = cfg.get("contrast", 0.0)
+    rgb = (rgb - 128) * rng.uniform(1 - c, 1 + c) + 128 + rng.uniform(-b, b) * 255
+    lwir = lwir * rng.uniform(1 - c / 4, 1 + c / 4)
+    if rng.random() < cfg.get("blur_p", 0.0):
+        s = rng.uniform(0.3, 1.2)
+        rgb = cv2.GaussianBlur(rgb, (0, 0), s)
+        lwir = cv2.GaussianBlur(lwir, (0, 0), s)
+    n = cfg.get("noise", 0.0)
+    if n > 0:
+        rgb += rng.normal(0, n * 255, rgb.shape).astype(np.float32)
+        lwir += rng.normal(0, n * 2000, lwir.shape).astype(np.float32)
+    p = cfg.get("dropout_p", 0.0)
+    if p > 0:
+        drop = rng.random(rgb.shape[:2]) < p
+        rgb[drop] = 0
+        lwir[drop] = 0
+    return (np.clip(rgb, 0, 255).astype(np.uint8),
+            np.clip(lwir, 0, 65535).astype(np.uint16))
+
+
+def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator):
+    """Both augmentations, as configured ('rot_deg' 0 disables the rotation)."""
+    if cfg.get("rot_deg", 0.0) > 0:
+        rgb, lwir, T_ct = perturb_rotation(rgb, lwir, T_ct, K, cfg["rot_deg"], rng)
+    rgb, lwir = photometric(rgb, lwir, cfg, rng)
+    return rgb, lwir, T_ct

@@ -1,0 +1,131 @@
+"""Training data: masked visible + aligned thermal frames of a dataset, resized and cached.
+
+Each sequence is decoded once (threads; OpenCV releases the GIL) into memory at the network's
+input size, so epochs are not bound by PNG decoding.  Normalisation (documented constants):
+RGB / 255; thermal (counts - LWIR_OFFSET) / LWIR_SCALE, about zero-mean, unit-spread for a
+14-bit microbolometer near room temperature (the masked background, 0 counts, becomes -3).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from chinet import ChiNetError
+from labkit.camera import Camera
+from labkit.dataset import read_calib, read_frames, read_poses
+from labkit.errors import LabkitError
+from labkit.fileio import read_image
+
+log = logging.getLogger(__name__)
+
+LWIR_OFFSET = 6000.0
+LWIR_SCALE = 2000.0
+
+
+@dataclass
+class Sequence:
+    """One sequence at input size.  rgb (N, H, W, 3) uint8 (RGB order); lwir (N, H, W)
+    uint16; T_ct (N, 4, 4) visible camera from target; t (N,) s; valid (N,) bool."""
+
+    name: str
+    rgb: np.ndarray
+    lwir: np.ndarray
+    T_ct: np.ndarray
+    t: np.ndarray
+    valid: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+def input_camera(camera: Camera, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(K at input size (3, 3), scale (2,)): native pixel u -> (u + 0.5) * s - 0.5."""
+    s = np.array([size[0] / camera.width, size[1] / camera.height])
+    K = camera.K.copy()
+    K[0, 0] *= s[0]
+    K[1, 1] *= s[1]
+    K[0, 2] = (K[0, 2] + 0.5) * s[0] - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * s[1] - 0.5
+    return K, s
+
+
+def _load_frame(args):
+    rgb_path, lwir_path, size = args
+    rgb = cv2.cvtColor(read_image(rgb_path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    lwir = read_image(lwir_path, cv2.IMREAD_UNCHANGED)
+    return (cv2.resize(rgb, size, interpolation=cv2.INTER_AREA),
+            cv2.resize(lwir, size, interpolation=cv2.INTER_AREA))
+
+
+def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int = 2,
+                  poses: str = "auto") -> Sequence:
+    """Masked frames and poses of dataset/name.  poses: 'ingest' (SS/poses.csv), 'truth'
+    (truth/SS/poses.csv) or 'auto' (ingest if present, else truth with a warning)."""
+    seq = dataset / name
+    frames = read_frames(seq / "frames.csv")
+    p_ingest, p_truth = seq / "poses.csv", dataset / "truth" / name / "poses.csv"
+    if poses == "ingest" or (poses == "auto" and p_ingest.is_file()):
+        track = read_poses(p_ingest)
+    elif p_truth.is_file():
+        if poses == "auto":
+            log.warning("%s: no poses.csv (labkit ingest); training on truth/ poses", seq)
+        track = read_poses(p_truth)
+    else:
+        raise ChiNetError(f"{seq}: no poses.csv (run `labkit ingest`)")
+    masked = seq / "masked"
+    if not (masked / "rgb").is_dir() or not (masked / "lwir").is_dir():
+        raise ChiNetError(f"{masked}: no masked frames (run `labkit align` and `labkit mask`)")
+    names = [Path(f).name for f in frames.rgb_file]
+    valid = track.valid.copy()
+    have = np.array([(masked / "rgb" / n).is_file() for n in names])
+    valid &= have
+    jobs = [(masked / "rgb" / n, masked / "lwir" / n, size) for n, h in zip(names, have,
+                                                                          strict=True) if h]
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            loaded = list(pool.map(_load_frame, jobs))
+    except LabkitError as e:
+        raise ChiNetError(str(e)) from None
+    W, H = size
+    rgb = np.zeros((len(names), H, W, 3), np.uint8)
+    lwir = np.zeros((len(names), H, W), np.uint16)
+    idx = np.flatnonzero(have)
+    for i, (a, b) in zip(idx, loaded, strict=True):
+        rgb[i], lwir[i] = a, b
+    return Sequence(name, rgb, lwir, track.T_ct, track.t, valid)
+
+
+def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:
+    """Hash of what the network trains on: frames.csv and poses of each sequence, the size."""
+    h = hashlib.sha256(repr((sorted(names), size)).encode())
+    for n in sorted(names):
+        for f in (dataset / n / "frames.csv", dataset / n / "poses.csv",
+                  dataset / "truth" / n / "poses.csv"):
+            if f.is_file():
+                h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def to_tensor(rgb: np.ndarray, lwir: np.ndarray, modality: str) -> torch.Tensor:
+    """(..., H, W, 3) uint8 and (..., H, W) uint16 -> (..., C, H, W) float32 network input."""
+    parts = []
+    if modality in ("rgbt", "rgb"):
+        parts.append(torch.from_numpy(np.ascontiguousarray(rgb)).float().div(255.0)
+                     .movedim(-1, -3))
+    if modality in ("rgbt", "lwir"):
+        parts.append(((torch.from_numpy(lwir.astype(np.float32)) - LWIR_OFFSET) / LWIR_SCALE)
+                     .unsqueeze(-3))
+    return torch.cat(parts, dim=-3)
+
+
+def calibration(dataset: Path):
+    return read_calib(dataset / "calib.yaml") if (dataset / "calib.yaml").is_file() \
+        else read_calib(dataset / "truth" / "calib.yaml")

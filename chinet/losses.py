@@ -1,0 +1,51 @@
+"""ChiNet's losses (the paper's Stage 1, 2 and 3 equations) with learned task weights."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from labkit import geometry as geo
+
+
+class UncertaintyWeights(nn.Module):
+    """Learned log standard deviations s of Kendall et al. (2018); one per task."""
+
+    def __init__(self, n: int = 2):
+        super().__init__()
+        self.s = nn.Parameter(torch.zeros(n))
+
+
+def stage1_loss(logits, labels, t_hat, t, w: UncertaintyWeights):
+    """L_S1 = 1/2 CE exp(-2 s_a) + L_t exp(-2 s_t) + s_a + s_t, with L_t the range-
+    normalised position error ||t - t_hat|| / ||t|| (means over the batch)."""
+    ce = nn.functional.cross_entropy(logits.flatten(0, -2), labels.flatten())
+    lt = ((t_hat - t).norm(dim=-1) / t.norm(dim=-1).clamp_min(1e-6)).mean()
+    s_a, s_t = w.s[0], w.s[1]
+    total = 0.5 * ce * torch.exp(-2 * s_a) + lt * torch.exp(-2 * s_t) + s_a + s_t
+    return total, {"ce": float(ce.detach()), "pos_rel": float(lt.detach())}
+
+
+def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights):
+    """L_S2 = L_r exp(-2 s_r) + L_t exp(-2 s_t) + 2 (s_r + s_t), L_r = ||r6_hat - r6||,
+    L_t = ||t_hat - t|| (m), means over frames."""
+    lr = (r6_hat - r6).norm(dim=-1).mean()
+    lt = (t_hat - t).norm(dim=-1).mean()
+    s_r, s_t = w.s[0], w.s[1]
+    total = lr * torch.exp(-2 * s_r) + lt * torch.exp(-2 * s_t) + 2 * (s_r + s_t)
+    return total, {"rot6": float(lr.detach()), "pos_m": float(lt.detach())}
+
+
+def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K, dist, scale):
+    """Mean keypoint reprojection distance (pixels of the network input) between the true
+    and the predicted pose.  keypoints (N, 3) CAD frame; K, dist: the visible camera at
+    native resolution; scale (sx, sy): native -> input pixels."""
+
+    def project(r6_, t_):
+        R = geo.sixd_to_matrix_torch(r6_)
+        p = torch.einsum("...ij,nj->...ni", R, keypoints) + t_[..., None, :]
+        uv = geo.project_points_torch(p, K, dist)
+        return (uv + 0.5) * scale - 0.5
+
+    err = (project(r6_hat, t_hat) - project(r6, t)).norm(dim=-1)
+    return err.mean(), {"reproj_px": float(err.mean().detach())}

@@ -1,0 +1,67 @@
+"""Inference: a stateful streaming predictor and whole-sequence prediction."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from chinet.data import to_tensor
+from chinet.model import ChiNet
+from labkit import geometry as geo
+
+
+def outputs_to_poses(t: torch.Tensor, r6: torch.Tensor) -> np.ndarray:
+    """(..., 3) positions and (..., 6) 6D rotations -> (..., 4, 4) T_ct (Gram-Schmidt)."""
+    R = geo.sixd_to_matrix(r6.detach().cpu().numpy().astype(np.float64))
+    return geo.make_transform(R, t.detach().cpu().numpy().astype(np.float64))
+
+
+@torch.no_grad()
+def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64) -> np.ndarray:
+    """Run a sequence (T, C, H, W) statefully from a reset state; returns (T, 4, 4) T_ct."""
+    model.eval()
+    state, out = None, []
+    for a in range(0, len(x), chunk):
+        o = model(x[None, a:a + chunk], state=state)
+        state = o["state"]
+        out.append(outputs_to_poses(o["t"][0], o["r6"][0]))
+    return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+
+class Predictor:
+    """``Predictor(checkpoint)``; ``reset()`` at a sequence start, then ``step(rgb, lwir)``
+    per frame (uint8 RGB (H, W, 3) and uint16 thermal (H, W) at the training input size, or
+    any size: they are resized) -> T_ct (4, 4).  Deterministic (evaluation mode)."""
+
+    def __init__(self, checkpoint: str | Path):
+        from chinet.train import build_model, load_checkpoint
+
+        self.ckpt = load_checkpoint(checkpoint)
+        self.model = build_model(self.ckpt).eval()
+        self.size = tuple(self.ckpt["input_size"])
+        self.modality = self.ckpt["modality"]
+        self.state = None
+
+    def reset(self) -> None:
+        self.state = None
+
+    def _input(self, rgb, lwir) -> torch.Tensor:
+        import cv2
+
+        if rgb.shape[1::-1] != self.size:
+            rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_AREA)
+            lwir = cv2.resize(lwir, self.size, interpolation=cv2.INTER_AREA)
+        return to_tensor(rgb, lwir, self.modality)
+
+    @torch.no_grad()
+    def step(self, rgb: np.ndarray, lwir: np.ndarray) -> np.ndarray:
+        o = self.model(self._input(rgb, lwir)[None, None], state=self.state)
+        self.state = o["state"]
+        return outputs_to_poses(o["t"][0, 0], o["r6"][0, 0])
+
+    def predict_sequence(self, rgb: np.ndarray, lwir: np.ndarray) -> np.ndarray:
+        """(T, H, W, 3) and (T, H, W) -> (T, 4, 4), from a reset state."""
+        x = torch.stack([self._input(a, b) for a, b in zip(rgb, lwir, strict=True)])
+        return predict_frames(self.model, x)

@@ -1,0 +1,451 @@
+"""ChiNet's three training stages (docs/chinet.md says what is trained and frozen when).
+
+* ``s1``: CNN + class/position heads on the Stage 1 set (balanced viewsphere classes).
+* ``s2_cnn``: CNN + CNN pose heads, frame by frame (6D + position, learned weights).
+* ``s2_rnn`` (drcnn only): CNN frozen; LSTM + its heads by truncated BPTT on windows of
+  ``window`` frames with ``stride``, state carried (detached) from window to window through
+  chunks of random length, reset at chunk starts.
+* ``s3``: keypoint reprojection refinement of the pose output; step LR decay, early
+  stopping on the held-out tail of each training sequence.
+
+Each epoch ends with an atomic checkpoint (model, optimiser, scheduler, stage, epoch, torch
+RNG, config, data fingerprint); ``resume`` continues from it exactly.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from tqdm import tqdm
+
+from chinet import ChiNetError
+from chinet import losses as L
+from chinet.augment import augment
+from chinet.data import Sequence, calibration, fingerprint, input_camera, load_sequence, to_tensor
+from chinet.model import ChiNet, NetConfig
+from chinet.viewsphere import balanced_plan
+from labkit import geometry as geo
+
+log = logging.getLogger(__name__)
+
+STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
+
+
+def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
+    """A shipped config (tiny, cpu, paper) or a YAML file, with dotted overrides."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") and p.is_file():
+        text = p.read_text()
+    else:
+        f = resources.files("chinet") / "configs" / f"{name_or_path}.yaml"
+        if not f.is_file():
+            raise ChiNetError(f"config {name_or_path!r}: not a YAML file nor one of tiny, cpu, "
+                              "paper")
+        text = f.read_text()
+    cfg = yaml.safe_load(text)
+    for key, value in (overrides or {}).items():
+        node = cfg
+        *path, last = key.split(".")
+        for k in path:
+            node = node.setdefault(k, {})
+        node[last] = value
+    return cfg
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write a checkpoint atomically (a crash never leaves half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint as data only (``weights_only=True``: a checkpoint is never code)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ChiNetError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for corrupt or unsafe files
+        raise ChiNetError(f"{path}: not a readable ChiNet checkpoint ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "net" not in ckpt:
+        raise ChiNetError(f"{path}: not a ChiNet checkpoint (no model or net config)")
+    return ckpt
+
+
+def build_model(ckpt: dict) -> ChiNet:
+    model = ChiNet(NetConfig(**ckpt["net"]))
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+class Trainer:
+    """Runs the stages for one run folder.  Pure training logic; files: the run folder."""
+
+    def __init__(self, dataset: Path, train: list[str], cfg: dict, out: Path,
+                 modality: str = "rgbt", arch: str = "drcnn", progress: bool = True):
+        self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
+        self.modality, self.arch, self.progress = modality, arch, progress
+        self.size = (int(cfg["input"]["width"]), int(cfg["input"]["height"]))
+        calib = calibration(self.dataset)
+        self.camera = calib.rgb
+        self.K_in, self.scale = input_camera(calib.rgb, self.size)
+        self.seqs: list[Sequence] = [load_sequence(self.dataset, s, self.size) for s in train]
+        self.fingerprint = fingerprint(self.dataset, train, self.size)
+        from labkit.cad import load_cad
+
+        cad_path = self.dataset / "cad" / "jason1.obj"
+        cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
+        self.keypoints = torch.tensor(cad.keypoints, dtype=torch.float32)
+        # Held-out tail of every training sequence (early stopping, validation metrics).
+        vf = float(cfg.get("val_fraction", 0.15))
+        self.split = {s.name: int(len(s) * (1 - vf)) for s in self.seqs}
+        all_T = np.concatenate([s.T_ct[:self.split[s.name]][s.valid[:self.split[s.name]]]
+                                for s in self.seqs])
+        if len(all_T) < 8:
+            raise ChiNetError("fewer than 8 valid training frames")
+        s1 = cfg["stage1"]
+        rng = np.random.default_rng(cfg.get("seed", 0))
+        self.s1_idx, self.s1_labels, self.classes = balanced_plan(
+            all_T, int(s1["samples"]), s1["az_step"], s1["el_step"], int(s1["depth_bins"]), rng)
+        self.frames = [(si, i) for si, s in enumerate(self.seqs)
+                       for i in range(self.split[s.name]) if s.valid[i]]
+        self.val_frames = [(si, i) for si, s in enumerate(self.seqs)
+                           for i in range(self.split[s.name], len(s)) if s.valid[i]]
+        net = {**cfg["net"], "modality": modality, "arch": arch,
+               "n_classes": int(len(self.classes))}
+        self.net = net
+        torch.manual_seed(cfg.get("seed", 0))
+        self.model = ChiNet(NetConfig(**net))
+        self.weights = {"s1": L.UncertaintyWeights(2), "s2": L.UncertaintyWeights(2)}
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt_path = self.out / "checkpoint.pt"
+
+    # -- batches ---------------------------------------------------------------------------
+    def _sample(self, si: int, i: int, rng, aug: bool, T_override=None):
+        s = self.seqs[si]
+        T = s.T_ct[i] if T_override is None else T_override
+        rgb, lwir = s.rgb[i], s.lwir[i]
+        if aug:
+            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng)
+        return rgb, lwir, T
+
+    def _frame_batch(self, items, rng, aug: bool):
+        rgb, lwir, T = zip(*(self._sample(si, i, rng, aug) for si, i in items), strict=True)
+        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None]
+        T = np.stack(T)
+        return x, torch.tensor(T[:, :3, 3], dtype=torch.float32)[:, None], \
+            torch.tensor(geo.matrix_to_sixd(T[:, :3, :3]), dtype=torch.float32)[:, None]
+
+    # -- stage runners ---------------------------------------------------------------------
+    def _scheduler(self, opt, kind: str, steps: int, stage_cfg: dict):
+        if kind == "cyclic":
+            cycles = int(stage_cfg.get("cycles", 5))
+            half = max(1, steps // (2 * cycles))
+            return torch.optim.lr_scheduler.CyclicLR(
+                opt, base_lr=stage_cfg["lr"] / 10, max_lr=stage_cfg["lr"], step_size_up=half,
+                cycle_momentum=False)
+        return torch.optim.lr_scheduler.StepLR(opt, stage_cfg.get("step_every", 9),
+                                               stage_cfg.get("gamma", 0.5))
+
+    def _params(self, stage: str):
+        m = self.model
+        if stage == "s1":
+            return list(m.cnn.parameters()) + list(m.heads["cls_logits"].parameters()) + \
+                list(m.heads["cls_t"].parameters()) + list(self.weights["s1"].parameters())
+        if stage == "s2_cnn":
+            return list(m.cnn.parameters()) + list(m.heads["cnn_t"].parameters()) + \
+                list(m.heads["cnn_r6"].parameters()) + list(self.weights["s2"].parameters())
+        if stage == "s2_rnn":
+            return list(m.rnn.parameters()) + list(m.heads["rnn_t"].parameters()) + \
+                list(m.heads["rnn_r6"].parameters()) + list(self.weights["s2"].parameters())
+        head = m.default_head
+        ps = list(m.heads[f"{head}_t"].parameters()) + list(m.heads[f"{head}_r6"].parameters())
+        if m.rnn is not None:
+            ps += list(m.rnn.parameters())
+        if self.cfg["stage3"].get("train_cnn", False) or m.rnn is None:
+            ps += list(m.cnn.parameters())
+        return ps
+
+    def _steps_per_epoch(self, stage: str) -> int:
+        c = self.cfg
+        if stage == "s1":
+            return math.ceil(len(self.s1_idx) / c["stage1"]["batch"])
+        if stage == "s2_cnn":
+            return math.ceil(len(self.frames) / c["stage2"]["batch"])
+        return max(1, math.ceil(len(self.frames) / (c["stage2"]["batch"] *
+                                                    np.mean(c["stage2"]["chunk_lengths"]))))
+
+    def _epoch(self, stage: str, epoch: int, opt, sched) -> dict:
+        rng = np.random.default_rng([self.cfg.get("seed", 0), STAGES.index(stage), epoch])
+        m = self.model
+        m.train()
+        frozen_cnn = stage == "s2_rnn" or (stage == "s3" and m.rnn is not None and
+                                           not self.cfg["stage3"].get("train_cnn", False))
+        if frozen_cnn:
+            m.cnn.eval()  # frozen: batch-norm statistics stay as trained
+        totals: dict = {}
+        n = 0
+        steps = self._steps_per_epoch(stage)
+        bar = tqdm(range(steps), desc=f"{stage} epoch {epoch + 1}", leave=False,
+                   disable=not self.progress)
+        for _ in bar:
+            if stage in ("s1", "s2_cnn"):
+                loss, parts = self._frame_step(stage, rng)
+            else:
+                loss, parts = self._sequence_step(stage, rng, frozen_cnn)
+            if not torch.isfinite(loss.detach()):
+                raise ChiNetError(f"loss became {float(loss)} in {stage}, epoch {epoch + 1}; "
+                                  f"the last good checkpoint is {self.ckpt_path} (lower the "
+                                  "learning rate)")
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]],
+                                           10.0)
+            opt.step()
+            if isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
+                sched.step()
+            n += 1
+            for k, v in {"loss": float(loss.detach()), **parts}.items():
+                totals[k] = totals.get(k, 0.0) + v
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        if not isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
+            sched.step()
+        return {k: v / max(n, 1) for k, v in totals.items()}
+
+    def _frame_step(self, stage: str, rng):
+        if stage == "s1":
+            b = self.cfg["stage1"]["batch"]
+            pick = rng.integers(0, len(self.s1_idx), b)
+            # s1_idx indexes the training frames in the order of self.frames.
+            items = [self.frames[j] for j in self.s1_idx[pick]]
+            x, t, _ = self._frame_batch(items, rng, aug=True)
+            labels = torch.tensor(self.s1_labels[pick], dtype=torch.long)[:, None]
+            out = self.model(x, head="cls")
+            return L.stage1_loss(out["logits"], labels, out["t"], t, self.weights["s1"])
+        b = self.cfg["stage2"]["batch"]
+        items = [self.frames[j] for j in rng.integers(0, len(self.frames), b)]
+        x, t, r6 = self._frame_batch(items, rng, aug=True)
+        out = self.model(x, head="cnn")
+        return L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
+
+    def _chunk(self, rng, length: int):
+        """A random chunk: (sequence index, start) whose frames are all valid, within the
+        training part."""
+        for _ in range(100):
+            si = int(rng.integers(0, len(self.seqs)))
+            s = self.seqs[si]
+            end = self.split[s.name]
+            if end <= length:
+                length = max(2, end)
+            start = int(rng.integers(0, max(1, end - length + 1)))
+            if s.valid[start:start + length].all():
+                return si, start, length
+        return si, start, length
+
+    def _sequence_step(self, stage: str, rng, frozen_cnn: bool):
+        c = self.cfg["stage2"]
+        length = int(rng.choice(c["chunk_lengths"]))
+        chunks = [self._chunk(rng, length) for _ in range(max(1, c["batch"] // 4))]
+        length = min(ch[2] for ch in chunks)
+        win, stride = int(c["window"]), int(c["stride"])
+        state = None
+        total, parts_sum, n = 0.0, {}, 0
+        for w0 in range(0, max(1, length - win + 1), stride):
+            items = [(si, st + w0 + k) for si, st, _ in chunks for k in range(win)]
+            aug = not frozen_cnn
+            x, t, r6 = self._frame_batch(items, rng, aug=aug)
+            B = len(chunks)
+            x = x.view(B, win, *x.shape[2:])
+            t, r6 = t.view(B, win, 3), r6.view(B, win, 6)
+            if frozen_cnn:
+                with torch.no_grad():
+                    feats = self.model.features(x)
+                out = self.model(features=feats, state=state, keep_state_at=stride)
+            else:
+                out = self.model(x, state=state, keep_state_at=stride)
+            if stage == "s2_rnn":
+                loss, parts = L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
+            else:
+                loss, parts = L.stage3_loss(out["r6"], out["t"], r6, t, self.keypoints,
+                                            self.camera.K, self.camera.dist,
+                                            torch.tensor(self.scale, dtype=torch.float32))
+            kept = out.get("kept")
+            state = None if kept is None else [(h.detach(), cc.detach()) for h, cc in kept]
+            total = total + loss
+            n += 1
+            for k, v in parts.items():
+                parts_sum[k] = parts_sum.get(k, 0.0) + v
+        return total / n, {k: v / n for k, v in parts_sum.items()}
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Mean position error (m) and attitude error (deg) on the held-out tails, running
+        each tail statefully from its first frame."""
+        from chinet.predict import predict_frames
+
+        m = self.model
+        m.eval()
+        dt, dq = [], []
+        for s in self.seqs:
+            a = self.split[s.name]
+            if a >= len(s):
+                continue
+            x = to_tensor(s.rgb[a:], s.lwir[a:], self.modality)
+            T_hat = predict_frames(m, x)
+            ok = s.valid[a:]
+            dt.append(np.linalg.norm(T_hat[ok, :3, 3] - s.T_ct[a:][ok, :3, 3], axis=1))
+            R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ s.T_ct[a:][ok, :3, :3]
+            dq.append(np.degrees(geo.rotation_angle(R)))
+        if not dt:
+            return {}
+        return {"val_pos_m": float(np.concatenate(dt).mean()),
+                "val_att_deg": float(np.concatenate(dq).mean())}
+
+    # -- driver ----------------------------------------------------------------------------
+    def run(self, stages: list[str], resume: bool = False, stop_after: int | None = None
+            ) -> dict:
+        """Train the stages in order.  resume: continue from the run's checkpoint.
+        stop_after: end after this many epochs in this call (a time box; a later ``resume``
+        carries on where it stopped)."""
+        start_stage, start_epoch, ckpt = 0, 0, None
+        done = 0
+        if resume and self.ckpt_path.is_file():
+            ckpt = load_checkpoint(self.ckpt_path)
+            if ckpt.get("fingerprint") != self.fingerprint:
+                raise ChiNetError(f"{self.ckpt_path}: trained on other data (fingerprint "
+                                  f"{ckpt.get('fingerprint')} vs {self.fingerprint})")
+            self.model.load_state_dict(ckpt["model"])
+            for k, w in self.weights.items():
+                w.load_state_dict(ckpt["weights"][k])
+            start_stage = stages.index(ckpt["stage"]) if ckpt["stage"] in stages else 0
+            start_epoch = ckpt["epoch"] + 1
+        history = []
+        for si_, stage in enumerate(stages):
+            if si_ < start_stage:
+                continue
+            epochs = self._epochs(stage)
+            opt = torch.optim.Adam(self._params(stage), lr=self._stage_cfg(stage)["lr"])
+            kind = "step" if stage == "s3" else "cyclic"
+            sched = self._scheduler(opt, kind, epochs * self._steps_per_epoch(stage),
+                                    self._stage_cfg(stage))
+            e0 = 0
+            best, bad = math.inf, 0
+            if ckpt is not None and si_ == start_stage:
+                if ckpt["epoch"] + 1 >= epochs:
+                    ckpt = None
+                    continue
+                opt.load_state_dict(ckpt["optimizer"])
+                sched.load_state_dict(ckpt["scheduler"])
+                torch.set_rng_state(ckpt["torch_rng"])
+                best, bad = ckpt.get("best", math.inf), ckpt.get("bad", 0)
+                e0 = start_epoch
+                ckpt = None
+            for epoch in range(e0, epochs):
+                metrics = self._epoch(stage, epoch, opt, sched)
+                metrics.update(self.validate())
+                metrics.update(stage=stage, epoch=epoch + 1, lr=opt.param_groups[0]["lr"],
+                               s_weights=[float(v) for w in self.weights.values()
+                                          for v in w.s.detach()])
+                history.append(metrics)
+                self._log(metrics)
+                improved = False
+                if stage == "s3" and "val_pos_m" in metrics:
+                    # Early stopping on the held-out score (m + rad, the ESA-style sum).
+                    score = float(metrics["val_pos_m"] + np.radians(metrics["val_att_deg"]))
+                    improved = score < best - 1e-6
+                    best, bad = (score, 0) if improved else (best, bad + 1)
+                state = {
+                    "model": self.model.state_dict(),
+                    "weights": {k: w.state_dict() for k, w in self.weights.items()},
+                    "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "stage": stage, "epoch": epoch, "torch_rng": torch.get_rng_state(),
+                    "config": self.cfg, "net": self.net, "fingerprint": self.fingerprint,
+                    "classes": self.classes.tolist(), "best": best, "bad": bad,
+                    "input_size": list(self.size), "modality": self.modality,
+                    "K_input": self.K_in.tolist()}
+                save_checkpoint(self.ckpt_path, state)
+                if improved:
+                    save_checkpoint(self.out / "best.pt", state)
+                done += 1
+                if stage == "s3" and bad >= self.cfg["stage3"].get("patience", 3):
+                    log.info("early stopping after epoch %d", epoch + 1)
+                    break
+                if stop_after is not None and done >= stop_after:
+                    return {"history": history, "model": None, "stopped": True}
+            self._plot(stage)
+        best = self.out / "best.pt"
+        final = best if best.is_file() else self.ckpt_path
+        save_checkpoint(self.out / "model.pt", torch.load(final, weights_only=True))
+        return {"history": history, "model": str(self.out / "model.pt")}
+
+    def _stage_cfg(self, stage):
+        return self.cfg["stage1"] if stage == "s1" else (
+            self.cfg["stage3"] if stage == "s3" else self.cfg["stage2"])
+
+    def _epochs(self, stage):
+        c = self.cfg
+        return int({"s1": c["stage1"]["epochs"], "s2_cnn": c["stage2"]["epochs_cnn"],
+                    "s2_rnn": c["stage2"]["epochs_rnn"], "s3": c["stage3"]["epochs"]}[stage])
+
+    def _log(self, metrics: dict) -> None:
+        path = self.out / "metrics.csv"
+        keys = ["stage", "epoch", "lr", "loss", "ce", "pos_rel", "rot6", "pos_m", "reproj_px",
+                "val_pos_m", "val_att_deg", "s_weights"]
+        new = not path.is_file()
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, keys, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(metrics)
+        log.info("%s", {k: metrics.get(k) for k in keys if k in metrics})
+
+    def _plot(self, stage: str) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import pandas as pd
+
+        df = pd.read_csv(self.out / "metrics.csv")
+        df = df[df.stage == stage]
+        if df.empty:
+            return
+        fig, ax = plt.subplots(figsize=(6, 3))
+        ax.plot(df.epoch, df["loss"], "o-", label="training loss")
+        if "val_pos_m" in df and df.val_pos_m.notna().any():
+            ax2 = ax.twinx()
+            ax2.plot(df.epoch, df.val_pos_m, "s--", color="tab:red", label="val position (m)")
+            ax2.set_ylabel("val position error (m)")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("loss")
+        ax.set_title(f"ChiNet {stage}")
+        fig.savefig(self.out / f"loss_{stage}.png", dpi=100, bbox_inches="tight")
+        plt.close(fig)
+
+
+def stage_list(stages: str, arch: str) -> list[str]:
+    """'1,2,3' -> the stage runners for the architecture."""
+    out = []
+    for s in stages.split(","):
+        s = s.strip()
+        if s == "1":
+            out.append("s1")
+        elif s == "2":
+            out += ["s2_cnn"] + (["s2_rnn"] if arch == "drcnn" else [])
+        elif s == "3":
+            out.append("s3")
+        elif s:
+            raise ChiNetError(f"--stages: unknown stage {s!r} (use 1, 2, 3)")
+    return out
+
+

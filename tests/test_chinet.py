@@ -1,0 +1,184 @@
+"""ChiNet: shapes, the LN-LSTM, statefulness, training behaviour, checkpoints."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from chinet import ChiNetError
+from chinet.augment import perturb_rotation, rotation_homography
+from chinet.losses import UncertaintyWeights, stage2_loss
+from chinet.model import ChiNet, LNLSTMCell, NetConfig
+from chinet.predict import Predictor, outputs_to_poses
+from chinet.train import Trainer, load_checkpoint, load_config, stage_list
+from chinet.viewsphere import balanced_plan, viewsphere_cells
+from labkit import geometry as geo
+
+TINY = NetConfig(width=0.125, hidden=16, n_classes=5)
+
+
+@pytest.mark.parametrize("modality, channels", [("rgbt", 4), ("rgb", 3), ("lwir", 1)])
+@pytest.mark.parametrize("arch", ["drcnn", "cnn"])
+@pytest.mark.parametrize("hw", [(48, 64), (77, 101)])
+def test_any_input_size_gives_the_right_shapes(modality, channels, arch, hw):
+    m = ChiNet(NetConfig(modality=modality, arch=arch, width=0.125, hidden=16, n_classes=5))
+    x = torch.randn(2, 3, channels, *hw)
+    out = m(x)
+    assert out["t"].shape == (2, 3, 3) and out["r6"].shape == (2, 3, 6)
+    assert m(x, head="cls")["logits"].shape == (2, 3, 5)
+    T = outputs_to_poses(out["t"], out["r6"])
+    np.testing.assert_allclose(T[..., :3, :3] @ np.swapaxes(T[..., :3, :3], -1, -2),
+                               np.broadcast_to(np.eye(3), (2, 3, 3, 3)), atol=1e-6)
+
+
+def test_ln_lstm_zoneout_is_deterministic_in_eval_and_random_in_training():
+    torch.manual_seed(0)
+    cell = LNLSTMCell(8, 16, 0.15, 0.15)
+    x = torch.randn(4, 8)
+    s = (torch.randn(4, 16), torch.randn(4, 16))
+    cell.eval()
+    np.testing.assert_array_equal(cell(x, s)[0].detach(), cell(x, s)[0].detach())
+    cell.train()
+    assert not torch.equal(cell(x, s)[0], cell(x, s)[0])
+    # Evaluation uses the expectation of the zoneout mask: h = p h_old + (1 - p) h_new.
+    cell.eval()
+    cell.zh = 0.0
+    h_new = cell(x, s)[0]
+    cell.zh = 0.15
+    torch.testing.assert_close(cell(x, s)[0], 0.15 * s[0] + 0.85 * h_new)
+
+
+def test_windows_with_carried_state_equal_the_whole_sequence():
+    torch.manual_seed(1)
+    m = ChiNet(TINY).eval()
+    x = torch.randn(1, 12, 4, 48, 64)
+    whole = m(x)
+    state, parts = None, []
+    for a in range(0, 12, 4):
+        o = m(x[:, a:a + 4], state=state)
+        state = o["state"]
+        parts.append(o["t"])
+    torch.testing.assert_close(torch.cat(parts, 1), whole["t"])
+    # keep_state_at gives the state after `stride` steps of an overlapping window.
+    o = m(x[:, :8], keep_state_at=4)
+    o2 = m(x[:, 4:8], state=o["kept"])
+    torch.testing.assert_close(o2["t"], o["t"][:, 4:8])
+
+
+def test_tiny_overfits_32_frames_and_uncertainty_weights_move():
+    torch.manual_seed(2)
+    rng = np.random.default_rng(0)
+    m = ChiNet(NetConfig(width=0.125, hidden=16, arch="cnn", dropout=0.0))
+    x = torch.randn(32, 1, 4, 48, 64)
+    R = geo.axis_angle_to_matrix(rng.normal(0, 0.5, (32, 3)))
+    r6 = torch.tensor(geo.matrix_to_sixd(R), dtype=torch.float32)[:, None]
+    t = torch.tensor(rng.uniform([-0.3, -0.3, 1], [0.3, 0.3, 4], (32, 3)),
+                     dtype=torch.float32)[:, None]
+    w = UncertaintyWeights(2)
+    opt = torch.optim.Adam(list(m.parameters()) + list(w.parameters()), lr=3e-3)
+    first = None
+    for _ in range(250):
+        out = m(x, head="cnn")
+        loss, parts = stage2_loss(out["r6"], r6, out["t"], t, w)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        plain = parts["rot6"] + parts["pos_m"]
+        first = first or plain
+    assert plain < first / 10
+    assert (w.s.detach().abs() > 0.01).all()
+
+
+def test_rotation_augmentation_keeps_labels_consistent():
+    rng = np.random.default_rng(3)
+    K = np.array([[100.0, 0, 31.5], [0, 100, 23.5], [0, 0, 1]])
+    T = geo.make_transform(geo.axis_angle_to_matrix(np.array([0.2, -0.3, 0.1])),
+                           [0.05, -0.02, 2.0])
+    pts = rng.uniform(-0.3, 0.3, (10, 3))
+    img = np.zeros((48, 64, 3), np.uint8)
+    img[20:28, 28:36] = 255
+    rgb, _, T2 = perturb_rotation(img, np.zeros((48, 64), np.uint16), T, K, 3.0, rng)
+    R_p = T2[:3, :3] @ T[:3, :3].T
+    H = rotation_homography(K, R_p)
+    uv = geo.project_points(geo.transform_points(T, pts), K)
+    uv_h = np.column_stack([uv, np.ones(10)]) @ H.T
+    uv_new = geo.project_points(geo.transform_points(T2, pts), K)
+    np.testing.assert_allclose(uv_h[:, :2] / uv_h[:, 2:], uv_new, atol=1e-9)
+    # The bright square moved where the homography sends its centre.
+    c = H @ [31.5, 23.5, 1.0]
+    ys, xs = np.nonzero(rgb[..., 0] > 128)
+    assert abs(xs.mean() - c[0] / c[2]) < 1.0 and abs(ys.mean() - c[1] / c[2]) < 1.0
+
+
+def test_viewsphere_balanced_plan():
+    rng = np.random.default_rng(4)
+    ang = rng.uniform(0, 2 * np.pi, 400)
+    T = geo.make_transform(geo.axis_angle_to_matrix(np.stack([0 * ang, 0 * ang, ang], 1)),
+                           np.stack([0 * ang, 0 * ang, rng.uniform(1, 4, 400)], 1))
+    idx, labels, classes = balanced_plan(T, 600, 30, 30, 3, rng)
+    assert len(np.unique(labels)) == len(classes) and np.bincount(labels).std() <= 1
+    assert set(np.unique(viewsphere_cells(T[idx], 30, 30))) == set(classes)
+
+
+@pytest.fixture(scope="module")
+def trainable(tmp_path_factory, mini):
+    """A copy of the mini dataset with truth poses and the masking done on them."""
+    from labkit.align import align_dataset
+    from labkit.mask import mask_dataset
+
+    ds = tmp_path_factory.mktemp("chinet") / "CITY"
+    shutil.copytree(mini, ds)
+    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
+    for s in ("00", "01", "02", "03"):
+        for f in ("poses.csv", "poses_lwir.csv"):
+            shutil.copy(ds / "truth" / s / f, ds / s / f)
+    align_dataset(ds, progress=False, workers=1)
+    mask_dataset(ds, progress=False, workers=1)
+    return ds
+
+
+def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
+    cfg = load_config("tiny", {"stage2.epochs_cnn": 2, "stage2.epochs_rnn": 2})
+    stages = stage_list("2", "drcnn")
+    full = Trainer(trainable, ["00", "02"], cfg, tmp_path / "a", progress=False).run(stages)
+    t = Trainer(trainable, ["00", "02"], cfg, tmp_path / "b", progress=False)
+    assert t.run(stages, stop_after=3)["stopped"]
+    resumed = Trainer(trainable, ["00", "02"], cfg, tmp_path / "b", progress=False).run(
+        stages, resume=True)
+    assert resumed["history"][0]["loss"] == full["history"][3]["loss"]
+    p = Predictor(tmp_path / "b" / "model.pt")
+    from chinet.data import load_sequence
+
+    seq = load_sequence(trainable, "03", tuple(p.size))
+    T = p.predict_sequence(seq.rgb, seq.lwir)
+    p.reset()
+    T1 = np.stack([p.step(a, b) for a, b in zip(seq.rgb, seq.lwir, strict=True)])
+    np.testing.assert_allclose(T1, T, atol=1e-5)
+
+
+def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):
+    from tests.conftest import run_cli
+
+    r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "tiny", "--out",
+                 str(tmp_path / "run"), "--train", "00,01,02", "-q"])
+    assert r.returncode == 0, r.stderr
+    run = tmp_path / "run"
+    assert (run / "model.pt").is_file() and (run / "loss_s3.png").is_file()
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x80\x04garbage")
+    with pytest.raises(ChiNetError, match="bad.pt"):
+        load_checkpoint(bad)
+    import pickle
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("executed",))
+
+    evil = tmp_path / "evil.pt"
+    evil.write_bytes(pickle.dumps({"model": Evil(), "net": {}}))
+    with pytest.raises(ChiNetError, match="evil.pt"):
+        load_checkpoint(evil)
+    r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "nope", "--out",
+                 str(tmp_path / "x")])
+    assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
