@@ -196,7 +196,7 @@ class BoardSpec:
 def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
                  rng: np.random.Generator) -> np.ndarray:
     """(N, 4, 4) T_M_board of a target moved by hand in front of a static camera: smooth
-    random 6-DoF motion (sums of slow sinusoids), 0.9-1.5 m away, tilted up to ~35 deg,
+    random 6-DoF motion (sums of slow sinusoids), 0.9-1.6 m away, tilted up to ~35 deg,
     swept so the corners reach the image borders."""
     t = np.asarray(t, np.float64)
 
@@ -207,9 +207,10 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
         return amp * (w[None] * np.sin(2 * np.pi * f[None] * t[:, None] + ph[None])).sum(1) \
             / w.sum()
 
-    # Sweeps sized so the whole board still fits when it reaches the image corners.
-    x, y = wave(0.34), wave(0.21)
-    z = 1.2 + wave(0.3)
+    # Wide sweeps: the board often leaves the view, but the views that stay in it reach the
+    # image borders, which the distortion estimate needs.
+    x, y = wave(0.55), wave(0.32)
+    z = 1.25 + wave(0.35)
     rx, ry, rz = wave(np.radians(55)), wave(np.radians(55)), wave(np.radians(25))
     centre = np.array([(board.cols - 1) * board.square / 2, (board.rows - 1) * board.square / 2,
                        0])
