@@ -92,15 +92,20 @@ def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
                            poses, rejected)
 
 
-def board_pose(camera: Camera, view: View) -> np.ndarray:
-    """T_cam_board (4, 4) of one view by PnP (iterative, from the SQPnP solution)."""
+def board_pose(camera: Camera, view: View) -> tuple[np.ndarray, float]:
+    """(T_cam_board (4, 4), reprojection RMS px) of one planar view: IPPE (both solutions
+    of the planar ambiguity, the better kept), refined by Levenberg-Marquardt."""
     obj, img = view
-    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, camera.K, camera.dist,
+                                                flags=cv2.SOLVEPNP_IPPE)
+    if not n:
         raise CalibError("PnP failed on a view")
-    _, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, rvec, tvec, True,
-                                 cv2.SOLVEPNP_ITERATIVE)
-    return geo.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    best = int(np.argmin(np.asarray(errs).ravel()))
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvecs[best].copy(),
+                                      tvecs[best].copy())
+    T = geo.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    uv = camera.project(geo.transform_points(T, obj.astype(np.float64)))
+    return T, float(np.sqrt(((uv - img) ** 2).sum(1).mean()))
 
 
 def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray:

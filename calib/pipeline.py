@@ -211,7 +211,7 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
         near = [f2 for f2 in (f - 1, f, f + 1) if f2 in all_rgb and f2 in row_of]
         if len(near) < 2 or f not in near:
             continue
-        T = np.stack([core.board_pose(mono_rgb.camera, all_rgb[f2]) for f2 in near])
+        T = np.stack([core.board_pose(mono_rgb.camera, all_rgb[f2])[0] for f2 in near])
         board_at_lwir[f] = core.interpolate_pose(t_rgb[[row_of[f2] for f2 in near]], T,
                                                  t_lwir[r])
     stereo, lwir_cam = init, mono_lwir.camera

@@ -6,9 +6,25 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
+import numpy as np
+
+from chinet import ChiNetError
 from eval import EvalError
+from eval import metrics as M
+from eval import report as R
+from labkit import geometry as geo
 from labkit.clitools import configure_logging, run_cli
+from labkit.dataset import (
+    PoseTrack,
+    data_root,
+    read_poses,
+    resolve_sequence,
+    sequences,
+    write_poses,
+)
 from labkit.errors import LabkitError
+from labkit.fileio import write_image
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,20 +37,149 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file instead of --run")
     ap.add_argument("--predictions", type=Path, help="poses.csv or TUM file of any estimator")
     ap.add_argument("--compare", nargs="+", type=Path, help="several runs, overlaid")
+    ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "truth"],
+                    help="ground truth: SS/poses.csv (ingest), truth/ (simulated), or auto "
+                    "(ingest if present)")
+    ap.add_argument("--max-diff", type=float, default=0.02,
+                    help="timestamp association tolerance for --predictions (s)")
     ap.add_argument("--data-root", type=Path, help="data root (default $LABKIT_DATA or data)")
     ap.add_argument("--out", type=Path, help="output folder (default results/NAME)")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
 
+def _ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
+    ingest, truth = dataset / seq / "poses.csv", dataset / "truth" / seq / "poses.csv"
+    if which == "ingest" or (which == "auto" and ingest.is_file()):
+        if not ingest.is_file():
+            raise EvalError(f"{ingest}: no ground truth (run `labkit ingest`)")
+        return read_poses(ingest)
+    if not truth.is_file():
+        raise EvalError(f"{dataset / seq}: no ground truth (neither poses.csv nor truth/)")
+    return read_poses(truth)
+
+
+def _predict(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack) -> np.ndarray:
+    from chinet.data import load_sequence
+    from chinet.predict import Predictor
+
+    p = Predictor(checkpoint)
+    s = load_sequence(dataset, seq, tuple(p.size))
+    if len(s) != len(gt):
+        raise EvalError(f"{dataset / seq}: {len(s)} frames but the ground truth has {len(gt)}")
+    return p.predict_sequence(s.rgb, s.lwir)
+
+
+def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
+    from labkit.trajectory import read_tum
+
+    if path.suffix in (".tum", ".txt"):
+        t, T = read_tum(path)
+    else:
+        tr = read_poses(path)
+        t, T = tr.t[tr.valid], tr.T_ct[tr.valid]
+    gi, ei = M.associate(gt.t, t, max_diff)
+    est = np.full((len(gt), 4, 4), np.nan)
+    est[gi] = T[ei]
+    return est, np.isin(np.arange(len(gt)), gi)
+
+
+def _spans(dataset: Path, t: np.ndarray) -> list:
+    """The simulator's lighting schedule (first half sunlight, second half eclipse)."""
+    if not (dataset / "truth").is_dir() or len(t) == 0:
+        return []
+    mid = (t[0] + t[-1]) / 2
+    return [(t[0], mid, "sunlight"), (mid, t[-1], "eclipse")]
+
+
+def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,
+                 ok: np.ndarray) -> None:
+    """A few frames with the CAD keypoints and their links at the estimate (red) and the
+    ground truth (green), over the input image."""
+    from labkit.cad import load_cad
+    from labkit.dataset import read_calib, read_frames
+
+    cad_path = dataset / "cad" / "jason1.obj"
+    cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
+    calib_path = dataset / "calib.yaml"
+    cam = read_calib(calib_path if calib_path.is_file() else
+                     dataset / "truth" / "calib.yaml").rgb
+    frames = read_frames(dataset / seq / "frames.csv")
+    idx = np.flatnonzero(ok)
+    tiles = []
+    for i in idx[np.linspace(0, len(idx) - 1, min(4, len(idx))).astype(int)]:
+        name = Path(frames.rgb_file[i]).name
+        img_path = dataset / seq / "masked" / "rgb" / name
+        img = cv2.imread(str(img_path if img_path.is_file() else dataset / seq /
+                             frames.rgb_file[i]))
+        for T, colour in ((gt.T_ct[i], (0, 200, 0)), (est[i], (0, 0, 255))):
+            uv = cam.project(geo.transform_points(T, cad.keypoints))
+            for u, v in uv[np.isfinite(uv).all(1)]:
+                cv2.circle(img, (int(round(u)), int(round(v))), 3, colour, -1, cv2.LINE_AA)
+            hull = uv[np.isfinite(uv).all(1)].astype(np.float32)
+            if len(hull) >= 3:
+                cv2.polylines(img, [cv2.convexHull(hull).astype(np.int32)], True, colour, 1,
+                              cv2.LINE_AA)
+        cv2.putText(img, f"{seq} frame {i}", (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(img)
+    if tiles:
+        tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % 2)
+        write_image(out / "frames.png",
+                    np.vstack([np.hstack(tiles[k:k + 2]) for k in range(0, len(tiles), 2)]))
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.verbose)
-    raise EvalError("evaluation is not available in this version yet (issue 8)")
+    sources = [s for s in (args.run, args.checkpoint, args.predictions) if s is not None]
+    if args.compare:
+        sources = list(args.compare)
+    if len(sources) != 1 and not args.compare:
+        raise EvalError("give exactly one of --run, --checkpoint, --predictions (or --compare)")
+    root = data_root(args.data_root)
+    ds_name, _, pattern = args.seq.rpartition("/")
+    if pattern == "*":
+        dataset = root / ds_name
+        seqs = [(dataset, s) for s in sequences(dataset)]
+        if not seqs:
+            raise EvalError(f"{dataset}: no sequences")
+    else:
+        seqs = [resolve_sequence(args.seq, root)]
+    name = (args.run or args.checkpoint or args.predictions or args.compare[0]).stem
+    out = args.out or Path("results") / name
+    rows, curves = {}, {}
+    for dataset, seq in seqs:
+        gt = _ground_truth(dataset, seq, args.gt)
+        for src in sources:
+            label = src.name if args.compare else None
+            if args.predictions and not args.compare:
+                est, have = _external(src, gt, args.max_diff)
+            else:
+                ckpt = src / "model.pt" if src.is_dir() else src
+                est = _predict(ckpt, dataset, seq, gt)
+                have = np.ones(len(gt), bool)
+                write_poses(out / f"predictions_{dataset.name}_{seq}.csv" if not label else
+                            out / f"predictions_{label}_{dataset.name}_{seq}.csv",
+                            PoseTrack(gt.frame, gt.t, est, np.isfinite(est).all((1, 2))))
+            ok = gt.valid & have & np.isfinite(est).all((1, 2))
+            err = M.frame_errors(est[ok], gt.T_ct[ok])
+            key = f"{dataset.name}/{seq}" + (f" [{label}]" if label else "")
+            rows[key] = M.summarize(err, int((~ok).sum()))
+            curves[label or name] = (gt.t[ok] - gt.t[0], err)
+            if not label:
+                _qualitative(out, dataset, seq, gt, est, ok)
+        R.plot_errors(out, curves, f"{dataset.name}/{seq}", _spans(dataset, gt.t - gt.t[0]))
+    df = R.table_frame(rows)
+    R.write_tables(out, df)
+    print(R.markdown(df))
+    print(f"wrote {out}/ (table.md/.csv/.tex, metrics.json, error_vs_time.png/.pdf, "
+          "frames.png)")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("chinet-eval", _main, argv, errors=(EvalError, LabkitError))
+    return run_cli("chinet-eval", _main, argv, errors=(EvalError, LabkitError, ChiNetError))
 
 
 if __name__ == "__main__":

@@ -240,8 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "laboratory capture (calibration and rendezvous sequences 00-03, "
                        "Motive CSV exports) and its exact answers in truth/.")
     s.add_argument("--out", type=Path, default=Path("data"), help="data root (default data)")
-    s.add_argument("--preset", default="city", choices=["city", "mini"],
-                   help="city: the paper's sequences; mini: small, for tests")
+    s.add_argument("--preset", default="city", choices=["city", "demo", "mini"],
+                   help="city: the paper's sequences; demo: same at half resolution and 5 Hz; "
+                   "mini: small, for tests")
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
     s.add_argument("--workers", type=int, help="render processes (default: all cores)")

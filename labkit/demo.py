@@ -1,28 +1,89 @@
 """``make demo``: the main job, end to end, on the built-in simulated laboratory.
 
-Each step is skipped when its outputs already exist (the demo is resumable).  The pipeline
-grows with the toolkit; today it renders the shipped Jason-1 model.
+synth (city sequences, half resolution, 5 Hz) -> calibrate -> ingest -> align -> mask ->
+chinet-train (cpu config, stages 1-3, RGBT, DRCNN, on 00,01,02) -> chinet-eval CITY/03 ->
+labkit score.  A step whose outputs exist and are newer than its inputs is skipped, so an
+interrupted demo resumes where it stopped.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
 from labkit.cli import main as labkit_main
+
+TRAIN = "00,01,02"
+TEST = "03"
+
+
+def _newer(outputs: list[Path], inputs: list[Path]) -> bool:
+    """All outputs exist and none is older than any existing input."""
+    if not outputs or not all(p.exists() for p in outputs):
+        return False
+    t_in = max((p.stat().st_mtime for p in inputs if p.exists()), default=0.0)
+    return min(p.stat().st_mtime for p in outputs) >= t_in
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m labkit.demo", description=__doc__)
     ap.add_argument("--data-root", type=Path, default=Path("data"))
     ap.add_argument("--results", type=Path, default=Path("results/demo"))
+    ap.add_argument("--runs", type=Path, default=Path("runs"))
+    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--config", default="cpu", help="chinet-train config")
     args = ap.parse_args(argv)
+    ds = args.data_root / "CITY"
+    seqs = [ds / s for s in ("00", "01", "02", "03")]
+    run = args.runs / "demo"
     args.results.mkdir(parents=True, exist_ok=True)
-    picture = args.results / "jason1.png"
-    print("[demo] render the Jason-1 1:4 mock-up (labkit render)")
-    rc = labkit_main(["render", "--cad", "jason1.obj", "--out", str(picture)])
-    if rc == 0:
-        print(f"[demo] done: picture of the CAD model at {picture}")
+    t0 = time.time()
+
+    def step(name: str, outputs: list[Path], inputs: list[Path], fn) -> None:
+        if _newer(outputs, inputs):
+            print(f"[demo] {name}: up to date, skipped")
+            return
+        print(f"[demo] {name} ({time.time() - t0:.0f} s so far)", flush=True)
+        rc = fn()
+        if rc:
+            raise SystemExit(rc)
+
+    def labkit(*a):
+        return lambda: labkit_main(list(a))
+
+    step("synth: simulated laboratory", [ds / "truth" / "calib.yaml"], [],
+         labkit("synth", "--out", str(args.data_root), "--preset", args.preset))
+    step("calibrate", [ds / "calib.yaml"], [ds / "calib" / "frames.csv"],
+         labkit("calibrate", "--data", str(ds), "-q"))
+    step("ingest", [s / "poses.csv" for s in seqs], [ds / "calib" / "frames.csv"],
+         labkit("ingest", "--data", str(ds), "-q"))
+    step("align", [s / "lwir_aligned" for s in seqs], [s / "poses.csv" for s in seqs],
+         labkit("align", "--data", str(ds), "-q"))
+    step("mask", [s / "masked" for s in seqs], [s / "lwir_aligned" for s in seqs],
+         labkit("mask", "--data", str(ds), "-q"))
+
+    def train():
+        from chinet.cli import train_main
+
+        return train_main(["--data", str(ds), "--train", TRAIN, "--config", args.config,
+                           "--stages", "1,2,3", "--modality", "rgbt", "--arch", "drcnn",
+                           "--out", str(run), "--resume"])
+
+    step("chinet-train (cpu config, S1+S2+S3, RGBT, DRCNN)", [run / "model.pt"],
+         [s / "masked" for s in seqs], train)
+
+    def evaluate():
+        from eval.cli import main as eval_main
+
+        return eval_main(["--seq", f"CITY/{TEST}", "--run", str(run), "--data-root",
+                          str(args.data_root), "--out", str(args.results)])
+
+    step(f"chinet-eval CITY/{TEST}", [args.results / "metrics.json"], [run / "model.pt"],
+         evaluate)
+    rc = labkit_main(["score", "--data", str(ds), "--json", str(args.results / "score.json")])
+    print(f"[demo] done in {time.time() - t0:.0f} s: {args.results}/ (table.md, metrics.json, "
+          "error_vs_time.png, score.json)")
     return rc
 
 

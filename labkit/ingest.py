@@ -30,6 +30,7 @@ from labkit.motive import MotiveTake, RigidBodyTrack, read_motive_csv
 log = logging.getLogger(__name__)
 
 RIG_BODY = "CameraRig"
+MAX_PNP_RMS_PX = 2.0
 TARGET_BODY = "Jason1"
 
 
@@ -118,7 +119,13 @@ def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
         raise LabkitError(f"{cap}: the board was found in only {len(views)} visible frames "
                           "(at least 6 needed for the time offset and hand-eye)")
     rows = np.array(sorted(views))
-    T_cam_board = np.stack([board_pose(calib.rgb, views[r]) for r in rows])
+    fits = [board_pose(calib.rgb, views[r]) for r in rows]
+    # A view the calibrated camera cannot explain (a bad detection) would bias the solve.
+    good = np.array([rms < MAX_PNP_RMS_PX for _, rms in fits])
+    if (~good).any():
+        log.info("dropped %d board views with PnP RMS > %g px", (~good).sum(), MAX_PNP_RMS_PX)
+    rows = rows[good]
+    T_cam_board = np.stack([T for (T, _), g in zip(fits, good, strict=True) if g])
     return rows, views, T_cam_board
 
 
@@ -149,8 +156,13 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     if ok.sum() < 6:
         raise LabkitError("fewer than 6 board views have motion capture of both the rig and "
                           "the board around them: does mocap.csv cover the capture?")
-    X0, _ = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
-                              geo.invert_transform(T_cam_board[ok]))
+    X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
+                                   geo.invert_transform(T_cam_board[ok]))
+    # Views whose single-view hand-eye disagrees with the others' (bad detection, fast
+    # motion) stay out of the joint solve.
+    keep = np.flatnonzero(ok)[inlier]
+    t_cam, T_cam_board = t_cam[keep], T_cam_board[keep]
+    views = [views[i] for i in keep]
     if np.linalg.norm(X0[:3, 3]) > 2.0:
         raise LabkitError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
                           "CameraRig rigid body: implausible for a rig; check the units of "

@@ -174,7 +174,10 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     r_frame = _find_row(head_rows, "Frame", 0)
     if min(r_type, r_name, r_frame) < 0:
         raise LabkitError(f"{path}: header rows Type / Name / Frame not found")
-    unit = header.get("Length Units", "Meters")
+    unit = header.get("Length Units")
+    if unit is None:
+        raise LabkitError(f"{path}: the first line states no 'Length Units' (Meters, "
+                          "Centimeters or Millimeters); without it positions are ambiguous")
     if unit not in LENGTH_UNITS:
         raise LabkitError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
     if header.get("Rotation Type", "Quaternion") != "Quaternion":

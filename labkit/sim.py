@@ -54,6 +54,8 @@ class Preset:
 PRESETS = {
     "city": Preset("city", 1.0, 10.0, 1.0, 30.0),
     "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
+    # make demo: the city sequences at full length, half resolution and 5 Hz.
+    "demo": Preset("demo", 0.5, 5.0, 1.0, 30.0),
 }
 
 

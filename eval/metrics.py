@@ -1,0 +1,61 @@
+"""The paper's pose error metrics and summary statistics (pure functions on arrays)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from eval import EvalError
+from labkit import geometry as geo
+
+SUMMARY_KEYS = ("dt_mean_m", "dt_median_m", "dtr_mean", "dtr_median", "dq_mean_deg",
+                "dq_median_deg", "esa_mean", "frames", "excluded_frames")
+
+
+def frame_errors(T_est: np.ndarray, T_gt: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame errors of (N, 4, 4) estimated vs ground-truth T_ct.
+
+    dt = ||t_hat - t|| (m); dtr = dt / ||t|| (-); dq = 2 arccos |(q_hat^-1 (x) q)_w| (deg);
+    esa = dtr + dq in radians (the ESA pose score of SPEED/SPEED+).
+    """
+    dt = np.linalg.norm(T_est[:, :3, 3] - T_gt[:, :3, 3], axis=1)
+    dtr = dt / np.linalg.norm(T_gt[:, :3, 3], axis=1)
+    _, q_est = geo.transform_to_pose(T_est)
+    _, q_gt = geo.transform_to_pose(T_gt)
+    dq = geo.quat_angle(q_est, q_gt)
+    return {"dt": dt, "dtr": dtr, "dq": np.degrees(dq), "esa": dtr + dq}
+
+
+def summarize(errors: dict[str, np.ndarray], excluded: int) -> dict[str, float]:
+    """The summary row of the paper's table (means and medians) plus the ESA score."""
+    if len(errors["dt"]) == 0:
+        raise EvalError("no frame with valid ground truth to evaluate")
+    return {"dt_mean_m": float(np.mean(errors["dt"])),
+            "dt_median_m": float(np.median(errors["dt"])),
+            "dtr_mean": float(np.mean(errors["dtr"])),
+            "dtr_median": float(np.median(errors["dtr"])),
+            "dq_mean_deg": float(np.mean(errors["dq"])),
+            "dq_median_deg": float(np.median(errors["dq"])),
+            "esa_mean": float(np.mean(errors["esa"])),
+            "frames": int(len(errors["dt"])), "excluded_frames": int(excluded)}
+
+
+def associate(t_gt: np.ndarray, t_est: np.ndarray, max_diff: float) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+    """Match each ground-truth time to the nearest estimate within ``max_diff`` s (as evo
+    associates trajectories).  Returns (gt indices, estimate indices)."""
+    if len(t_est) == 0:
+        raise EvalError("the predictions are empty")
+    order = np.argsort(t_est)
+    ts = t_est[order]
+    j = np.clip(np.searchsorted(ts, t_gt), 1, len(ts) - 1) if len(ts) > 1 else \
+        np.zeros(len(t_gt), int)
+    cand = np.stack([j - 1, j], 1) if len(ts) > 1 else j[:, None]
+    cand = np.clip(cand, 0, len(ts) - 1)
+    d = np.abs(ts[cand] - t_gt[:, None])
+    best = cand[np.arange(len(t_gt)), np.argmin(d, 1)]
+    ok = np.abs(ts[best] - t_gt) <= max_diff
+    if not ok.any():
+        raise EvalError(f"no prediction lies within {max_diff} s of any ground-truth "
+                        f"timestamp (ground truth {t_gt.min():.3f}-{t_gt.max():.3f} s, "
+                        f"predictions {ts.min():.3f}-{ts.max():.3f} s): another clock?")
+    return np.flatnonzero(ok), order[best[ok]]

@@ -1,0 +1,108 @@
+"""Evaluation: metrics by hand, tables, association, chinet-eval, and the whole pipeline."""
+
+import json
+
+import numpy as np
+import pytest
+
+from eval import EvalError
+from eval import metrics as M
+from eval import report as R
+from labkit import geometry as geo
+from labkit.dataset import PoseTrack, read_poses, write_poses
+from labkit.trajectory import write_tum
+from tests.conftest import run_cli
+
+
+def test_metrics_hand_computed_and_double_cover():
+    T_gt = geo.make_transform(np.eye(3), [[0.0, 0.0, 2.0]])
+    q = np.array([[np.cos(np.radians(5)), 0, np.sin(np.radians(5)), 0]])  # 10 deg about y
+    T_est = geo.pose_to_transform([[0.3, 0.0, 2.4]], q)
+    e = M.frame_errors(T_est, T_gt)
+    assert e["dt"][0] == pytest.approx(0.5)
+    assert e["dtr"][0] == pytest.approx(0.25)
+    assert e["dq"][0] == pytest.approx(10.0)
+    assert e["esa"][0] == pytest.approx(0.25 + np.radians(10))
+    # q and -q are the same attitude.
+    T_neg = geo.pose_to_transform([[0.0, 0.0, 2.0]], -np.array([[1.0, 0, 0, 0]]))
+    assert M.frame_errors(T_neg, T_gt)["dq"][0] == pytest.approx(0.0, abs=1e-6)
+    s = M.summarize({"dt": np.array([1.0, 3.0]), "dtr": np.array([0.1, 0.3]),
+                     "dq": np.array([2.0, 4.0]), "esa": np.array([0.2, 0.4])}, 5)
+    assert s["dt_mean_m"] == 2.0 and s["dq_median_deg"] == 3.0 and s["excluded_frames"] == 5
+    with pytest.raises(EvalError):
+        M.summarize({k: np.zeros(0) for k in ("dt", "dtr", "dq", "esa")}, 0)
+
+
+def test_tables_round_trip(tmp_path):
+    rows = {"CITY/03": dict(zip(M.SUMMARY_KEYS, [0.1, 0.2, 0.01, 0.02, 5.0, 4.0, 0.1, 300, 3],
+                                strict=True)),
+            "CITY/02": dict(zip(M.SUMMARY_KEYS, [0.3, 0.2, 0.03, 0.02, 7.0, 6.0, 0.2, 300, 0],
+                                strict=True))}
+    df = R.table_frame(rows)
+    R.write_tables(tmp_path, df)
+    back = R.read_table_csv(tmp_path / "table.csv")
+    np.testing.assert_allclose(back.loc["CITY/03"].to_numpy(float),
+                               df.loc["CITY/03"].to_numpy(float), rtol=1e-5)
+    assert back.loc["mean", "dt_mean_m"] == pytest.approx(0.2)
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(m["CITY/03"]) == set(M.SUMMARY_KEYS) and m["CITY/03"]["frames"] == 300
+    assert "\\toprule" in (tmp_path / "table.tex").read_text()
+
+
+def test_association_with_offsets_and_gaps():
+    t_gt = np.arange(0, 1, 0.1)
+    t_est = np.concatenate([np.arange(0, 0.45, 0.1), np.arange(0.7, 1, 0.1)]) + 0.004
+    gi, ei = M.associate(t_gt, t_est, 0.01)
+    np.testing.assert_array_equal(gi, [0, 1, 2, 3, 4, 7, 8, 9])
+    np.testing.assert_allclose(t_est[ei] - t_gt[gi], 0.004)
+    with pytest.raises(EvalError, match="another clock"):
+        M.associate(t_gt, t_est + 100, 0.01)
+    with pytest.raises(EvalError, match="empty"):
+        M.associate(t_gt, np.zeros(0), 0.01)
+
+
+def test_external_predictions_and_bad_inputs(mini_copy, tmp_path):
+    gt = read_poses(mini_copy / "truth" / "03" / "poses.csv")
+    est = gt.T_ct.copy()
+    est[:, 0, 3] += 0.1
+    write_tum(tmp_path / "est.tum", PoseTrack(gt.frame, gt.t + 0.003, est, gt.valid))
+    out = tmp_path / "res"
+    r = run_cli(["eval.cli", "--seq", "CITY/03", "--predictions", str(tmp_path / "est.tum"),
+                 "--data-root", str(mini_copy.parent), "--gt", "truth", "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())["CITY/03"]
+    assert m["dt_mean_m"] == pytest.approx(0.1, abs=1e-6) and m["dq_mean_deg"] < 1e-3
+    assert (out / "error_vs_time.png").is_file() and (out / "error_vs_time.pdf").is_file()
+    write_poses(tmp_path / "empty.csv", PoseTrack(gt.frame[:0], gt.t[:0], est[:0],
+                                                  gt.valid[:0]))
+    for extra, msg in ((["--predictions", str(tmp_path / "empty.csv"), "--gt", "truth"],
+                        "empty"),
+                       (["--predictions", str(tmp_path / "est.tum"), "--gt", "ingest"],
+                        "labkit ingest")):
+        r = run_cli(["eval.cli", "--seq", "CITY/03", "--data-root", str(mini_copy.parent),
+                     "--out", str(tmp_path / "x"), *extra])
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+    r = run_cli(["eval.cli", "--seq", "CITY/09", "--predictions", str(tmp_path / "est.tum"),
+                 "--data-root", str(mini_copy.parent)])
+    assert r.returncode == 2 and "sequences here" in r.stderr
+
+
+def test_whole_pipeline_on_mini(mini_copy, tmp_path):
+    """synth (fixture) -> calibrate -> ingest -> align -> mask -> train (tiny) -> eval."""
+    ds = str(mini_copy)
+    for cmd in (["calibrate", "--data", ds, "-q"], ["ingest", "--data", ds, "-q"],
+                ["align", "--data", ds, "-q"], ["mask", "--data", ds, "-q"]):
+        r = run_cli(["labkit.cli", *cmd])
+        assert r.returncode == 0, (cmd, r.stderr)
+    r = run_cli(["chinet.cli", "--data", ds, "--config", "tiny", "--out",
+                 str(tmp_path / "run"), "-q"])
+    assert r.returncode == 0, r.stderr
+    r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"),
+                 "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "res")])
+    assert r.returncode == 0, r.stderr
+    for f in ("table.md", "table.csv", "table.tex", "metrics.json", "error_vs_time.png",
+              "frames.png", "predictions_CITY_03.csv"):
+        assert (tmp_path / "res" / f).is_file(), f
+    r = run_cli(["labkit.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
