@@ -206,6 +206,21 @@ def cmd_mask(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = False,
+                  workers: str = "processes") -> None:
+    """The flags the dataset commands share."""
+    p.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
+    if seq:
+        p.add_argument("--seq", help="only this sequence (e.g. 03)")
+    if cad:
+        p.add_argument("--cad", help="OBJ or shipped model name (default: the dataset's "
+                       "cad/jason1.obj)")
+        p.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                       help="unit of the OBJ coordinates (default: m)")
+    p.add_argument("--workers", type=int, help=f"{workers} (default: all cores)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="labkit",
@@ -277,15 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Solve the mocap-to-camera time offset and T_rig_cam from "
                         "the calibration capture, T_body_cad from the mock-up's markers, then "
                         "write SS/poses.csv and SS/poses_lwir.csv for every sequence.")
-    ig.add_argument("--data", type=Path, required=True, help="dataset folder")
-    ig.add_argument("--seq", help="only this sequence (e.g. 03)")
+    _dataset_args(ig, workers="detection processes")
     ig.add_argument("--time-offset", type=float,
                     help="known offset t_mocap - t_cam (s), e.g. with hardware sync")
     ig.add_argument("--max-gap", type=float, default=0.1,
                     help="longest mocap gap interpolated across (s, default 0.1)")
     ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")
-    ig.add_argument("--workers", type=int, help="detection processes (default: all cores)")
-    ig.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ig.set_defaults(func=cmd_ingest)
 
     mo = sub.add_parser("mocap", help="motion-capture file tools")
@@ -299,29 +311,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "reports/align/SS.png. depth: per-pixel with the CAD at the ground-truth "
                         "poses (thermal exposure time included); plane: a plane at --distance; "
                         "infinity: rotation only.")
-    al.add_argument("--data", type=Path, required=True, help="dataset folder")
-    al.add_argument("--seq", help="only this sequence")
+    _dataset_args(al, cad=True)
     al.add_argument("--mode", choices=["depth", "plane", "infinity"],
                     help="default: depth where poses exist, else plane")
     al.add_argument("--distance", type=float, default=2.0, help="plane distance (m)")
-    al.add_argument("--cad", help="CAD model (default: the dataset's cad/jason1.obj)")
-    al.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"])
-    al.add_argument("--workers", type=int, help="processes (default: all cores)")
-    al.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     al.set_defaults(func=cmd_align)
 
     mk = sub.add_parser("mask", help="mask the laboratory background (render the CAD)",
                         description="Render the CAD at SS/poses.csv into the visible camera: "
                         "SS/mask/ (binary PNG), SS/masked/rgb/ and SS/masked/lwir/ (background "
                         "set to deep space), SS/mask/skipped.csv, reports/mask/SS.png.")
-    mk.add_argument("--data", type=Path, required=True, help="dataset folder")
-    mk.add_argument("--cad", default=None,
-                    help="OBJ or shipped model name (default: the dataset's cad/jason1.obj)")
-    mk.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"])
-    mk.add_argument("--seq", help="only this sequence")
+    _dataset_args(mk, cad=True)
     mk.add_argument("--dilate", type=int, default=0, help="grow the mask by N pixels")
-    mk.add_argument("--workers", type=int, help="processes (default: all cores)")
-    mk.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     mk.set_defaults(func=cmd_mask)
 
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
