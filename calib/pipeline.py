@@ -66,7 +66,7 @@ def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | N
     return out
 
 
-def _views(target: Target, detections: dict, keys: dict) -> dict:
+def views_from_detections(target: Target, detections: dict, keys: dict) -> dict:
     """key -> (object points, image points) for every image where the target was found."""
     obj_all = target.object_points()
     views = {}
@@ -184,8 +184,8 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     det_lwir = detect_all(list(lwir_paths), target, True, workers, "detect lwir", progress)
     size_rgb = _image_size(det_rgb, f"{cap / 'rgb'}")
     size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
-    views_rgb = _views(target, det_rgb, rgb_paths)
-    views_lwir = _views(target, det_lwir, lwir_paths)
+    views_rgb = views_from_detections(target, det_rgb, rgb_paths)
+    views_lwir = views_from_detections(target, det_lwir, lwir_paths)
     if size_lwir is None or not views_lwir:
         raise CalibError(f"{cap / 'lwir'}: the target was not found in any thermal image "
                          "where the visible camera saw it")
@@ -204,7 +204,7 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
                    if f in row_of}
     det_extra = detect_all(list(extra_paths), target, False, workers, "detect rgb (stereo)",
                            progress)
-    all_rgb = {**views_rgb, **_views(target, det_extra, extra_paths)}
+    all_rgb = {**views_rgb, **views_from_detections(target, det_extra, extra_paths)}
     board_at_lwir = {}
     for f in init.views:
         r = row_of[f]
@@ -306,7 +306,7 @@ def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | 
                                                            {})
     det0 = detect_all(paths0, target, thermal[0], workers, "detect cam0", progress)
     size0 = _image_size(det0, cam0)
-    views0 = _views(target, det0, keys0)
+    views0 = views_from_detections(target, det0, keys0)
     mono0, chosen0 = _mono("cam0", views0, size0, rational, max_views)
     report = {"target": vars(target), "cam0": _mono_report(mono0, chosen0, det0, keys0, size0)}
     report["warnings"] = _warn_coverage("cam0", report["cam0"]["coverage"], size0)
@@ -315,7 +315,7 @@ def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | 
     else:
         det1 = detect_all(paths1, target, thermal[1], workers, "detect cam1", progress)
         size1 = _image_size(det1, cam1)
-        views1 = _views(target, det1, keys1)
+        views1 = views_from_detections(target, det1, keys1)
         mono1, chosen1 = _mono("cam1", views1, size1, rational, max_views)
         stereo, _ = _stereo_with_polarity(mono0.camera, mono1.camera, views0, views1, target)
         report["cam1"] = _mono_report(mono1, chosen1, det1, keys1, size1)

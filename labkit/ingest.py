@@ -106,7 +106,7 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
 
 def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
     from calib.core import board_pose
-    from calib.pipeline import _views, detect_all
+    from calib.pipeline import detect_all, views_from_detections
 
     cap = dataset / "calib"
     stride = max(1, len(frames) // 150)
@@ -114,7 +114,7 @@ def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
     paths = {str(cap / frames.rgb_file[i]): int(i) for i in idx}
     det = detect_all(list(paths), target, False, options.workers, "detect board",
                      options.progress)
-    views = _views(target, det, paths)
+    views = views_from_detections(target, det, paths)
     if len(views) < 6:
         raise LabkitError(f"{cap}: the board was found in only {len(views)} visible frames "
                           "(at least 6 needed for the time offset and hand-eye)")
