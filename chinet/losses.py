@@ -36,16 +36,24 @@ def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights):
     return total, {"rot6": float(lr.detach()), "pos_m": float(lt.detach())}
 
 
-def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K, dist, scale):
-    """Mean keypoint reprojection distance (pixels of the network input) between the true
-    and the predicted pose.  keypoints (N, 3) CAD frame; K, dist: the visible camera at
-    native resolution; scale (sx, sy): native -> input pixels."""
+MIN_DEPTH_M = 0.1  # a predicted keypoint nearer than this is projected as if at 10 cm
+
+
+def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K, dist, scale, huber_px: float = 10.0):
+    """Keypoint reprojection error (pixels of the network input) between the true and the
+    predicted pose, through the Huber function: the paper's plain distance for small
+    errors, linear growth for the wild ones a poor start produces (a keypoint pushed behind
+    the camera would otherwise give gradients of millions of pixels).  keypoints (N, 3) CAD
+    frame; K, dist: the visible camera at native resolution; scale (sx, sy): native ->
+    input pixels."""
 
     def project(r6_, t_):
         R = geo.sixd_to_matrix_torch(r6_)
         p = torch.einsum("...ij,nj->...ni", R, keypoints) + t_[..., None, :]
+        p = torch.cat([p[..., :2], p[..., 2:].clamp_min(MIN_DEPTH_M)], dim=-1)
         uv = geo.project_points_torch(p, K, dist)
         return (uv + 0.5) * scale - 0.5
 
     err = (project(r6_hat, t_hat) - project(r6, t)).norm(dim=-1)
-    return err.mean(), {"reproj_px": float(err.mean().detach())}
+    loss = torch.nn.functional.huber_loss(err, torch.zeros_like(err), delta=huber_px)
+    return loss / huber_px, {"reproj_px": float(err.mean().detach())}
