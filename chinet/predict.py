@@ -19,14 +19,19 @@ def outputs_to_poses(t: torch.Tensor, r6: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64) -> np.ndarray:
-    """Run a sequence (T, C, H, W) statefully from a reset state; returns (T, 4, 4) T_ct."""
+def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64,
+                   head: str | None = None) -> np.ndarray:
+    """Run a sequence (T, C, H, W) statefully from a reset state; returns (T, 4, 4) T_ct.
+    head: the model's heads to read ('cls' gives positions with identity rotations)."""
     model.eval()
     state, out = None, []
     for a in range(0, len(x), chunk):
-        o = model(x[None, a:a + chunk], state=state)
+        o = model(x[None, a:a + chunk], state=state, head=head)
         state = o["state"]
-        out.append(outputs_to_poses(o["t"][0], o["r6"][0]))
+        r6 = o.get("r6")
+        if r6 is None:
+            r6 = torch.tensor([1.0, 0, 0, 0, 1.0, 0]).expand(*o["t"].shape[:-1], 6)
+        out.append(outputs_to_poses(o["t"][0], r6[0]))
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
 
 

@@ -288,28 +288,32 @@ class Trainer:
         return total / n, {k: v / n for k, v in parts_sum.items()}
 
     @torch.no_grad()
-    def validate(self) -> dict:
-        """Mean position error (m) and attitude error (deg) on the held-out tails, running
-        each tail statefully from its first frame."""
+    def validate(self, stage: str) -> dict:
+        """Mean position error (m) and attitude error (deg) on the held-out tails, through
+        the heads the stage trains (Stage 1: position only), each tail run statefully from
+        its first frame."""
         from chinet.predict import predict_frames
 
         m = self.model
         m.eval()
+        head = {"s1": "cls", "s2_cnn": "cnn"}.get(stage, m.default_head)
         dt, dq = [], []
         for s in self.seqs:
             a = self.split[s.name]
             if a >= len(s):
                 continue
             x = to_tensor(s.rgb[a:], s.lwir[a:], self.modality)
-            T_hat = predict_frames(m, x)
+            T_hat = predict_frames(m, x, head=head)
             ok = s.valid[a:]
             dt.append(np.linalg.norm(T_hat[ok, :3, 3] - s.T_ct[a:][ok, :3, 3], axis=1))
             R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ s.T_ct[a:][ok, :3, :3]
             dq.append(np.degrees(geo.rotation_angle(R)))
         if not dt:
             return {}
-        return {"val_pos_m": float(np.concatenate(dt).mean()),
-                "val_att_deg": float(np.concatenate(dq).mean())}
+        out = {"val_pos_m": float(np.concatenate(dt).mean())}
+        if head != "cls":
+            out["val_att_deg"] = float(np.concatenate(dq).mean())
+        return out
 
     # -- driver ----------------------------------------------------------------------------
     def run(self, stages: list[str], resume: bool = False, stop_after: int | None = None
@@ -352,7 +356,7 @@ class Trainer:
                 ckpt = None
             for epoch in range(e0, epochs):
                 metrics = self._epoch(stage, epoch, opt, sched)
-                metrics.update(self.validate())
+                metrics.update(self.validate(stage))
                 metrics.update(stage=stage, epoch=epoch + 1, lr=opt.param_groups[0]["lr"],
                                s_weights=[float(v) for w in self.weights.values()
                                           for v in w.s.detach()])
