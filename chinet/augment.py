@@ -3,6 +3,13 @@
 A rotation R_p of the camera about its centre moves every image point by the homography
 H = K R_p K^-1 and changes the label to T_ct' = R_p T_ct.  The warp uses the pinhole K of
 the network input (the small residual lens distortion is ignored for these small angles).
+
+A zoom by s about the image of the target origin moves the target along its line of sight
+to t / s with R unchanged (the viewing direction in the target frame is kept).  It is exact
+for the target origin and weak-perspective for the rest: a point at depth offset d from the
+origin lands off by about (s - 1) d / z of its distance from the origin's image, a few
+percent of the target's image size for the 1:4 mock-up at 2-4 m.  It breaks the link
+between attitude and range that a handful of training sequences otherwise teaches.
 """
 
 from __future__ import annotations
@@ -31,6 +38,18 @@ def perturb_rotation(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.
     return rgb, lwir, geo.make_transform(R_p, np.zeros(3)) @ T_ct
 
 
+def zoom(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray, s: float):
+    """Scale both images by s about the target origin's image; label t -> t / s."""
+    u0 = K @ (T_ct[:3, 3] / T_ct[2, 3])
+    M = np.array([[s, 0, (1 - s) * u0[0]], [0, s, (1 - s) * u0[1]]])
+    size = (rgb.shape[1], rgb.shape[0])
+    rgb = cv2.warpAffine(rgb, M, size, flags=cv2.INTER_LINEAR)
+    lwir = cv2.warpAffine(lwir, M, size, flags=cv2.INTER_LINEAR)
+    T = T_ct.copy()
+    T[:3, 3] /= s
+    return rgb, lwir, T
+
+
 def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator):
     """Brightness/contrast, Gaussian blur, Gaussian noise and pixel dropout."""
     rgb = rgb.astype(np.float32)
@@ -56,8 +75,15 @@ def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Gen
             np.clip(lwir, 0, 65535).astype(np.uint16))
 
 
-def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator):
-    """Both augmentations, as configured ('rot_deg' 0 disables the rotation)."""
+def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator,
+            scale: float | None = None):
+    """All augmentations, as configured: 'zoom' z draws a log-uniform scale in
+    [1 / (1 + z), 1 + z] unless ``scale`` is given; 'rot_deg' 0 disables the rotation."""
+    z = cfg.get("zoom", 0.0)
+    if scale is None and z > 0:
+        scale = float(np.exp(rng.uniform(-np.log1p(z), np.log1p(z))))
+    if scale is not None and scale != 1.0:
+        rgb, lwir, T_ct = zoom(rgb, lwir, T_ct, K, scale)
     if cfg.get("rot_deg", 0.0) > 0:
         rgb, lwir, T_ct = perturb_rotation(rgb, lwir, T_ct, K, cfg["rot_deg"], rng)
     rgb, lwir = photometric(rgb, lwir, cfg, rng)

@@ -1,4 +1,5 @@
-"""``chinet-train``: train ChiNet's three stages on a dataset in the labkit layout."""
+"""``chinet-train`` (train ChiNet's three stages on a dataset in the labkit layout) and
+``chinet-export`` (a trained model as TorchScript or ONNX, checked against PyTorch)."""
 
 from __future__ import annotations
 
@@ -58,6 +59,32 @@ def _train(argv: Sequence[str] | None) -> int:
 
 def train_main(argv: Sequence[str] | None = None) -> int:
     return run_cli("chinet-train", _train, argv, errors=(ChiNetError, LabkitError))
+
+
+def _export(argv: Sequence[str] | None) -> int:
+    from chinet.export import TOLERANCE, export_model
+    from chinet.train import build_model, load_checkpoint
+
+    ap = argparse.ArgumentParser(
+        prog="chinet-export",
+        description="Export a trained ChiNet's streaming step (image, LSTM state -> pose, "
+                    "state) and check it against PyTorch on random input.")
+    ap.add_argument("--checkpoint", type=Path, required=True, help="e.g. runs/NAME/model.pt")
+    ap.add_argument("--format", default="torchscript", choices=["torchscript", "onnx"])
+    ap.add_argument("--out", type=Path, help="default: the checkpoint with .ts or .onnx")
+    args = ap.parse_args(argv)
+    ckpt = load_checkpoint(args.checkpoint)
+    out = args.out or args.checkpoint.with_suffix(".ts" if args.format == "torchscript"
+                                                  else ".onnx")
+    diff = export_model(build_model(ckpt), tuple(ckpt["input_size"]), out, args.format)
+    print(f"wrote {out} ({args.format}; max abs difference to PyTorch {diff:.1e} <= "
+          f"{TOLERANCE:g}; input {ckpt['modality']} {ckpt['input_size'][0]}x"
+          f"{ckpt['input_size'][1]})")
+    return 0
+
+
+def export_main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("chinet-export", _export, argv, errors=(ChiNetError, LabkitError))
 
 
 if __name__ == "__main__":

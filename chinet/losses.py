@@ -39,20 +39,22 @@ def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights):
 MIN_DEPTH_M = 0.1  # a predicted keypoint nearer than this is projected as if at 10 cm
 
 
-def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K, dist, scale, huber_px: float = 10.0):
+def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K_input, huber_px: float = 10.0):
     """Keypoint reprojection error (pixels of the network input) between the true and the
     predicted pose, through the Huber function: the paper's plain distance for small
-    errors, linear growth for the wild ones a poor start produces (a keypoint pushed behind
-    the camera would otherwise give gradients of millions of pixels).  keypoints (N, 3) CAD
-    frame; K, dist: the visible camera at native resolution; scale (sx, sy): native ->
-    input pixels."""
+    errors, linear growth for the wild ones a poor start produces.
+
+    keypoints (N, 3) metres, CAD frame; K_input (3, 3) the visible camera's pinhole matrix
+    at the network's input size.  The projection is the pinhole model without distortion:
+    at 1 m the solar-array tips lie far outside the image, where the lens's polynomial
+    distortion model turns over and sends them thousands of pixels away; the pinhole keeps
+    the loss a smooth measure of the pose error everywhere."""
 
     def project(r6_, t_):
         R = geo.sixd_to_matrix_torch(r6_)
         p = torch.einsum("...ij,nj->...ni", R, keypoints) + t_[..., None, :]
         p = torch.cat([p[..., :2], p[..., 2:].clamp_min(MIN_DEPTH_M)], dim=-1)
-        uv = geo.project_points_torch(p, K, dist)
-        return (uv + 0.5) * scale - 0.5
+        return geo.project_points_torch(p, K_input)
 
     err = (project(r6_hat, t_hat) - project(r6, t)).norm(dim=-1)
     loss = torch.nn.functional.huber_loss(err, torch.zeros_like(err), delta=huber_px)

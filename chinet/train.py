@@ -18,6 +18,7 @@ import csv
 import logging
 import math
 import os
+import time
 from importlib import resources
 from pathlib import Path
 
@@ -97,8 +98,7 @@ class Trainer:
         self.modality, self.arch, self.progress = modality, arch, progress
         self.size = (int(cfg["input"]["width"]), int(cfg["input"]["height"]))
         calib = calibration(self.dataset)
-        self.camera = calib.rgb
-        self.K_in, self.scale = input_camera(calib.rgb, self.size)
+        self.K_in, _ = input_camera(calib.rgb, self.size)
         self.seqs: list[Sequence] = [load_sequence(self.dataset, s, self.size) for s in train]
         self.fingerprint = fingerprint(self.dataset, train, self.size)
         from labkit.cad import load_cad
@@ -129,22 +129,70 @@ class Trainer:
         self.weights = {"s1": L.UncertaintyWeights(2), "s2": L.UncertaintyWeights(2)}
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.out / "checkpoint.pt"
+        self._cache: list[tuple[torch.Tensor, np.ndarray]] | None = None
 
     # -- batches ---------------------------------------------------------------------------
-    def _sample(self, si: int, i: int, rng, aug: bool, T_override=None):
+    def _sample(self, si: int, i: int, rng, aug: bool, scale: float | None = None):
         s = self.seqs[si]
-        T = s.T_ct[i] if T_override is None else T_override
-        rgb, lwir = s.rgb[i], s.lwir[i]
+        T, rgb, lwir = s.T_ct[i], s.rgb[i], s.lwir[i]
         if aug:
-            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng)
+            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng, scale)
         return rgb, lwir, T
 
-    def _frame_batch(self, items, rng, aug: bool):
-        rgb, lwir, T = zip(*(self._sample(si, i, rng, aug) for si, i in items), strict=True)
-        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None]
-        T = np.stack(T)
-        return x, torch.tensor(T[:, :3, 3], dtype=torch.float32)[:, None], \
-            torch.tensor(geo.matrix_to_sixd(T[:, :3, :3]), dtype=torch.float32)[:, None]
+    def _frame_batch(self, items, rng, aug: bool, scales=None):
+        """Images (B, 1, C, H, W) and labels T_ct (B, 4, 4) of (sequence, frame) items."""
+        scales = [None] * len(items) if scales is None else scales
+        rgb, lwir, T = zip(*(self._sample(si, i, rng, aug, z) for (si, i), z in
+                             zip(items, scales, strict=True)), strict=True)
+        return to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None], np.stack(T)
+
+    @staticmethod
+    def _labels(T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., 4, 4) T_ct -> positions (..., 3) and 6D rotations (..., 6), float32."""
+        return (torch.tensor(T[..., :3, 3], dtype=torch.float32),
+                torch.tensor(geo.matrix_to_sixd(T[..., :3, :3]), dtype=torch.float32))
+
+    # -- frozen-CNN feature cache ----------------------------------------------------------
+    def _cnn_frozen(self, stage: str) -> bool:
+        return self.model.rnn is not None and (
+            stage == "s2_rnn" or (stage == "s3" and not self.cfg["stage3"].get("train_cnn",
+                                                                                 False)))
+
+    @torch.no_grad()
+    def _feature_cache(self) -> list[tuple[torch.Tensor, np.ndarray]]:
+        """Per sequence: CNN features (copies, N, F) float32 and labels (copies, N, 4, 4).
+        Copy 0 is the clean frame, copies 1.. are augmented (``stage2.feature_copies``).  A
+        copy's zoom varies slowly along the sequence (a sinusoid of random phase and period),
+        so each copy is a plausible capture with another range profile, not frame-to-frame
+        jumps in range that no real sequence has.  While the CNN is frozen its features
+        never change, so the recurrent stages train on these instead of re-running the CNN:
+        hundreds of times cheaper per step, which is what lets the LSTM see enough windows
+        on a CPU."""
+        if self._cache is not None:
+            return self._cache
+        copies = 1 + int(self.cfg["stage2"].get("feature_copies", 4))
+        rng = np.random.default_rng([self.cfg.get("seed", 0), 7919])
+        self.model.cnn.eval()
+        cache = []
+        z = float(self.cfg["augment"].get("zoom", 0.0))
+        for si, s in enumerate(self.seqs):
+            feats, labels = [], []
+            for c in range(copies):
+                f_c, T_c = [], []
+                period = rng.uniform(50, 300)
+                log_s = np.log1p(z) * rng.uniform(0.3, 1.0) * np.sin(
+                    2 * np.pi * np.arange(len(s)) / period + rng.uniform(0, 2 * np.pi))
+                for a in range(0, len(s), 64):
+                    idx = range(a, min(a + 64, len(s)))
+                    x, T = self._frame_batch([(si, i) for i in idx], rng, aug=c > 0,
+                                             scales=[float(np.exp(log_s[i])) for i in idx])
+                    f_c.append(self.model.cnn(x[:, 0]))
+                    T_c.append(T)
+                feats.append(torch.cat(f_c))
+                labels.append(np.concatenate(T_c))
+            cache.append((torch.stack(feats), np.stack(labels)))
+        self._cache = cache
+        return cache
 
     # -- stage runners ---------------------------------------------------------------------
     def _scheduler(self, opt, kind: str, steps: int, stage_cfg: dict):
@@ -182,15 +230,14 @@ class Trainer:
             return math.ceil(len(self.s1_idx) / c["stage1"]["batch"])
         if stage == "s2_cnn":
             return math.ceil(len(self.frames) / c["stage2"]["batch"])
-        return max(1, math.ceil(len(self.frames) / (c["stage2"]["batch"] *
+        return max(1, math.ceil(len(self.frames) / (self._chunks_per_step() *
                                                     np.mean(c["stage2"]["chunk_lengths"]))))
 
     def _epoch(self, stage: str, epoch: int, opt, sched) -> dict:
         rng = np.random.default_rng([self.cfg.get("seed", 0), STAGES.index(stage), epoch])
         m = self.model
         m.train()
-        frozen_cnn = stage == "s2_rnn" or (stage == "s3" and m.rnn is not None and
-                                           not self.cfg["stage3"].get("train_cnn", False))
+        frozen_cnn = self._cnn_frozen(stage)
         if frozen_cnn:
             m.cnn.eval()  # frozen: batch-norm statistics stay as trained
         totals: dict = {}
@@ -228,13 +275,15 @@ class Trainer:
             pick = rng.integers(0, len(self.s1_idx), b)
             # s1_idx indexes the training frames in the order of self.frames.
             items = [self.frames[j] for j in self.s1_idx[pick]]
-            x, t, _ = self._frame_batch(items, rng, aug=True)
+            x, T = self._frame_batch(items, rng, aug=True)
+            t, _ = self._labels(T[:, None])
             labels = torch.tensor(self.s1_labels[pick], dtype=torch.long)[:, None]
             out = self.model(x, head="cls")
             return L.stage1_loss(out["logits"], labels, out["t"], t, self.weights["s1"])
         b = self.cfg["stage2"]["batch"]
         items = [self.frames[j] for j in rng.integers(0, len(self.frames), b)]
-        x, t, r6 = self._frame_batch(items, rng, aug=True)
+        x, T = self._frame_batch(items, rng, aug=True)
+        t, r6 = self._labels(T[:, None])
         out = self.model(x, head="cnn")
         return L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
 
@@ -255,30 +304,38 @@ class Trainer:
     def _sequence_step(self, stage: str, rng, frozen_cnn: bool):
         c = self.cfg["stage2"]
         length = int(rng.choice(c["chunk_lengths"]))
-        chunks = [self._chunk(rng, length) for _ in range(max(1, c["batch"] // 4))]
+        chunks = [self._chunk(rng, length) for _ in range(self._chunks_per_step())]
         length = min(ch[2] for ch in chunks)
         win, stride = int(c["window"]), int(c["stride"])
+        B = len(chunks)
+        cache = self._feature_cache() if frozen_cnn else None
+        if cache is not None:
+            copies = [int(rng.integers(0, len(cache[si][0]))) for si, _, _ in chunks]
         state = None
         total, parts_sum, n = 0.0, {}, 0
         for w0 in range(0, max(1, length - win + 1), stride):
-            items = [(si, st + w0 + k) for si, st, _ in chunks for k in range(win)]
-            aug = not frozen_cnn
-            x, t, r6 = self._frame_batch(items, rng, aug=aug)
-            B = len(chunks)
-            x = x.view(B, win, *x.shape[2:])
-            t, r6 = t.view(B, win, 3), r6.view(B, win, 6)
-            if frozen_cnn:
-                with torch.no_grad():
-                    feats = self.model.features(x)
-                out = self.model(features=feats, state=state, keep_state_at=stride)
+            if cache is not None:
+                # Each chunk from one copy: clean or one of its augmented versions.
+                feats, T = [], []
+                for (si, st, _), copy in zip(chunks, copies, strict=True):
+                    f_all, T_all = cache[si]
+                    frames = np.arange(st + w0, st + w0 + win)
+                    feats.append(f_all[copy, frames])
+                    T.append(T_all[copy, frames])
+                out = self.model(features=self.model.dropout(torch.stack(feats)), state=state,
+                                 keep_state_at=stride)
+                t, r6 = self._labels(np.stack(T))
             else:
-                out = self.model(x, state=state, keep_state_at=stride)
+                items = [(si, st + w0 + k) for si, st, _ in chunks for k in range(win)]
+                x, T = self._frame_batch(items, rng, aug=True)
+                out = self.model(x.view(B, win, *x.shape[2:]), state=state,
+                                 keep_state_at=stride)
+                t, r6 = self._labels(T.reshape(B, win, 4, 4))
             if stage == "s2_rnn":
                 loss, parts = L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
             else:
                 loss, parts = L.stage3_loss(out["r6"], out["t"], r6, t, self.keypoints,
-                                            self.camera.K, self.camera.dist,
-                                            torch.tensor(self.scale, dtype=torch.float32))
+                                            self.K_in)
             kept = out.get("kept")
             state = None if kept is None else [(h.detach(), cc.detach()) for h, cc in kept]
             total = total + loss
@@ -287,23 +344,31 @@ class Trainer:
                 parts_sum[k] = parts_sum.get(k, 0.0) + v
         return total / n, {k: v / n for k, v in parts_sum.items()}
 
+    def _chunks_per_step(self) -> int:
+        return int(self.cfg["stage2"].get("chunks", max(1, self.cfg["stage2"]["batch"] // 4)))
+
     @torch.no_grad()
     def validate(self, stage: str) -> dict:
         """Mean position error (m) and attitude error (deg) on the held-out tails, through
         the heads the stage trains (Stage 1: position only), each tail run statefully from
         its first frame."""
-        from chinet.predict import predict_frames
+        from chinet.predict import outputs_to_poses, predict_frames
 
         m = self.model
         m.eval()
         head = {"s1": "cls", "s2_cnn": "cnn"}.get(stage, m.default_head)
+        cache = self._feature_cache() if self._cnn_frozen(stage) else None
         dt, dq = [], []
-        for s in self.seqs:
+        for si, s in enumerate(self.seqs):
             a = self.split[s.name]
             if a >= len(s):
                 continue
-            x = to_tensor(s.rgb[a:], s.lwir[a:], self.modality)
-            T_hat = predict_frames(m, x, head=head)
+            if cache is not None:
+                o = m(features=cache[si][0][0, a:][None])
+                T_hat = outputs_to_poses(o["t"][0], o["r6"][0])
+            else:
+                T_hat = predict_frames(m, to_tensor(s.rgb[a:], s.lwir[a:], self.modality),
+                                       head=head)
             ok = s.valid[a:]
             dt.append(np.linalg.norm(T_hat[ok, :3, 3] - s.T_ct[a:][ok, :3, 3], axis=1))
             R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ s.T_ct[a:][ok, :3, :3]
@@ -355,8 +420,10 @@ class Trainer:
                 e0 = start_epoch
                 ckpt = None
             for epoch in range(e0, epochs):
+                t0 = time.perf_counter()
                 metrics = self._epoch(stage, epoch, opt, sched)
                 metrics.update(self.validate(stage))
+                metrics["seconds"] = time.perf_counter() - t0
                 metrics.update(stage=stage, epoch=epoch + 1, lr=opt.param_groups[0]["lr"],
                                s_weights=[float(v) for w in self.weights.values()
                                           for v in w.s.detach()])
@@ -404,8 +471,11 @@ class Trainer:
     def _log(self, metrics: dict) -> None:
         path = self.out / "metrics.csv"
         keys = ["stage", "epoch", "lr", "loss", "ce", "pos_rel", "rot6", "pos_m", "reproj_px",
-                "val_pos_m", "val_att_deg", "s_weights"]
+                "val_pos_m", "val_att_deg", "s_weights", "seconds"]
         new = not path.is_file()
+        if not new:  # a resumed run keeps the columns its file started with
+            with path.open(newline="") as f:
+                keys = next(csv.reader(f), keys) or keys
         with path.open("a", newline="") as f:
             w = csv.DictWriter(f, keys, extrasaction="ignore")
             if new:

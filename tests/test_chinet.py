@@ -7,12 +7,13 @@ import pytest
 import torch
 
 from chinet import ChiNetError
-from chinet.augment import perturb_rotation, rotation_homography
+from chinet.augment import perturb_rotation, rotation_homography, zoom
+from chinet.data import to_tensor
 from chinet.losses import UncertaintyWeights, stage2_loss
 from chinet.model import ChiNet, LNLSTMCell, NetConfig
 from chinet.predict import Predictor, outputs_to_poses
 from chinet.train import Trainer, load_checkpoint, load_config, stage_list
-from chinet.viewsphere import balanced_plan, viewsphere_cells
+from chinet.viewsphere import balanced_plan, viewing_directions, viewsphere_cells
 from labkit import geometry as geo
 
 TINY = NetConfig(width=0.125, hidden=16, n_classes=5)
@@ -111,6 +112,24 @@ def test_rotation_augmentation_keeps_labels_consistent():
     assert abs(xs.mean() - c[0] / c[2]) < 1.0 and abs(ys.mean() - c[1] / c[2]) < 1.0
 
 
+def test_zoom_augmentation_moves_the_target_along_its_line_of_sight():
+    """Exact for a flat target facing the camera: the new label projects every point to
+    u0 + s (u - u0), and the warped image agrees; the viewing direction is unchanged."""
+    K = np.array([[100.0, 0, 31.5], [0, 100, 23.5], [0, 0, 1]])
+    T = geo.make_transform(np.eye(3), [0.1, -0.05, 2.0])
+    pts = np.random.default_rng(5).uniform(-0.2, 0.2, (10, 3)) * [1, 1, 0]
+    img = np.zeros((48, 64, 3), np.uint8)
+    u0 = K @ (T[:3, 3] / T[2, 3])
+    img[int(u0[1]) - 4:int(u0[1]) + 4, int(u0[0]) - 4:int(u0[0]) + 4] = 255
+    s = 1.5
+    rgb, _, T2 = zoom(img, np.zeros((48, 64), np.uint16), T, K, s)
+    uv = geo.project_points(geo.transform_points(T, pts), K)
+    uv2 = geo.project_points(geo.transform_points(T2, pts), K)
+    np.testing.assert_allclose(uv2, u0[:2] + s * (uv - u0[:2]), atol=1e-9)
+    np.testing.assert_allclose(viewing_directions(T2[None]), viewing_directions(T[None]))
+    assert abs((rgb[..., 0] > 128).sum() / (img[..., 0] > 128).sum() - s * s) < 0.3
+
+
 def test_viewsphere_balanced_plan():
     rng = np.random.default_rng(4)
     ang = rng.uniform(0, 2 * np.pi, 400)
@@ -182,3 +201,45 @@ def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):
     r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "nope", "--out",
                  str(tmp_path / "x")])
     assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_export_matches_the_streaming_predictor(trainable, tmp_path, fmt):
+    """The exported step, driven by hand with its state carried, reproduces Predictor.step
+    frame by frame on real frames (an independent path through the same weights)."""
+    from chinet.cli import export_main
+    from chinet.data import load_sequence
+
+    cfg = load_config("tiny", {"stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1})
+    Trainer(trainable, ["00"], cfg, tmp_path / "run", progress=False).run(
+        stage_list("2", "drcnn"))
+    ckpt = tmp_path / "run" / "model.pt"
+    out = tmp_path / f"model.{fmt}"
+    assert export_main(["--checkpoint", str(ckpt), "--format", fmt, "--out", str(out)]) == 0
+    p = Predictor(ckpt)
+    seq = load_sequence(trainable, "03", tuple(p.size))
+    x = to_tensor(seq.rgb[:5], seq.lwir[:5], "rgbt")
+    hidden, layers = p.model.rnn.hidden, len(p.model.rnn.cells)
+    h = c = np.zeros((layers, 1, hidden), np.float32)
+    if fmt == "torchscript":
+        step = torch.jit.load(str(out))
+
+        def run(img, h, c):
+            return [o.detach().numpy() for o in step(torch.from_numpy(img), torch.from_numpy(h),
+                                            torch.from_numpy(c))]
+    else:
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+
+        def run(img, h, c):
+            return sess.run(None, {"image": img, "h": h, "c": c})
+    for k in range(5):
+        t, r6, h, c = run(x[k:k + 1].numpy(), h, c)
+        T = p.step(seq.rgb[k], seq.lwir[k])
+        np.testing.assert_allclose(t[0], T[:3, 3], atol=1e-4)
+        np.testing.assert_allclose(geo.sixd_to_matrix(r6[0].astype(np.float64)), T[:3, :3],
+                                   atol=1e-4)
+    assert export_main(["--checkpoint", str(tmp_path / "none.pt"), "--out",
+                        str(tmp_path / "x.ts")]) == 2
+    assert not (tmp_path / "x.ts").exists()

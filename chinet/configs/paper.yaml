@@ -5,6 +5,6 @@ net: {width: 1.0, hidden: 1000, lstm_layers: 2, dropout: 0.2, zoneout_h: 0.15, z
 stage1: {epochs: 100, samples: 10000, az_step: 20, el_step: 20, depth_bins: 5, batch: 128, lr: 0.001, cycles: 5}
 stage2: {epochs_cnn: 100, epochs_rnn: 100, batch: 128, lr: 0.001, cycles: 5, window: 8, stride: 4, chunk_lengths: [64, 128, 256, 512]}
 stage3: {epochs: 66, lr: 0.0001, step_every: 9, gamma: 0.5, patience: 10, train_cnn: true}
-augment: {brightness: 0.2, contrast: 0.2, blur_p: 0.3, noise: 0.02, dropout_p: 0.01, rot_deg: 3.0}
+augment: {zoom: 0.3, brightness: 0.2, contrast: 0.2, blur_p: 0.3, noise: 0.02, dropout_p: 0.01, rot_deg: 3.0}
 val_fraction: 0.15
 seed: 0
