@@ -105,8 +105,51 @@ def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
             "lwir_views": len(report["lwir"]["per_view_rms_px"])}
 
 
+def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
+    """Seconds to parse a Motive export of ``rows`` frames with 3 rigid bodies (4 rigid-body
+    markers each, 59 columns, millimetres, some occlusion gaps) with ``read_motive_csv``, and
+    with a plain csv-module reader (csv.reader + float per cell) of the same file."""
+    import csv
+    import tempfile
+    from pathlib import Path
+
+    from labkit.motive import RigidBodyTrack, read_motive_csv, write_motive_csv
+
+    rng = np.random.default_rng(0)
+    t = np.arange(rows) / 120.0
+    bodies = []
+    for name in ("Jason1", "CameraRig", "CalibBoard"):
+        q = rng.normal(size=(rows, 4))
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        pos = rng.uniform(-2, 2, (rows, 3))
+        gaps = rng.integers(0, rows - 50, 20)
+        for g in gaps:
+            q[g:g + 40], pos[g:g + 40] = np.nan, np.nan
+        markers = {f"Marker{k}": pos + rng.normal(0, 0.05, 3) for k in range(1, 5)}
+        bodies.append(RigidBodyTrack(name, pos, q, markers))
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "take.csv"
+        write_motive_csv(path, t, bodies, {}, 120.0, "bench", "2026-12-12 06.00.00.000 PM")
+        size_mb = path.stat().st_size / 1e6
+        t0 = time.perf_counter()
+        take = read_motive_csv(path)
+        ours = time.perf_counter() - t0
+        assert len(take.time) == rows and len(take.rigid_bodies) == 3
+        t0 = time.perf_counter()
+        with path.open(newline="") as f:
+            reader = csv.reader(f)
+            for _ in range(7):
+                next(reader)
+            plain = [[float(c) if c else np.nan for c in r] for r in reader]
+        plain_s = time.perf_counter() - t0
+        assert len(plain) == rows
+    return {"rows": rows, "file_mb": size_mb, "read_motive_csv_s": ours,
+            "plain_csv_module_s": plain_s, "speedup": plain_s / ours}
+
+
 BENCHMARKS: dict[str, Callable[..., dict[str, float]]] = {
-    "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate}
+    "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
+    "mocap": bench_mocap}
 
 
 def main(argv=None) -> int:

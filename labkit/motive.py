@@ -32,6 +32,36 @@ from labkit.fileio import atomic_path
 log = logging.getLogger(__name__)
 
 LENGTH_UNITS = {"Meters": 1.0, "Centimeters": 0.01, "Millimeters": 0.001}
+EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+
+
+def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
+    """(N, 3) Motive Euler columns (rotation about X, Y, Z in that column order, degrees;
+    intrinsic, applied in ``order``) -> (N, 4) (w, x, y, z); NaN rows stay NaN."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.full((len(angles_deg), 4), np.nan)
+    ok = np.isfinite(angles_deg).all(1)
+    if ok.any():
+        idx = ["XYZ".index(a) for a in order]
+        xyzw = Rotation.from_euler(order, angles_deg[ok][:, idx], degrees=True).as_quat()
+        out[ok] = xyzw[:, [3, 0, 1, 2]]
+    return out
+
+
+def quat_to_euler(quat: np.ndarray, order: str) -> np.ndarray:
+    """Inverse of :func:`euler_to_quat`: (N, 4) (w, x, y, z) -> (N, 3) degrees in X, Y, Z
+    column order."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.full((len(quat), 3), np.nan)
+    ok = np.isfinite(quat).all(1)
+    if ok.any():
+        ang = Rotation.from_quat(quat[ok][:, [1, 2, 3, 0]]).as_euler(order, degrees=True)
+        cols = np.empty_like(ang)
+        cols[:, ["XYZ".index(a) for a in order]] = ang
+        out[ok] = cols
+    return out
 
 
 @dataclass
@@ -83,16 +113,14 @@ class MotiveTake:
 # ---------------------------------------------------------------------------------------------
 # Writer
 # ---------------------------------------------------------------------------------------------
-def _fmt(v: float) -> str:
-    return "" if not np.isfinite(v) else f"{v:.6f}"
-
-
 def write_motive_csv(path: str | Path, time: np.ndarray, bodies: list[RigidBodyTrack],
                      markers: dict[str, np.ndarray], frame_rate: float, take_name: str,
-                     start_time: str, unit: str = "Millimeters") -> None:
-    """Write a Format Version 1.23 export (quaternion rotations, Global space), atomically.
+                     start_time: str, unit: str = "Millimeters",
+                     rotation: str = "Quaternion") -> None:
+    """Write a Format Version 1.23 export (Global space), atomically.
 
     time: (N,) s; bodies/markers in metres, Motive world (Y up); NaN -> blank cell.
+    rotation: 'Quaternion' (X, Y, Z, W columns) or an Euler order (three angle columns).
     """
     scale = 1.0 / LENGTH_UNITS[unit]
     n = len(time)
@@ -100,17 +128,20 @@ def write_motive_csv(path: str | Path, time: np.ndarray, bodies: list[RigidBodyT
             "Capture Frame Rate", f"{frame_rate:.6f}", "Export Frame Rate", f"{frame_rate:.6f}",
             "Capture Start Time", start_time, "Capture Start Frame", "0",
             "Total Frames in Take", str(n), "Total Exported Frames", str(n),
-            "Rotation Type", "Quaternion", "Length Units", unit, "Coordinate Space", "Global"]
+            "Rotation Type", rotation, "Length Units", unit, "Coordinate Space", "Global"]
+    n_rot = 4 if rotation == "Quaternion" else 3
     types, names, ids, kinds, axes, cols = [], [], [], [], [], []
     for b_i, b in enumerate(bodies):
         rb_id = f"{0xA000 + b_i:032X}"
-        types += ["Rigid Body"] * 7
-        names += [b.name] * 7
-        ids += [rb_id] * 7
-        kinds += ["Rotation"] * 4 + ["Position"] * 3
-        axes += ["X", "Y", "Z", "W", "X", "Y", "Z"]
+        types += ["Rigid Body"] * (n_rot + 3)
+        names += [b.name] * (n_rot + 3)
+        ids += [rb_id] * (n_rot + 3)
+        kinds += ["Rotation"] * n_rot + ["Position"] * 3
+        axes += ["X", "Y", "Z", "W"][:n_rot] + ["X", "Y", "Z"]
         q = b.quat
-        cols += [q[:, 1], q[:, 2], q[:, 3], q[:, 0]] + [b.position[:, k] * scale for k in range(3)]
+        rot = [q[:, 1], q[:, 2], q[:, 3], q[:, 0]] if n_rot == 4 else list(
+            quat_to_euler(q, rotation).T)
+        cols += rot + [b.position[:, k] * scale for k in range(3)]
         for m_name, m in b.markers.items():
             types += ["Rigid Body Marker"] * 3
             names += [f"{b.name}:{m_name}"] * 3
@@ -125,7 +156,11 @@ def write_motive_csv(path: str | Path, time: np.ndarray, bodies: list[RigidBodyT
         kinds += ["Position"] * 3
         axes += ["X", "Y", "Z"]
         cols += [m[:, k] * scale for k in range(3)]
-    data = np.stack(cols, axis=1) if cols else np.zeros((n, 0))
+    import pandas as pd
+
+    data = pd.DataFrame({"frame": np.arange(n), "time": np.asarray(time, np.float64)})
+    data = pd.concat([data, pd.DataFrame(np.stack(cols, axis=1) if cols else
+                                         np.zeros((n, 0)))], axis=1)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\r\n")
     w.writerow(head)
@@ -135,8 +170,8 @@ def write_motive_csv(path: str | Path, time: np.ndarray, bodies: list[RigidBodyT
     w.writerow(["", "ID", *ids])
     w.writerow(["", "", *kinds])
     w.writerow(["Frame", "Time (Seconds)", *axes])
-    for i in range(n):
-        w.writerow([str(i), f"{time[i]:.6f}", *(_fmt(v) for v in data[i])])
+    data.to_csv(buf, header=False, index=False, float_format="%.6f", na_rep="",
+                lineterminator="\r\n")
     with atomic_path(path) as tmp:
         tmp.write_text(buf.getvalue(), encoding="utf-8")
 
@@ -151,19 +186,69 @@ def _find_row(rows: list[list[str]], label: str, col: int) -> int:
     return -1
 
 
+def _numeric_fast(body: bytes, ncol: int) -> np.ndarray | None:
+    """The data block through pandas' C parser, or None when a row needs the careful path
+    (quotes, a wrong cell count, a non-numeric cell): that path finds and names the line."""
+    if b'"' in body:
+        return None
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(io.BytesIO(body), header=None, names=range(ncol), dtype=np.float64,
+                         engine="c", skip_blank_lines=True, na_values=[""],
+                         keep_default_na=False)
+    except (ValueError, pd.errors.ParserError):
+        return None  # a non-numeric cell, or a row with too many cells
+    # pandas pads short rows with NaN; no row is longer (it would have raised), so the
+    # comma total shows whether any is shorter.
+    if body.count(b",") != len(df) * (ncol - 1):
+        return None
+    return df.to_numpy(dtype=np.float64)
+
+
+def _numeric_careful(path: Path, lines: list[str], ncol: int, first_line: int) -> np.ndarray:
+    rows = list(csv.reader(lines))
+    bad = [i for i, r in enumerate(rows) if len(r) != ncol]
+    if bad:
+        raise LabkitError(f"{path}: line {first_line + bad[0]} has {len(rows[bad[0]])} cells, "
+                          f"the header has {ncol}")
+    try:
+        return np.array([[float(c) if c.strip() else np.nan for c in r] for r in rows],
+                        dtype=np.float64).reshape(len(rows), ncol)
+    except ValueError as e:
+        raise LabkitError(f"{path}: non-numeric cell in the data ({e})") from None
+
+
 def read_motive_csv(path: str | Path) -> MotiveTake:
-    """Parse a Motive CSV export (quaternion rotations) into metres and (w, x, y, z).
+    """Parse a Motive CSV export into metres and (w, x, y, z) quaternions.
 
     Header rows are found by their content (Type / Name / ID / Frame rows), not by position.
-    Blank cells become NaN; a truncated last line is dropped with a warning.
+    Rotation Type Quaternion (X, Y, Z, W columns) or Euler (XYZ, XZY, YXZ, YZX, ZXY, ZYX:
+    three angles in degrees, read as intrinsic rotations in that order, as OptiTrack's NatNet
+    samples compute them).  Length Units Meters / Centimeters / Millimeters.  Blank cells
+    become NaN; a truncated last line is dropped with a warning.  Large exports go through
+    pandas' C parser (1e6 rows in a few seconds); a file it cannot vouch for is re-read
+    line by line so the error names the line.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as e:
+        data = path.read_bytes()
+    except OSError as e:
         raise LabkitError(f"{path}: cannot read ({e})") from None
-    lines = text.splitlines()
-    head_rows = list(csv.reader(lines[:12]))
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    head_end = 0
+    for _ in range(12):
+        nxt = data.find(b"\n", head_end)
+        if nxt < 0:
+            head_end = len(data)
+            break
+        head_end = nxt + 1
+    try:
+        head_lines = data[:head_end].decode("utf-8").splitlines()
+    except UnicodeDecodeError as e:
+        raise LabkitError(f"{path}: cannot read the header as UTF-8 ({e})") from None
+    head_rows = list(csv.reader(head_lines))
     if not head_rows or not head_rows[0] or head_rows[0][0].strip() != "Format Version":
         raise LabkitError(f"{path}: not a Motive CSV export (first cell is not "
                           "'Format Version')")
@@ -180,9 +265,10 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
                           "Centimeters or Millimeters); without it positions are ambiguous")
     if unit not in LENGTH_UNITS:
         raise LabkitError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
-    if header.get("Rotation Type", "Quaternion") != "Quaternion":
-        raise LabkitError(f"{path}: Rotation Type {header['Rotation Type']!r}: only quaternion "
-                          "exports are read in this version")
+    rotation = header.get("Rotation Type", "Quaternion")
+    if rotation != "Quaternion" and rotation not in EULER_ORDERS:
+        raise LabkitError(f"{path}: Rotation Type {rotation!r} is neither Quaternion nor an "
+                          f"Euler order ({', '.join(EULER_ORDERS)})")
     scale = LENGTH_UNITS[unit]
     types, names = head_rows[r_type], head_rows[r_name]
     axes = head_rows[r_frame]
@@ -191,45 +277,61 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
         if len(head_rows[r]) != ncol:
             raise LabkitError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
                               f"Frame line has {ncol}: the columns cannot be assigned")
-    body = [ln for ln in lines[r_frame + 1:] if ln.strip()]
-    rows = list(csv.reader(body))
-    if rows and len(rows[-1]) < ncol:
+    # Byte offset of the first data line.
+    off = 0
+    for _ in range(r_frame + 1):
+        off = data.find(b"\n", off) + 1
+    body = data[off:] if off > 0 else b""
+    first_line = r_frame + 2
+    # A truncated last line (an export cut short) is dropped.
+    tail = body.rstrip(b"\r\n")
+    last_nl = tail.rfind(b"\n")
+    last = tail[last_nl + 1:].decode("utf-8", "replace")
+    if last.strip() and len(next(csv.reader([last]))) < ncol:
         log.warning("%s: last line is truncated (%d of %d cells); dropped", path,
-                    len(rows[-1]), ncol)
-        rows = rows[:-1]
-    bad = [i for i, r in enumerate(rows) if len(r) != ncol]
-    if bad:
-        raise LabkitError(f"{path}: line {r_frame + 2 + bad[0]} has {len(rows[bad[0]])} cells, "
-                          f"the header has {ncol}")
-    try:
-        arr = np.array([[float(c) if c.strip() else np.nan for c in r] for r in rows],
-                       dtype=np.float64).reshape(len(rows), ncol)
-    except ValueError as e:
-        raise LabkitError(f"{path}: non-numeric cell in the data ({e})") from None
+                    len(next(csv.reader([last]))), ncol)
+        body = tail[:last_nl + 1]
+    arr = _numeric_fast(body, ncol)
+    if arr is None:
+        try:
+            lines = [ln for ln in body.decode("utf-8").splitlines() if ln.strip()]
+        except UnicodeDecodeError as e:
+            raise LabkitError(f"{path}: the data is not UTF-8 text ({e})") from None
+        arr = _numeric_careful(path, lines, ncol, first_line)
     if np.isinf(arr).any():
         i = int(np.argwhere(np.isinf(arr))[0, 0])
-        raise LabkitError(f"{path}: line {r_frame + 2 + i} has an infinite value")
+        raise LabkitError(f"{path}: line {first_line + i} has an infinite value")
     bad = np.flatnonzero(~np.isfinite(arr[:, :2]).all(1))
     if bad.size:
-        raise LabkitError(f"{path}: line {r_frame + 2 + bad[0]} has no frame number or time")
+        raise LabkitError(f"{path}: line {first_line + bad[0]} has no frame number or time")
     bodies: dict[str, RigidBodyTrack] = {}
     markers: dict[str, np.ndarray] = {}
     c = 2
     while c < ncol:
         kind = types[c].strip() if c < len(types) else ""
         name = names[c].strip() if c < len(names) else ""
-        if kind == "Rigid Body" and axes[c:c + 7] == ["X", "Y", "Z", "W", "X", "Y", "Z"]:
-            q = arr[:, c:c + 4][:, [3, 0, 1, 2]]
-            norm = np.linalg.norm(q, axis=1)
-            bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
-            if bad.size:
-                raise LabkitError(f"{path}: line {r_frame + 2 + bad[0]}: rigid body {name!r} "
-                                  f"has a quaternion of norm {norm[bad[0]]:.4f}, not 1")
-            pos = arr[:, c + 4:c + 7] * scale
+        if kind == "Rigid Body" and name not in bodies:
+            n_rot = 4 if rotation == "Quaternion" else 3
+            if axes[c:c + n_rot + 3] != (["X", "Y", "Z", "W"] if n_rot == 4 else
+                                         ["X", "Y", "Z"]) + ["X", "Y", "Z"]:
+                raise LabkitError(f"{path}: the columns of rigid body {name!r} do not match "
+                                  f"Rotation Type {rotation} (axes "
+                                  f"{','.join(axes[c:c + n_rot + 3])})")
+            if n_rot == 4:
+                q = arr[:, c:c + 4][:, [3, 0, 1, 2]]
+                norm = np.linalg.norm(q, axis=1)
+                bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
+                if bad.size:
+                    raise LabkitError(f"{path}: line {first_line + bad[0]}: rigid body "
+                                      f"{name!r} has a quaternion of norm {norm[bad[0]]:.4f}, "
+                                      "not 1")
+            else:
+                q = euler_to_quat(arr[:, c:c + 3], rotation)
+            pos = arr[:, c + n_rot:c + n_rot + 3] * scale
             lost = ~(np.isfinite(q).all(1) & np.isfinite(pos).all(1))
             q[lost], pos[lost] = np.nan, np.nan  # a partly blank row is an occlusion
             bodies[name] = RigidBodyTrack(name, pos, q)
-            c += 7
+            c += n_rot + 3
         elif kind in ("Rigid Body Marker", "Marker") and axes[c:c + 3] == ["X", "Y", "Z"]:
             pos = arr[:, c:c + 3] * scale
             if kind == "Marker":

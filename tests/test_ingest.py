@@ -220,3 +220,37 @@ def test_mocap_info_cli():
     r = run_cli(["labkit.cli", "mocap", "info", str(REAL)])
     assert r.returncode == 0
     assert "rigid body Left: 4 markers" in r.stdout and "120 Hz" in r.stdout
+
+
+@pytest.mark.parametrize("order", ["XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"])
+def test_euler_exports_read_as_intrinsic_rotations(tmp_path, order):
+    """Euler columns hold the angles about X, Y, Z (degrees); the rotation applies them
+    intrinsically in the stated order: R = R_a1(t1) R_a2(t2) R_a3(t3), built here by hand."""
+    from labkit.motive import RigidBodyTrack, write_motive_csv
+
+    def axis_rot(axis, deg):
+        v = np.zeros(3)
+        v["XYZ".index(axis)] = np.radians(deg)
+        return geo.axis_angle_to_matrix(v)
+
+    angles = np.array([[10.0, -35.0, 60.0], [-120.0, 20.0, 5.0], [0.0, 0.0, 0.0]])
+    R = np.stack([axis_rot(order[0], a["XYZ".index(order[0])]) @
+                  axis_rot(order[1], a["XYZ".index(order[1])]) @
+                  axis_rot(order[2], a["XYZ".index(order[2])]) for a in angles])
+    q = geo.matrix_to_quat(R)
+    pos = np.array([[0.1, 0.2, 0.3], [np.nan] * 3, [1.0, -2.0, 0.5]])
+    q[1] = np.nan
+    path = tmp_path / "euler.csv"
+    write_motive_csv(path, np.arange(3) / 120, [RigidBodyTrack("Jason1", pos, q)], {}, 120.0,
+                     "t", "2026-12-12 06.00.00.000 PM", unit="Centimeters", rotation=order)
+    assert f"Rotation Type,{order}" in path.read_text()
+    b = read_motive_csv(path).rigid_body("Jason1")
+    ok = [0, 2]
+    np.testing.assert_allclose(geo.quat_to_matrix(b.quat[ok]), R[ok], atol=1e-6)
+    np.testing.assert_allclose(b.position[ok], pos[ok], atol=1e-8)
+    assert not b.valid[1]
+    # Euler columns under a quaternion header are refused, naming the rigid body.
+    text = path.read_text().replace(f"Rotation Type,{order}", "Rotation Type,Quaternion")
+    path.write_text(text)
+    with pytest.raises(LabkitError, match="Jason1"):
+        read_motive_csv(path)
