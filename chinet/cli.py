@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,6 +27,7 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--arch", default="drcnn", choices=["drcnn", "cnn"])
     ap.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
     ap.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    ap.add_argument("--device", help="auto (default: CUDA when present), cpu, cuda[:N]")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config entry, e.g. --set stage1.epochs=3 (repeatable)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -46,10 +48,24 @@ def _train(argv: Sequence[str] | None) -> int:
         import yaml
 
         overrides[key] = yaml.safe_load(value)
+    if args.device:
+        overrides["device"] = args.device
     cfg = load_config(args.config, overrides)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:  # started by torchrun: one process per device
+        import torch
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     trainer = Trainer(args.data, [s.strip() for s in args.train.split(",") if s.strip()], cfg,
                       args.out, args.modality, args.arch, progress=not args.quiet)
-    result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
+    try:
+        result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
+    finally:
+        if distributed:
+            dist.destroy_process_group()
+    if trainer.rank > 0:
+        return 0
     last = result["history"][-1] if result["history"] else {}
     print(f"wrote {result['model']}"
           + (f" (held-out: position {last['val_pos_m']:.3f} m, attitude "

@@ -33,7 +33,9 @@ LWIR_SCALE = 2000.0
 @dataclass
 class Sequence:
     """One sequence at input size.  rgb (N, H, W, 3) uint8 (RGB order); lwir (N, H, W)
-    uint16; T_ct (N, 4, 4) visible camera from target; t (N,) s; valid (N,) bool."""
+    uint16; T_ct (N, 4, 4) visible camera from target; t (N,) s; valid (N,) bool (a valid
+    pose and an image); has_image (N,) bool: a masked frame exists (``labkit mask`` skips
+    frames whose pose is invalid; their arrays are zeros and must not be fed to the LSTM)."""
 
     name: str
     rgb: np.ndarray
@@ -41,6 +43,7 @@ class Sequence:
     T_ct: np.ndarray
     t: np.ndarray
     valid: np.ndarray
+    has_image: np.ndarray
 
     def __len__(self) -> int:
         return len(self.t)
@@ -100,7 +103,7 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     idx = np.flatnonzero(have)
     for i, (a, b) in zip(idx, loaded, strict=True):
         rgb[i], lwir[i] = a, b
-    return Sequence(name, rgb, lwir, track.T_ct, track.t, valid)
+    return Sequence(name, rgb, lwir, track.T_ct, track.t, valid, have)
 
 
 def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:

@@ -94,6 +94,8 @@ class Darknet19(nn.Module):
         self.out_dim = cin
 
     def forward(self, x):
+        if x.is_cuda:  # NHWC convolutions (tensor cores); a no-op layout hint on the CPU
+            x = x.contiguous(memory_format=torch.channels_last)
         return self.features(x).mean(dim=(2, 3))
 
 

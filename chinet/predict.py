@@ -24,13 +24,15 @@ def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64,
     """Run a sequence (T, C, H, W) statefully from a reset state; returns (T, 4, 4) T_ct.
     head: the model's heads to read ('cls' gives positions with identity rotations)."""
     model.eval()
+    device = next(model.parameters()).device
     state, out = None, []
     for a in range(0, len(x), chunk):
-        o = model(x[None, a:a + chunk], state=state, head=head)
+        o = model(x[None, a:a + chunk].to(device), state=state, head=head)
         state = o["state"]
         r6 = o.get("r6")
         if r6 is None:
             r6 = torch.tensor([1.0, 0, 0, 0, 1.0, 0]).expand(*o["t"].shape[:-1], 6)
+        r6 = r6.float()
         out.append(outputs_to_poses(o["t"][0], r6[0]))
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
 

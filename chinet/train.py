@@ -14,6 +14,7 @@ RNG, config, data fingerprint); ``resume`` continues from it exactly.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import math
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 import yaml
 from tqdm import tqdm
 
@@ -105,7 +107,15 @@ class Trainer:
 
         cad_path = self.dataset / "cad" / "jason1.obj"
         cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
-        self.keypoints = torch.tensor(cad.keypoints, dtype=torch.float32)
+        # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
+        self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
+                                 if dist.is_available() and dist.is_initialized() else (0, 1))
+        self.device = resolve_device(cfg.get("device", "auto"))
+        if self.world > 1 and self.device.type == "cuda":
+            self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        # bfloat16 autocast on CUDA (no loss scaling needed); full precision on the CPU.
+        self.amp = self.device.type == "cuda" and bool(cfg.get("amp", True))
+        self.keypoints = torch.tensor(cad.keypoints, dtype=torch.float32, device=self.device)
         # Held-out tail of every training sequence (early stopping, validation metrics).
         vf = float(cfg.get("val_fraction", 0.15))
         self.split = {s.name: int(len(s) * (1 - vf)) for s in self.seqs}
@@ -125,8 +135,19 @@ class Trainer:
                "n_classes": int(len(self.classes))}
         self.net = net
         torch.manual_seed(cfg.get("seed", 0))
-        self.model = ChiNet(NetConfig(**net))
-        self.weights = {"s1": L.UncertaintyWeights(2), "s2": L.UncertaintyWeights(2)}
+        self.model = ChiNet(NetConfig(**net)).to(self.device)
+        if self.device.type == "cuda":
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.weights = {"s1": L.UncertaintyWeights(2).to(self.device),
+                        "s2": L.UncertaintyWeights(2).to(self.device)}
+        self.forward = self.model
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            # Each stage leaves some heads (and the frozen CNN) out of the graph.
+            self.forward = DistributedDataParallel(
+                self.model, device_ids=[self.device.index] if self.device.type == "cuda"
+                else None, find_unused_parameters=True)
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.out / "checkpoint.pt"
         self._cache: list[tuple[torch.Tensor, np.ndarray]] | None = None
@@ -144,13 +165,18 @@ class Trainer:
         scales = [None] * len(items) if scales is None else scales
         rgb, lwir, T = zip(*(self._sample(si, i, rng, aug, z) for (si, i), z in
                              zip(items, scales, strict=True)), strict=True)
-        return to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None], np.stack(T)
+        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None]
+        return x.to(self.device, non_blocking=True), np.stack(T)
 
-    @staticmethod
-    def _labels(T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    def _labels(self, T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 4, 4) T_ct -> positions (..., 3) and 6D rotations (..., 6), float32."""
-        return (torch.tensor(T[..., :3, 3], dtype=torch.float32),
-                torch.tensor(geo.matrix_to_sixd(T[..., :3, :3]), dtype=torch.float32))
+        return (torch.tensor(T[..., :3, 3], dtype=torch.float32, device=self.device),
+                torch.tensor(geo.matrix_to_sixd(T[..., :3, :3]), dtype=torch.float32,
+                             device=self.device))
+
+    def _autocast(self):
+        return torch.autocast("cuda", dtype=torch.bfloat16) if self.amp else \
+            contextlib.nullcontext()
 
     # -- frozen-CNN feature cache ----------------------------------------------------------
     def _cnn_frozen(self, stage: str) -> bool:
@@ -186,7 +212,8 @@ class Trainer:
                     idx = range(a, min(a + 64, len(s)))
                     x, T = self._frame_batch([(si, i) for i in idx], rng, aug=c > 0,
                                              scales=[float(np.exp(log_s[i])) for i in idx])
-                    f_c.append(self.model.cnn(x[:, 0]))
+                    with self._autocast():
+                        f_c.append(self.model.cnn(x[:, 0]).float())
                     T_c.append(T)
                 feats.append(torch.cat(f_c))
                 labels.append(np.concatenate(T_c))
@@ -234,7 +261,8 @@ class Trainer:
                                                     np.mean(c["stage2"]["chunk_lengths"]))))
 
     def _epoch(self, stage: str, epoch: int, opt, sched) -> dict:
-        rng = np.random.default_rng([self.cfg.get("seed", 0), STAGES.index(stage), epoch])
+        rng = np.random.default_rng([self.cfg.get("seed", 0), STAGES.index(stage), epoch] +
+                                    ([self.rank] if self.world > 1 else []))
         m = self.model
         m.train()
         frozen_cnn = self._cnn_frozen(stage)
@@ -242,29 +270,36 @@ class Trainer:
             m.cnn.eval()  # frozen: batch-norm statistics stay as trained
         totals: dict = {}
         n = 0
-        steps = self._steps_per_epoch(stage)
+        steps = math.ceil(self._steps_per_epoch(stage) / self.world)
         bar = tqdm(range(steps), desc=f"{stage} epoch {epoch + 1}", leave=False,
-                   disable=not self.progress)
+                   disable=not self.progress or self.rank > 0)
         for _ in bar:
+            opt.zero_grad()
             if stage in ("s1", "s2_cnn"):
                 loss, parts = self._frame_step(stage, rng)
-            else:
+                if torch.isfinite(loss.detach()):
+                    loss.backward()
+            else:  # back-propagates window by window itself
                 loss, parts = self._sequence_step(stage, rng, frozen_cnn)
-            if not torch.isfinite(loss.detach()):
+            loss = loss.detach()
+            if not torch.isfinite(loss):
                 raise ChiNetError(f"loss became {float(loss)} in {stage}, epoch {epoch + 1}; "
                                   f"the last good checkpoint is {self.ckpt_path} (lower the "
                                   "learning rate)")
-            opt.zero_grad()
-            loss.backward()
+            if self.world > 1:  # the task weights live outside the DDP module
+                for w in self.weights.values():
+                    if w.s.grad is not None:
+                        dist.all_reduce(w.s.grad)
+                        w.s.grad /= self.world
             torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]],
                                            10.0)
             opt.step()
             if isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
                 sched.step()
             n += 1
-            for k, v in {"loss": float(loss.detach()), **parts}.items():
+            for k, v in {"loss": float(loss), **parts}.items():
                 totals[k] = totals.get(k, 0.0) + v
-            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+            bar.set_postfix(loss=f"{float(loss):.3f}")
         if not isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
             sched.step()
         return {k: v / max(n, 1) for k, v in totals.items()}
@@ -277,15 +312,19 @@ class Trainer:
             items = [self.frames[j] for j in self.s1_idx[pick]]
             x, T = self._frame_batch(items, rng, aug=True)
             t, _ = self._labels(T[:, None])
-            labels = torch.tensor(self.s1_labels[pick], dtype=torch.long)[:, None]
-            out = self.model(x, head="cls")
-            return L.stage1_loss(out["logits"], labels, out["t"], t, self.weights["s1"])
+            labels = torch.tensor(self.s1_labels[pick], dtype=torch.long,
+                                  device=self.device)[:, None]
+            with self._autocast():
+                out = self.forward(x, head="cls")
+            return L.stage1_loss(out["logits"].float(), labels, out["t"].float(), t,
+                                 self.weights["s1"])
         b = self.cfg["stage2"]["batch"]
         items = [self.frames[j] for j in rng.integers(0, len(self.frames), b)]
         x, T = self._frame_batch(items, rng, aug=True)
         t, r6 = self._labels(T[:, None])
-        out = self.model(x, head="cnn")
-        return L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
+        with self._autocast():
+            out = self.forward(x, head="cnn")
+        return L.stage2_loss(out["r6"].float(), r6, out["t"].float(), t, self.weights["s2"])
 
     def _chunk(self, rng, length: int):
         """A random chunk: (sequence index, start) whose frames are all valid, within the
@@ -302,47 +341,68 @@ class Trainer:
         return si, start, length
 
     def _sequence_step(self, stage: str, rng, frozen_cnn: bool):
+        """One step over chunks of consecutive frames, window by window with the LSTM state
+        carried (detached).  Back-propagates itself; returns (mean loss, parts)."""
         c = self.cfg["stage2"]
         length = int(rng.choice(c["chunk_lengths"]))
         chunks = [self._chunk(rng, length) for _ in range(self._chunks_per_step())]
         length = min(ch[2] for ch in chunks)
         win, stride = int(c["window"]), int(c["stride"])
-        B = len(chunks)
         cache = self._feature_cache() if frozen_cnn else None
-        if cache is not None:
-            copies = [int(rng.integers(0, len(cache[si][0]))) for si, _, _ in chunks]
+        copies = ([int(rng.integers(0, len(cache[si][0]))) for si, _, _ in chunks]
+                  if cache is not None else None)
         state = None
-        total, parts_sum, n = 0.0, {}, 0
-        for w0 in range(0, max(1, length - win + 1), stride):
-            if cache is not None:
-                # Each chunk from one copy: clean or one of its augmented versions.
-                feats, T = [], []
-                for (si, st, _), copy in zip(chunks, copies, strict=True):
-                    f_all, T_all = cache[si]
-                    frames = np.arange(st + w0, st + w0 + win)
-                    feats.append(f_all[copy, frames])
-                    T.append(T_all[copy, frames])
-                out = self.model(features=self.model.dropout(torch.stack(feats)), state=state,
-                                 keep_state_at=stride)
-                t, r6 = self._labels(np.stack(T))
-            else:
-                items = [(si, st + w0 + k) for si, st, _ in chunks for k in range(win)]
-                x, T = self._frame_batch(items, rng, aug=True)
-                out = self.model(x.view(B, win, *x.shape[2:]), state=state,
-                                 keep_state_at=stride)
-                t, r6 = self._labels(T.reshape(B, win, 4, 4))
-            if stage == "s2_rnn":
-                loss, parts = L.stage2_loss(out["r6"], r6, out["t"], t, self.weights["s2"])
-            else:
-                loss, parts = L.stage3_loss(out["r6"], out["t"], r6, t, self.keypoints,
-                                            self.K_in)
-            kept = out.get("kept")
-            state = None if kept is None else [(h.detach(), cc.detach()) for h, cc in kept]
-            total = total + loss
-            n += 1
-            for k, v in parts.items():
-                parts_sum[k] = parts_sum.get(k, 0.0) + v
-        return total / n, {k: v / n for k, v in parts_sum.items()}
+        total, parts_sum = torch.zeros(()), {}
+        starts = list(range(0, max(1, length - win + 1), stride))
+        n = len(starts)
+        for k, w0 in enumerate(starts):
+            # The windows' graphs are independent (the carried state is detached), so the
+            # gradient of the mean is the sum of per-window gradients: back-propagating each
+            # window at once frees its graph, and under DDP only the last one synchronises
+            # (one all-reduce per step, whatever the window count of each process).
+            sync = self.world == 1 or k == n - 1
+            with contextlib.nullcontext() if sync else self.forward.no_sync():
+                loss, parts, state = self._window(stage, chunks, copies, cache, w0, state, rng)
+                if torch.isfinite(loss.detach()):
+                    (loss / n).backward()
+            total = total + loss.detach().cpu()
+            for key, v in parts.items():
+                parts_sum[key] = parts_sum.get(key, 0.0) + v
+        return total / n, {key: v / n for key, v in parts_sum.items()}
+
+    def _window(self, stage, chunks, copies, cache, w0, state, rng):
+        """Loss of one window of ``stage2.window`` frames at offset w0 of every chunk, from
+        ``state``; returns (loss, parts, the state after ``stride`` frames, detached)."""
+        c = self.cfg["stage2"]
+        win, stride = int(c["window"]), int(c["stride"])
+        if cache is not None:
+            # Each chunk from one copy: clean or one of its augmented versions.
+            feats, T = [], []
+            for (si, st, _), copy in zip(chunks, copies, strict=True):
+                f_all, T_all = cache[si]
+                frames = np.arange(st + w0, st + w0 + win)
+                feats.append(f_all[copy, frames])
+                T.append(T_all[copy, frames])
+            with self._autocast():
+                out = self.forward(features=self.model.dropout(torch.stack(feats)),
+                                   state=state, keep_state_at=stride)
+            t, r6 = self._labels(np.stack(T))
+        else:
+            items = [(si, st + w0 + j) for si, st, _ in chunks for j in range(win)]
+            x, T = self._frame_batch(items, rng, aug=True)
+            with self._autocast():
+                out = self.forward(x.view(len(chunks), win, *x.shape[2:]), state=state,
+                                   keep_state_at=stride)
+            t, r6 = self._labels(T.reshape(len(chunks), win, 4, 4))
+        r6_hat, t_hat = out["r6"].float(), out["t"].float()
+        if stage == "s2_rnn":
+            loss, parts = L.stage2_loss(r6_hat, r6, t_hat, t, self.weights["s2"])
+        else:
+            loss, parts = L.stage3_loss(r6_hat, t_hat, r6, t, self.keypoints, self.K_in)
+        kept = out.get("kept")
+        state = None if kept is None else [(h.detach().float(), cc.detach().float())
+                                           for h, cc in kept]
+        return loss, parts, state
 
     def _chunks_per_step(self) -> int:
         return int(self.cfg["stage2"].get("chunks", max(1, self.cfg["stage2"]["batch"] // 4)))
@@ -363,15 +423,18 @@ class Trainer:
             a = self.split[s.name]
             if a >= len(s):
                 continue
+            # Frames without an image are not fed (they would reset what the LSTM holds).
+            idx = a + np.flatnonzero(s.has_image[a:])
             if cache is not None:
-                o = m(features=cache[si][0][0, a:][None])
+                o = m(features=cache[si][0][0, idx][None])
                 T_hat = outputs_to_poses(o["t"][0], o["r6"][0])
             else:
-                T_hat = predict_frames(m, to_tensor(s.rgb[a:], s.lwir[a:], self.modality),
+                T_hat = predict_frames(m, to_tensor(s.rgb[idx], s.lwir[idx], self.modality),
                                        head=head)
-            ok = s.valid[a:]
-            dt.append(np.linalg.norm(T_hat[ok, :3, 3] - s.T_ct[a:][ok, :3, 3], axis=1))
-            R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ s.T_ct[a:][ok, :3, :3]
+            ok = s.valid[idx]
+            T_gt = s.T_ct[idx][ok]
+            dt.append(np.linalg.norm(T_hat[ok, :3, 3] - T_gt[:, :3, 3], axis=1))
+            R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ T_gt[:, :3, :3]
             dq.append(np.degrees(geo.rotation_angle(R)))
         if not dt:
             return {}
@@ -428,7 +491,8 @@ class Trainer:
                                s_weights=[float(v) for w in self.weights.values()
                                           for v in w.s.detach()])
                 history.append(metrics)
-                self._log(metrics)
+                if self.rank == 0:
+                    self._log(metrics)
                 improved = False
                 if stage == "s3" and "val_pos_m" in metrics:
                     # Early stopping on the held-out score (m + rad, the ESA-style sum).
@@ -444,19 +508,24 @@ class Trainer:
                     "classes": self.classes.tolist(), "best": best, "bad": bad,
                     "input_size": list(self.size), "modality": self.modality,
                     "K_input": self.K_in.tolist()}
-                save_checkpoint(self.ckpt_path, state)
-                if improved:
-                    save_checkpoint(self.out / "best.pt", state)
+                if self.rank == 0:
+                    save_checkpoint(self.ckpt_path, state)
+                    if improved:
+                        save_checkpoint(self.out / "best.pt", state)
                 done += 1
                 if stage == "s3" and bad >= self.cfg["stage3"].get("patience", 3):
                     log.info("early stopping after epoch %d", epoch + 1)
                     break
                 if stop_after is not None and done >= stop_after:
                     return {"history": history, "model": None, "stopped": True}
-            self._plot(stage)
-        best = self.out / "best.pt"
-        final = best if best.is_file() else self.ckpt_path
-        save_checkpoint(self.out / "model.pt", torch.load(final, weights_only=True))
+            if self.rank == 0:
+                self._plot(stage)
+        if self.rank == 0:
+            best = self.out / "best.pt"
+            final = best if best.is_file() else self.ckpt_path
+            save_checkpoint(self.out / "model.pt", torch.load(final, weights_only=True))
+        if self.world > 1:
+            dist.barrier()
         return {"history": history, "model": str(self.out / "model.pt")}
 
     def _stage_cfg(self, stage):
@@ -505,6 +574,18 @@ class Trainer:
         ax.set_title(f"ChiNet {stage}")
         fig.savefig(self.out / f"loss_{stage}.png", dpi=100, bbox_inches="tight")
         plt.close(fig)
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or 'cuda:N'."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ChiNetError(f"device {name!r}: this machine has no CUDA device (use cpu)")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise ChiNetError(f"device {name!r}: use auto, cpu or cuda[:N]") from None
 
 
 def stage_list(stages: str, arch: str) -> list[str]:

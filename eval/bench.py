@@ -147,9 +147,120 @@ def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
             "plain_csv_module_s": plain_s, "speedup": plain_s / ours}
 
 
+def _sequence_copy(data: str, seq: str, tmp: str):
+    """A throwaway dataset with calib.yaml, cad/ and one sequence of ``data``."""
+    import shutil
+    from pathlib import Path
+
+    src, dst = Path(data), Path(tmp) / Path(data).name
+    if not (src / seq / "poses.csv").is_file() or not (src / "calib.yaml").is_file():
+        raise SystemExit(f"{src}: needs calib.yaml and {seq}/poses.csv (labkit calibrate and "
+                         "labkit ingest; for 744x490 use the city preset: labkit synth "
+                         "--preset city)")
+    dst.mkdir(parents=True)
+    shutil.copy(src / "calib.yaml", dst / "calib.yaml")
+    if (src / "cad").is_dir():
+        shutil.copytree(src / "cad", dst / "cad")
+    shutil.copytree(src / seq, dst / seq, ignore=shutil.ignore_patterns(
+        "lwir_aligned", "mask", "masked"))
+    return dst
+
+
+def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, float]:
+    """Frames per second of ``labkit align`` (depth mode) and ``labkit mask`` on one
+    sequence of an ingested dataset, all cores, PNG reading and writing included."""
+    import tempfile
+
+    from labkit.align import align_dataset
+    from labkit.dataset import read_calib
+    from labkit.mask import mask_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = _sequence_copy(data, seq, tmp)
+        n = sum(1 for _ in (ds / seq / "rgb").glob("*.png"))
+        cam = read_calib(ds / "calib.yaml").rgb
+        t0 = time.perf_counter()
+        align_dataset(ds, [seq], progress=False)
+        t_align = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        mask_dataset(ds, seqs=[seq], progress=False)
+        t_mask = time.perf_counter() - t0
+    return {"frames": n, "width": cam.width, "height": cam.height,
+            "align_fps": n / t_align, "mask_fps": n / t_mask}
+
+
+def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
+    """This CPU's float32 matrix-multiply rate through torch (the practical peak)."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * n ** 3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float]:
+    """Per config: stateful batch-1 inference ms/frame, training frames/s (Stage 2 CNN step:
+    forward, backward, Adam, batch 8), FLOPs per frame (torch's FLOP counter, forward), and
+    the GFLOP/s both achieve against the matrix-multiply peak measured in the same run."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from chinet.model import ChiNet, NetConfig
+    from chinet.train import load_config
+
+    out = {"matmul_peak_gflops": matmul_peak_gflops()}
+    for name in configs:
+        cfg = load_config(name)
+        W, H = cfg["input"]["width"], cfg["input"]["height"]
+        model = ChiNet(NetConfig(**cfg["net"], n_classes=50))
+        x = torch.randn(1, 1, 4, H, W)
+        model.eval()
+        with torch.no_grad(), FlopCounterMode(display=False) as fc:
+            model(x)
+        flops = fc.get_total_flops()
+        state = None
+        n_inf = 30 if name == "cpu" else 5
+        with torch.no_grad():
+            for _ in range(3):
+                state = model(x, state=state)["state"]
+            t0 = time.perf_counter()
+            for _ in range(n_inf):
+                state = model(x, state=state)["state"]
+            ms = (time.perf_counter() - t0) / n_inf * 1e3
+        model.train()
+        opt = torch.optim.Adam(model.parameters(), 1e-4)
+        xb = torch.randn(8, 1, 4, H, W)
+        n_tr = 10 if name == "cpu" else 2
+
+        def step(model=model, opt=opt, xb=xb):
+            o = model(xb, head="cnn")
+            loss = o["t"].square().mean() + o["r6"].square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        step()
+        t0 = time.perf_counter()
+        for _ in range(n_tr):
+            step()
+        fps = 8 * n_tr / (time.perf_counter() - t0)
+        out[f"{name}_input"] = float(W)
+        out[f"{name}_gflop_per_frame"] = flops / 1e9
+        out[f"{name}_inference_ms_per_frame"] = ms
+        out[f"{name}_inference_gflops"] = flops / 1e9 / (ms / 1e3)
+        out[f"{name}_train_frames_per_s"] = fps
+        # Training costs about 3x the forward pass (forward, two backward products).
+        out[f"{name}_train_gflops"] = 3 * flops / 1e9 * fps
+    return out
+
+
 BENCHMARKS: dict[str, Callable[..., dict[str, float]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
-    "mocap": bench_mocap}
+    "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask}
 
 
 def main(argv=None) -> int:
@@ -160,7 +271,7 @@ def main(argv=None) -> int:
     names = list(BENCHMARKS) if args.name == "all" else [args.name]
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
-        kwargs = {"data": args.data} if name in ("calibrate",) else {}
+        kwargs = {"data": args.data} if name in ("calibrate", "align_mask") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value:.2f}")
     return 0

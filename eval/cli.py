@@ -13,6 +13,7 @@ from chinet import ChiNetError
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
+from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
 from labkit import geometry as geo
 from labkit.clitools import configure_logging, run_cli
 from labkit.dataset import (
@@ -48,28 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
-    ingest, truth = dataset / seq / "poses.csv", dataset / "truth" / seq / "poses.csv"
-    if which == "ingest" or (which == "auto" and ingest.is_file()):
-        if not ingest.is_file():
-            raise EvalError(f"{ingest}: no ground truth (run `labkit ingest`)")
-        return read_poses(ingest)
-    if not truth.is_file():
-        raise EvalError(f"{dataset / seq}: no ground truth (neither poses.csv nor truth/)")
-    return read_poses(truth)
-
-
-def _predict(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack) -> np.ndarray:
-    from chinet.data import load_sequence
-    from chinet.predict import Predictor
-
-    p = Predictor(checkpoint)
-    s = load_sequence(dataset, seq, tuple(p.size))
-    if len(s) != len(gt):
-        raise EvalError(f"{dataset / seq}: {len(s)} frames but the ground truth has {len(gt)}")
-    return p.predict_sequence(s.rgb, s.lwir)
-
-
 def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
     from labkit.trajectory import read_tum
 
@@ -82,14 +61,6 @@ def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, n
     est = np.full((len(gt), 4, 4), np.nan)
     est[gi] = T[ei]
     return est, np.isin(np.arange(len(gt)), gi)
-
-
-def _spans(dataset: Path, t: np.ndarray) -> list:
-    """The simulator's lighting schedule (first half sunlight, second half eclipse)."""
-    if not (dataset / "truth").is_dir() or len(t) == 0:
-        return []
-    mid = (t[0] + t[-1]) / 2
-    return [(t[0], mid, "sunlight"), (mid, t[-1], "eclipse")]
 
 
 def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,
@@ -150,14 +121,14 @@ def _main(argv: Sequence[str] | None) -> int:
     out = args.out or Path("results") / name
     rows, curves = {}, {}
     for dataset, seq in seqs:
-        gt = _ground_truth(dataset, seq, args.gt)
+        gt = ground_truth(dataset, seq, args.gt)
         for src in sources:
             label = src.name if args.compare else None
             if args.predictions and not args.compare:
                 est, have = _external(src, gt, args.max_diff)
             else:
                 ckpt = src / "model.pt" if src.is_dir() else src
-                est = _predict(ckpt, dataset, seq, gt)
+                est = predict_checkpoint(ckpt, dataset, seq, gt)
                 have = np.ones(len(gt), bool)
                 write_poses(out / f"predictions_{dataset.name}_{seq}.csv" if not label else
                             out / f"predictions_{label}_{dataset.name}_{seq}.csv",
@@ -169,7 +140,7 @@ def _main(argv: Sequence[str] | None) -> int:
             curves[label or name] = (gt.t[ok] - gt.t[0], err)
             if not label:
                 _qualitative(out, dataset, seq, gt, est, ok)
-        R.plot_errors(out, curves, f"{dataset.name}/{seq}", _spans(dataset, gt.t - gt.t[0]))
+        R.plot_errors(out, curves, f"{dataset.name}/{seq}", lighting_spans(dataset, gt.t - gt.t[0]))
     df = R.table_frame(rows)
     R.write_tables(out, df)
     print(R.markdown(df))

@@ -15,11 +15,12 @@ HEADER = ("| Sequence | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r media
           "dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")
 
 
-def table_frame(rows: dict[str, dict]) -> pd.DataFrame:
-    """Sequence id -> summary row; a mean row is added when there are several."""
+def table_frame(rows: dict[str, dict], mean_row: bool = True) -> pd.DataFrame:
+    """Sequence id (or variant) -> summary row; a mean row is added when there are several
+    sequences (``mean_row``; not for variants of one sequence)."""
     df = pd.DataFrame.from_dict(rows, orient="index")[list(SUMMARY_KEYS)]
     df.index.name = "sequence"
-    if len(df) > 1:
+    if mean_row and len(df) > 1:
         mean = df.mean(numeric_only=True)
         mean[["frames", "excluded_frames"]] = df[["frames", "excluded_frames"]].sum()
         df.loc["mean"] = mean
@@ -63,6 +64,17 @@ def read_table_csv(path: Path) -> pd.DataFrame:
     return pd.read_csv(path, index_col="sequence")
 
 
+def _break_gaps(t: np.ndarray, *ys: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Insert NaN where excluded frames leave a hole (a step over 1.5x the median), so the
+    plot does not draw a line across frames that were not evaluated."""
+    if len(t) < 3:
+        return (t, *ys)
+    step = np.diff(t)
+    holes = np.flatnonzero(step > 1.5 * np.median(step)) + 1
+    return (np.insert(t, holes, np.nan), *(np.insert(np.asarray(y, float), holes, np.nan)
+                                          for y in ys))
+
+
 def plot_errors(out: Path, curves: dict[str, tuple[np.ndarray, dict]], title: str,
                 spans: list[tuple[float, float, str]] | None = None) -> None:
     """Position and attitude error against time (two stacked axes), one line per run;
@@ -74,8 +86,9 @@ def plot_errors(out: Path, curves: dict[str, tuple[np.ndarray, dict]], title: st
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     for name, (t, err) in curves.items():
-        a1.plot(t, err["dt"], lw=1.2, label=name)
-        a2.plot(t, err["dq"], lw=1.2, label=name)
+        t, dt, dq = _break_gaps(np.asarray(t, float), err["dt"], err["dq"])
+        a1.plot(t, dt, lw=1.2, label=name)
+        a2.plot(t, dq, lw=1.2, label=name)
     colours = {"sunlight": "gold", "eclipse": "slategrey"}
     for a in (a1, a2):
         for s, e, label in spans or []:

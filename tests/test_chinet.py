@@ -1,6 +1,9 @@
 """ChiNet: shapes, the LN-LSTM, statefulness, training behaviour, checkpoints."""
 
+import os
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -243,3 +246,19 @@ def test_export_matches_the_streaming_predictor(trainable, tmp_path, fmt):
     assert export_main(["--checkpoint", str(tmp_path / "none.pt"), "--out",
                         str(tmp_path / "x.ts")]) == 2
     assert not (tmp_path / "x.ts").exists()
+
+
+def test_distributed_training_under_torchrun(trainable, tmp_path):
+    """Two CPU processes (gloo) under torchrun: rank 0 alone writes the run folder, one
+    metrics row per epoch, and the result loads."""
+    out = tmp_path / "ddp"
+    r = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+         "2", "-m", "chinet.cli", "--data", str(trainable), "--config", "tiny", "--train",
+         "00,02", "--stages", "2", "--device", "cpu", "--out", str(out), "-q"],
+        capture_output=True, text=True, timeout=600,
+        env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 + 2  # header, s2_cnn and s2_rnn epochs of the tiny config
+    Predictor(out / "model.pt")

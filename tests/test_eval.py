@@ -106,3 +106,35 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     r = run_cli(["labkit.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
+    # The paper's three comparisons on the same mini split (tiny config): every study
+    # writes its table, plot and verdict; S1,S2,S3 continues from S1,S2.
+    r = run_cli(["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,01,02",
+                 "--test", "03", "--runs", str(tmp_path / "abl_runs"), "--out",
+                 str(tmp_path / "abl"), "-q"])
+    assert r.returncode == 0, r.stderr
+    for study in ("stages", "recurrence", "modality"):
+        for f in ("table.md", "metrics.json", "error_vs_time.png", "verdict.json"):
+            assert (tmp_path / "abl" / study / f).is_file(), (study, f)
+    text = (tmp_path / "abl" / "verdicts.md").read_text()
+    assert "Does Stage 1 lower the error?" in text and "Does RGBT beat RGB?" in text
+    stages = json.loads((tmp_path / "abl" / "stages" / "metrics.json").read_text())
+    assert set(stages) == {"S2-E", "S2-2E", "S1,S2", "S1,S2,S3"}
+    s123 = (tmp_path / "abl_runs" / "S1S2S3" / "metrics.csv").read_text()
+    assert "s3," in s123 and s123.count("s1,") == (tmp_path / "abl_runs" / "S1S2" /
+                                                   "metrics.csv").read_text().count("s1,")
+
+
+def test_ablation_verdicts_follow_the_numbers():
+    from eval.ablate import spike_count, verdict
+
+    assert spike_count(np.array([1.0, 1, 1, 1, 10])) == 1
+    row = {"dt_mean_m": 0.2, "dtr_mean": 0.05, "dq_mean_deg": 4.0, "esa_mean": 0.12,
+           "dt_p95_m": 0.5, "spikes": 6}
+    calm = dict(row, dt_mean_m=0.1, dt_p95_m=0.2, spikes=1, dq_mean_deg=4.5, esa_mean=0.1)
+    v = verdict("recurrence", {"S1,S2": row, "DRCNN S1,S2": calm})
+    assert v.startswith("Does the LSTM remove position-error spikes? Yes") and "6 -> 1" in v
+    v = verdict("recurrence", {"S1,S2": calm, "DRCNN S1,S2": row})
+    assert "spikes? No" in v
+    worse = dict(row, esa_mean=0.3, dt_mean_m=0.4, dq_mean_deg=8.0)
+    v = verdict("modality", {"S1,S2": row, "RGBT S1,S2": worse})
+    assert v.startswith("Does RGBT beat RGB? No") and "+100 %" in v

@@ -8,3 +8,5 @@ stage3: {epochs: 66, lr: 0.0001, step_every: 9, gamma: 0.5, patience: 10, train_
 augment: {zoom: 0.3, brightness: 0.2, contrast: 0.2, blur_p: 0.3, noise: 0.02, dropout_p: 0.01, rot_deg: 3.0}
 val_fraction: 0.15
 seed: 0
+device: auto   # CUDA when present; bfloat16 autocast and channels_last there
+amp: true

@@ -1,0 +1,228 @@
+"""``chinet-ablate``: the paper's three comparisons on a dataset's train/test split.
+
+The paper (Experimental Results, ASTOS/06) compares, on the CNN alone unless stated:
+
+* ``stages``: Stage 2 only for E and for 2E epochs (S2-E, S2-2E), S1+S2, S1+S2+S3 (RGB);
+* ``recurrence``: CNN vs DRCNN, both S1+S2 (RGB);
+* ``modality``: RGB vs RGBT, CNN, S1+S2.
+
+Each variant is a ``chinet-train`` run under ``--runs`` (resumable: a finished run is not
+retrained; S1+S2+S3 continues from a copy of S1+S2, which is what training it from scratch
+would compute first).  Each study writes a table, overlaid error-vs-time plots, and a
+verdict with the numbers into ``--out``/STUDY/, and ``--out``/verdicts.md collects them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from chinet import ChiNetError
+from eval import EvalError
+from eval import metrics as M
+from eval import report as R
+from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
+from labkit.clitools import configure_logging, run_cli
+from labkit.errors import LabkitError
+from labkit.fileio import atomic_path
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One training run: stages ('1,2,3'), arch, modality, Stage 2 epoch factor."""
+
+    name: str
+    stages: str
+    arch: str = "cnn"
+    modality: str = "rgb"
+    s2_factor: float = 1.0
+    continues: str | None = None  # run folder to copy and resume from
+
+
+VARIANTS = {
+    "S2-E": Variant("S2-E", "2"),
+    "S2-2E": Variant("S2-2E", "2", s2_factor=2.0),
+    "S1,S2": Variant("S1,S2", "1,2"),
+    "S1,S2,S3": Variant("S1,S2,S3", "1,2,3", continues="S1,S2"),
+    "DRCNN S1,S2": Variant("DRCNN S1,S2", "1,2", arch="drcnn"),
+    "RGBT S1,S2": Variant("RGBT S1,S2", "1,2", modality="rgbt"),
+}
+STUDIES = {
+    "stages": ["S2-E", "S2-2E", "S1,S2", "S1,S2,S3"],
+    "recurrence": ["S1,S2", "DRCNN S1,S2"],
+    "modality": ["S1,S2", "RGBT S1,S2"],
+}
+
+
+def spike_count(dt: np.ndarray) -> int:
+    """Frames whose position error exceeds 3x the sequence's median (the paper's 'spikes')."""
+    return int((dt > 3 * np.median(dt)).sum()) if len(dt) else 0
+
+
+def folder(name: str) -> str:
+    return name.replace(",", "").replace(" ", "_")
+
+
+def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: Path,
+                  epochs_scale: float, progress: bool) -> Path:
+    """Train (or resume, or skip when finished) one variant; returns its model.pt."""
+    from chinet.train import Trainer, load_config, stage_list
+
+    out = runs / folder(v.name)
+    model = out / "model.pt"
+    if model.is_file():
+        return model
+    base = load_config(config)
+    overrides = {"stage1.epochs": max(1, round(base["stage1"]["epochs"] * epochs_scale)),
+                 "stage2.epochs_cnn": max(1, round(base["stage2"]["epochs_cnn"] *
+                                                   epochs_scale * v.s2_factor)),
+                 "stage2.epochs_rnn": max(1, round(base["stage2"]["epochs_rnn"] *
+                                                   epochs_scale)),
+                 "stage3.epochs": max(1, round(base["stage3"]["epochs"] * epochs_scale))}
+    cfg = load_config(config, overrides)
+    if v.continues and not (out / "checkpoint.pt").is_file():
+        src = runs / folder(v.continues)
+        out.mkdir(parents=True, exist_ok=True)
+        for f in ("checkpoint.pt", "metrics.csv"):
+            shutil.copy(src / f, out / f)
+    Trainer(data, train, cfg, out, v.modality, v.arch, progress=progress).run(
+        stage_list(v.stages, v.arch), resume=True)
+    return model
+
+
+def evaluate(model: Path, data: Path, seq: str) -> tuple[np.ndarray, dict, dict]:
+    """Per-frame errors on the test sequence: (times s, errors, summary incl. spikes and
+    per-lighting means)."""
+    gt = ground_truth(data, seq, "auto")
+    est = predict_checkpoint(model, data, seq, gt)
+    ok = gt.valid & np.isfinite(est).all((1, 2))
+    err = M.frame_errors(est[ok], gt.T_ct[ok])
+    t = gt.t[ok] - gt.t[0]
+    row = M.summarize(err, int((~ok).sum()))
+    row["dt_p95_m"] = float(np.percentile(err["dt"], 95))
+    row["spikes"] = spike_count(err["dt"])
+    for s, e, label in lighting_spans(data, gt.t - gt.t[0]):
+        sel = (t >= s) & (t <= e)
+        if sel.any():
+            row[f"{label}_dtr_mean"] = float(err["dtr"][sel].mean())
+            row[f"{label}_dq_mean_deg"] = float(err["dq"][sel].mean())
+    return t, err, row
+
+
+def _pct(a: float, b: float) -> str:
+    return f"{100 * (b - a) / a:+.0f} %"
+
+
+def verdict(study: str, rows: dict[str, dict]) -> str:
+    """One paragraph per study: the paper's claim, whether it reproduces, the numbers."""
+    def d(name):
+        r = rows[name]
+        return (f"{name}: dt_r {100 * r['dtr_mean']:.2f} %, dq {r['dq_mean_deg']:.2f} deg, "
+                f"p95 dt {r['dt_p95_m']:.3f} m, {r['spikes']} spikes")
+
+    if study == "stages":
+        base = min(("S2-E", "S2-2E"), key=lambda n: rows[n]["esa_mean"])
+        s12, s123 = rows["S1,S2"], rows["S1,S2,S3"]
+        s1_helps = s12["esa_mean"] < rows[base]["esa_mean"]
+        s3_helps = s123["esa_mean"] < s12["esa_mean"]
+        return (f"Does Stage 1 lower the error? {'Yes' if s1_helps else 'No'}: S1,S2 vs the "
+                f"better Stage-2-only run ({base}): ESA score "
+                f"{_pct(rows[base]['esa_mean'], s12['esa_mean'])}. Does Stage 3 improve "
+                f"it further? {'Yes' if s3_helps else 'No'}: "
+                f"{_pct(s12['esa_mean'], s123['esa_mean'])}. "
+                + "; ".join(d(n) for n in STUDIES[study]) + ".")
+    if study == "recurrence":
+        c, r = rows["S1,S2"], rows["DRCNN S1,S2"]
+        fewer = r["spikes"] < c["spikes"] or (r["spikes"] == c["spikes"] == 0 and
+                                              r["dt_p95_m"] < c["dt_p95_m"])
+        return (f"Does the LSTM remove position-error spikes? {'Yes' if fewer else 'No'}: "
+                f"spikes {c['spikes']} -> {r['spikes']}, p95 position error "
+                f"{c['dt_p95_m']:.3f} -> {r['dt_p95_m']:.3f} m, mean position error "
+                f"{_pct(c['dt_mean_m'], r['dt_mean_m'])}, mean attitude error "
+                f"{_pct(c['dq_mean_deg'], r['dq_mean_deg'])} (the paper saw the position "
+                f"error halve and the attitude error grow by 0.5-1 deg). "
+                + "; ".join(d(n) for n in STUDIES[study]) + ".")
+    a, b = rows["S1,S2"], rows["RGBT S1,S2"]
+    better = b["esa_mean"] < a["esa_mean"]
+    ecl = ""
+    if "eclipse_dtr_mean" in a and "eclipse_dtr_mean" in b:
+        ecl = (f" In the eclipse half: dt_r {100 * a['eclipse_dtr_mean']:.2f} -> "
+               f"{100 * b['eclipse_dtr_mean']:.2f} %, dq {a['eclipse_dq_mean_deg']:.2f} -> "
+               f"{b['eclipse_dq_mean_deg']:.2f} deg.")
+    return (f"Does RGBT beat RGB? {'Yes' if better else 'No'}: mean position error "
+            f"{_pct(a['dt_mean_m'], b['dt_mean_m'])}, mean attitude error "
+            f"{_pct(a['dq_mean_deg'], b['dq_mean_deg'])} (the paper: -80 % and -50 %).{ecl} "
+            + "; ".join(d(n) for n in STUDIES[study]) + ".")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="chinet-ablate", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
+    ap.add_argument("--train", default="00,01,02")
+    ap.add_argument("--test", default="03")
+    ap.add_argument("--config", default="cpu", help="chinet-train config (tiny, cpu, paper)")
+    ap.add_argument("--epochs-scale", type=float, default=1.0,
+                    help="multiply every stage's epochs (E = the config's Stage 2 epochs)")
+    ap.add_argument("--studies", default="stages,recurrence,modality")
+    ap.add_argument("--runs", type=Path, default=Path("runs/ablations"))
+    ap.add_argument("--out", type=Path, default=Path("results/ablations"))
+    ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    return ap
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging(args.verbose)
+    studies = [s.strip() for s in args.studies.split(",") if s.strip()]
+    unknown = [s for s in studies if s not in STUDIES]
+    if unknown:
+        raise EvalError(f"--studies: unknown {', '.join(unknown)} (use {', '.join(STUDIES)})")
+    train = [s.strip() for s in args.train.split(",") if s.strip()]
+    needed = list(dict.fromkeys(n for s in studies for n in STUDIES[s]))
+    results = {}
+    for name in needed:
+        v = VARIANTS[name]
+        print(f"[ablate] {name}: train ({v.arch}, {v.modality}, stages {v.stages})",
+              flush=True)
+        model = train_variant(v, args.data, train, args.config, args.runs, args.epochs_scale,
+                              not args.quiet)
+        results[name] = evaluate(model, args.data, args.test)
+    verdicts = []
+    for study in studies:
+        out = args.out / study
+        rows = {n: results[n][2] for n in STUDIES[study]}
+        df = R.table_frame({n: {k: r[k] for k in M.SUMMARY_KEYS} for n, r in rows.items()},
+                           mean_row=False)
+        R.write_tables(out, df)
+        gt = ground_truth(args.data, args.test, "auto")
+        R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
+                      f"{args.data.name}/{args.test}: {study}",
+                      lighting_spans(args.data, gt.t - gt.t[0]))
+        text = verdict(study, rows)
+        with atomic_path(out / "verdict.json") as tmp:
+            tmp.write_text(json.dumps({"study": study, "verdict": text, "rows": rows},
+                                      indent=2))
+        verdicts.append(f"## {study}\n\n{R.markdown(df)}\n\n{text}\n")
+        print(f"\n## {study}\n{R.markdown(df)}\n{text}")
+    with atomic_path(args.out / "verdicts.md") as tmp:
+        tmp.write_text(f"# Ablations: {args.data.name}, train {args.train}, test "
+                       f"{args.test}, config {args.config} x{args.epochs_scale:g}\n\n"
+                       + "\n".join(verdicts))
+    print(f"wrote {args.out}/ (verdicts.md; per study table.md/.csv/.tex, metrics.json, "
+          "error_vs_time.png, verdict.json)")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_cli("chinet-ablate", _main, argv, errors=(EvalError, LabkitError, ChiNetError))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

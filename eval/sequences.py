@@ -1,0 +1,54 @@
+"""Sequences under evaluation: their ground truth, a checkpoint's predictions, the lighting
+schedule.  Shared by ``chinet-eval`` and ``chinet-ablate``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from eval import EvalError
+from labkit.dataset import PoseTrack, read_poses
+
+
+def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
+    """Poses of dataset/seq: 'ingest' (SS/poses.csv), 'truth' (truth/SS/poses.csv, the
+    simulator's) or 'auto' (ingest if present)."""
+    ingest, truth = dataset / seq / "poses.csv", dataset / "truth" / seq / "poses.csv"
+    if which == "ingest" or (which == "auto" and ingest.is_file()):
+        if not ingest.is_file():
+            raise EvalError(f"{ingest}: no ground truth (run `labkit ingest`)")
+        return read_poses(ingest)
+    if not truth.is_file():
+        raise EvalError(f"{dataset / seq}: no ground truth (neither poses.csv nor truth/)")
+    return read_poses(truth)
+
+
+def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack
+                       ) -> np.ndarray:
+    """(N, 4, 4) T_ct predicted statefully over the sequence's masked frames, from reset.
+    Frames without a masked image (skipped by ``labkit mask``: invalid pose) are not fed to
+    the network, as a filter skips a dropped frame, and get NaN."""
+    from chinet.data import load_sequence
+    from chinet.predict import Predictor
+
+    p = Predictor(checkpoint)
+    s = load_sequence(dataset, seq, tuple(p.size))
+    if len(s) != len(gt):
+        raise EvalError(f"{dataset / seq}: {len(s)} frames but the ground truth has {len(gt)}")
+    est = np.full((len(s), 4, 4), np.nan)
+    if s.has_image.any():
+        est[s.has_image] = p.predict_sequence(s.rgb[s.has_image], s.lwir[s.has_image])
+    return est
+
+
+def lighting_spans(dataset: Path, t: np.ndarray) -> list:
+    """[(start s, end s, 'sunlight' | 'eclipse')] of the simulator's lighting schedule (first
+    half sunlight, second half eclipse) for times t (s from the sequence start); [] for data
+    without truth/ (a real capture's lighting is unknown here)."""
+    if not (dataset / "truth").is_dir() or len(t) == 0:
+        return []
+    mid = (t[0] + t[-1]) / 2
+    return [(t[0], mid, "sunlight"), (mid, t[-1], "eclipse")]
+
+
