@@ -139,10 +139,13 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
                 + "; ".join(d(n) for n in STUDIES[study]) + ".")
     if study == "recurrence":
         c, r = rows["S1,S2"], rows["DRCNN S1,S2"]
-        fewer = r["spikes"] < c["spikes"] or (r["spikes"] == c["spikes"] == 0 and
-                                              r["dt_p95_m"] < c["dt_p95_m"])
-        return (f"Does the LSTM remove position-error spikes? {'Yes' if fewer else 'No'}: "
-                f"spikes {c['spikes']} -> {r['spikes']}, p95 position error "
+        if c["spikes"] == 0:
+            answer = (f"Not tested: the CNN shows no spikes on this sequence (0 frames above "
+                      f"3x its median position error; DRCNN {r['spikes']})")
+        else:
+            answer = (f"{'Yes' if r['spikes'] < c['spikes'] else 'No'}: spikes "
+                      f"{c['spikes']} -> {r['spikes']}")
+        return (f"Does the LSTM remove position-error spikes? {answer}. p95 position error "
                 f"{c['dt_p95_m']:.3f} -> {r['dt_p95_m']:.3f} m, mean position error "
                 f"{_pct(c['dt_mean_m'], r['dt_mean_m'])}, mean attitude error "
                 f"{_pct(c['dq_mean_deg'], r['dq_mean_deg'])} (the paper saw the position "

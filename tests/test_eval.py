@@ -134,7 +134,9 @@ def test_ablation_verdicts_follow_the_numbers():
     v = verdict("recurrence", {"S1,S2": row, "DRCNN S1,S2": calm})
     assert v.startswith("Does the LSTM remove position-error spikes? Yes") and "6 -> 1" in v
     v = verdict("recurrence", {"S1,S2": calm, "DRCNN S1,S2": row})
-    assert "spikes? No" in v
+    assert "spikes? No" in v and "1 -> 6" in v
+    v = verdict("recurrence", {"S1,S2": dict(calm, spikes=0), "DRCNN S1,S2": calm})
+    assert "spikes? Not tested" in v
     worse = dict(row, esa_mean=0.3, dt_mean_m=0.4, dq_mean_deg=8.0)
     v = verdict("modality", {"S1,S2": row, "RGBT S1,S2": worse})
     assert v.startswith("Does RGBT beat RGB? No") and "+100 %" in v
