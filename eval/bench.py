@@ -105,10 +105,7 @@ def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
             "lwir_views": len(report["lwir"]["per_view_rms_px"])}
 
 
-def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
-    """Seconds to parse a Motive export of ``rows`` frames with 3 rigid bodies (4 rigid-body
-    markers each, 59 columns, millimetres, some occlusion gaps) with ``read_motive_csv``, and
-    with a plain csv-module reader (csv.reader + float per cell) of the same file."""
+def _mocap_case(rows: int, markers_per_body: int) -> dict[str, float]:
     import csv
     import tempfile
     from pathlib import Path
@@ -122,10 +119,10 @@ def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
         q = rng.normal(size=(rows, 4))
         q /= np.linalg.norm(q, axis=1, keepdims=True)
         pos = rng.uniform(-2, 2, (rows, 3))
-        gaps = rng.integers(0, rows - 50, 20)
-        for g in gaps:
+        for g in rng.integers(0, rows - 50, 20):  # occlusion gaps: blank cells
             q[g:g + 40], pos[g:g + 40] = np.nan, np.nan
-        markers = {f"Marker{k}": pos + rng.normal(0, 0.05, 3) for k in range(1, 5)}
+        markers = {f"Marker{k}": pos + rng.normal(0, 0.05, 3)
+                   for k in range(1, markers_per_body + 1)}
         bodies.append(RigidBodyTrack(name, pos, q, markers))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "take.csv"
@@ -143,8 +140,21 @@ def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
             plain = [[float(c) if c else np.nan for c in r] for r in reader]
         plain_s = time.perf_counter() - t0
         assert len(plain) == rows
-    return {"rows": rows, "file_mb": size_mb, "read_motive_csv_s": ours,
-            "plain_csv_module_s": plain_s, "speedup": plain_s / ours}
+    return {"columns": 2 + 3 * (7 + 3 * markers_per_body), "file_mb": size_mb,
+            "read_motive_csv_s": ours, "plain_csv_module_s": plain_s,
+            "speedup": plain_s / ours}
+
+
+def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
+    """Seconds to parse a Motive export of ``rows`` frames with 3 rigid bodies (millimetres,
+    occlusion gaps) with ``read_motive_csv`` and with a plain csv-module reader (csv.reader
+    + float per cell) of the same file: rigid-body poses only, and with 4 rigid-body
+    markers per body (what ``labkit ingest`` needs for the board and T_body_cad)."""
+    out = {"rows": float(rows)}
+    for label, markers in (("poses", 0), ("poses_markers", 4)):
+        for k, v in _mocap_case(rows, markers).items():
+            out[f"{label}_{k}"] = v
+    return out
 
 
 def _sequence_copy(data: str, seq: str, tmp: str):
