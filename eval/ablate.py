@@ -203,6 +203,7 @@ def _main(argv: Sequence[str] | None) -> int:
         rows = {n: results[n][2] for n in STUDIES[study]}
         df = R.table_frame({n: {k: r[k] for k in M.SUMMARY_KEYS} for n, r in rows.items()},
                            mean_row=False)
+        df.index.name = "variant"
         R.write_tables(out, df)
         gt = ground_truth(args.data, args.test, "auto")
         R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},

@@ -11,8 +11,13 @@ import pandas as pd
 from eval.metrics import SUMMARY_KEYS
 from labkit.fileio import atomic_path, write_text
 
-HEADER = ("| Sequence | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
+HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
           "dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")
+
+
+def _first_column(df: pd.DataFrame) -> str:
+    """'Sequence' for chinet-eval's tables, 'Variant' for chinet-ablate's (the index name)."""
+    return (df.index.name or "sequence").capitalize()
 
 
 def table_frame(rows: dict[str, dict], mean_row: bool = True) -> pd.DataFrame:
@@ -28,7 +33,7 @@ def table_frame(rows: dict[str, dict], mean_row: bool = True) -> pd.DataFrame:
 
 
 def markdown(df: pd.DataFrame) -> str:
-    lines = [HEADER, "|" + "---|" * 10]
+    lines = [HEADER.format(first=_first_column(df)), "|" + "---|" * 10]
     for seq, r in df.iterrows():
         lines.append(f"| {seq} | {r.dt_mean_m:.3f} | {r.dt_median_m:.3f} | {r.dtr_mean:.4f} | "
                      f"{r.dtr_median:.4f} | {r.dq_mean_deg:.2f} | {r.dq_median_deg:.2f} | "
@@ -42,7 +47,8 @@ def latex(df: pd.DataFrame) -> str:
             for seq, r in df.iterrows()]
     return "\n".join([
         "\\begin{tabular}{@{}l S S S S S S}", "\\toprule",
-        "\\multirow{2}{*}{\\textbf{Sequence}} & \\multicolumn{2}{c}{$\\delta\\tilde{t}$ "
+        f"\\multirow{{2}}{{*}}{{\\textbf{{{_first_column(df)}}}}} & "
+        "\\multicolumn{2}{c}{$\\delta\\tilde{t}$ "
         "(\\si{\\metre})} & \\multicolumn{2}{c}{$\\delta\\tilde{t}_r$ (-)} & "
         "\\multicolumn{2}{c}{$\\delta\\tilde{q}$ (\\si{\\degree})}\\\\",
         "& {Mean} & {Median} & {Mean} & {Median} & {Mean} & {Median}\\\\", "\\midrule",
