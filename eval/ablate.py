@@ -107,7 +107,7 @@ def evaluate(model: Path, data: Path, seq: str) -> tuple[np.ndarray, dict, dict]
     row = M.summarize(err, int((~ok).sum()))
     row["dt_p95_m"] = float(np.percentile(err["dt"], 95))
     row["spikes"] = spike_count(err["dt"])
-    for s, e, label in lighting_spans(data, gt.t - gt.t[0]):
+    for s, e, label in lighting_spans(data, seq, gt.t - gt.t[0]):
         sel = (t >= s) & (t <= e)
         if sel.any():
             row[f"{label}_dtr_mean"] = float(err["dtr"][sel].mean())
@@ -208,7 +208,7 @@ def _main(argv: Sequence[str] | None) -> int:
         gt = ground_truth(args.data, args.test, "auto")
         R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
                       f"{args.data.name}/{args.test}: {study}",
-                      lighting_spans(args.data, gt.t - gt.t[0]))
+                      lighting_spans(args.data, args.test, gt.t - gt.t[0]))
         text = verdict(study, rows)
         with atomic_path(out / "verdict.json") as tmp:
             tmp.write_text(json.dumps({"study": study, "verdict": text, "rows": rows},

@@ -140,7 +140,8 @@ def _main(argv: Sequence[str] | None) -> int:
             curves[label or name] = (gt.t[ok] - gt.t[0], err)
             if not label:
                 _qualitative(out, dataset, seq, gt, est, ok)
-        R.plot_errors(out, curves, f"{dataset.name}/{seq}", lighting_spans(dataset, gt.t - gt.t[0]))
+        R.plot_errors(out, curves, f"{dataset.name}/{seq}",
+                      lighting_spans(dataset, seq, gt.t - gt.t[0]))
     df = R.table_frame(rows)
     R.write_tables(out, df)
     print(R.markdown(df))

@@ -42,13 +42,27 @@ def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack
     return est
 
 
-def lighting_spans(dataset: Path, t: np.ndarray) -> list:
-    """[(start s, end s, 'sunlight' | 'eclipse')] of the simulator's lighting schedule (first
-    half sunlight, second half eclipse) for times t (s from the sequence start); [] for data
-    without truth/ (a real capture's lighting is unknown here)."""
+def lighting_spans(dataset: Path, seq: str, t: np.ndarray) -> list:
+    """[(start s, end s, 'sunlight' | 'eclipse')] for frame times t (s from the sequence
+    start), from the simulator's truth/SS/lighting.csv (a dataset written before that file
+    existed: first half sunlight, then eclipse); [] for data without truth/."""
     if not (dataset / "truth").is_dir() or len(t) == 0:
         return []
-    mid = (t[0] + t[-1]) / 2
-    return [(t[0], mid, "sunlight"), (mid, t[-1], "eclipse")]
+    path = dataset / "truth" / seq / "lighting.csv"
+    if path.is_file():
+        import pandas as pd
+
+        sunlit = pd.read_csv(path)["sunlight"].to_numpy().astype(bool)
+        if len(sunlit) == len(t):
+            return spans_from_flags(t, sunlit)
+    return spans_from_flags(t, np.arange(len(t)) < len(t) // 2)
 
 
+def spans_from_flags(t: np.ndarray, sunlit: np.ndarray) -> list:
+    """Runs of equal (N,) flags at (N,) times -> [(start, end, label)]; a run ends where the
+    next begins, so the shading has no holes."""
+    edges = np.flatnonzero(np.diff(sunlit.astype(int))) + 1
+    starts = np.concatenate([[0], edges])
+    ends = np.concatenate([edges, [len(t) - 1]])
+    return [(float(t[a]), float(t[b]), "sunlight" if sunlit[a] else "eclipse")
+            for a, b in zip(starts, ends, strict=True)]

@@ -76,7 +76,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
                       workers=args.workers, progress=not args.quiet,
-                      supersample=args.supersample)
+                      supersample=args.supersample, eclipse_from=args.eclipse_from)
     print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
           f"preview: {path / 'reports' / 'synth_preview.png'}")
     return 0
@@ -264,6 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--supersample", type=int, default=2,
                    help="render images at this factor and integrate each pixel (default 2; "
                    "1 is ~3x faster with pixel-snapped edges)")
+    s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
+                   help="fraction of each sequence in sunlight before the eclipse (default "
+                   "0.5; 1: all sunlight, 0: all eclipse)")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

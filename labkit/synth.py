@@ -187,19 +187,30 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
     return occ
 
 
+def lighting_schedule(n: int, eclipse_from: float) -> np.ndarray:
+    """(n,) bool: frame i is lit by the floodlight on the target (sunlight) when
+    i < floor(n * eclipse_from); the rest is eclipse (floodlight on a wall)."""
+    return np.arange(n) < int(n * eclipse_from)
+
+
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
-               supersample: int = SUPERSAMPLE) -> Path:
+               supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5) -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
     preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
     half resolution, a few seconds per sequence, for tests), or a :class:`sim.Preset`.
     supersample: images are rendered at this factor of the sensor resolution and integrated
-    over each pixel (1 is about 3x faster, with pixel-snapped edges).  Replaces an existing
-    folder only once the new one is complete.
+    over each pixel (1 is about 3x faster, with pixel-snapped edges).  eclipse_from: the
+    fraction of each sequence lit by the floodlight on the target before it turns to the wall
+    (0.5: first half sunlight, then eclipse; 1: all sunlight; 0: all eclipse); the schedule
+    is written to truth/SS/lighting.csv.  Replaces an existing folder only once the new one
+    is complete.
     """
     if supersample not in (1, 2, 3, 4):
         raise LabkitError(f"--supersample must be 1 to 4, got {supersample}")
+    if not 0.0 <= eclipse_from <= 1.0:
+        raise LabkitError(f"--eclipse-from must be between 0 and 1, got {eclipse_from}")
     if isinstance(preset, sim.Preset):
         P = preset
     elif preset in sim.PRESETS:
@@ -276,10 +287,14 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
                         PoseTrack(np.arange(n), t_rgb, obj_rgb, np.ones(n, bool)))
             write_poses(truth_dir / "poses_lwir.csv",
                         PoseTrack(np.arange(n), t_lwir, obj_lwir, np.ones(n, bool)))
+            is_calib = cap == "calib"
+            sunlit = np.ones(n, bool) if is_calib else lighting_schedule(n, eclipse_from)
+            if not is_calib:
+                (truth_dir / "lighting.csv").write_text("frame,sunlight\n" + "".join(
+                    f"{i},{int(v)}\n" for i, v in enumerate(sunlit)))
             for i in range(n):
-                is_calib = cap == "calib"
                 tasks.append(FrameTask(
-                    cap, i, float(t_rgb[i]), sunlight=is_calib or i < n // 2,
+                    cap, i, float(t_rgb[i]), sunlight=bool(sunlit[i]),
                     T_rgb_room=T_rgb_M[i], T_lwir_room=T_lwir_M[i],
                     T_rgb_target=None if is_calib else obj_rgb[i],
                     T_lwir_target=None if is_calib else obj_lwir[i],

@@ -140,3 +140,31 @@ def test_score_reports_missing_then_exact_and_perturbed_products(mini, tmp_path)
     assert res["poses"]["03"]["trans_err_mm_max"] == pytest.approx(0.0, abs=1e-3)
     assert res["masks"]["03"]["iou_min"] == 1.0
     assert res["align"]["03"]["err_px_median"] is None
+
+
+def test_lighting_schedule_is_in_the_images_and_the_truth(mini):
+    """truth/SS/lighting.csv states the schedule; the floodlight on the target makes the
+    sunlit target brighter than the eclipsed one in the raw visible images; chinet-eval's
+    spans follow the file."""
+    import pandas as pd
+
+    from eval.sequences import lighting_spans, spans_from_flags
+    from labkit.synth import lighting_schedule
+
+    np.testing.assert_array_equal(lighting_schedule(5, 0.5), [1, 1, 0, 0, 0])
+    assert lighting_schedule(4, 1.0).all() and not lighting_schedule(4, 0.0).any()
+    frames = read_frames(mini / "03" / "frames.csv")
+    sunlit = pd.read_csv(mini / "truth" / "03" / "lighting.csv")["sunlight"].to_numpy()
+    np.testing.assert_array_equal(sunlit, lighting_schedule(len(frames.t_rgb), 0.5))
+    target = []
+    for i in (0, len(sunlit) - 1):
+        img = cv2.imread(str(mini / "03" / frames.rgb_file[i]), cv2.IMREAD_GRAYSCALE)
+        mask = cv2.imread(str(mini / "truth" / "03" / "mask" / f"{i:06d}.png"), 0) > 0
+        target.append(img[mask].mean())
+    assert target[0] > 1.2 * target[1]
+    t = frames.t_rgb - frames.t_rgb[0]
+    spans = lighting_spans(mini, "03", t)
+    assert [s[2] for s in spans] == ["sunlight", "eclipse"]
+    assert spans[1][0] == pytest.approx(t[int(sunlit.sum())])
+    assert spans_from_flags(np.arange(4.0), np.array([0, 0, 1, 1], bool)) == [
+        (0.0, 2.0, "eclipse"), (2.0, 3.0, "sunlight")]
