@@ -32,7 +32,6 @@ def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64,
         r6 = o.get("r6")
         if r6 is None:
             r6 = torch.tensor([1.0, 0, 0, 0, 1.0, 0]).expand(*o["t"].shape[:-1], 6)
-        r6 = r6.float()
         out.append(outputs_to_poses(o["t"][0], r6[0]))
     return np.concatenate(out) if out else np.zeros((0, 4, 4))
 

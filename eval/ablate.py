@@ -126,6 +126,7 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
         return (f"{name}: dt_r {100 * r['dtr_mean']:.2f} %, dq {r['dq_mean_deg']:.2f} deg, "
                 f"p95 dt {r['dt_p95_m']:.3f} m, {r['spikes']} spikes")
 
+    details = " " + "; ".join(d(n) for n in STUDIES[study]) + "."
     if study == "stages":
         base = min(("S2-E", "S2-2E"), key=lambda n: rows[n]["esa_mean"])
         s12, s123 = rows["S1,S2"], rows["S1,S2,S3"]
@@ -135,8 +136,7 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
                 f"better Stage-2-only run ({base}): ESA score "
                 f"{_pct(rows[base]['esa_mean'], s12['esa_mean'])}. Does Stage 3 improve "
                 f"it further? {'Yes' if s3_helps else 'No'}: "
-                f"{_pct(s12['esa_mean'], s123['esa_mean'])}. "
-                + "; ".join(d(n) for n in STUDIES[study]) + ".")
+                f"{_pct(s12['esa_mean'], s123['esa_mean'])}." + details)
     if study == "recurrence":
         c, r = rows["S1,S2"], rows["DRCNN S1,S2"]
         if c["spikes"] == 0:
@@ -149,8 +149,7 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
                 f"{c['dt_p95_m']:.3f} -> {r['dt_p95_m']:.3f} m, mean position error "
                 f"{_pct(c['dt_mean_m'], r['dt_mean_m'])}, mean attitude error "
                 f"{_pct(c['dq_mean_deg'], r['dq_mean_deg'])} (the paper saw the position "
-                f"error halve and the attitude error grow by 0.5-1 deg). "
-                + "; ".join(d(n) for n in STUDIES[study]) + ".")
+                f"error halve and the attitude error grow by 0.5-1 deg)." + details)
     a, b = rows["S1,S2"], rows["RGBT S1,S2"]
     better = b["esa_mean"] < a["esa_mean"]
     ecl = ""
@@ -160,8 +159,8 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
                f"{b['eclipse_dq_mean_deg']:.2f} deg.")
     return (f"Does RGBT beat RGB? {'Yes' if better else 'No'}: mean position error "
             f"{_pct(a['dt_mean_m'], b['dt_mean_m'])}, mean attitude error "
-            f"{_pct(a['dq_mean_deg'], b['dq_mean_deg'])} (the paper: -80 % and -50 %).{ecl} "
-            + "; ".join(d(n) for n in STUDIES[study]) + ".")
+            f"{_pct(a['dq_mean_deg'], b['dq_mean_deg'])} (the paper: -80 % and -50 %).{ecl}"
+            + details)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,6 +197,8 @@ def _main(argv: Sequence[str] | None) -> int:
                               not args.quiet)
         results[name] = evaluate(model, args.data, args.test)
     verdicts = []
+    gt = ground_truth(args.data, args.test, "auto")
+    spans = lighting_spans(args.data, args.test, gt.t - gt.t[0])
     for study in studies:
         out = args.out / study
         rows = {n: results[n][2] for n in STUDIES[study]}
@@ -205,10 +206,8 @@ def _main(argv: Sequence[str] | None) -> int:
                            mean_row=False)
         df.index.name = "variant"
         R.write_tables(out, df)
-        gt = ground_truth(args.data, args.test, "auto")
         R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
-                      f"{args.data.name}/{args.test}: {study}",
-                      lighting_spans(args.data, args.test, gt.t - gt.t[0]))
+                      f"{args.data.name}/{args.test}: {study}", spans)
         text = verdict(study, rows)
         with atomic_path(out / "verdict.json") as tmp:
             tmp.write_text(json.dumps({"study": study, "verdict": text, "rows": rows},

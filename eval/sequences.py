@@ -55,7 +55,9 @@ def lighting_spans(dataset: Path, seq: str, t: np.ndarray) -> list:
         sunlit = pd.read_csv(path)["sunlight"].to_numpy().astype(bool)
         if len(sunlit) == len(t):
             return spans_from_flags(t, sunlit)
-    return spans_from_flags(t, np.arange(len(t)) < len(t) // 2)
+    from labkit.sim import lighting_schedule
+
+    return spans_from_flags(t, lighting_schedule(len(t), 0.5))
 
 
 def spans_from_flags(t: np.ndarray, sunlit: np.ndarray) -> list:

@@ -44,8 +44,8 @@ def euler_to_quat(angles_deg: np.ndarray, order: str) -> np.ndarray:
     ok = np.isfinite(angles_deg).all(1)
     if ok.any():
         idx = ["XYZ".index(a) for a in order]
-        xyzw = Rotation.from_euler(order, angles_deg[ok][:, idx], degrees=True).as_quat()
-        out[ok] = xyzw[:, [3, 0, 1, 2]]
+        out[ok] = geo.matrix_to_quat(
+            Rotation.from_euler(order, angles_deg[ok][:, idx], degrees=True).as_matrix())
     return out
 
 
@@ -57,7 +57,7 @@ def quat_to_euler(quat: np.ndarray, order: str) -> np.ndarray:
     out = np.full((len(quat), 3), np.nan)
     ok = np.isfinite(quat).all(1)
     if ok.any():
-        ang = Rotation.from_quat(quat[ok][:, [1, 2, 3, 0]]).as_euler(order, degrees=True)
+        ang = Rotation.from_matrix(geo.quat_to_matrix(quat[ok])).as_euler(order, degrees=True)
         cols = np.empty_like(ang)
         cols[:, ["XYZ".index(a) for a in order]] = ang
         out[ok] = cols

@@ -154,6 +154,12 @@ def T_M_cam_approach(t: np.ndarray, d0: float, d1: float, duration: float,
     return out
 
 
+def lighting_schedule(n: int, eclipse_from: float) -> np.ndarray:
+    """(n,) bool: frame i is lit by the floodlight on the target (sunlight) when
+    i < floor(n * eclipse_from); the rest is eclipse (floodlight on a wall)."""
+    return np.arange(n) < int(n * eclipse_from)
+
+
 @dataclass(frozen=True)
 class BoardSpec:
     """A calibration target: chessboard inner corners cols x rows, square (m)."""

@@ -187,12 +187,6 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
     return occ
 
 
-def lighting_schedule(n: int, eclipse_from: float) -> np.ndarray:
-    """(n,) bool: frame i is lit by the floodlight on the target (sunlight) when
-    i < floor(n * eclipse_from); the rest is eclipse (floodlight on a wall)."""
-    return np.arange(n) < int(n * eclipse_from)
-
-
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
                supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5) -> Path:
@@ -288,7 +282,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
             write_poses(truth_dir / "poses_lwir.csv",
                         PoseTrack(np.arange(n), t_lwir, obj_lwir, np.ones(n, bool)))
             is_calib = cap == "calib"
-            sunlit = np.ones(n, bool) if is_calib else lighting_schedule(n, eclipse_from)
+            sunlit = np.ones(n, bool) if is_calib else sim.lighting_schedule(n, eclipse_from)
             if not is_calib:
                 (truth_dir / "lighting.csv").write_text("frame,sunlight\n" + "".join(
                     f"{i},{int(v)}\n" for i, v in enumerate(sunlit)))

@@ -149,7 +149,7 @@ def test_lighting_schedule_is_in_the_images_and_the_truth(mini):
     import pandas as pd
 
     from eval.sequences import lighting_spans, spans_from_flags
-    from labkit.synth import lighting_schedule
+    from labkit.sim import lighting_schedule
 
     np.testing.assert_array_equal(lighting_schedule(5, 0.5), [1, 1, 0, 0, 0])
     assert lighting_schedule(4, 1.0).all() and not lighting_schedule(4, 0.0).any()
