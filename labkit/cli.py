@@ -76,7 +76,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
                       workers=args.workers, progress=not args.quiet,
-                      supersample=args.supersample, eclipse_from=args.eclipse_from)
+                      supersample=args.supersample, eclipse_from=args.eclipse_from,
+                      clock_drift_ppm=args.clock_drift)
     print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
           f"preview: {path / 'reports' / 'synth_preview.png'}")
     return 0
@@ -146,6 +147,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     from labkit.ingest import IngestOptions, ingest
 
     opts = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
+                         fit_drift=args.fit_drift,
                          export_tum=args.export == "tum",
                          sequences=[args.seq] if args.seq else None, workers=args.workers,
                          progress=not args.quiet)
@@ -154,6 +156,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     print(f"time offset (mocap - camera): {1000 * r['time_offset_s']:.2f} ms"
           + (f" +- {1000 * std:.2f} ms" if std == std else " (given)")
           + f"; hand-eye RMS {r['sync_rms_px']:.3f} px over {r['sync_views']} board views")
+    if args.fit_drift:
+        print(f"clock drift: {r['time_drift_ppm']:.1f} +- {r['time_drift_std_ppm']:.1f} ppm")
     if "cv2_hand_eye_difference" in r:
         d = r["cv2_hand_eye_difference"]
         print(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
@@ -267,6 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
                    "0.5; 1: all sunlight, 0: all eclipse)")
+    s.add_argument("--clock-drift", type=float, default=0.0, metavar="PPM",
+                   help="mocap clock rate error in parts per million (default 0)")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 
@@ -298,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     _dataset_args(ig, workers="detection processes")
     ig.add_argument("--time-offset", type=float,
                     help="known offset t_mocap - t_cam (s), e.g. with hardware sync")
+    ig.add_argument("--fit-drift", action="store_true",
+                    help="also fit a linear clock drift, t_mocap = (1 + drift) t_cam + offset "
+                    "(needs a calibration capture of tens of seconds)")
     ig.add_argument("--max-gap", type=float, default=0.1,
                     help="longest mocap gap interpolated across (s, default 0.1)")
     ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")

@@ -191,10 +191,10 @@ class RigCalibration:
     rgb, lwir: the two cameras.  R_lwir_rgb (3, 3), t_lwir_rgb (3,) m: stereo extrinsics,
     p_lwir = R_lwir_rgb @ p_rgb + t_lwir_rgb (OpenCV stereoCalibrate with rgb as camera 1).
     Filled by ``labkit ingest`` (None until then):
-    time_offset (s): mocap clock minus camera clock, t_mocap = t_cam + time_offset
-    (+ time_drift * t_cam, drift dimensionless); T_rig_cam (4, 4): takes points from the
-    visible camera's optical frame into the CameraRig rigid-body frame; T_body_cad (4, 4):
-    takes points from the CAD frame into the Jason1 rigid-body frame.
+    time_offset (s), time_drift (dimensionless): the mocap clock against the camera clock of
+    each capture, t_mocap = (1 + time_drift) t_cam + time_offset; T_rig_cam (4, 4): takes
+    points from the visible camera's optical frame into the CameraRig rigid-body frame;
+    T_body_cad (4, 4): takes points from the CAD frame into the Jason1 rigid-body frame.
     lwir_lag (s): thermal exposure minus visible exposure (truth only; software sync).
     """
 

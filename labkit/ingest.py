@@ -2,7 +2,8 @@
 
 Frames (docs/dataset.md): ``M`` mocap world; ``rig`` the CameraRig rigid body; ``cam`` the
 visible camera; ``bb`` the CalibBoard rigid body; ``board`` the target's object-point frame;
-``body`` the Jason1 rigid body; ``cad`` the CAD frame.  Clocks: t_mocap = t_cam + offset.
+``body`` the Jason1 rigid body; ``cad`` the CAD frame.  Clocks: t_mocap = t_cam + offset
+(+ drift t_cam with ``fit_drift``).
 
     T_cam_board(t) = inv(T_M_rig(t + d) T_rig_cam) T_M_bb(t + d) T_bb_board   (calibration)
     T_ct(t)        = inv(T_M_rig(t + d) T_rig_cam) T_M_body(t + d) T_body_cad (sequences)
@@ -38,12 +39,14 @@ TARGET_BODY = "Jason1"
 class IngestOptions:
     """max_gap (s): longest mocap gap interpolated across; smooth_s (s): Savitzky-Golay
     window applied to rigid-body tracks; max_offset (s): coarse search range;
-    time_offset: a known offset (s), skipping its estimation."""
+    time_offset: a known offset (s), skipping its estimation; fit_drift: also estimate a
+    linear clock drift, t_mocap = (1 + drift) t_cam + offset (otherwise drift = 0)."""
 
     max_gap: float = 0.1
     smooth_s: float = 0.25
     max_offset: float = 1.0
     time_offset: float | None = None
+    fit_drift: bool = False
     export_tum: bool = False
     sequences: list[str] | None = None
     workers: int | None = None
@@ -61,6 +64,8 @@ class SyncResult:
     T_rig_cam_cv2: np.ndarray | None
     curve: tuple[np.ndarray, np.ndarray] | None = None
     views: int = 0
+    time_drift: float = 0.0
+    time_drift_std: float = float("nan")
     extras: dict = field(default_factory=dict)
 
 
@@ -147,9 +152,10 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     else:
         d0 = options.time_offset
 
-    def tracks(d):
-        Tr, ok_r = mc.interpolate_poses(t_m, T_M_rig, t_cam + d, options.max_gap)
-        Tb, ok_b = mc.interpolate_poses(t_m, T_M_board, t_cam + d, options.max_gap)
+    def tracks(d, k=0.0):
+        tq = (1 + k) * t_cam + d
+        Tr, ok_r = mc.interpolate_poses(t_m, T_M_rig, tq, options.max_gap)
+        Tb, ok_b = mc.interpolate_poses(t_m, T_M_board, tq, options.max_gap)
         return Tr, Tb, ok_r & ok_b
 
     Tr, Tb, ok = tracks(d0)
@@ -169,12 +175,18 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
                           "mocap.csv and board.yaml")
     P = [v[0].astype(np.float64) for v in views]
     uv = [v[1].astype(np.float64) for v in views]
-    fit_offset = options.time_offset is None
+    # Unknowns: T_rig_cam (6), then the offset and the drift where they are free.
+    free = [k for k, f in (("offset", options.time_offset is None),
+                           ("drift", options.fit_drift)) if f]
+
+    def clock(x):
+        d = x[6 + free.index("offset")] if "offset" in free else d0
+        k = x[6 + free.index("drift")] if "drift" in free else 0.0
+        return d, k
 
     def residual(x):
         X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
-        d = x[6] if fit_offset else d0
-        Tr_, Tb_, ok_ = tracks(d)
+        Tr_, Tb_, ok_ = tracks(*clock(x))
         res = []
         for i in range(len(P)):
             if not ok_[i]:
@@ -184,23 +196,25 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
             res.append((camera.project(geo.transform_points(T_cb, P[i])) - uv[i]).ravel())
         return np.concatenate(res)
 
-    x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3]] +
-                        ([[d0]] if fit_offset else []))
+    x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3],
+                         [d0 if k == "offset" else 0.0 for k in free]])
+    # Relative steps: 1e-4 s of offset, 2e-6 (60 us over a 30 s capture) of drift.
+    steps = {"offset": 1e-4, "drift": 2e-6}
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
-                        diff_step=np.r_[np.full(6, 1e-6), [1e-4]][:len(x0)])
+                        diff_step=np.r_[np.full(6, 1e-6), [steps[k] for k in free]])
     X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
-    d = float(sol.x[6]) if fit_offset else float(d0)
+    d, k = clock(sol.x)
     r = sol.fun.reshape(-1, 2)
     dof = max(len(sol.fun) - len(sol.x), 1)
-    std = float("nan")
-    if fit_offset:
-        cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
-        std = float(np.sqrt(cov[6, 6]))
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
+    std = {key: float(np.sqrt(cov[6 + i, 6 + i])) for i, key in enumerate(free)}
     sizes = np.cumsum([0] + [len(p) for p in P])
     per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i in range(len(P))]
-    return SyncResult(d, std, coarse, X, float(np.sqrt((r**2).sum(1).mean())), per_view,
-                      _cv2_hand_eye(T_cam_board, *tracks(d)), curve, len(P))
+    return SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
+                      float(np.sqrt((r**2).sum(1).mean())), per_view,
+                      _cv2_hand_eye(T_cam_board, *tracks(d, k)), curve, len(P),
+                      time_drift=float(k), time_drift_std=std.get("drift", float("nan")))
 
 
 def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
@@ -226,14 +240,15 @@ def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
     return geo.invert_transform(T_M_rig) @ geo.invert_transform(T_cam_M)
 
 
-def _camera_track(take: MotiveTake, t_cam: np.ndarray, d: float, X: np.ndarray,
+def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
                   T_body_cad: np.ndarray, options: IngestOptions, what: str):
     rig = take.rigid_body(RIG_BODY)
     body = take.rigid_body(TARGET_BODY)
     t_m = take.time
     T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
     T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
-    tq = t_cam + d
+    X = sync.T_rig_cam
+    tq = (1 + sync.time_drift) * t_cam + sync.time_offset
     if tq.max() < t_m.min() or tq.min() > t_m.max():
         raise LabkitError(f"{what}: the mocap covers {t_m.min():.2f}-{t_m.max():.2f} s but the "
                           f"frames need {tq.min():.2f}-{tq.max():.2f} s (mocap clock): wrong "
@@ -287,6 +302,8 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
     T_body_cad, _ = mc.mean_transform(np.stack(estimates))
 
     report = {"time_offset_s": sync.time_offset, "time_offset_std_s": sync.time_offset_std,
+              "time_drift_ppm": 1e6 * sync.time_drift,
+              "time_drift_std_ppm": 1e6 * sync.time_drift_std,
               "coarse_time_offset_s": sync.coarse_offset, "sync_rms_px": sync.rms_px,
               "sync_views": sync.views, "board_marker_fit_rms_m": board_fit,
               "T_rig_cam": sync.T_rig_cam.tolist(),
@@ -302,10 +319,10 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
     for s in seqs:
         fr = read_frames(dataset / s / "frames.csv")
         what = str(dataset / s / "mocap.csv")
-        T_rgb, ok_rgb = _camera_track(takes[s], fr.t_rgb.to_numpy(), sync.time_offset,
-                                      sync.T_rig_cam, T_body_cad, options, what)
-        T_lw, ok_lw = _camera_track(takes[s], fr.t_lwir.to_numpy(), sync.time_offset,
-                                    sync.T_rig_cam, T_body_cad, options, what)
+        T_rgb, ok_rgb = _camera_track(takes[s], fr.t_rgb.to_numpy(), sync, T_body_cad,
+                                      options, what)
+        T_lw, ok_lw = _camera_track(takes[s], fr.t_lwir.to_numpy(), sync, T_body_cad,
+                                    options, what)
         T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
         if not ok_rgb.any():
             raise LabkitError(f"{what}: no frame of sequence {s} has motion capture of both "
@@ -315,7 +332,7 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
         report["sequences"][s] = {"frames": int(len(fr)), "invalid_frames": int((~ok_rgb).sum()),
                                   "invalid_frames_lwir": int((~ok_lw).sum())}
     # Everything is solved: write.
-    calib.time_offset, calib.time_drift = sync.time_offset, 0.0
+    calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
     calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
     write_calib(dataset / "calib.yaml", calib)
     for s, (trk, trk_l) in tracks.items():

@@ -78,7 +78,7 @@ def score(dataset: str | Path) -> dict:
     truth = read_calib(truth_dir / "calib.yaml")
     cam_keys = ("focal_err_pct", "pp_err_px", "dist_err_px", "rms_px")
     out: dict = {"calib": {m: dict.fromkeys(cam_keys) for m in ("rgb", "lwir")},
-                 "sync": {"time_offset_err_ms": None},
+                 "sync": {"time_offset_err_ms": None, "time_drift_err_ppm": None},
                  "handeye": dict.fromkeys(("rig_cam_trans_err_mm", "rig_cam_rot_err_deg",
                                            "body_cad_trans_err_mm", "body_cad_rot_err_deg")),
                  "poses": {}, "masks": {}, "align": {}}
@@ -92,6 +92,9 @@ def score(dataset: str | Path) -> dict:
         out["calib"]["stereo"] = {"rot_err_deg": float(dr), "trans_err_mm": float(dt)}
         if est.time_offset is not None:
             out["sync"]["time_offset_err_ms"] = abs(est.time_offset - truth.time_offset) * 1e3
+        if est.time_drift is not None:
+            out["sync"]["time_drift_err_ppm"] = abs(est.time_drift
+                                                    - (truth.time_drift or 0.0)) * 1e6
         for key, attr in (("rig_cam", "T_rig_cam"), ("body_cad", "T_body_cad")):
             if getattr(est, attr) is not None:
                 dt, dr = transform_errors(getattr(est, attr), getattr(truth, attr))

@@ -75,8 +75,9 @@ def sequence_plan(preset: Preset) -> dict[str, tuple[str, float, float, float, f
 @dataclass
 class Rig:
     """The true rig.  Cameras; T_lwir_rgb (4, 4); lwir_lag (s) thermal minus visible
-    exposure; jitter (s) per-frame std of either exposure time; time_offset (s),
-    t_mocap = t_cam + time_offset; T_rig_cam, T_body_cad (4, 4); rig markers (cam frame)."""
+    exposure; jitter (s) per-frame std of either exposure time; time_offset (s) and
+    time_drift (dimensionless), t_mocap = (1 + time_drift) t_cam + time_offset in every
+    capture; T_rig_cam, T_body_cad (4, 4); rig markers (cam frame)."""
 
     rgb: Camera
     lwir: Camera
@@ -87,6 +88,7 @@ class Rig:
     rig_markers_cam: np.ndarray
     T_rig_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
     T_body_cad: np.ndarray = field(default_factory=lambda: np.eye(4))
+    time_drift: float = 0.0
 
 
 def _scaled_camera(size, scale, fx, cx_off, cy_off, dist) -> Camera:

@@ -189,7 +189,8 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
 
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
-               supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5) -> Path:
+               supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5,
+               clock_drift_ppm: float = 0.0) -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
     preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
@@ -198,11 +199,16 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     over each pixel (1 is about 3x faster, with pixel-snapped edges).  eclipse_from: the
     fraction of each sequence lit by the floodlight on the target before it turns to the wall
     (0.5: first half sunlight, then eclipse; 1: all sunlight; 0: all eclipse); the schedule
-    is written to truth/SS/lighting.csv.  Replaces an existing folder only once the new one
-    is complete.
+    is written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this many
+    parts per million fast (t_mocap = (1 + drift) t_cam + offset in each capture; crystal
+    clocks drift by tens of ppm).  Replaces an existing folder only once the new one is
+    complete.
     """
     if supersample not in (1, 2, 3, 4):
         raise LabkitError(f"--supersample must be 1 to 4, got {supersample}")
+    if abs(clock_drift_ppm) > 1000:
+        raise LabkitError(f"--clock-drift is in ppm (parts per million) and at most 1000, got "
+                          f"{clock_drift_ppm}")
     if not 0.0 <= eclipse_from <= 1.0:
         raise LabkitError(f"--eclipse-from must be between 0 and 1, got {eclipse_from}")
     if isinstance(preset, sim.Preset):
@@ -213,6 +219,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
         raise LabkitError(f"--preset must be one of {', '.join(sim.PRESETS)}, got {preset!r}")
     rng = np.random.default_rng(seed)
     rig = sim.draw_rig(P, rng)
+    rig.time_drift = clock_drift_ppm * 1e-6
     board = sim.BoardSpec()
     dataset = Path(out) / name
     mocap_dt = 1.0 / P.mocap_hz
@@ -294,9 +301,10 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
                     T_lwir_target=None if is_calib else obj_lwir[i],
                     T_rgb_board=obj_rgb[i] if is_calib else None,
                     T_lwir_board=obj_lwir[i] if is_calib else None))
-            # Motion capture: Motive time 0 is true time -time_offset; cover the frames.
-            tau = np.arange(0.0, t_rgb[-1] + rig.time_offset + 1.0, mocap_dt)
-            t_true = tau - rig.time_offset
+            # Motion capture on its own clock, tau = (1 + drift) t + offset; cover the frames.
+            tau = np.arange(0.0, (1 + rig.time_drift) * t_rgb[-1] + rig.time_offset + 1.0,
+                            mocap_dt)
+            t_true = (tau - rig.time_offset) / (1 + rig.time_drift)
             T_M_rig = cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam)
             bodies, labelled = [], {}
             mrng = np.random.default_rng([seed, 2000 + cap_i])
@@ -332,7 +340,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
                                  for i, m in enumerate(board.markers())}}
         (tmp / "calib" / "board.yaml").write_text(yaml.safe_dump(board_doc, sort_keys=False))
         truth = RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
-                               time_offset=rig.time_offset, time_drift=0.0,
+                               time_offset=rig.time_offset, time_drift=rig.time_drift,
                                T_rig_cam=rig.T_rig_cam, T_body_cad=rig.T_body_cad,
                                lwir_lag=rig.lwir_lag)
         write_calib(tmp / "truth" / "calib.yaml", truth)

@@ -254,3 +254,31 @@ def test_euler_exports_read_as_intrinsic_rotations(tmp_path, order):
     path.write_text(text)
     with pytest.raises(LabkitError, match="Jason1"):
         read_motive_csv(path)
+
+
+def test_clock_drift_is_simulated_and_fitted(tmp_path):
+    """A mocap clock 400 ppm fast (t_mocap = (1 + k) t_cam + offset) over a 12 s calibration
+    capture: ingest without --fit-drift is off by milliseconds; with it, the drift and the
+    offset come back and the sequences' poses get better."""
+    from labkit import sim
+    from labkit.ingest import IngestOptions, ingest
+    from labkit.synth import synthesize
+
+    preset = sim.Preset("drift", 0.5, 10.0, 0.05, 12.0, max_seconds=2.0)
+    ds = synthesize(tmp_path, preset=preset, seed=5, workers=2, progress=False,
+                    clock_drift_ppm=400)
+    assert read_calib(ds / "truth" / "calib.yaml").time_drift == pytest.approx(400e-6)
+    scores = {}
+    for fit in (False, True):
+        _truth_intrinsics(ds)
+        report = ingest(ds, IngestOptions(progress=False, fit_drift=fit))
+        scores[fit] = score(ds)
+    assert scores[False]["sync"]["time_offset_err_ms"] > 1.0
+    assert scores[True]["sync"]["time_offset_err_ms"] < 1.0
+    assert scores[True]["sync"]["time_drift_err_ppm"] < 100
+    assert report["time_drift_std_ppm"] < 50
+    assert read_calib(ds / "calib.yaml").time_drift == pytest.approx(
+        report["time_drift_ppm"] * 1e-6)
+    for seq in ("02", "03"):  # the moving rig: a clock error is a pose error
+        assert (scores[True]["poses"][seq]["trans_err_mm_median"]
+                < scores[False]["poses"][seq]["trans_err_mm_median"])
