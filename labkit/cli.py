@@ -77,7 +77,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
                       workers=args.workers, progress=not args.quiet,
                       supersample=args.supersample, eclipse_from=args.eclipse_from,
-                      clock_drift_ppm=args.clock_drift)
+                      clock_drift_ppm=args.clock_drift, board=args.board)
     print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
           f"preview: {path / 'reports' / 'synth_preview.png'}")
     return 0
@@ -273,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "0.5; 1: all sunlight, 0: all eclipse)")
     s.add_argument("--clock-drift", type=float, default=0.0, metavar="PPM",
                    help="mocap clock rate error in parts per million (default 0)")
+    s.add_argument("--board", choices=["chessboard", "acircles"], default="chessboard",
+                   help="calibration target: 9x6 chessboard (default) or OpenCV's 4x11 "
+                   "asymmetric circle grid")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

@@ -20,6 +20,7 @@ import trimesh
 
 from labkit import geometry as geo
 from labkit.camera import Camera
+from labkit.errors import LabkitError
 from labkit.render import look_at
 
 # ---------------------------------------------------------------------------------------------
@@ -164,7 +165,14 @@ def lighting_schedule(n: int, eclipse_from: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class BoardSpec:
-    """A calibration target: chessboard inner corners cols x rows, square (m)."""
+    """A calibration target in the object-point frame of :class:`calib.targets.Target`.
+
+    kind 'chessboard': cols x rows inner corners, square (m) the square size.  kind
+    'acircles': OpenCV's asymmetric circle grid, cols circles per row x rows, square (m) the
+    spacing (rows ``square`` apart, circles of a row ``2 square`` apart, odd rows offset by
+    one), dark discs of diameter ``0.7 square``.  margin (m): light border around the
+    pattern.
+    """
 
     kind: str = "chessboard"
     cols: int = 9
@@ -172,33 +180,59 @@ class BoardSpec:
     square: float = 0.06
     margin: float = 0.04
 
+    @classmethod
+    def default(cls, kind: str) -> BoardSpec:
+        """The simulator's target of each kind: a 9x6 chessboard of 6 cm squares, or a 4x11
+        asymmetric circle grid of 5 cm spacing (both about 0.5 m across)."""
+        if kind == "chessboard":
+            return cls()
+        if kind == "acircles":
+            return cls("acircles", 4, 11, 0.05)
+        raise LabkitError(f"--board must be chessboard or acircles, got {kind!r}")
+
+    def target(self):
+        from calib.targets import Target
+
+        return Target(self.kind, self.cols, self.rows, self.square)
+
     def object_points(self) -> np.ndarray:
-        """(rows * cols, 3) inner corners in the board frame (m), OpenCV order (row-major)."""
-        g = np.mgrid[0:self.rows, 0:self.cols].reshape(2, -1).T
-        return np.column_stack([g[:, 1] * self.square, g[:, 0] * self.square,
-                                np.zeros(len(g))])
+        """(N, 3) float64 target points in the board frame (m), OpenCV's order."""
+        return self.target().object_points().astype(np.float64)
+
+    def pattern_extent(self) -> tuple[float, float, float, float]:
+        """(x0, y0, x1, y1) m: the printed pattern (outer squares, or circles with a spacing
+        of clearance) in the board frame."""
+        p, s = self.object_points(), self.square
+        return p[:, 0].min() - s, p[:, 1].min() - s, p[:, 0].max() + s, p[:, 1].max() + s
 
     def markers(self) -> np.ndarray:
         """(4, 3) mocap marker positions on the board's border (board frame, m); one corner
         offset so the rigid body is not symmetric."""
-        s, m = self.square, self.margin
-        x0, y0 = -s - m / 2, -s - m / 2
-        x1, y1 = self.cols * s + m / 2, self.rows * s + m / 2
+        x0, y0, x1, y1 = self.pattern_extent()
+        h = self.margin / 2
+        x0, y0, x1, y1 = x0 - h, y0 - h, x1 + h, y1 + h
         return np.array([[x0, y0, -0.01], [x1, y0, -0.01], [x1, y1, -0.01],
                          [x0 + 0.12, y1, -0.01]])
 
     def mesh_parts(self) -> dict[str, trimesh.Trimesh]:
-        """'dark' and 'light' squares (and border) as meshes, board frame, surface z = 0."""
+        """'dark' (squares or discs) and 'light' (squares and border) meshes, board frame,
+        pattern surface at z = 0, the board behind it (z > 0)."""
         s, m = self.square, self.margin
         dark, light = [], []
-        for j in range(-1, self.rows):
-            for i in range(-1, self.cols):
-                box = trimesh.creation.box((s, s, 0.004))
-                box.apply_translation([(i + 0.5) * s, (j + 0.5) * s, 0.002])
-                (dark if (i + j) % 2 == 0 else light).append(box)
-        W, H = (self.cols + 1) * s + 2 * m, (self.rows + 1) * s + 2 * m
-        border = trimesh.creation.box((W, H, 0.004))
-        border.apply_translation([(self.cols - 1) * s / 2, (self.rows - 1) * s / 2, 0.0025])
+        if self.kind == "chessboard":
+            for j in range(-1, self.rows):
+                for i in range(-1, self.cols):
+                    box = trimesh.creation.box((s, s, 0.004))
+                    box.apply_translation([(i + 0.5) * s, (j + 0.5) * s, 0.002])
+                    (dark if (i + j) % 2 == 0 else light).append(box)
+        else:
+            for x, y, _ in self.object_points():
+                disc = trimesh.creation.cylinder(radius=0.35 * s, height=0.004, sections=48)
+                disc.apply_translation([x, y, 0.002])
+                dark.append(disc)
+        x0, y0, x1, y1 = self.pattern_extent()
+        border = trimesh.creation.box((x1 - x0 + 2 * m, y1 - y0 + 2 * m, 0.004))
+        border.apply_translation([(x0 + x1) / 2, (y0 + y1) / 2, 0.0025])
         light.append(border)
         return {"dark": trimesh.util.concatenate(dark), "light": trimesh.util.concatenate(light)}
 
@@ -222,8 +256,7 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
     x, y = wave(0.55), wave(0.32)
     z = 1.25 + wave(0.35)
     rx, ry, rz = wave(np.radians(55)), wave(np.radians(55)), wave(np.radians(25))
-    centre = np.array([(board.cols - 1) * board.square / 2, (board.rows - 1) * board.square / 2,
-                       0])
+    centre = board.object_points().mean(0)
     out = np.empty((len(t), 4, 4))
     for i in range(len(t)):
         R = geo.axis_angle_to_matrix(np.array([rx[i], ry[i], rz[i]]))

@@ -190,7 +190,7 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
                supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5,
-               clock_drift_ppm: float = 0.0) -> Path:
+               clock_drift_ppm: float = 0.0, board: str = "chessboard") -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
     preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
@@ -202,7 +202,8 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     is written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this many
     parts per million fast (t_mocap = (1 + drift) t_cam + offset in each capture; crystal
     clocks drift by tens of ppm).  Replaces an existing folder only once the new one is
-    complete.
+    complete.  board: the calibration target, 'chessboard' (9x6, 6 cm) or 'acircles'
+    (OpenCV's 4x11 asymmetric circle grid, 5 cm spacing).
     """
     if supersample not in (1, 2, 3, 4):
         raise LabkitError(f"--supersample must be 1 to 4, got {supersample}")
@@ -220,7 +221,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     rng = np.random.default_rng(seed)
     rig = sim.draw_rig(P, rng)
     rig.time_drift = clock_drift_ppm * 1e-6
-    board = sim.BoardSpec()
+    board = sim.BoardSpec.default(board)
     dataset = Path(out) / name
     mocap_dt = 1.0 / P.mocap_hz
     # The rig during the calibration capture; rigid bodies are created there (axes = world).

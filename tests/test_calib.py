@@ -135,3 +135,28 @@ def test_dataset_mode_against_truth(mini_copy):
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
     info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[1].read_text())
     assert info["image_width"] == calib.lwir.width
+
+
+def test_simulated_circle_grid_calibrates(tmp_path):
+    """labkit synth --board acircles: the heated circle grid comes out in board.yaml, both
+    cameras find it (the thermal one with inverted polarity: warm, bright discs) and the
+    calibration meets the chessboard's mini bounds."""
+    from labkit import sim
+    from labkit.synth import synthesize
+
+    preset = sim.Preset("acircles", 0.5, 10.0, 0.05, 8.0, max_seconds=0.5)
+    ds = synthesize(tmp_path, preset=preset, seed=4, workers=2, progress=False,
+                    board="acircles")
+    board = yaml.safe_load((ds / "calib" / "board.yaml").read_text())
+    assert (board["target"], board["cols"], board["rows"]) == ("acircles", 4, 11)
+    t = parse_target("acircles:4x11:0.05")
+    found = [detect(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), t, thermal=True)
+             for f in sorted((ds / "calib" / "lwir").glob("*.png"))[::10]]
+    assert any(d is not None and "inv" in d.path for d in found)
+    calibrate_dataset(ds, progress=False)
+    s = score(ds)
+    assert s["calib"]["rgb"]["focal_err_pct"] < 0.5
+    assert s["calib"]["rgb"]["pp_err_px"] < 3.0
+    assert s["calib"]["lwir"]["focal_err_pct"] < 1.5
+    assert s["calib"]["stereo"]["rot_err_deg"] < 0.5
+    assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
