@@ -65,8 +65,9 @@ def bench_render(n: int = 100) -> dict[str, float]:
 def bench_synth(seconds: float = 8.0) -> dict[str, float]:
     """Frame pairs per second of ``labkit synth`` at the city preset's resolution, end to end
     (planning, mocap export, rendering on all cores, PNG writing, pool start-up), on a capture
-    shortened to ``seconds`` per sequence and calibration capture, for the default 2x
-    supersampled images and for single-sampled ones."""
+    shortened to ``seconds`` per sequence with the city preset's mix (a calibration capture a
+    tenth as long as the four sequences together), at the defaults (sequences point-sampled,
+    calibration capture 2x supersampled) and with the sequences 2x supersampled too."""
     import dataclasses
     import tempfile
 
@@ -74,17 +75,17 @@ def bench_synth(seconds: float = 8.0) -> dict[str, float]:
     from labkit.synth import synthesize
 
     preset = dataclasses.replace(sim.PRESETS["city"], max_seconds=seconds,
-                                 calib_seconds=seconds)
+                                 calib_seconds=0.4 * seconds)
     full = 3000 + 300  # city: 3000 sequence pairs + 30 s of calibration at 10 Hz
     out = {}
-    for ss in (2, 1):
+    for name, ss in (("default", 1), ("supersample2", 2)):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             root = synthesize(tmp, preset=preset, progress=False, supersample=ss)
             elapsed = time.perf_counter() - t0
             pairs = sum(1 for _ in root.glob("*/rgb/*.png"))
-        out[f"supersample{ss}_pairs_per_s"] = pairs / elapsed
-        out[f"supersample{ss}_city_minutes"] = full / (pairs / elapsed) / 60
+        out[f"{name}_pairs_per_s"] = pairs / elapsed
+        out[f"{name}_city_minutes"] = full / (pairs / elapsed) / 60
     return out
 
 

@@ -76,7 +76,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
     path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
                       workers=args.workers, progress=not args.quiet,
-                      supersample=args.supersample, eclipse_from=args.eclipse_from,
+                      supersample=args.supersample,
+                      calib_supersample=args.calib_supersample, eclipse_from=args.eclipse_from,
                       clock_drift_ppm=args.clock_drift, board=args.board)
     print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
           f"preview: {path / 'reports' / 'synth_preview.png'}")
@@ -265,9 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
     s.add_argument("--workers", type=int, help="render processes (default: all cores)")
-    s.add_argument("--supersample", type=int, default=2,
-                   help="render images at this factor and integrate each pixel (default 2; "
-                   "1 is ~3x faster with pixel-snapped edges)")
+    s.add_argument("--supersample", type=int, default=1,
+                   help="render the sequences' images at this factor and integrate each "
+                   "pixel (default 1: point-sampled; 2 antialiases edges, 2x slower)")
+    s.add_argument("--calib-supersample", type=int, default=2,
+                   help="the same for the calibration capture (default 2: sub-pixel corners)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
                    "0.5; 1: all sunlight, 0: all eclipse)")

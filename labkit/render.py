@@ -14,10 +14,16 @@ This module owns two things no other module may repeat:
   centre) and whose colour it averages, which biases depth and masks and blends part ids at
   edges.  We make that framebuffer single-sampled (``samples=0`` is plain storage in GL), so
   every buffer is sampled at pixel centres; ``supersample`` smooths colour edges instead.
+  Its framebuffer read-back converts depth through boolean indexing (22 ms a frame at
+  1.7 MP); ours does the same float32 arithmetic in one vectorised expression.
   Finally, pyrender keeps mesh and light nodes in sets, so the draw order of parts that share
   a pose (and so which of two coplanar faces wins, and the order in which lights are summed)
   changes from one process to the next; our scenes keep them in insertion order instead, so
-  a frame renders to the same bytes in any process.
+  a frame renders to the same bytes in any process.  And its PBR fragment shader loops over
+  lights up to a uniform count; Mesa's llvmpipe runs such loops and branches for every
+  pixel, which made colour renders 8x slower than flat ones.  We compile it per light count
+  instead (loop bounds are constants, absent light types are compiled out): the same
+  arithmetic, the same bytes, 3x faster.
 
 Lens distortion is applied exactly: the scene is rendered by an ideal pinhole camera with
 the same focal length over a margin that covers every distorted pixel, then resampled with
@@ -29,8 +35,12 @@ One :class:`Renderer` owns one GL context; reuse it across frames.
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
@@ -44,6 +54,7 @@ import pyrender  # noqa: E402
 import trimesh  # noqa: E402
 from pyrender import renderer as _pyrender_renderer  # noqa: E402
 from pyrender.platforms import egl as _pyrender_egl  # noqa: E402
+from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
 from labkit.cad import CadModel  # noqa: E402
 from labkit.camera import Camera  # noqa: E402
@@ -69,6 +80,81 @@ def _single_sample_storage(target, _samples, internal_format, width, height):
 
 _pyrender_renderer.glRenderbufferStorageMultisample = _single_sample_storage
 
+
+def _read_main_framebuffer(self, scene, flags):
+    """pyrender's framebuffer read-back with its depth conversion vectorised (it converted
+    through boolean indexing, 22 ms of a 1.7 MP frame; the same float32 arithmetic here, so
+    the same values) and without its macOS-only resize."""
+    from OpenGL import GL
+
+    width, height = self._main_fb_dims
+    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
+    GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT,
+                         GL.GL_LINEAR)
+    GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_DEPTH_BUFFER_BIT,
+                         GL.GL_NEAREST)
+    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+    ndc = np.frombuffer(GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT,
+                                        GL.GL_FLOAT), np.float32).reshape(height, width)[::-1]
+    z = 2.0 * ndc - 1.0
+    z_near, z_far = scene.main_camera_node.camera.znear, scene.main_camera_node.camera.zfar
+    if z_far is None:
+        depth = 2 * z_near / (1.0 - z)
+    else:
+        depth = (2.0 * z_near * z_far) / (z_far + z_near - z * (z_far - z_near))
+    depth = np.where(ndc == 1.0, np.float32(0.0), depth)
+    if flags & pyrender.RenderFlags.DEPTH_ONLY:
+        return depth
+    fmt, channels = ((GL.GL_RGBA, 4) if flags & pyrender.RenderFlags.RGBA else (GL.GL_RGB, 3))
+    colour = np.frombuffer(GL.glReadPixels(0, 0, width, height, fmt, GL.GL_UNSIGNED_BYTE),
+                           np.uint8).reshape(height, width, channels)[::-1]
+    return colour, depth
+
+
+_pyrender_renderer.Renderer._read_main_framebuffer = _read_main_framebuffer
+
+
+
+_LIGHT_ARRAYS = (("directional_lights", "MAX_DIRECTIONAL_LIGHTS"),
+                 ("spot_lights", "MAX_SPOT_LIGHTS"), ("point_lights", "MAX_POINT_LIGHTS"))
+_shader_dir: list[str | None] = []
+
+
+def exact_light_count_shader(src: str) -> str:
+    """pyrender's mesh.frag with each light loop bounded by its MAX_* define (set to the
+    scene's exact count) instead of the uniform count, and compiled out at 0."""
+    for array, macro in _LIGHT_ARRAYS:
+        decl = next(line for line in src.splitlines() if f" {array}[{macro}];" in line)
+        src = src.replace(decl, f"#if {macro} > 0\n{decl}\n#endif", 1)
+        head = f"for (int i = 0; i < n_{array}; i++) {{"
+        start = src.index(head)
+        depth, end = 1, start + len(head)
+        while depth:
+            depth += {"{": 1, "}": -1}.get(src[end], 0)
+            end += 1
+        loop = src[start:end].replace(f"i < n_{array}", f"i < {macro}", 1)
+        src = f"{src[:start]}\n#if {macro} > 0\n{loop}\n#endif\n{src[end:]}"
+    return src
+
+
+def _exact_light_shader_dir() -> str | None:
+    """A per-process folder of pyrender's shaders with :func:`exact_light_count_shader`
+    applied to mesh.frag (None, keeping pyrender's own, if its shader has changed shape)."""
+    if not _shader_dir:
+        src_dir = Path(pyrender.__file__).parent / "shaders"
+        try:
+            frag = exact_light_count_shader((src_dir / "mesh.frag").read_text())
+        except (StopIteration, ValueError, IndexError):
+            _shader_dir.append(None)
+        else:
+            folder = tempfile.mkdtemp(prefix="labkit-shaders-")
+            atexit.register(shutil.rmtree, folder, True)
+            for f in src_dir.iterdir():
+                shutil.copy(f, folder)
+            Path(folder, "mesh.frag").write_text(frag)
+            _shader_dir.append(folder)
+    return _shader_dir[0]
 
 
 class _InsertionOrderedSet(dict):
@@ -155,6 +241,14 @@ class Renderer:
         except Exception as e:  # no EGL / GL driver
             raise LabkitError(f"could not open an offscreen OpenGL context ({e}); headless "
                               "rendering needs Mesa's EGL (libegl1, libgl1-mesa-dri)") from None
+        self._light_counts = [0, 0, 0]  # directional, spot, point: pyrender's order
+        shader_dir = _exact_light_shader_dir()
+        if shader_dir is not None:
+            gl_renderer = self._gl._renderer
+            gl_renderer._program_cache = ShaderProgramCache(shader_dir=shader_dir)
+            limits = gl_renderer._compute_max_n_lights
+            gl_renderer._compute_max_n_lights = lambda flags: [
+                min(n, m) for n, m in zip(self._light_counts, limits(flags), strict=True)]
 
     @staticmethod
     def _undistortion_maps(camera: Camera, supersample: float):
@@ -232,6 +326,8 @@ class Renderer:
             pose = GL_FROM_CV @ np.asarray(L.T_cam_light, np.float64) @ np.diag([1, 1, -1, 1])
             pose[:3, 0] = np.cross(pose[:3, 1], pose[:3, 2])
             self._light_nodes.append(self._scene.add(gl, pose=pose))
+        self._light_counts = [sum(L.kind == k for L in lights)
+                              for k in ("directional", "spot", "point")]
 
     # -- rendering ---------------------------------------------------------------------------
     def _set_poses(self, poses: dict[str, np.ndarray]) -> None:
@@ -264,29 +360,32 @@ class Renderer:
                parts: bool = False, depth: bool = True) -> RenderResult:
         """Render the objects named in ``poses`` (T_cam_obj, (4, 4), m); others are hidden.
 
-        Depth and mask by default; colour and the part map on request.  Each is one GL pass,
-        except that colour brings depth along; ``depth=False`` with ``parts=True`` skips the
-        depth pass (the mask then comes from the part map, depth is None).
+        Depth and mask by default; colour and the part map on request.  Each is one GL pass
+        that brings depth along, so depth with colour or parts costs nothing more;
+        ``depth=False`` with ``parts=True`` leaves depth None (the mask then comes from the
+        part map).
         """
         if not (depth or parts or colour):
             raise ValueError("render nothing? ask for depth, colour or parts")
         self._set_poses(poses)
-        col = depth_map = None
+        col = raw_depth = part_map = None
         if colour:
             rgb, raw_depth = self._gl.render(self._scene)
             col = self._remap(rgb, nearest=False)
-        elif depth:
-            raw_depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
-        if colour or depth:
-            depth_map = self._remap_depth(np.asarray(raw_depth, np.float32))
-        part_map = None
         if parts:
             seg_map = {n: self._seg_colour(i) for n, i in self._part_ids.items()
                        if n.mesh.is_visible}
-            seg, _ = self._gl.render(self._scene, flags=pyrender.RenderFlags.SEG,
-                                     seg_node_map=seg_map)
+            seg, seg_depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.SEG,
+                                             seg_node_map=seg_map)
             seg = self._remap(np.ascontiguousarray(seg), nearest=True).astype(np.uint16)
             part_map = seg[..., 0] | (seg[..., 1] << 8)
+            if raw_depth is None:
+                raw_depth = seg_depth
+        elif depth and raw_depth is None:
+            raw_depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.DEPTH_ONLY)
+        depth_map = None
+        if colour or depth:
+            depth_map = self._remap_depth(np.asarray(raw_depth, np.float32))
         mask = depth_map > 0 if depth_map is not None else part_map > 0
         return RenderResult(depth=depth_map, mask=mask, colour=col, parts=part_map)
 

@@ -34,11 +34,13 @@ ROOM_ID_OFFSET = 10
 BOARD_ID_OFFSET = 20
 MARKER_NOISE_M = 0.0002
 DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
-# Images are rendered at twice the sensor resolution and integrated over each pixel by
-# default: without that, edges snap to the pixel grid and detected target corners carry
-# ~0.4 px of bias (in the blurry thermal image).  Truth masks and depth are point-sampled at
-# pixel centres by a sensor-resolution renderer, the renderer `labkit mask` uses.
-SUPERSAMPLE = 2
+# Calibration images are rendered at twice the sensor resolution and integrated over each
+# pixel by default: without that, edges snap to the pixel grid and detected target corners
+# carry ~0.4 px of bias (in the blurry thermal image).  Sequence images, 90 % of a capture,
+# are point-sampled by default (2x costs 4x the pixels: 6.7 instead of 13.5 pairs/s at the
+# city preset); their truth masks and depth are point-sampled at pixel centres anyway, by a
+# sensor-resolution renderer, the renderer `labkit mask` uses.
+CALIB_SUPERSAMPLE = 2
 
 
 @dataclass
@@ -70,14 +72,16 @@ def _init_worker(config: dict) -> None:
     room = CadModel(Path("room"), sim.room_parts())
     board = CadModel(Path("board"), config["board"].mesh_parts())
     renderers = {}
-    ss = config["supersample"]
-    for mod, cam in (("rgb", config["rgb"].scaled(ss)), ("lwir", config["lwir"].scaled(ss)),
-                     ("truth", config["rgb"])):
+    views = [(("truth", 1), config["rgb"])]
+    for ss in sorted(set(config["supersample"].values())):
+        views += [(("rgb", ss), config["rgb"].scaled(ss)),
+                  (("lwir", ss), config["lwir"].scaled(ss))]
+    for key, cam in views:
         r = Renderer(cam, ambient=0.12)
         for name, model, off in (("target", cad, 0), ("room", room, ROOM_ID_OFFSET),
                                  ("board", board, BOARD_ID_OFFSET)):
             r.add_object(name, model, part_id_offset=off, materials=sim.VISIBLE_MATERIALS)
-        renderers[mod] = r
+        renderers[key] = r
     props = {}
     for model, off in ((cad, 0), (room, ROOM_ID_OFFSET), (board, BOARD_ID_OFFSET)):
         for p in model.part_names:
@@ -114,7 +118,8 @@ def _render_frame(task: FrameTask) -> str:
     rng = np.random.default_rng([cfg["seed"], cfg["capture_ids"][task.capture], task.index])
     out = Path(cfg["root"]) / task.capture
     name = f"{task.index:06d}.png"
-    r_rgb, r_lwir = _STATE["renderers"]["rgb"], _STATE["renderers"]["lwir"]
+    ss = cfg["supersample"]["calib" if task.capture == "calib" else "sequences"]
+    r_rgb, r_lwir = _STATE["renderers"]["rgb", ss], _STATE["renderers"]["lwir", ss]
     poses = {"room": task.T_rgb_room}
     if task.T_rgb_target is not None:
         poses["target"] = task.T_rgb_target
@@ -122,7 +127,7 @@ def _render_frame(task: FrameTask) -> str:
         poses["board"] = task.T_rgb_board
     r_rgb.set_lights(_lights(task, task.T_rgb_room))
     res = r_rgb.render(poses, colour=True)
-    colour = sim.area_downsample(res.colour.astype(np.float32), cfg["supersample"])
+    colour = sim.area_downsample(res.colour.astype(np.float32), ss)
     rgb = sim.visible_image(colour, task.sunlight, rng)
     write_image(out / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), atomic=False)
     poses = {"room": task.T_lwir_room}
@@ -134,11 +139,11 @@ def _render_frame(task: FrameTask) -> str:
     parts = res_l.parts.astype(np.int64)
     parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
     lwir = sim.thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng,
-                             cfg["supersample"])
+                             ss)
     write_image(out / "lwir" / name, lwir, atomic=False)
     if task.T_rgb_target is not None:
         poses = {"room": task.T_rgb_room, "target": task.T_rgb_target}
-        res_t = _STATE["renderers"]["truth"].render(poses, parts=True)
+        res_t = _STATE["renderers"]["truth", 1].render(poses, parts=True)
         target = (res_t.parts >= 1) & (res_t.parts <= _STATE["n_target"])
         truth = Path(cfg["root"]) / "truth" / task.capture
         write_image(truth / "mask" / name, target.astype(np.uint8) * 255, atomic=False)
@@ -189,14 +194,16 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
 
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
-               supersample: int = SUPERSAMPLE, eclipse_from: float = 0.5,
+               supersample: int = 1, calib_supersample: int = CALIB_SUPERSAMPLE,
+               eclipse_from: float = 0.5,
                clock_drift_ppm: float = 0.0, board: str = "chessboard") -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
 
     preset: 'city' (the paper's sequences at native resolution), 'mini' (same structure,
     half resolution, a few seconds per sequence, for tests), or a :class:`sim.Preset`.
-    supersample: images are rendered at this factor of the sensor resolution and integrated
-    over each pixel (1 is about 3x faster, with pixel-snapped edges).  eclipse_from: the
+    supersample, calib_supersample: the sequences' and the calibration capture's images are
+    rendered at this factor of the sensor resolution and integrated over each pixel (1:
+    point-sampled, pixel-snapped edges; 2 costs 4x the pixels).  eclipse_from: the
     fraction of each sequence lit by the floodlight on the target before it turns to the wall
     (0.5: first half sunlight, then eclipse; 1: all sunlight; 0: all eclipse); the schedule
     is written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this many
@@ -205,8 +212,10 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     complete.  board: the calibration target, 'chessboard' (9x6, 6 cm) or 'acircles'
     (OpenCV's 4x11 asymmetric circle grid, 5 cm spacing).
     """
-    if supersample not in (1, 2, 3, 4):
-        raise LabkitError(f"--supersample must be 1 to 4, got {supersample}")
+    for flag, factor in (("--supersample", supersample),
+                         ("--calib-supersample", calib_supersample)):
+        if factor not in (1, 2, 3, 4):
+            raise LabkitError(f"{flag} must be 1 to 4, got {factor}")
     if abs(clock_drift_ppm) > 1000:
         raise LabkitError(f"--clock-drift is in ppm (parts per million) and at most 1000, got "
                           f"{clock_drift_ppm}")
@@ -348,7 +357,7 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
         sensor = sim.ThermalSensor()
         frng = np.random.default_rng([seed, 3000])
         config = {"seed": seed, "root": str(tmp), "rgb": rig.rgb, "lwir": rig.lwir,
-                  "supersample": supersample,
+                  "supersample": {"calib": calib_supersample, "sequences": supersample},
                   "board": board, "sensor": sensor,
                   "capture_ids": {c: i for i, c in enumerate(captures)},
                   "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),
