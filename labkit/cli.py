@@ -266,9 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
     s.add_argument("--workers", type=int, help="render processes (default: all cores)")
-    s.add_argument("--supersample", type=int, default=1,
+    s.add_argument("--supersample", type=int,
                    help="render the sequences' images at this factor and integrate each "
-                   "pixel (default 1: point-sampled; 2 antialiases edges, 2x slower)")
+                   "pixel (1: point-sampled; 2 antialiases edges, 2x slower; default 2 for "
+                   "demo, 1 otherwise)")
     s.add_argument("--calib-supersample", type=int, default=2,
                    help="the same for the calibration capture (default 2: sub-pixel corners)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",

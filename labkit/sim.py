@@ -39,7 +39,7 @@ SPIN_RATE = np.radians(6.0)  # rad/s, the City dataset's turntable
 class Preset:
     """Sizes of a simulated capture.  scale: image resolution factor; duration_scale: the
     fraction of each sequence's length that is simulated (1.0 = the paper's), capped at
-    max_seconds."""
+    max_seconds; supersample: the sequence images' default supersampling factor."""
 
     name: str
     scale: float
@@ -50,13 +50,15 @@ class Preset:
     lwir_size: tuple[int, int] = (640, 512)
     mocap_hz: float = 120.0
     max_seconds: float = float("inf")
+    supersample: int = 1
 
 
 PRESETS = {
     "city": Preset("city", 1.0, 10.0, 1.0, 30.0),
     "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
-    # make demo: the city sequences at full length, half resolution and 5 Hz.
-    "demo": Preset("demo", 0.5, 5.0, 1.0, 30.0),
+    # make demo: the city sequences at full length, half resolution and 5 Hz, with
+    # antialiased sequence images (cheap at this size, and closer to a real sensor).
+    "demo": Preset("demo", 0.5, 5.0, 1.0, 30.0, supersample=2),
 }
 
 

@@ -194,7 +194,7 @@ def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -
 
 def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0,
                name: str = "CITY", workers: int | None = None, progress: bool = True,
-               supersample: int = 1, calib_supersample: int = CALIB_SUPERSAMPLE,
+               supersample: int | None = None, calib_supersample: int = CALIB_SUPERSAMPLE,
                eclipse_from: float = 0.5,
                clock_drift_ppm: float = 0.0, board: str = "chessboard") -> Path:
     """Write a simulated capture to ``out/name`` and return that folder.
@@ -203,7 +203,8 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     half resolution, a few seconds per sequence, for tests), or a :class:`sim.Preset`.
     supersample, calib_supersample: the sequences' and the calibration capture's images are
     rendered at this factor of the sensor resolution and integrated over each pixel (1:
-    point-sampled, pixel-snapped edges; 2 costs 4x the pixels).  eclipse_from: the
+    point-sampled, pixel-snapped edges; 2 costs 4x the pixels; None: the preset's, 2 for
+    demo, 1 otherwise).  eclipse_from: the
     fraction of each sequence lit by the floodlight on the target before it turns to the wall
     (0.5: first half sunlight, then eclipse; 1: all sunlight; 0: all eclipse); the schedule
     is written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this many
@@ -212,10 +213,6 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
     complete.  board: the calibration target, 'chessboard' (9x6, 6 cm) or 'acircles'
     (OpenCV's 4x11 asymmetric circle grid, 5 cm spacing).
     """
-    for flag, factor in (("--supersample", supersample),
-                         ("--calib-supersample", calib_supersample)):
-        if factor not in (1, 2, 3, 4):
-            raise LabkitError(f"{flag} must be 1 to 4, got {factor}")
     if abs(clock_drift_ppm) > 1000:
         raise LabkitError(f"--clock-drift is in ppm (parts per million) and at most 1000, got "
                           f"{clock_drift_ppm}")
@@ -227,6 +224,11 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
         P = sim.PRESETS[preset]
     else:
         raise LabkitError(f"--preset must be one of {', '.join(sim.PRESETS)}, got {preset!r}")
+    supersample = P.supersample if supersample is None else supersample
+    for flag, factor in (("--supersample", supersample),
+                         ("--calib-supersample", calib_supersample)):
+        if factor not in (1, 2, 3, 4):
+            raise LabkitError(f"{flag} must be 1 to 4, got {factor}")
     rng = np.random.default_rng(seed)
     rig = sim.draw_rig(P, rng)
     rig.time_drift = clock_drift_ppm * 1e-6
