@@ -14,8 +14,6 @@ This module owns two things no other module may repeat:
   centre) and whose colour it averages, which biases depth and masks and blends part ids at
   edges.  We make that framebuffer single-sampled (``samples=0`` is plain storage in GL), so
   every buffer is sampled at pixel centres; ``supersample`` smooths colour edges instead.
-  Its framebuffer read-back converts depth through boolean indexing (22 ms a frame at
-  1.7 MP); ours does the same float32 arithmetic in one vectorised expression.
   Finally, pyrender keeps mesh and light nodes in sets, so the draw order of parts that share
   a pose (and so which of two coplanar faces wins, and the order in which lights are summed)
   changes from one process to the next; our scenes keep them in insertion order instead, so
@@ -80,39 +78,6 @@ def _single_sample_storage(target, _samples, internal_format, width, height):
 
 _pyrender_renderer.glRenderbufferStorageMultisample = _single_sample_storage
 
-
-def _read_main_framebuffer(self, scene, flags):
-    """pyrender's framebuffer read-back with its depth conversion vectorised (it converted
-    through boolean indexing, 22 ms of a 1.7 MP frame; the same float32 arithmetic here, so
-    the same values) and without its macOS-only resize."""
-    from OpenGL import GL
-
-    width, height = self._main_fb_dims
-    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb_ms)
-    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, self._main_fb)
-    GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT,
-                         GL.GL_LINEAR)
-    GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_DEPTH_BUFFER_BIT,
-                         GL.GL_NEAREST)
-    GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
-    ndc = np.frombuffer(GL.glReadPixels(0, 0, width, height, GL.GL_DEPTH_COMPONENT,
-                                        GL.GL_FLOAT), np.float32).reshape(height, width)[::-1]
-    z = 2.0 * ndc - 1.0
-    z_near, z_far = scene.main_camera_node.camera.znear, scene.main_camera_node.camera.zfar
-    if z_far is None:
-        depth = 2 * z_near / (1.0 - z)
-    else:
-        depth = (2.0 * z_near * z_far) / (z_far + z_near - z * (z_far - z_near))
-    depth = np.where(ndc == 1.0, np.float32(0.0), depth)
-    if flags & pyrender.RenderFlags.DEPTH_ONLY:
-        return depth
-    fmt, channels = ((GL.GL_RGBA, 4) if flags & pyrender.RenderFlags.RGBA else (GL.GL_RGB, 3))
-    colour = np.frombuffer(GL.glReadPixels(0, 0, width, height, fmt, GL.GL_UNSIGNED_BYTE),
-                           np.uint8).reshape(height, width, channels)[::-1]
-    return colour, depth
-
-
-_pyrender_renderer.Renderer._read_main_framebuffer = _read_main_framebuffer
 
 
 
