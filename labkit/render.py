@@ -34,6 +34,7 @@ One :class:`Renderer` owns one GL context; reuse it across frames.
 from __future__ import annotations
 
 import atexit
+import functools
 import os
 import shutil
 import tempfile
@@ -79,11 +80,8 @@ def _single_sample_storage(target, _samples, internal_format, width, height):
 _pyrender_renderer.glRenderbufferStorageMultisample = _single_sample_storage
 
 
-
-
 _LIGHT_ARRAYS = (("directional_lights", "MAX_DIRECTIONAL_LIGHTS"),
                  ("spot_lights", "MAX_SPOT_LIGHTS"), ("point_lights", "MAX_POINT_LIGHTS"))
-_shader_dir: list[str | None] = []
 
 
 def exact_light_count_shader(src: str) -> str:
@@ -103,23 +101,21 @@ def exact_light_count_shader(src: str) -> str:
     return src
 
 
+@functools.cache
 def _exact_light_shader_dir() -> str | None:
     """A per-process folder of pyrender's shaders with :func:`exact_light_count_shader`
     applied to mesh.frag (None, keeping pyrender's own, if its shader has changed shape)."""
-    if not _shader_dir:
-        src_dir = Path(pyrender.__file__).parent / "shaders"
-        try:
-            frag = exact_light_count_shader((src_dir / "mesh.frag").read_text())
-        except (StopIteration, ValueError, IndexError):
-            _shader_dir.append(None)
-        else:
-            folder = tempfile.mkdtemp(prefix="labkit-shaders-")
-            atexit.register(shutil.rmtree, folder, True)
-            for f in src_dir.iterdir():
-                shutil.copy(f, folder)
-            Path(folder, "mesh.frag").write_text(frag)
-            _shader_dir.append(folder)
-    return _shader_dir[0]
+    src_dir = Path(pyrender.__file__).parent / "shaders"
+    try:
+        frag = exact_light_count_shader((src_dir / "mesh.frag").read_text())
+    except (StopIteration, ValueError, IndexError):
+        return None
+    folder = tempfile.mkdtemp(prefix="labkit-shaders-")
+    atexit.register(shutil.rmtree, folder, True)
+    for f in src_dir.iterdir():
+        shutil.copy(f, folder)
+    Path(folder, "mesh.frag").write_text(frag)
+    return folder
 
 
 class _InsertionOrderedSet(dict):

@@ -112,19 +112,23 @@ def test_thermal_target_detected_with_reported_paths(mini):
     assert sum(p is not None for p in paths) >= 4
 
 
+def _assert_mini_bounds(s):
+    """mini is half resolution with 8 s of capture, so its bounds are looser than the city
+    preset's (docs/calibration.md has those figures)."""
+    assert s["calib"]["rgb"]["focal_err_pct"] < 0.5
+    assert s["calib"]["rgb"]["pp_err_px"] < 3.0
+    assert s["calib"]["lwir"]["focal_err_pct"] < 1.5
+    assert s["calib"]["stereo"]["rot_err_deg"] < 0.5
+    assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
+
+
 def test_dataset_mode_against_truth(mini_copy):
     report = calibrate_dataset(mini_copy, progress=False)
     assert report["stereo"]["lwir_target_polarity"] == "inverted"
     s = score(mini_copy)
-    # mini is half resolution with 8 s of capture, so its bounds are looser than the city
-    # preset's (docs/calibration.md has those figures).
-    assert s["calib"]["rgb"]["focal_err_pct"] < 0.5
-    assert s["calib"]["rgb"]["pp_err_px"] < 3.0
+    _assert_mini_bounds(s)
     assert s["calib"]["rgb"]["rms_px"] < 0.3
-    assert s["calib"]["lwir"]["focal_err_pct"] < 1.5
     assert s["calib"]["lwir"]["rms_px"] < 0.5
-    assert s["calib"]["stereo"]["rot_err_deg"] < 0.5
-    assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
     for png in ("per_view_error", "residuals", "coverage", "rectified_pair"):
         assert (mini_copy / "reports" / "calib" / f"{png}.png").is_file()
     calib = read_calib(mini_copy / "calib.yaml")
@@ -154,9 +158,4 @@ def test_simulated_circle_grid_calibrates(tmp_path):
              for f in sorted((ds / "calib" / "lwir").glob("*.png"))[::10]]
     assert any(d is not None and "inv" in d.path for d in found)
     calibrate_dataset(ds, progress=False)
-    s = score(ds)
-    assert s["calib"]["rgb"]["focal_err_pct"] < 0.5
-    assert s["calib"]["rgb"]["pp_err_px"] < 3.0
-    assert s["calib"]["lwir"]["focal_err_pct"] < 1.5
-    assert s["calib"]["stereo"]["rot_err_deg"] < 0.5
-    assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
+    _assert_mini_bounds(score(ds))
