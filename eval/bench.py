@@ -146,12 +146,19 @@ def _mocap_case(rows: int, markers_per_body: int) -> dict[str, float]:
             "speedup": plain_s / ours}
 
 
+def _motive_parser() -> str:
+    import importlib.util
+
+    return "pyarrow" if importlib.util.find_spec("pyarrow") else "pandas"
+
+
 def bench_mocap(rows: int = 1_000_000) -> dict[str, float]:
     """Seconds to parse a Motive export of ``rows`` frames with 3 rigid bodies (millimetres,
     occlusion gaps) with ``read_motive_csv`` and with a plain csv-module reader (csv.reader
     + float per cell) of the same file: rigid-body poses only, and with 4 rigid-body
-    markers per body (what ``labkit ingest`` needs for the board and T_body_cad)."""
-    out = {"rows": float(rows)}
+    markers per body (what ``labkit ingest`` needs for the board and T_body_cad).  The
+    parser is pyarrow's with the `fast` extra installed, else pandas' (``parser``)."""
+    out: dict[str, float | str] = {"rows": float(rows), "parser": _motive_parser()}
     for label, markers in (("poses", 0), ("poses_markers", 4)):
         for k, v in _mocap_case(rows, markers).items():
             out[f"{label}_{k}"] = v
@@ -269,7 +276,7 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
     return out
 
 
-BENCHMARKS: dict[str, Callable[..., dict[str, float]]] = {
+BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask}
 
@@ -284,7 +291,7 @@ def main(argv=None) -> int:
     for name in names:
         kwargs = {"data": args.data} if name in ("calibrate", "align_mask") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
-            print(f"{name}.{key}: {value:.2f}")
+            print(f"{name}.{key}: {value if isinstance(value, str) else f'{value:.2f}'}")
     return 0
 
 

@@ -186,11 +186,42 @@ def _find_row(rows: list[list[str]], label: str, col: int) -> int:
     return -1
 
 
-def _numeric_fast(body: bytes, ncol: int) -> np.ndarray | None:
-    """The data block through pandas' C parser, or None when a row needs the careful path
-    (quotes, a wrong cell count, a non-numeric cell): that path finds and names the line."""
-    if b'"' in body:
+def _pyarrow_csv():
+    """pyarrow's CSV reader when the optional `fast` extra is installed, else None."""
+    try:
+        import pyarrow.csv
+    except ImportError:
         return None
+    return pyarrow.csv
+
+
+def _numeric_fast(data: bytes, start: int, stop: int, ncol: int) -> np.ndarray | None:
+    """The data block ``data[start:stop]`` as an (N, ncol) float64 array, through pyarrow's
+    multithreaded reader (the `fast` extra) or else pandas' C parser; None when a row needs
+    the careful path (quotes, a wrong cell count, a non-numeric cell), which finds and names
+    the line.  The block is never copied: a 1e6-row export is 0.7 GB."""
+    if data.find(b'"', start, stop) >= 0:
+        return None
+    body = memoryview(data)[start:stop]
+    pacsv = _pyarrow_csv()
+    if pacsv is not None:
+        import pyarrow as pa
+
+        names = [str(i) for i in range(ncol)]
+        try:
+            table = pacsv.read_csv(
+                pa.BufferReader(pa.py_buffer(body)),
+                read_options=pacsv.ReadOptions(column_names=names),
+                convert_options=pacsv.ConvertOptions(
+                    column_types=dict.fromkeys(names, pa.float64()), null_values=[""],
+                    strings_can_be_null=False))
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            return None  # a row of the wrong length or a non-numeric cell
+        # Column-major, as the caller slices it by column: 2x faster at 1e6 x 59.
+        out = np.empty((ncol, table.num_rows), np.float64).T
+        for i, col in enumerate(table.columns):
+            out[:, i] = col.to_numpy(zero_copy_only=False)
+        return out
     import pandas as pd
 
     try:
@@ -201,7 +232,7 @@ def _numeric_fast(body: bytes, ncol: int) -> np.ndarray | None:
         return None  # a non-numeric cell, or a row with too many cells
     # pandas pads short rows with NaN; no row is longer (it would have raised), so the
     # comma total shows whether any is shorter.
-    if body.count(b",") != len(df) * (ncol - 1):
+    if data.count(b",", start, stop) != len(df) * (ncol - 1):
         return None
     return df.to_numpy(dtype=np.float64)
 
@@ -227,17 +258,18 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     three angles in degrees, read as intrinsic rotations in that order, as OptiTrack's NatNet
     samples compute them).  Length Units Meters / Centimeters / Millimeters.  Blank cells
     become NaN; a truncated last line is dropped with a warning.  Large exports go through
-    pandas' C parser (1e6 rows in a few seconds); a file it cannot vouch for is re-read
-    line by line so the error names the line.
+    pyarrow's multithreaded CSV reader (the `fast` extra) or pandas' C parser (1e6 rows in a
+    few seconds); a file they cannot vouch for is re-read line by line so the error names
+    the line.
     """
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as e:
         raise LabkitError(f"{path}: cannot read ({e})") from None
-    if data.startswith(b"\xef\xbb\xbf"):
-        data = data[3:]
-    head_end = 0
+    # Offsets into the file's bytes rather than slices: the data block is never copied.
+    begin = 3 if data.startswith(b"\xef\xbb\xbf") else 0
+    head_end = begin
     for _ in range(12):
         nxt = data.find(b"\n", head_end)
         if nxt < 0:
@@ -245,7 +277,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             break
         head_end = nxt + 1
     try:
-        head_lines = data[:head_end].decode("utf-8").splitlines()
+        head_lines = data[begin:head_end].decode("utf-8").splitlines()
     except UnicodeDecodeError as e:
         raise LabkitError(f"{path}: cannot read the header as UTF-8 ({e})") from None
     head_rows = list(csv.reader(head_lines))
@@ -278,23 +310,26 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             raise LabkitError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
                               f"Frame line has {ncol}: the columns cannot be assigned")
     # Byte offset of the first data line.
-    off = 0
+    start = begin
     for _ in range(r_frame + 1):
-        off = data.find(b"\n", off) + 1
-    body = data[off:] if off > 0 else b""
+        nl = data.find(b"\n", start)
+        start = len(data) if nl < 0 else nl + 1
+    stop = len(data)
+    while stop > start and data[stop - 1] in b"\r\n":
+        stop -= 1
     first_line = r_frame + 2
     # A truncated last line (an export cut short) is dropped.
-    tail = body.rstrip(b"\r\n")
-    last_nl = tail.rfind(b"\n")
-    last = tail[last_nl + 1:].decode("utf-8", "replace")
+    last_nl = data.rfind(b"\n", start, stop)
+    last_start = start if last_nl < 0 else last_nl + 1
+    last = data[last_start:stop].decode("utf-8", "replace")
     if last.strip() and len(next(csv.reader([last]))) < ncol:
         log.warning("%s: last line is truncated (%d of %d cells); dropped", path,
                     len(next(csv.reader([last]))), ncol)
-        body = tail[:last_nl + 1]
-    arr = _numeric_fast(body, ncol)
+        stop = last_start
+    arr = _numeric_fast(data, start, stop, ncol)
     if arr is None:
         try:
-            lines = [ln for ln in body.decode("utf-8").splitlines() if ln.strip()]
+            lines = [ln for ln in data[start:stop].decode("utf-8").splitlines() if ln.strip()]
         except UnicodeDecodeError as e:
             raise LabkitError(f"{path}: the data is not UTF-8 text ({e})") from None
         arr = _numeric_careful(path, lines, ncol, first_line)

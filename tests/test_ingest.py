@@ -1,6 +1,7 @@
 """Motion capture: the Motive reader (real export, fuzzing), mocap math, and labkit ingest."""
 
 import shutil
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from labkit import geometry as geo
 from labkit import mocap as mc
+from labkit import motive
 from labkit.dataset import PoseTrack, RigCalibration, read_calib, read_poses, write_calib
 from labkit.errors import LabkitError
 from labkit.motive import read_motive_csv
@@ -41,8 +43,9 @@ LINES = REAL.read_text(encoding="utf-8").splitlines()
 @given(st.integers(0, len(LINES) - 1), st.integers(0, 200), st.sampled_from(
     ["", "x", "1e309", "nan", "-", '"', ",", "Centimeters", "Meters", "Feet", "Euler", "XYZ",
      "Frame", "Rigid Body", "3.5"]),
-    st.sampled_from(["replace", "insert", "delete", "truncate"]))
-def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, value, op):
+    st.sampled_from(["replace", "insert", "delete", "truncate"]), st.booleans())
+def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, value, op,
+                                              use_pyarrow):
     rows = [ln.split(",") for ln in LINES]
     r = rows[line]
     c = min(cell, len(r) - 1)
@@ -57,7 +60,8 @@ def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, valu
     path = tmp_path_factory.mktemp("fuzz") / "take.csv"
     path.write_text("\n".join(",".join(x) for x in rows), encoding="utf-8")
     try:
-        take = read_motive_csv(path)
+        with _csv_backend(use_pyarrow):
+            take = read_motive_csv(path)
     except LabkitError as e:
         assert str(path) in str(e)
         return
@@ -78,6 +82,47 @@ def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, valu
 
 
 CLEAN = read_motive_csv(REAL)
+
+
+def _csv_backend(use_pyarrow: bool):
+    """Parse with pyarrow (the `fast` extra, installed with dev) or with pandas alone."""
+    import pyarrow.csv
+
+    return mock.patch.object(motive, "_pyarrow_csv",
+                             lambda: pyarrow.csv if use_pyarrow else None)
+
+
+def test_parsers_agree_with_the_written_values(tmp_path):
+    # Occlusion gaps, markers, a BOM and CRLF: pyarrow, pandas and the line-by-line path
+    # (forced by one quoted cell) must all give back what was written, to its 6 decimals.
+    rng = np.random.default_rng(3)
+    n = 3000
+    q = Rotation.random(n, random_state=4).as_quat(scalar_first=True)
+    pos = rng.uniform(-2, 2, (n, 3))
+    q[100:140], pos[100:140] = np.nan, np.nan
+    markers = {"Marker1": pos + 0.05, "Marker2": pos - 0.05}
+    path = tmp_path / "take.csv"
+    motive.write_motive_csv(path, np.arange(n) / 120, [motive.RigidBodyTrack(
+        "Jason1", pos, q, markers)], {"Free1": pos * 2}, 120.0, "t", "2026-12-12")
+    raw = path.read_bytes()
+    path.write_bytes(b"\xef\xbb\xbf" + raw)
+    quoted = tmp_path / "quoted.csv"
+    lines = raw.split(b"\r\n")
+    lines[9] = b'"' + lines[9].replace(b",", b'",', 1)
+    quoted.write_bytes(b"\r\n".join(lines))
+    takes = []
+    for use_pyarrow in (True, False):
+        with _csv_backend(use_pyarrow):
+            takes += [read_motive_csv(path), read_motive_csv(quoted)]
+    for take in takes:
+        body = take.rigid_body("Jason1")
+        np.testing.assert_allclose(body.position, pos, atol=1e-8)  # written in mm, 6 decimals
+        sign = np.sign((body.quat * q).sum(1, keepdims=True))
+        np.testing.assert_allclose(body.quat * sign, q, atol=5e-7)
+        np.testing.assert_allclose(body.markers["Marker2"], pos - 0.05, atol=1e-8)
+        np.testing.assert_allclose(take.markers["Free1"], pos * 2, atol=1e-8)
+        np.testing.assert_array_equal(take.time, takes[0].time)
+        np.testing.assert_array_equal(body.position, takes[0].rigid_body("Jason1").position)
 
 
 def test_interpolation_never_crosses_gaps_and_matches_scipy():
