@@ -92,6 +92,50 @@ def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
                            poses, rejected)
 
 
+def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool = False,
+                            max_views: int = 100, seed_views: int = 60,
+                            reject_factor: float = 3.0, reject_floor_px: float = 0.5
+                            ) -> tuple[MonoCalibration, list]:
+    """Intrinsics from up to ``max_views`` diverse views of a large capture, at bounded cost.
+
+    cv2's calibration solves one dense system over every view's pose, so its cost grows
+    with the cube of the view count (0.05 s for 40 views, 1.5 s for 216, each rejection
+    round again).  So: a seed calibration (``calibrate_mono``) on at most ``seed_views``
+    evenly spaced views; every view's pose and RMS under the seed camera (``board_pose``);
+    views above max(reject_factor x median, reject_floor_px) rejected; ``max_views`` diverse
+    views (``select_diverse_views``) calibrated again with rejection.  Views are cheap to
+    add and each one's corner noise is independent: at the city preset, 216 views instead of
+    40 narrow the visible principal point's standard deviation from 0.6 to 0.26 px.
+    Returns the calibration and the chosen ids.
+    """
+    keys = [k for k, v in views.items() if len(v[0]) >= MIN_POINTS]
+    if len(keys) <= min(seed_views, max_views):
+        mono = calibrate_mono({k: views[k] for k in keys}, size, rational, reject_factor,
+                              reject_floor_px)
+        return mono, keys
+    step = -(-len(keys) // seed_views)
+    seed = calibrate_mono({k: views[k] for k in keys[::step]}, size, rational, reject_factor,
+                          reject_floor_px)
+    poses, rms = {}, {}
+    for k in keys:
+        try:
+            poses[k], rms[k] = board_pose(seed.camera, views[k])
+        except CalibError:
+            rms[k] = np.inf
+    med = float(np.median(list(rms.values())))
+    limit = max(reject_factor * med, reject_floor_px)
+    rejected = {k: f"view RMS {r:.3f} px under the seed calibration > {limit:.3f} px "
+                   f"({reject_factor:g} x median {med:.3f} px)" for k, r in rms.items()
+                if r > limit}
+    kept = [k for k in poses if k not in rejected]
+    chosen = select_diverse_views({k: poses[k] for k in kept},
+                                  {k: views[k][1] for k in kept}, size, max_views)
+    mono = calibrate_mono({k: views[k] for k in chosen}, size, rational, reject_factor,
+                          reject_floor_px)
+    mono.rejected = {**rejected, **mono.rejected}
+    return mono, chosen
+
+
 def board_pose(camera: Camera, view: View) -> tuple[np.ndarray, float]:
     """(T_cam_board (4, 4), reprojection RMS px) of one planar view: IPPE (both solutions
     of the planar ambiguity, the better kept), refined by Levenberg-Marquardt."""

@@ -27,26 +27,55 @@ from labkit.fileio import atomic_path, read_image, write_text
 
 log = logging.getLogger(__name__)
 
-MAX_VIEWS = 40
+MAX_VIEWS = 300
+# Frames searched for the target in a calibration capture: every frame of 30 s at 10 Hz.
+# Each view's corner noise is independent, so more views narrow the principal point.
+SEARCHED_FRAMES = 300
+# Stereo views for the polarity test and the uncompensated first solution (cv2's solve is
+# cubic in the view count); the motion-compensated solve then uses every shared view.
+POLARITY_VIEWS = 40
+# Views the fast detection chain must find for the exhaustive chain to be skipped on the
+# frames it missed (a 300-frame city capture: about 190 visible views in 9 s, against 216
+# in 40 s exhaustively).
+ENOUGH_VIEWS = 100
 
 
 # ---------------------------------------------------------------------------------------------
 # Detection over many images
 # ---------------------------------------------------------------------------------------------
 def _detect_one(args) -> tuple[str, Detection | None, str | None, tuple[int, int] | None]:
-    path, target, thermal = args
+    path, target, thermal, chain = args
     try:
         img = read_image(path)
     except LabkitError as e:
         return path, None, str(e), None
-    return path, detect(img, target, thermal), None, (img.shape[1], img.shape[0])
+    return path, detect(img, target, thermal, chain), None, (img.shape[1], img.shape[0])
 
 
 def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | None = None,
-               desc: str = "detect", progress: bool = True) -> dict:
+               desc: str = "detect", progress: bool = True,
+               enough: int | None = None) -> dict:
     """Detect the target in every image, in parallel.  Returns path -> dict(detection,
-    error, size); unreadable images get an error instead of stopping the run."""
-    jobs = [(str(p), target, thermal) for p in paths]
+    error, size); unreadable images get an error instead of stopping the run.
+
+    Chessboards: the fast chain runs on every image, then the exhaustive chain on the images
+    it missed, unless the fast chain already found ``enough`` (None: always run it).  An
+    image without a board costs the fast chain 0.03 s and the exhaustive one 0.3-2 s."""
+    out = _detect_pass(paths, target, thermal, workers, desc, progress,
+                       "fast" if target.kind == "chessboard" else "all")
+    found = sum(r["detection"] is not None for r in out.values())
+    if target.kind == "chessboard" and (enough is None or found < enough):
+        missed = [p for p, r in out.items() if r["detection"] is None and r["error"] is None]
+        out.update(_detect_pass(missed, target, thermal, workers, f"{desc} (exhaustive)",
+                                progress, "exhaustive"))
+    return {str(p): out[str(p)] for p in paths}
+
+
+def _detect_pass(paths: list[str], target: Target, thermal: bool, workers: int | None,
+                 desc: str, progress: bool, chain: str) -> dict:
+    jobs = [(str(p), target, thermal, chain) for p in paths]
+    if not jobs:
+        return {}
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
     out = {}
     bar = tqdm(total=len(jobs), desc=desc, unit="img", disable=not progress)
@@ -102,11 +131,7 @@ def _warn_coverage(name: str, cov: dict, size: tuple[int, int]) -> list[str]:
 
 
 def _mono(name: str, views: dict, size, rational: bool, max_views: int) -> tuple:
-    first = core.calibrate_mono(dict(views), size, rational)
-    chosen = core.select_diverse_views(first.poses, {k: views[k][1] for k in first.poses},
-                                       size, max_views)
-    mono = core.calibrate_mono({k: views[k] for k in chosen}, size, rational)
-    mono.rejected = {**first.rejected, **mono.rejected}
+    mono, chosen = core.calibrate_mono_selected(views, size, rational, max_views)
     if len(views) < 15:
         log.warning("%s: only %d usable views; 15 or more give stable intrinsics", name,
                     len(views))
@@ -141,8 +166,12 @@ def _half_turn(view):
 
 def _stereo_with_polarity(cam0, cam1, views0, views1, target: Target):
     """Stereo with intrinsics fixed, trying camera 1's corners as detected and half a turn
-    round (a polarity-inverted thermal chessboard is numbered from the other end).  Returns
-    the better solution and whether camera 1 was turned."""
+    round (a polarity-inverted thermal chessboard is numbered from the other end), on at
+    most POLARITY_VIEWS evenly spaced shared views.  Returns the better solution and whether
+    camera 1 was turned."""
+    shared = [k for k in views0 if k in views1]
+    step = -(-len(shared) // POLARITY_VIEWS)
+    views1 = {k: views1[k] for k in shared[::step]}
     as_is = core.stereo_fixed_intrinsics(cam0, cam1, views0, views1)
     if target.kind != "chessboard":
         return as_is, False
@@ -160,9 +189,9 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     """Calibrate the rig from ``dataset/calib`` and write ``dataset/calib.yaml``,
     ``dataset/calib_report.json`` and ``dataset/reports/calib/*.png``.  Returns the report.
 
-    Every ``stride``-th frame is searched for the target (default: about 100 frames in
-    all); up to ``max_views`` diverse views
-    per camera are calibrated.  Stereo pairs are frames of the same frames.csv row; the
+    Every ``stride``-th frame is searched for the target (default: about SEARCHED_FRAMES
+    frames in all); up to ``max_views`` diverse views per camera are calibrated
+    (``core.calibrate_mono_selected``).  Stereo pairs are frames of the same frames.csv row; the
     thermal exposure is later than the visible one (software sync), so the visible board
     pose is interpolated to the thermal exposure time before the stereo solve.  With
     ``joint`` (default) the thermal intrinsics are refined in that solve too.
@@ -174,14 +203,16 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
                          "lwir/, frames.csv, board.yaml)")
     target, _, _ = read_board_yaml(cap / "board.yaml")
     frames = read_frames(cap / "frames.csv")
-    stride = stride or max(1, len(frames) // 100)
+    stride = stride or max(1, len(frames) // SEARCHED_FRAMES)
     idx = np.arange(0, len(frames), max(stride, 1))
     rgb_paths = {str(cap / frames.rgb_file[i]): int(frames.frame[i]) for i in idx}
-    det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress)
+    det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress,
+                         ENOUGH_VIEWS)
     found = {rgb_paths[p] for p, d in det_rgb.items() if d["detection"] is not None}
     row_of = {int(f): i for i, f in enumerate(frames.frame)}
     lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(found)}
-    det_lwir = detect_all(list(lwir_paths), target, True, workers, "detect lwir", progress)
+    det_lwir = detect_all(list(lwir_paths), target, True, workers, "detect lwir", progress,
+                          ENOUGH_VIEWS)
     size_rgb = _image_size(det_rgb, f"{cap / 'rgb'}")
     size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
     views_rgb = views_from_detections(target, det_rgb, rgb_paths)
@@ -198,15 +229,17 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     # Visible board poses around each stereo frame, interpolated to the thermal exposure.
     t_rgb = frames.t_rgb.to_numpy()
     t_lwir = frames.t_lwir.to_numpy()
-    neighbours = sorted({f + d for f in init.views for d in (-1, 1)
-                         if 0 <= row_of.get(f, -10) + d < len(frames)} - set(views_rgb))
+    stereo_frames = [f for f in views_rgb if f in views_lwir]
+    searched = set(rgb_paths.values())
+    neighbours = sorted({f + d for f in stereo_frames for d in (-1, 1)
+                         if 0 <= row_of.get(f, -10) + d < len(frames)} - searched)
     extra_paths = {str(cap / frames.rgb_file[row_of[f]]): f for f in neighbours
                    if f in row_of}
     det_extra = detect_all(list(extra_paths), target, False, workers, "detect rgb (stereo)",
                            progress)
     all_rgb = {**views_rgb, **views_from_detections(target, det_extra, extra_paths)}
     board_at_lwir = {}
-    for f in init.views:
+    for f in stereo_frames:
         r = row_of[f]
         near = [f2 for f2 in (f - 1, f, f + 1) if f2 in all_rgb and f2 in row_of]
         if len(near) < 2 or f not in near:

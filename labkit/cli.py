@@ -107,7 +107,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.cam0 or args.cam1 or args.target:
             raise LabkitError("--data (dataset mode) takes no --cam0/--cam1/--target")
         report = pipeline.calibrate_dataset(args.data, rational=args.rational,
-                                            max_views=args.max_views, workers=args.workers,
+                                            stride=args.stride, max_views=args.max_views,
+                                            workers=args.workers,
                                             progress=progress)
         out = args.data / "calib.yaml"
         for name in ("rgb", "lwir"):
@@ -298,7 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--thermal0", action="store_true", help="cam0 is thermal (generic mode)")
     c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
     c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
-    c.add_argument("--max-views", type=int, default=40, help="views per camera (dataset mode)")
+    c.add_argument("--max-views", type=int, default=300,
+                   help="diverse views calibrated per camera (dataset mode; default 300)")
+    c.add_argument("--stride", type=int,
+                   help="search every Nth calibration frame (dataset mode; default: about "
+                   "300 frames in all)")
     c.add_argument("--export", choices=["kalibr", "ros"], help="also write Kalibr or ROS YAML")
     c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

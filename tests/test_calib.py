@@ -159,3 +159,38 @@ def test_simulated_circle_grid_calibrates(tmp_path):
     assert any(d is not None and "inv" in d.path for d in found)
     calibrate_dataset(ds, progress=False)
     _assert_mini_bounds(score(ds))
+
+
+def test_many_views_seed_select_and_reject():
+    """calibrate_mono_selected on 150 synthetic views (0.1 px noise), 6 of them corrupted:
+    the corrupted ones are rejected whether or not the seed subset held them, and the
+    intrinsics agree with the truth and with cv2.calibrateCamera on every clean view."""
+    from calib import core
+    from labkit import geometry as geo
+    from labkit.camera import Camera
+
+    rng = np.random.default_rng(7)
+    true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),
+                  np.array([-0.2, 0.1, 0.0005, -0.0003, 0.0]))
+    obj = parse_target("chessboard:9x6:0.06").object_points()
+    views, bad = {}, set(range(3, 150, 25))
+    while len(views) < 150:
+        R = geo.axis_angle_to_matrix(rng.normal(0, 0.5, 3) + [np.pi, 0, 0])
+        t = np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.6, 1.2)])
+        T = geo.make_transform(R, t - R @ obj.mean(0))
+        uv = true.project(geo.transform_points(T, obj))
+        if not ((uv > 5).all() and (uv < [739, 485]).all()):
+            continue
+        uv = uv + rng.normal(0, 0.1, uv.shape)
+        if len(views) in bad:
+            uv = uv + rng.normal(0, 4.0, uv.shape)
+        views[len(views)] = (obj, uv)
+    mono, chosen = core.calibrate_mono_selected(views, (744, 490), max_views=40, seed_views=30)
+    assert bad <= set(mono.rejected) and not bad & set(chosen)
+    assert len(chosen) == 40
+    clean = [k for k in views if k not in bad]
+    ref = cv2.calibrateCamera([views[k][0].astype(np.float32) for k in clean],
+                              [views[k][1].astype(np.float32) for k in clean], (744, 490),
+                              None, None)[1]
+    np.testing.assert_allclose(mono.camera.K, true.K, atol=1.0)
+    np.testing.assert_allclose(mono.camera.K, ref, atol=1.0)
