@@ -24,10 +24,11 @@ up in 0.03 s instead of 0.3 s (visible) or 2 s (thermal).  ``findChessboardCorne
 accuracy mode is as close (0.10 px) but biased: 0.04 px off on average and 0.03 % too far
 from the image centre.  Calibrated from its corners, the same capture's visible principal
 point came out 0.65 px off, against 0.15 px from this chain's.  The exhaustive
-chain runs ``findChessboardCornersSB`` on the whole image, then the classic detector refined
-with ``cornerSubPix``, on every preprocessing path.  :func:`detect` tries the fast chain on
-every path, then the exhaustive one; ``calib.pipeline.detect_all`` runs the exhaustive chain
-only when the fast one found too few views.  Circle grids use ``findCirclesGrid`` with a
+chain runs the classic detector at full size (refined the same way), then
+``findChessboardCornersSB`` on the whole image, on every preprocessing path.
+:func:`detect` tries the fast chain on every path, then the exhaustive one;
+``calib.pipeline.detect_all`` runs the exhaustive chain only when the fast one found too
+few views.  Circle grids use ``findCirclesGrid`` with a
 blob detector for dark circles (the inverted paths turn warm, bright circles dark); ChArUco
 uses OpenCV's aruco module and accepts partial boards.
 """
@@ -78,18 +79,18 @@ def _paths(gray8: np.ndarray, thermal: bool):
         yield "up2-inv", 255 - up, 2.0
 
 
-def _chessboard_fast(gray: np.ndarray, target: Target) -> np.ndarray | None:
-    half = min(gray.shape) >= 400
-    small = cv2.resize(gray, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) if half \
-        else gray
+def _classic(gray: np.ndarray, target: Target, scale: float) -> np.ndarray | None:
+    """The classic detector on a copy resized by ``scale``, corners refined at full size by
+    ``cornerSubPix`` with a window a third of the smallest square (it then never reaches
+    the next corner)."""
+    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale,
+                                                 interpolation=cv2.INTER_AREA)
     ok, corners = cv2.findChessboardCorners(
         small, target.pattern_size,
         flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None
-    if half:
-        corners = (corners + 0.5) * 2.0 - 0.5  # pixel centres
-    # A third of the smallest square: the window then never reaches the next corner.
+    corners = (corners + 0.5) / scale - 0.5  # pixel centres
     grid = corners.reshape(target.rows, target.cols, 2)
     square = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
@@ -99,18 +100,17 @@ def _chessboard_fast(gray: np.ndarray, target: Target) -> np.ndarray | None:
                             crit).reshape(-1, 2)
 
 
+def _chessboard_fast(gray: np.ndarray, target: Target) -> np.ndarray | None:
+    return _classic(gray, target, 0.5 if min(gray.shape) >= 400 else 1.0)
+
+
 def _chessboard(gray: np.ndarray, target: Target) -> np.ndarray | None:
+    corners = _classic(gray, target, 1.0)
+    if corners is not None:
+        return corners
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
     ok, corners = cv2.findChessboardCornersSB(gray, target.pattern_size, flags=flags)
-    if ok:
-        return corners.reshape(-1, 2)
-    ok, corners = cv2.findChessboardCorners(
-        gray, target.pattern_size,
-        flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    if not ok:
-        return None
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
-    return cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), crit).reshape(-1, 2)
+    return corners.reshape(-1, 2) if ok else None
 
 
 def _square_mean(gray: np.ndarray, quad: np.ndarray) -> float:

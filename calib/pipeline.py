@@ -35,8 +35,8 @@ SEARCHED_FRAMES = 300
 # cubic in the view count); the motion-compensated solve then uses every shared view.
 POLARITY_VIEWS = 40
 # Views the fast detection chain must find for the exhaustive chain to be skipped on the
-# frames it missed (a 300-frame city capture: about 190 visible views in 9 s, against 216
-# in 40 s exhaustively).
+# frames it missed (0.3 s each on a visible frame without a board, 2 s on a thermal one).
+# A 300-frame city capture: 150-200 visible views in 9 s.
 ENOUGH_VIEWS = 100
 
 

@@ -72,9 +72,17 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from labkit import sim
     from labkit.synth import synthesize
 
-    path = synthesize(args.out, preset=args.preset, seed=args.seed, name=args.name,
+    preset = sim.PRESETS[args.preset]
+    if args.calib_seconds is not None:
+        if not 2.0 <= args.calib_seconds <= 600.0:
+            raise LabkitError(f"--calib-seconds {args.calib_seconds:g}: give 2 to 600 s")
+        preset = dataclasses.replace(preset, calib_seconds=args.calib_seconds)
+    path = synthesize(args.out, preset=preset, seed=args.seed, name=args.name,
                       workers=args.workers, progress=not args.quiet,
                       supersample=args.supersample,
                       calib_supersample=args.calib_supersample, eclipse_from=args.eclipse_from,
@@ -273,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "demo, 1 otherwise)")
     s.add_argument("--calib-supersample", type=int, default=2,
                    help="the same for the calibration capture (default 2: sub-pixel corners)")
+    s.add_argument("--calib-seconds", type=float, metavar="S",
+                   help="length of the calibration capture (default: the preset's, 30 s for "
+                   "city and demo, 8 s for mini)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
                    "0.5; 1: all sunlight, 0: all eclipse)")

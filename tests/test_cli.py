@@ -41,3 +41,11 @@ def test_corrupt_obj(tmp_path):
     bad.write_bytes(b"\x00\x01garbage")
     r = run_cli(["labkit.cli", "render", "--cad", str(bad), "--out", str(tmp_path / "x.png")])
     assert r.returncode == 2 and "bad.obj" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_synth_refuses_an_implausible_calibration_length(tmp_path):
+    r = run_cli(["labkit.cli", "synth", "--out", str(tmp_path), "--preset", "mini",
+                 "--calib-seconds", "1"])
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "--calib-seconds 1" in r.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "CITY").exists()
