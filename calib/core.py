@@ -92,6 +92,11 @@ def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
                            poses, rejected)
 
 
+def evenly_spaced(keys: list, count: int) -> list:
+    """At most ``count`` of ``keys``, evenly spaced, first one included."""
+    return keys[::-(-len(keys) // count)] if keys else keys
+
+
 def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool = False,
                             max_views: int = 100, seed_views: int = 60,
                             reject_factor: float = 3.0, reject_floor_px: float = 0.5
@@ -113,9 +118,8 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
         mono = calibrate_mono({k: views[k] for k in keys}, size, rational, reject_factor,
                               reject_floor_px)
         return mono, keys
-    step = -(-len(keys) // seed_views)
-    seed = calibrate_mono({k: views[k] for k in keys[::step]}, size, rational, reject_factor,
-                          reject_floor_px)
+    seed = calibrate_mono({k: views[k] for k in evenly_spaced(keys, seed_views)}, size,
+                          rational, reject_factor, reject_floor_px)
     poses, rms = {}, {}
     for k in keys:
         try:

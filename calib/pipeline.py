@@ -61,8 +61,7 @@ def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | N
     Chessboards: the fast chain runs on every image, then the exhaustive chain on the images
     it missed, unless the fast chain already found ``enough`` (None: always run it).  An
     image without a board costs the fast chain 0.03 s and the exhaustive one 0.3-2 s."""
-    out = _detect_pass(paths, target, thermal, workers, desc, progress,
-                       "fast" if target.kind == "chessboard" else "all")
+    out = _detect_pass(paths, target, thermal, workers, desc, progress, "fast")
     found = sum(r["detection"] is not None for r in out.values())
     if target.kind == "chessboard" and (enough is None or found < enough):
         missed = [p for p, r in out.items() if r["detection"] is None and r["error"] is None]
@@ -170,8 +169,7 @@ def _stereo_with_polarity(cam0, cam1, views0, views1, target: Target):
     most POLARITY_VIEWS evenly spaced shared views.  Returns the better solution and whether
     camera 1 was turned."""
     shared = [k for k in views0 if k in views1]
-    step = -(-len(shared) // POLARITY_VIEWS)
-    views1 = {k: views1[k] for k in shared[::step]}
+    views1 = {k: views1[k] for k in core.evenly_spaced(shared, POLARITY_VIEWS)}
     as_is = core.stereo_fixed_intrinsics(cam0, cam1, views0, views1)
     if target.kind != "chessboard":
         return as_is, False

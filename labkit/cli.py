@@ -115,7 +115,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.cam0 or args.cam1 or args.target:
             raise LabkitError("--data (dataset mode) takes no --cam0/--cam1/--target")
         report = pipeline.calibrate_dataset(args.data, rational=args.rational,
-                                            stride=args.stride, max_views=args.max_views,
+                                            stride=args.stride,
+                                            max_views=args.max_views or pipeline.MAX_VIEWS,
                                             workers=args.workers,
                                             progress=progress)
         out = args.data / "calib.yaml"
@@ -310,7 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--thermal0", action="store_true", help="cam0 is thermal (generic mode)")
     c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
     c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
-    c.add_argument("--max-views", type=int, default=300,
+    c.add_argument("--max-views", type=int,
                    help="diverse views calibrated per camera (dataset mode; default 300)")
     c.add_argument("--stride", type=int,
                    help="search every Nth calibration frame (dataset mode; default: about "
