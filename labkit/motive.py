@@ -195,22 +195,34 @@ def _pyarrow_csv():
     return pyarrow.csv
 
 
-def _numeric_fast(data: bytes, start: int, stop: int, ncol: int) -> np.ndarray | None:
-    """The data block ``data[start:stop]`` as an (N, ncol) float64 array, through pyarrow's
-    multithreaded reader (the `fast` extra) or else pandas' C parser; None when a row needs
-    the careful path (quotes, a wrong cell count, a non-numeric cell), which finds and names
-    the line.  The block is never copied: a 1e6-row export is 0.7 GB."""
+def _numeric_fast(path: Path, data: bytes, start: int, stop: int,
+                  ncol: int) -> np.ndarray | None:
+    """The data block ``data[start:stop]`` of the export ``path`` (whose bytes are ``data``)
+    as an (N, ncol) float64 array, through pyarrow's multithreaded reader (the `fast`
+    extra) or else pandas' C parser; None when a row needs the careful path (quotes, a
+    wrong cell count, a non-numeric cell), which finds and names the line.  The block is
+    never copied: a 1e6-row export is 0.7 GB."""
     if data.find(b'"', start, stop) >= 0:
         return None
-    body = memoryview(data)[start:stop]
     pacsv = _pyarrow_csv()
     if pacsv is not None:
         import pyarrow as pa
 
+        # Arrow parses its own memory map of the file, never Python memory: its reader drops
+        # its input on a worker thread, sometimes after read_csv has returned, and releasing
+        # a buffer that wraps a Python object (py_buffer, foreign_buffer) takes the GIL,
+        # which during interpreter exit aborts the process ('terminate called without an
+        # active exception').
+        try:
+            source = pa.memory_map(str(path))
+            source.seek(start)
+            block = source.read_buffer(stop - start)
+        except OSError as e:
+            raise LabkitError(f"{path}: cannot read ({e})") from None
         names = [str(i) for i in range(ncol)]
         try:
             table = pacsv.read_csv(
-                pa.BufferReader(pa.py_buffer(body)),
+                pa.BufferReader(block),
                 read_options=pacsv.ReadOptions(column_names=names),
                 convert_options=pacsv.ConvertOptions(
                     column_types=dict.fromkeys(names, pa.float64()), null_values=[""],
@@ -225,8 +237,8 @@ def _numeric_fast(data: bytes, start: int, stop: int, ncol: int) -> np.ndarray |
     import pandas as pd
 
     try:
-        df = pd.read_csv(io.BytesIO(body), header=None, names=range(ncol), dtype=np.float64,
-                         engine="c", skip_blank_lines=True, na_values=[""],
+        df = pd.read_csv(io.BytesIO(memoryview(data)[start:stop]), header=None,
+                         names=range(ncol), dtype=np.float64, engine="c", skip_blank_lines=True, na_values=[""],
                          keep_default_na=False)
     except (ValueError, pd.errors.ParserError):
         return None  # a non-numeric cell, or a row with too many cells
@@ -326,7 +338,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
         log.warning("%s: last line is truncated (%d of %d cells); dropped", path,
                     len(next(csv.reader([last]))), ncol)
         stop = last_start
-    arr = _numeric_fast(data, start, stop, ncol)
+    arr = _numeric_fast(path, data, start, stop, ncol)
     if arr is None:
         try:
             lines = [ln for ln in data[start:stop].decode("utf-8").splitlines() if ln.strip()]

@@ -125,6 +125,31 @@ def test_parsers_agree_with_the_written_values(tmp_path):
         np.testing.assert_array_equal(body.position, takes[0].rigid_body("Jason1").position)
 
 
+def test_arrow_parses_its_own_memory_not_pythons(tmp_path):
+    # Arrow's CSV reader drops its input on a worker thread, sometimes after read_csv has
+    # returned; when that input wraps Python memory the release needs the GIL, and during
+    # interpreter exit the process aborts ('terminate called without an active exception',
+    # exit -6; seen in CI after `labkit ingest` refused an export).
+    import pyarrow
+
+    data = b"frame,time\n" + b"".join(b"%d,%g\n" % (i, i / 120) for i in range(2000))
+    path = tmp_path / "block.csv"
+    path.write_bytes(data)
+    real_reader, blocks = pyarrow.BufferReader, []
+
+    def reader(buf):
+        blocks.append(buf)
+        return real_reader(buf)
+
+    with mock.patch.object(pyarrow, "BufferReader", reader), _csv_backend(True):
+        arr = motive._numeric_fast(path, data, 11, len(data), 2)
+    np.testing.assert_allclose(arr[:, 1], np.arange(2000) / 120, rtol=1e-5)
+    python_memory = np.frombuffer(data, np.uint8).ctypes.data
+    (block,) = blocks
+    assert block.to_pybytes() == data[11:]
+    assert not python_memory <= block.address < python_memory + len(data)
+
+
 def test_interpolation_never_crosses_gaps_and_matches_scipy():
     t = np.arange(0, 2, 1 / 120)
     rv = np.stack([np.zeros_like(t), 0.5 * t, 0.1 * t], 1)
