@@ -27,10 +27,14 @@ from labkit.fileio import atomic_path, read_image, write_text
 
 log = logging.getLogger(__name__)
 
-MAX_VIEWS = 300
-# Frames searched for the target in a calibration capture: every frame of 30 s at 10 Hz.
-# Each view's corner noise is independent, so more views narrow the principal point.
-SEARCHED_FRAMES = 300
+# Each view's corner noise is independent, so more views narrow the principal point and
+# with it the pose error, which grows with range: on a city capture (60 s at 10 Hz),
+# 360 views instead of 180 take its standard deviation from 0.25 to 0.18 px and the
+# per-frame pose median at 3.8 m from 2.0 to 0.8 mm.  cv2's solve is cubic in the view
+# count: 400 views calibrate in about 20 s.
+MAX_VIEWS = 400
+# Frames searched for the target in a calibration capture: every frame of 60 s at 10 Hz.
+SEARCHED_FRAMES = 600
 # Stereo views for the polarity test and the uncompensated first solution (cv2's solve is
 # cubic in the view count); the motion-compensated solve then uses every shared view.
 POLARITY_VIEWS = 40

@@ -214,10 +214,16 @@ def cmd_mask(args: argparse.Namespace) -> int:
     from labkit.mask import mask_dataset
 
     rep = mask_dataset(args.data, args.cad, args.cad_units, [args.seq] if args.seq else None,
-                       args.dilate, args.workers, not args.quiet)
+                       args.dilate, args.workers, not args.quiet, args.refine)
     for s, r in rep.items():
         print(f"{s}: {r['masked']} frames masked, {r['skipped']} skipped (invalid pose) "
               f"-> {args.data / s / 'masked'}")
+        if "refine" in r:
+            f = r["refine"]
+            print(f"{s}: refined {f['accepted_frames']}/{f['refined_frames']} sampled frames, "
+                  f"changed {f['changed_frames']}/{f['valid_frames']} poses (mean "
+                  f"{f['pose_change_mm_mean']:.2f} mm, {f['pose_change_deg_mean']:.3f} deg) "
+                  f"-> {args.data / s / 'poses_refined.csv'}")
     return 0
 
 
@@ -359,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "set to deep space), SS/mask/skipped.csv, reports/mask/SS.png.")
     _dataset_args(mk, cad=True)
     mk.add_argument("--dilate", type=int, default=0, help="grow the mask by N pixels")
+    mk.add_argument("--refine", action="store_true",
+                    help="first refine the mocap poses against the images of both cameras "
+                    "(SS/poses_refined.csv, SS/poses_refined_lwir.csv) and mask with them")
     mk.set_defaults(func=cmd_mask)
 
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",

@@ -1,7 +1,8 @@
 """``labkit mask``: remove the laboratory, keep the spacecraft.
 
-The CAD model is rendered at each frame's ground-truth pose (SS/poses.csv) into the visible
-camera with its exact distortion.  The mask is applied to the visible image and to the
+The CAD model is rendered at each frame's ground-truth pose (SS/poses.csv, or with --refine
+the poses refined against the images, SS/poses_refined.csv) into the visible camera with its
+exact distortion.  The mask is applied to the visible image and to the
 aligned thermal image (SS/lwir_aligned/, from ``labkit align``); the background becomes deep
 space: black in the visible, ``COLD_SPACE_COUNTS`` in the thermal.  These are ChiNet's inputs.
 """
@@ -16,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labkit.dataset import read_calib, read_frames, read_poses, sequences
+from labkit.dataset import PoseTrack, read_calib, read_frames, read_poses, sequences, write_poses
 from labkit.errors import LabkitError
 from labkit.fileio import atomic_dir, read_image, write_image, write_text
 from labkit.parallel import run_frames
@@ -80,9 +81,13 @@ def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.nda
 
 def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "m",
                  seqs: list[str] | None = None, dilate: int = 0, workers: int | None = None,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, refine: bool = False) -> dict:
     """Write SS/mask/ (with skipped.csv), SS/masked/rgb/, SS/masked/lwir/ and
-    reports/mask/SS.png for each sequence; returns counts per sequence."""
+    reports/mask/SS.png for each sequence; returns counts per sequence.
+
+    refine: first refine the mocap poses against the raw images (:mod:`labkit.refine`),
+    write them to SS/poses_refined.csv and SS/poses_refined_lwir.csv and mask with them;
+    the report then holds each sequence's refinement summary."""
     from labkit.cad import load_cad
 
     dataset = Path(dataset)
@@ -100,6 +105,14 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
         poses = read_poses(seq / "poses.csv")
         if len(poses) != len(frames):
             raise LabkitError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
+        refined = None
+        if refine:
+            from labkit.refine import refine_track
+
+            poses_lwir = read_poses(seq / "poses_lwir.csv")
+            refined = refine_track(seq, frames, poses, poses_lwir, calib, cad_path, cad_units,
+                                   workers=workers, progress=progress)
+            poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
         valid = np.flatnonzero(poses.valid)
         with atomic_dir(seq / "masked") as masked, atomic_dir(seq / "mask") as mask_dir:
             for d in ("rgb", "lwir"):
@@ -122,10 +135,17 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
             for i in np.flatnonzero(~poses.valid):
                 w.writerow([int(frames.frame[i]), "pose valid=0 (mocap gap)"])
             (mask_dir / "skipped.csv").write_text(buf.getvalue())
+        if refined is not None:
+            write_poses(seq / "poses_refined.csv", poses)
+            write_poses(seq / "poses_refined_lwir.csv",
+                        PoseTrack(poses_lwir.frame, poses_lwir.t, refined.T_lwir,
+                                  poses_lwir.valid))
         prev = next((r["preview"] for r in results if r["preview"] is not None), None)
         if prev is not None:
             write_image(dataset / "reports" / "mask" / f"{s}.png", contact_sheet(*prev))
         report[s] = {"masked": len(results), "skipped": int((~poses.valid).sum()),
                      "empty_masks": int(sum(r["pixels"] == 0 for r in results))}
+        if refined is not None:
+            report[s]["refine"] = refined.report
     write_text(dataset / "mask_report.json", json.dumps(report, indent=2) + "\n")
     return report

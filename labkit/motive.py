@@ -238,7 +238,8 @@ def _numeric_fast(path: Path, data: bytes, start: int, stop: int,
 
     try:
         df = pd.read_csv(io.BytesIO(memoryview(data)[start:stop]), header=None,
-                         names=range(ncol), dtype=np.float64, engine="c", skip_blank_lines=True, na_values=[""],
+                         names=range(ncol), dtype=np.float64, engine="c",
+                         skip_blank_lines=True, na_values=[""],
                          keep_default_na=False)
     except (ValueError, pd.errors.ParserError):
         return None  # a non-numeric cell, or a row with too many cells

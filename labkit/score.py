@@ -68,6 +68,27 @@ def align_errors(dataset: Path, seq: str, truth) -> dict:
     return {"err_px_median": float(np.median(e)), "err_px_p95": float(np.percentile(e, 95))}
 
 
+def _pose_errors(est_path: Path, true_path: Path) -> dict:
+    """Translation (mm) and rotation (deg) error statistics of a poses.csv against the
+    truth's, over its valid rows; None values when the file does not exist."""
+    row = dict.fromkeys(("trans_err_mm_mean", "trans_err_mm_median", "trans_err_mm_max",
+                         "rot_err_deg_mean", "rot_err_deg_median", "rot_err_deg_max",
+                         "invalid_frames"))
+    if not est_path.is_file():
+        return row
+    est_p, true_p = read_poses(est_path), read_poses(true_path)
+    if len(est_p) != len(true_p):
+        raise LabkitError(f"{est_path}: {len(est_p)} rows, truth has {len(true_p)}")
+    ok = est_p.valid
+    dt, dr = transform_errors(est_p.T_ct[ok], true_p.T_ct[ok])
+    if ok.any():
+        row.update(trans_err_mm_mean=float(dt.mean()), trans_err_mm_median=float(np.median(dt)),
+                   trans_err_mm_max=float(dt.max()), rot_err_deg_mean=float(dr.mean()),
+                   rot_err_deg_median=float(np.median(dr)), rot_err_deg_max=float(dr.max()))
+    row["invalid_frames"] = int((~ok).sum())
+    return row
+
+
 def score(dataset: str | Path) -> dict:
     """Nested dict of every score row (None where the product is missing)."""
     dataset = Path(dataset)
@@ -103,25 +124,11 @@ def score(dataset: str | Path) -> dict:
     truth_seqs = sorted(p.name for p in truth_dir.iterdir()
                         if p.name != "calib" and (p / "poses.csv").is_file())
     for seq in truth_seqs:
-        row = dict.fromkeys(("trans_err_mm_mean", "trans_err_mm_median", "trans_err_mm_max",
-                             "rot_err_deg_mean", "rot_err_deg_median", "rot_err_deg_max",
-                             "invalid_frames"))
-        if (dataset / seq / "poses.csv").is_file():
-            est_p = read_poses(dataset / seq / "poses.csv")
-            true_p = read_poses(truth_dir / seq / "poses.csv")
-            if len(est_p) != len(true_p):
-                raise LabkitError(f"{dataset / seq / 'poses.csv'}: {len(est_p)} rows, truth has "
-                                  f"{len(true_p)}")
-            ok = est_p.valid
-            dt, dr = transform_errors(est_p.T_ct[ok], true_p.T_ct[ok])
-            if ok.any():
-                row.update(trans_err_mm_mean=float(dt.mean()),
-                           trans_err_mm_median=float(np.median(dt)),
-                           trans_err_mm_max=float(dt.max()), rot_err_deg_mean=float(dr.mean()),
-                           rot_err_deg_median=float(np.median(dr)),
-                           rot_err_deg_max=float(dr.max()))
-            row["invalid_frames"] = int((~ok).sum())
-        out["poses"][seq] = row
+        out["poses"][seq] = _pose_errors(dataset / seq / "poses.csv",
+                                         truth_dir / seq / "poses.csv")
+        if (dataset / seq / "poses_refined.csv").is_file():
+            out.setdefault("poses_refined", {})[seq] = _pose_errors(
+                dataset / seq / "poses_refined.csv", truth_dir / seq / "poses.csv")
         iou = []
         for f in sorted((dataset / seq / "mask").glob("*.png")):
             t = read_image(truth_dir / seq / "mask" / f.name) > 0

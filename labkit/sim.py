@@ -54,11 +54,11 @@ class Preset:
 
 
 PRESETS = {
-    "city": Preset("city", 1.0, 10.0, 1.0, 30.0),
+    "city": Preset("city", 1.0, 10.0, 1.0, 60.0),
     "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
     # make demo: the city sequences at full length, half resolution and 5 Hz, with
     # antialiased sequence images (cheap at this size, and closer to a real sensor).
-    "demo": Preset("demo", 0.5, 5.0, 1.0, 30.0, supersample=2),
+    "demo": Preset("demo", 0.5, 5.0, 1.0, 60.0, supersample=2),
 }
 
 

@@ -88,3 +88,69 @@ def test_plane_and_infinity_modes_need_no_poses(mini_copy, mode):
     rep = align_dataset(mini_copy, ["00"], mode=mode, distance=3.8, progress=False)
     assert rep["00"]["mode"] == mode
     assert len(list((mini_copy / "00" / "lwir_aligned").glob("*.png"))) == 40
+
+
+def _offset_poses(ds, x, seqs):
+    """Apply one 6-DoF correction x (rad, m; visible camera frame) to the poses of both
+    cameras: a mocap error the way a hand-eye or T_body_cad error makes it."""
+    from labkit.dataset import write_poses
+    from labkit.refine import apply_correction
+
+    calib = read_calib(ds / "calib.yaml")
+    rgb_from_lwir = geo.invert_transform(calib.T_lwir_rgb)
+    for s in seqs:
+        p, pl = read_poses(ds / s / "poses.csv"), read_poses(ds / s / "poses_lwir.csv")
+        p.T_ct[p.valid] = apply_correction(x, p.T_ct[p.valid])
+        pl.T_ct[pl.valid] = calib.T_lwir_rgb @ apply_correction(
+            x, rgb_from_lwir @ pl.T_ct[pl.valid])
+        write_poses(ds / s / "poses.csv", p)
+        write_poses(ds / s / "poses_lwir.csv", pl)
+
+
+def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
+    seqs = ["00", "01"]  # 3.8 m and 1.1 m
+    _with_truth_products(mini_copy)
+    align_dataset(mini_copy, seqs, progress=False)
+    rep = mask_dataset(mini_copy, seqs=seqs, progress=False, refine=True)
+    s = score(mini_copy)
+    for seq in seqs:  # true poses: the images show no error, so nothing moves
+        assert rep[seq]["refine"]["accepted_frames"] > 0
+        assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
+        assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
+    _offset_poses(mini_copy, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
+    mask_dataset(mini_copy, seqs=seqs, progress=False)
+    before = score(mini_copy)
+    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "--seq", "01", "--refine",
+                 "-q"])
+    assert r.returncode == 0, r.stderr
+    assert "01: refined" in r.stdout and (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
+    mask_dataset(mini_copy, seqs=["00"], progress=False, refine=True)
+    after = score(mini_copy)
+    for seq in seqs:
+        b, a = before["poses"][seq], after["poses_refined"][seq]
+        assert b["trans_err_mm_mean"] > 11.0
+        assert a["trans_err_mm_mean"] < 0.5 * b["trans_err_mm_mean"]
+        assert a["rot_err_deg_mean"] <= b["rot_err_deg_mean"] + 0.005
+        assert after["masks"][seq]["iou_mean"] > before["masks"][seq]["iou_mean"] + 0.02
+
+
+def test_pooling_and_shrinking_of_corrections():
+    from labkit.camera import Camera
+    from labkit.refine import outline_shift_px, pool_corrections, shrink
+
+    x = np.zeros((7, 6))
+    x[:, 3] = 0.01
+    x[3, 3] = 0.5  # one wild frame: the median ignores it
+    x[5] = np.nan  # rejected frame
+    pooled = pool_corrections(np.arange(0, 14, 2), x, 14, 5)
+    np.testing.assert_allclose(pooled[:, 3], 0.01)
+    assert not pool_corrections(np.arange(3), np.full((3, 6), np.nan), 5, 3).any()
+    cam = Camera(744, 490, np.array([[800.0, 0, 372], [0, 800, 245], [0, 0, 1]]))
+    T = geo.make_transform(np.eye(3), np.array([0.0, 0.0, 4.0]))
+    points = np.random.default_rng(0).uniform(-0.3, 0.3, (200, 3))
+    v = np.r_[0, 0, 0, 0.010, 0, 0]  # 10 mm across the line of sight at 4 m: 2 px
+    assert outline_shift_px(cam, T, v, points) == pytest.approx(2.0, rel=0.05)
+    np.testing.assert_allclose(shrink(v, cam, T, points, 0.5), v * (1 - 0.5 / 2.0), rtol=0.05)
+    tiny = np.r_[np.radians(0.1), 0, 0, 0.010, 0, 0]  # the rotation moves the outline 0.1 px
+    out = shrink(tiny, cam, T, points, 0.5)
+    assert (out[:3] == 0).all() and out[3] > 0
