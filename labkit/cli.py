@@ -220,8 +220,8 @@ def cmd_mask(args: argparse.Namespace) -> int:
               f"-> {args.data / s / 'masked'}")
         if "refine" in r:
             f = r["refine"]
-            print(f"{s}: refined {f['accepted_frames']}/{f['refined_frames']} sampled frames, "
-                  f"changed {f['changed_frames']}/{f['valid_frames']} poses (mean "
+            print(f"{s}: refine accepted {f['accepted_frames']}/{f['refined_frames']} sampled "
+                  f"frames, changed {f['changed_frames']}/{f['valid_frames']} poses (mean "
                   f"{f['pose_change_mm_mean']:.2f} mm, {f['pose_change_deg_mean']:.3f} deg) "
                   f"-> {args.data / s / 'poses_refined.csv'}")
     return 0
@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calib-supersample", type=int, default=2,
                    help="the same for the calibration capture (default 2: sub-pixel corners)")
     s.add_argument("--calib-seconds", type=float, metavar="S",
-                   help="length of the calibration capture (default: the preset's, 30 s for "
+                   help="length of the calibration capture (default: the preset's, 60 s for "
                    "city and demo, 8 s for mini)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "

@@ -135,6 +135,14 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
             for i in np.flatnonzero(~poses.valid):
                 w.writerow([int(frames.frame[i]), "pose valid=0 (mocap gap)"])
             (mask_dir / "skipped.csv").write_text(buf.getvalue())
+            if refined is not None:
+                from labkit.refine import SAMPLE_COLUMNS
+
+                buf = io.StringIO()
+                w = csv.writer(buf)
+                w.writerow(SAMPLE_COLUMNS)
+                w.writerows(refined.samples)
+                (mask_dir / "refine.csv").write_text(buf.getvalue())
         if refined is not None:
             write_poses(seq / "poses_refined.csv", poses)
             write_poses(seq / "poses_refined_lwir.csv",

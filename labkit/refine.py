@@ -45,7 +45,9 @@ from labkit.fileio import read_image
 @dataclass(frozen=True)
 class RefineConfig:
     """search_px: half-length of the edge search along the normal in each round (visible
-    pixels; the thermal search scales with its focal length).  prior_mm, prior_deg: 1-sigma
+    pixels; the thermal search scales with its focal length).  search_mm: the first round's
+    search also covers this much mocap error at the target's range (20 mm is 15 px at 1.1 m),
+    and rounds of half the length each lead down to search_px[0].  prior_mm, prior_deg: 1-sigma
     of the mocap error the prior allows across the line of sight and in attitude;
     prior_range_mm: along it.  Edges barely see range (at 3.8 m a 1 px bias in the edges of
     a 100 px target is 76 mm of range) while mocap measures it well, so the prior holds it.
@@ -54,20 +56,29 @@ class RefineConfig:
     outside the true outline by a fraction of a pixel that depends on the optics and the
     shading at grazing angles (on the simulator 0.3-0.5 px inside); a free offset along the
     normals per camera absorbs it, so it is not read as range.
-    max_points: contour samples per camera.  samples: frames refined per sequence (evenly
-    spaced); window: refined frames in the running median (1 = independent frames);
-    min_shift_px: outline motion (visible px) a pooled correction is shrunk by."""
+    max_points: contour samples per camera.  min_gain: a frame's correction is accepted
+    when it brings the edge distance below this fraction of what it was.  samples: frames
+    refined per sequence (evenly spaced); window: refined frames in the running median
+    (1 = independent frames);
+    min_shift_px: outline motion (visible px) a pooled correction is shrunk by.
+    apply_rotation: apply the fitted attitude correction too.  Off by default: the attitude
+    is fitted (so that it does not bias the translation) but not applied, because on the
+    simulator the edges of a 1:4 Jason-1 at 1.1-3.8 m give it to 0.1-0.3 deg per frame with
+    a bias of the same size, while the mocap attitude is good to 0.03 deg."""
 
     search_px: tuple[float, ...] = (6.0, 3.0, 1.5)
+    search_mm: float = 20.0
     prior_mm: float = 20.0
     prior_range_mm: float = 3.0
     prior_deg: float = 0.5
     edge_px: float = 0.5
     edge_bias_px: float = 2.0
     max_points: int = 300
+    min_gain: float = 0.8
     samples: int = 300
     window: int = 15
     min_shift_px: float = 0.5
+    apply_rotation: bool = False
 
 
 def apply_correction(x: np.ndarray, T_ct: np.ndarray) -> np.ndarray:
@@ -213,9 +224,11 @@ def refine_pose(views: list[View], render_depth, cfg: RefineConfig) -> dict:
     """Refine one frame.
 
     views: the cameras (visible first).  render_depth(i, T_cam_target) -> (H, W) depth of
-    view i.  Returns x (6,) (zeros when rejected), accepted, edge_px_before / edge_px_after
-    (median |edge distance| px, less each camera's bias, with the widest search) and the
-    edge bias of each camera (px).
+    view i.  Returns x (6,) (zeros when rejected), x_fit (the fitted correction either way),
+    accepted (the fit brought the edge distance below ``min_gain`` of what it was), evidence
+    (contour points were matched at all), edge_px_before / edge_px_after (median |edge
+    distance| px, less each camera's bias, with the widest search) and the edge bias of each
+    camera (px).
     """
     scale = [v.camera.K[0, 0] / views[0].camera.K[0, 0] for v in views]
     W = prior_whitening(views[0].T_rgb_target[:3, 3], cfg)
@@ -238,9 +251,15 @@ def refine_pose(views: list[View], render_depth, cfg: RefineConfig) -> dict:
     x_scale = np.array([np.radians(cfg.prior_deg)] * 3 + [cfg.prior_mm * 1e-3] * 3
                        + [cfg.edge_bias_px] * len(views))
     x0 = np.zeros(6)
-    before = distance(x0, evidence(x0, cfg.search_px[0]))
+    widest = cfg.search_mm * 1e-3 * views[0].camera.K[0, 0] / views[0].T_rgb_target[2, 3]
+    wider = []
+    while widest > cfg.search_px[0]:
+        wider.append(widest)
+        widest /= 2.0
+    searches = wider + list(cfg.search_px)
+    before = distance(x0, evidence(x0, searches[0]))
     y = np.zeros(6 + len(views))
-    for search in cfg.search_px:
+    for search in searches:
         ev = evidence(y[:6], search)
         if sum(len(p) for _, p, _, _ in ev) < 12:
             break
@@ -253,10 +272,12 @@ def refine_pose(views: list[View], render_depth, cfg: RefineConfig) -> dict:
 
         y = least_squares(fun, y, x_scale=x_scale, method="trf").x
     x = y[:6]
-    after = distance(x, evidence(x, cfg.search_px[0]))
-    accepted = bool(np.isfinite(after) and after < before)
-    return {"x": x if accepted else x0, "accepted": accepted,
-            "edge_px_before": before, "edge_px_after": after if accepted else before,
+    after = distance(x, evidence(x, searches[0]))
+    # Any fit lowers the distance a little; a real pose error lowers it a lot.
+    accepted = bool(np.isfinite(after) and after < cfg.min_gain * before)
+    return {"x": x if accepted else x0, "x_fit": x, "accepted": accepted,
+            "evidence": bool(np.isfinite(before)),
+            "edge_px_before": before, "edge_px_after": after,
             "edge_bias_px": y[6:].tolist()}
 
 
@@ -273,10 +294,11 @@ def pool_corrections(sampled: np.ndarray, x: np.ndarray, n_frames: int,
                      window: int) -> np.ndarray:
     """Per-frame corrections from those of refined frames.
 
-    sampled: (K,) increasing frame rows that were refined; x: (K, 6) their corrections, NaN
-    rows where refinement was rejected.  Running median over ``window`` refined frames
-    (rejected ones left out), then linear interpolation to rows 0..n_frames-1 (constant
-    beyond the ends).  Returns (n_frames, 6); zeros when no refined frame was accepted.
+    sampled: (K,) increasing frame rows that were refined; x: (K, 6) their corrections (zeros
+    where the images asked for none), NaN rows where the images gave no evidence.  Running
+    median over ``window`` refined frames (NaN ones left out), then linear interpolation to
+    rows 0..n_frames-1 (constant beyond the ends).  Returns (n_frames, 6); zeros when no
+    refined frame gave evidence.
     """
     ok = np.isfinite(x).all(1)
     out = np.zeros((n_frames, 6))
@@ -291,15 +313,15 @@ def pool_corrections(sampled: np.ndarray, x: np.ndarray, n_frames: int,
 
 
 def shrink(x: np.ndarray, camera: Camera, T_cam_target: np.ndarray, points: np.ndarray,
-           min_shift_px: float) -> np.ndarray:
+           min_shift_px: float, parts=(slice(0, 3), slice(3, 6))) -> np.ndarray:
     """(6,) correction x with its rotation and its translation each scaled by
     max(0, 1 - min_shift_px / s), s being the outline motion (px, :func:`outline_shift_px`
     of ``points`` seen by ``camera`` at ``T_cam_target``) that part alone causes: soft
     thresholding of what the edges cannot tell.  Separately, because they are seen
     separately: at 3.8 m a 0.25 deg attitude error moves a 1:4 Jason-1's outline by 0.2 px,
-    a 12 mm offset by 2.6 px."""
+    a 12 mm offset by 2.6 px.  ``parts``: the slices of x that may be non-zero."""
     out = np.zeros(6)
-    for part in (slice(0, 3), slice(3, 6)):
+    for part in parts:
         xp = np.zeros(6)
         xp[part] = x[part]
         shift = outline_shift_px(camera, T_cam_target, xp, points)
@@ -349,15 +371,21 @@ def _refine_frame(task: dict) -> dict:
     return {"row": task["row"], **res}
 
 
+SAMPLE_COLUMNS = ("frame", "accepted", "edge_px_before", "edge_px_after", "wx_rad", "wy_rad",
+                  "wz_rad", "vx_m", "vy_m", "vz_m")
+
+
 @dataclass
 class RefinedTrack:
     """T_rgb, T_lwir: (N, 4, 4) refined camera-from-target poses of the visible and thermal
     exposures (rows whose mocap pose is invalid are left as they were); report: what
-    changed (see :func:`refine_track`)."""
+    changed (see :func:`refine_track`); samples: one row per refined frame, columns
+    ``SAMPLE_COLUMNS`` (the fitted correction in rad and m, accepted or not)."""
 
     T_rgb: np.ndarray
     T_lwir: np.ndarray
     report: dict
+    samples: list
 
 
 def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
@@ -388,7 +416,7 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
            "cad": cad_path, "cad_units": cad_units, "config": config}
     results = run_frames(_init, _refine_frame, tasks, cfg, workers, f"refine {seq.name}",
                          progress=progress, close=_close)
-    x = np.array([r["x"] if r["accepted"] else np.full(6, np.nan) for r in results]
+    x = np.array([r["x"] if r["evidence"] else np.full(6, np.nan) for r in results]
                  ).reshape(-1, 6)
     pooled = pool_corrections(sampled, x, len(poses), config.window)
     mesh = load_cad(cad_path, cad_units).mesh
@@ -396,8 +424,9 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
     T_rgb, T_lwir = poses.T_ct.copy(), poses_lwir.T_ct.copy()
     R_inv = geo.invert_transform(calib.T_lwir_rgb)
     changed = []
+    parts = (slice(0, 3), slice(3, 6)) if config.apply_rotation else (slice(3, 6),)
     for r in valid:
-        xr = shrink(pooled[r], calib.rgb, poses.T_ct[r], points, config.min_shift_px)
+        xr = shrink(pooled[r], calib.rgb, poses.T_ct[r], points, config.min_shift_px, parts)
         if xr.any():
             changed.append(r)
             T_rgb[r] = apply_correction(xr, poses.T_ct[r])
@@ -418,4 +447,6 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
         "pose_change_deg_mean": float(dr.mean()) if len(dr) else 0.0,
         "pose_change_deg_max": float(dr.max()) if len(dr) else 0.0,
         "config": asdict(config)}
-    return RefinedTrack(T_rgb, T_lwir, report)
+    rows = [[int(frames.frame[r["row"]]), int(r["accepted"]), r["edge_px_before"],
+             r["edge_px_after"], *r["x_fit"]] for r in results]
+    return RefinedTrack(T_rgb, T_lwir, report, rows)

@@ -123,7 +123,9 @@ def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "--seq", "01", "--refine",
                  "-q"])
     assert r.returncode == 0, r.stderr
-    assert "01: refined" in r.stdout and (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
+    assert "01: refine accepted" in r.stdout
+    assert (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
+    assert (mini_copy / "01" / "mask" / "refine.csv").read_text().startswith("frame,accepted")
     mask_dataset(mini_copy, seqs=["00"], progress=False, refine=True)
     after = score(mini_copy)
     for seq in seqs:
