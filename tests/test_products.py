@@ -114,7 +114,7 @@ def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     rep = mask_dataset(mini_copy, seqs=seqs, progress=False, refine=True)
     s = score(mini_copy)
     for seq in seqs:  # true poses: the images show no error, so nothing moves
-        assert rep[seq]["refine"]["accepted_frames"] > 0
+        assert rep[seq]["refine"]["refined_frames"] == rep[seq]["masked"]
         assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
         assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
     _offset_poses(mini_copy, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
