@@ -81,13 +81,14 @@ def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.nda
 
 def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "m",
                  seqs: list[str] | None = None, dilate: int = 0, workers: int | None = None,
-                 progress: bool = True, refine: bool = False) -> dict:
+                 progress: bool = True, refine: bool = False, refine_config=None) -> dict:
     """Write SS/mask/ (with skipped.csv), SS/masked/rgb/, SS/masked/lwir/ and
     reports/mask/SS.png for each sequence; returns counts per sequence.
 
     refine: first refine the mocap poses against the raw images (:mod:`labkit.refine`),
     write them to SS/poses_refined.csv and SS/poses_refined_lwir.csv and mask with them;
-    the report then holds each sequence's refinement summary."""
+    the report then holds each sequence's refinement summary.  refine_config: a
+    :class:`labkit.refine.RefineConfig` (None: its defaults)."""
     from labkit.cad import load_cad
 
     dataset = Path(dataset)
@@ -111,7 +112,7 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
 
             poses_lwir = read_poses(seq / "poses_lwir.csv")
             refined = refine_track(seq, frames, poses, poses_lwir, calib, cad_path, cad_units,
-                                   workers=workers, progress=progress)
+                                   refine_config, workers, progress)
             poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
         valid = np.flatnonzero(poses.valid)
         with atomic_dir(seq / "masked") as masked, atomic_dir(seq / "mask") as mask_dir:
