@@ -318,10 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
     c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
     c.add_argument("--max-views", type=int,
-                   help="diverse views calibrated per camera (dataset mode; default 300)")
+                   help="diverse views calibrated per camera (dataset mode; default 400)")
     c.add_argument("--stride", type=int,
                    help="search every Nth calibration frame (dataset mode; default: about "
-                   "300 frames in all)")
+                   "600 frames in all)")
     c.add_argument("--export", choices=["kalibr", "ros"], help="also write Kalibr or ROS YAML")
     c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
