@@ -64,6 +64,14 @@ def _mask_frame(task: dict) -> dict:
             "preview": (rgb, mask, lwir) if task["preview"] else None}
 
 
+def _csv_text(header, rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    return buf.getvalue()
+
+
 def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.ndarray:
     """Raw visible | mask overlay | masked visible | masked thermal, side by side."""
     from calib.detect import to_uint8
@@ -108,7 +116,7 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
             raise LabkitError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
         refined = None
         if refine:
-            from labkit.refine import refine_track
+            from labkit.refine import SAMPLE_COLUMNS, refine_track
 
             poses_lwir = read_poses(seq / "poses_lwir.csv")
             refined = refine_track(seq, frames, poses, poses_lwir, calib, cad_path, cad_units,
@@ -130,20 +138,12 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
             if tasks and not any(r["pixels"] for r in results):
                 raise LabkitError(f"{seq}: the CAD's silhouette never overlaps the image: wrong "
                                   "--cad-units, or a wrong T_body_cad in calib.yaml?")
-            buf = io.StringIO()
-            w = csv.writer(buf)
-            w.writerow(["frame", "reason"])
-            for i in np.flatnonzero(~poses.valid):
-                w.writerow([int(frames.frame[i]), "pose valid=0 (mocap gap)"])
-            (mask_dir / "skipped.csv").write_text(buf.getvalue())
+            (mask_dir / "skipped.csv").write_text(_csv_text(
+                ["frame", "reason"], [[int(frames.frame[i]), "pose valid=0 (mocap gap)"]
+                                      for i in np.flatnonzero(~poses.valid)]))
             if refined is not None:
-                from labkit.refine import SAMPLE_COLUMNS
-
-                buf = io.StringIO()
-                w = csv.writer(buf)
-                w.writerow(SAMPLE_COLUMNS)
-                w.writerows(refined.samples)
-                (mask_dir / "refine.csv").write_text(buf.getvalue())
+                (mask_dir / "refine.csv").write_text(_csv_text(SAMPLE_COLUMNS,
+                                                               refined.samples))
         if refined is not None:
             write_poses(seq / "poses_refined.csv", poses)
             write_poses(seq / "poses_refined_lwir.csv",

@@ -7,7 +7,7 @@ jumps inside it, such as an array in front of the bus) are sampled as 3-D points
 each is matched to the strongest image edge along its 2-D normal (the moving-edges search of
 model-based trackers: Harris's RAPiD, Drummond & Cipolla 2002, ViSP); then one correction
 shared by both cameras minimises the robust point-to-edge distances plus a prior that keeps
-it near the mocap pose.  Three rounds with shrinking search ranges, each re-rendering at the
+it near the mocap pose.  Rounds with shrinking search ranges, each re-rendering at the
 current pose.  A correction is kept only if it brings the rendered contours closer to the
 image edges (measured with the first, widest search: no truth needed).
 
@@ -403,6 +403,7 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
     """
     from labkit.cad import load_cad
     from labkit.parallel import run_frames
+    from labkit.score import transform_errors
 
     config = config or RefineConfig()
     ok = poses.valid & poses_lwir.valid
@@ -431,9 +432,7 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
             changed.append(r)
             T_rgb[r] = apply_correction(xr, poses.T_ct[r])
             T_lwir[r] = calib.T_lwir_rgb @ apply_correction(xr, R_inv @ poses_lwir.T_ct[r])
-    dt = np.linalg.norm(T_rgb[valid, :3, 3] - poses.T_ct[valid, :3, 3], axis=1) * 1000
-    dr = np.degrees(geo.rotation_angle(np.einsum("nji,njk->nik", T_rgb[valid, :3, :3],
-                                                 poses.T_ct[valid, :3, :3])))
+    dt, dr = transform_errors(T_rgb[valid], poses.T_ct[valid])
     acc = [r for r in results if r["accepted"]]
     report = {
         "refined_frames": len(results), "accepted_frames": len(acc),
