@@ -95,9 +95,62 @@ def _classic(gray: np.ndarray, target: Target, scale: float) -> np.ndarray | Non
     square = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
     win = int(np.clip(square / 3.0, 2, 12))
+    refined = _subpix(gray, corners.reshape(-1, 2), win)
+    return repair_chessboard_corners(gray, refined, target, win)
+
+
+def _subpix(gray: np.ndarray, corners: np.ndarray, win: int) -> np.ndarray:
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 1e-3)
-    return cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1),
-                            crit).reshape(-1, 2)
+    return cv2.cornerSubPix(gray, corners.astype(np.float32).reshape(-1, 1, 2), (win, win),
+                            (-1, -1), crit).reshape(-1, 2)
+
+
+def grid_outliers(corners: np.ndarray, target: Target, tol: float = 0.2
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Chessboard corners that disagree with their neighbours.
+
+    corners: (rows x cols, 2) pixels in the detector's row-major order.  Each corner is
+    predicted by a homography from the board grid to the corners of its 5 x 5
+    neighbourhood, itself left out; lens distortion bends a neighbourhood far less than a
+    square.  Least squares first (fast); where that misses by more than half the tolerance
+    (a stray corner, or a neighbour of one), least median of squares decides, which a bad
+    neighbour does not sway.  Returns the (N,) bool mask of corners more than ``tol`` of the
+    local square size from their prediction, and the (N, 2) predictions."""
+    grid = np.stack(np.meshgrid(np.arange(target.cols), np.arange(target.rows)), -1)
+    grid = grid.reshape(-1, 2).astype(np.float64)
+    pts = corners.reshape(-1, 2).astype(np.float64)
+    bad = np.zeros(len(pts), bool)
+    predicted = pts.copy()
+    for k, cr in enumerate(grid):
+        near = (np.abs(grid - cr).max(1) <= 2) & (np.arange(len(pts)) != k)
+        for method, limit in ((0, 0.5 * tol), (cv2.LMEDS, tol)):
+            H, _ = cv2.findHomography(grid[near], pts[near], method)
+            if H is None:
+                break
+            p = H @ [cr[0], cr[1], 1.0]
+            predicted[k] = p[:2] / p[2]
+            step = np.linalg.norm(H[:2, :2], axis=0).min() / abs(p[2])
+            bad[k] = np.linalg.norm(predicted[k] - pts[k]) > limit * step
+            if not bad[k]:
+                break
+    return bad, predicted
+
+
+def repair_chessboard_corners(gray: np.ndarray, corners: np.ndarray, target: Target,
+                              win: int) -> np.ndarray | None:
+    """Refined chessboard corners with the classic detector's occasional strays fixed.
+
+    On a board that fills the image, ``findChessboardCorners`` sometimes places a corner
+    inside a square, where ``cornerSubPix`` has no gradient to move it by (the simulator's
+    thermal views at 0.7 m: up to 4 of 54 corners, 25 px off).  Strays
+    (:func:`grid_outliers`) are refined again from their neighbours' prediction; None if
+    any still disagrees (the caller tries its next path)."""
+    bad, predicted = grid_outliers(corners, target)
+    if not bad.any():
+        return corners
+    out = corners.copy()
+    out[bad] = _subpix(gray, predicted[bad], win)
+    return None if grid_outliers(out, target)[0].any() else out
 
 
 def _chessboard_fast(gray: np.ndarray, target: Target) -> np.ndarray | None:
