@@ -140,6 +140,15 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
     return mono, chosen
 
 
+def lateral_std_per_metre(mono: MonoCalibration) -> np.ndarray:
+    """(2,) float64, metres sideways (x, y) per metre of range: the pose error that the
+    principal point's standard deviation implies.  To first order, a principal point off by
+    d px is the camera turned by d / f rad (only perspective tells the two apart), and the
+    hand-eye solve absorbs that turn, so a target r metres away inherits r d / f sideways."""
+    K = mono.camera.K
+    return np.array([mono.std[2] / K[0, 0], mono.std[3] / K[1, 1]])
+
+
 def board_pose(camera: Camera, view: View) -> tuple[np.ndarray, float]:
     """(T_cam_board (4, 4), reprojection RMS px) of one planar view: IPPE (both solutions
     of the planar ambiguity, the better kept), refined by Levenberg-Marquardt."""

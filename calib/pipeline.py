@@ -150,6 +150,7 @@ def _mono_report(mono: core.MonoCalibration, chosen: list, detections: dict, nam
     return {
         "image_size": list(size), "K": cam.K.tolist(), "dist": cam.dist.tolist(),
         "rms_px": mono.rms, "std": dict(zip(labels, mono.std.tolist(), strict=False)),
+        "lateral_std_mm_per_m": (1000 * core.lateral_std_per_metre(mono)).tolist(),
         "per_view_rms_px": {str(k): v for k, v in mono.per_view_rms.items()},
         "selected_views": [str(k) for k in chosen],
         "rejected_views": {str(k): v for k, v in mono.rejected.items()},

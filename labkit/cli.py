@@ -125,6 +125,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             print(f"{name}: RMS {r['rms_px']:.3f} px over {len(r['per_view_rms_px'])} views "
                   f"({len(r['rejected_views'])} rejected), fx {r['K'][0][0]:.2f} "
                   f"+- {r['std']['fx']:.2f}")
+        sx, sy = report["rgb"]["lateral_std_mm_per_m"]
+        print(f"rgb: principal point +- {report['rgb']['std']['cx']:.2f}, "
+              f"{report['rgb']['std']['cy']:.2f} px, so poses 4 m away are uncertain by "
+              f"+- {4 * sx:.2f}, {4 * sy:.2f} mm sideways (more close, tilted views narrow it)")
         st = report["stereo"]
         print(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS {st['rms_px']:.3f} px "
               f"({st['method']})")
