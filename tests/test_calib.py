@@ -103,6 +103,26 @@ def test_canonical_order_survives_a_half_turn():
     np.testing.assert_allclose(b_back, a, atol=0.5)
 
 
+def test_stray_chessboard_corners_are_found_and_repaired():
+    """A corner moved into a square (the classic detector's stray on boards that fill the
+    image) is flagged by grid_outliers and refined back onto the corner by
+    repair_chessboard_corners; a real OpenCV sample image and its cv2 corners."""
+    from calib.detect import _subpix, grid_outliers, repair_chessboard_corners, to_uint8
+
+    gray = to_uint8(cv2.imread(str(STEREO / "left01.jpg")))
+    t = parse_target("chessboard:9x6:1.0")
+    ok, ref = cv2.findChessboardCorners(gray, t.pattern_size)
+    ref = _subpix(gray, ref, 5)
+    assert not grid_outliers(ref, t)[0].any()
+    moved = ref.copy()
+    step = np.linalg.norm(ref[1] - ref[0])
+    moved[[0, 22, 23]] += 0.5 * step  # into the squares, two of them neighbours
+    bad, _ = grid_outliers(moved, t)
+    assert set(np.flatnonzero(bad)) == {0, 22, 23}
+    repaired = repair_chessboard_corners(gray, moved, t, 5)
+    np.testing.assert_allclose(repaired, ref, atol=0.05)
+
+
 def test_thermal_target_detected_with_reported_paths(mini):
     t = parse_target("chessboard:9x6:0.06")
     paths = []
@@ -194,3 +214,39 @@ def test_many_views_seed_select_and_reject():
                               None, None)[1]
     np.testing.assert_allclose(mono.camera.K, true.K, atol=1.0)
     np.testing.assert_allclose(mono.camera.K, ref, atol=1.0)
+
+
+def test_lateral_std_predicts_the_pose_error_at_range():
+    """core.lateral_std_per_metre: over 40 calibrations of the same 40 views with fresh
+    0.15 px corner noise, a target 4 m away solved by cv2.solvePnP under each calibrated
+    camera (points in the true camera frame) moves sideways by the spread that the
+    calibrations' principal-point standard deviation predicts."""
+    from calib import core
+    from labkit import geometry as geo
+    from labkit.camera import Camera
+
+    rng = np.random.default_rng(3)
+    true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),
+                  np.array([-0.2, 0.1, 0.0005, -0.0003, 0.0]))
+    obj = parse_target("chessboard:9x6:0.06").object_points()
+    poses = []
+    while len(poses) < 40:
+        R = geo.axis_angle_to_matrix(rng.normal(0, 0.4, 3) + [np.pi, 0, 0])
+        T = geo.make_transform(R, np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.7, 1.1)])
+                               - R @ obj.mean(0))
+        uv = true.project(geo.transform_points(T, obj))
+        if (uv > 5).all() and (uv < [739, 485]).all():
+            poses.append(uv)
+    far = np.array([[x, y, 4.0 + z] for x in (-0.3, 0.3) for y in (-0.2, 0.2) for z in (0, 0.5)])
+    far_uv = true.project(far)
+    offsets, predicted = [], []
+    for _ in range(40):
+        views = {i: (obj, uv + rng.normal(0, 0.15, uv.shape)) for i, uv in enumerate(poses)}
+        mono = core.calibrate_mono(views, (744, 490))
+        ok, rvec, tvec = cv2.solvePnP(far, far_uv, mono.camera.K, mono.camera.dist,
+                                      flags=cv2.SOLVEPNP_SQPNP)
+        centre = cv2.Rodrigues(rvec)[0] @ far.mean(0) + tvec.ravel()
+        offsets.append((centre - far.mean(0))[:2])
+        predicted.append(4.0 * core.lateral_std_per_metre(mono))
+    spread, expected = np.std(offsets, axis=0), np.mean(predicted, axis=0)
+    np.testing.assert_allclose(spread, expected, rtol=0.35)
