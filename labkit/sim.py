@@ -239,11 +239,13 @@ class BoardSpec:
         return {"dark": trimesh.util.concatenate(dark), "light": trimesh.util.concatenate(light)}
 
 
-def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
+def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec, camera: Camera,
                  rng: np.random.Generator) -> np.ndarray:
     """(N, 4, 4) T_M_board of a target moved by hand in front of a static camera: smooth
-    random 6-DoF motion (sums of slow sinusoids), 0.9-1.6 m away, tilted up to ~35 deg,
-    swept so the corners reach the image borders."""
+    random 6-DoF motion (sums of slow sinusoids) the way calibration guides ask for it:
+    held so that its pattern fills about 60 % of ``camera``'s view (0.9 m +- 0.2 m for the
+    9x6 chessboard in the visible camera), tilted up to ~45 deg, swept so that its corners
+    reach the image borders."""
     t = np.asarray(t, np.float64)
 
     def wave(amp):
@@ -253,16 +255,23 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec,
         return amp * (w[None] * np.sin(2 * np.pi * f[None] * t[:, None] + ph[None])).sum(1) \
             / w.sum()
 
-    # Wide sweeps: the board often leaves the view, but the views that stay in it reach the
-    # image borders, which the distortion estimate needs.
-    x, y = wave(0.55), wave(0.32)
-    z = 1.25 + wave(0.35)
-    rx, ry, rz = wave(np.radians(55)), wave(np.radians(55)), wave(np.radians(25))
-    centre = board.object_points().mean(0)
+    # Only perspective separates the principal point from a rotation of the camera, so the
+    # views that carry it are close and tilted: with the board 1.25 m +- 0.35 m away and
+    # the same tilts, the visible principal point's standard deviation is 1.6 times wider
+    # (0.26 instead of 0.16 px for 0.14 px corner noise, 60 s at 10 Hz).  Wide sweeps: the
+    # board often leaves the view, but the views that stay in it reach the image borders,
+    # which distortion needs.
+    pts = board.object_points()
+    view = np.array([camera.width / camera.K[0, 0], camera.height / camera.K[1, 1]])
+    z0 = float(np.max(np.ptp(pts[:, :2], axis=0) / view)) / 0.6
+    x, y = wave(0.37 * view[0] * z0), wave(0.37 * view[1] * z0)
+    z = z0 + wave(0.22 * z0)
+    rx, ry, rz = wave(np.radians(45)), wave(np.radians(45)), wave(np.radians(25))
+    centre = pts.mean(0)
     out = np.empty((len(t), 4, 4))
     for i in range(len(t)):
         R = geo.axis_angle_to_matrix(np.array([rx[i], ry[i], rz[i]]))
-        T_cam_board = geo.make_transform(R, np.array([x[i] * z[i] / 1.25, y[i] * z[i] / 1.25,
+        T_cam_board = geo.make_transform(R, np.array([x[i] * z[i] / z0, y[i] * z[i] / z0,
                                                       z[i]]) - R @ centre)
         out[i] = T_M_cam @ T_cam_board
     return out

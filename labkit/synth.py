@@ -267,7 +267,8 @@ def synthesize(out: str | Path, preset: str | sim.Preset = "city", seed: int = 0
                 board_seed = crng.integers(1 << 31)
 
                 def board_at(t, s=board_seed):
-                    return sim.board_motion(t, T_M_cam_calib, board, np.random.default_rng(s))
+                    return sim.board_motion(t, T_M_cam_calib, board, rig.rgb,
+                                            np.random.default_rng(s))
             else:
                 g, d0, d1, _, dur = plan[cap]
                 az = crng.uniform(-0.4, 0.4)
