@@ -70,12 +70,19 @@ def _load_frame(args):
 
 def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int = 2,
                   poses: str = "auto") -> Sequence:
-    """Masked frames and poses of dataset/name.  poses: 'ingest' (SS/poses.csv), 'truth'
-    (truth/SS/poses.csv) or 'auto' (ingest if present, else truth with a warning)."""
+    """Masked frames and poses of dataset/name.  poses: 'refined' (SS/poses_refined.csv,
+    from ``labkit mask --refine``), 'ingest' (SS/poses.csv), 'truth' (truth/SS/poses.csv)
+    or 'auto': refined if present (the masks were cut at those poses, so the labels match
+    the images), else ingest, else truth with a warning."""
     seq = dataset / name
     frames = read_frames(seq / "frames.csv")
-    p_ingest, p_truth = seq / "poses.csv", dataset / "truth" / name / "poses.csv"
-    if poses == "ingest" or (poses == "auto" and p_ingest.is_file()):
+    p_refined, p_ingest = seq / "poses_refined.csv", seq / "poses.csv"
+    p_truth = dataset / "truth" / name / "poses.csv"
+    if poses == "refined" or (poses == "auto" and p_refined.is_file()):
+        if not p_refined.is_file():
+            raise ChiNetError(f"{p_refined}: no refined poses (run `labkit mask --refine`)")
+        track = read_poses(p_refined)
+    elif poses == "ingest" or (poses == "auto" and p_ingest.is_file()):
         track = read_poses(p_ingest)
     elif p_truth.is_file():
         if poses == "auto":
@@ -111,7 +118,7 @@ def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:
     h = hashlib.sha256(repr((sorted(names), size)).encode())
     for n in sorted(names):
         for f in (dataset / n / "frames.csv", dataset / n / "poses.csv",
-                  dataset / "truth" / n / "poses.csv"):
+                  dataset / n / "poses_refined.csv", dataset / "truth" / n / "poses.csv"):
             if f.is_file():
                 h.update(f.read_bytes())
     return h.hexdigest()[:16]

@@ -38,9 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file instead of --run")
     ap.add_argument("--predictions", type=Path, help="poses.csv or TUM file of any estimator")
     ap.add_argument("--compare", nargs="+", type=Path, help="several runs, overlaid")
-    ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "truth"],
-                    help="ground truth: SS/poses.csv (ingest), truth/ (simulated), or auto "
-                    "(ingest if present)")
+    ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "refined", "truth"],
+                    help="ground truth: SS/poses.csv (ingest), SS/poses_refined.csv "
+                    "(labkit mask --refine), truth/ (simulated), or auto (ingest if present)")
     ap.add_argument("--max-diff", type=float, default=0.02,
                     help="timestamp association tolerance for --predictions (s)")
     ap.add_argument("--data-root", type=Path, help="data root (default $LABKIT_DATA or data)")

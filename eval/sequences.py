@@ -12,9 +12,15 @@ from labkit.dataset import PoseTrack, read_poses
 
 
 def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
-    """Poses of dataset/seq: 'ingest' (SS/poses.csv), 'truth' (truth/SS/poses.csv, the
-    simulator's) or 'auto' (ingest if present)."""
+    """Poses of dataset/seq: 'ingest' (SS/poses.csv), 'refined' (SS/poses_refined.csv, from
+    ``labkit mask --refine``), 'truth' (truth/SS/poses.csv, the simulator's) or 'auto'
+    (ingest if present)."""
     ingest, truth = dataset / seq / "poses.csv", dataset / "truth" / seq / "poses.csv"
+    if which == "refined":
+        refined = dataset / seq / "poses_refined.csv"
+        if not refined.is_file():
+            raise EvalError(f"{refined}: no refined poses (run `labkit mask --refine`)")
+        return read_poses(refined)
     if which == "ingest" or (which == "auto" and ingest.is_file()):
         if not ingest.is_file():
             raise EvalError(f"{ingest}: no ground truth (run `labkit ingest`)")

@@ -262,3 +262,24 @@ def test_distributed_training_under_torchrun(trainable, tmp_path):
     rows = (out / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 + 2  # header, s2_cnn and s2_rnn epochs of the tiny config
     Predictor(out / "model.pt")
+
+
+def test_training_labels_follow_the_refined_poses(trainable):
+    """load_sequence: 'auto' takes SS/poses_refined.csv (labkit mask --refine cut the
+    masks at those poses) over poses.csv; 'refined' without the file is a clear error."""
+    from chinet.data import load_sequence
+    from labkit.dataset import read_poses, write_poses
+
+    refined = trainable / "03" / "poses_refined.csv"
+    with pytest.raises(ChiNetError, match="mask --refine"):
+        load_sequence(trainable, "03", (64, 48), poses="refined")
+    track = read_poses(trainable / "03" / "poses.csv")
+    track.T_ct[:, 0, 3] += 0.01
+    write_poses(refined, track)
+    try:
+        seq = load_sequence(trainable, "03", (64, 48))
+        np.testing.assert_allclose(seq.T_ct, track.T_ct)
+        plain = load_sequence(trainable, "03", (64, 48), poses="ingest")
+        np.testing.assert_allclose(seq.T_ct[:, 0, 3] - plain.T_ct[:, 0, 3], 0.01, atol=1e-6)
+    finally:
+        refined.unlink()

@@ -140,3 +140,18 @@ def test_ablation_verdicts_follow_the_numbers():
     worse = dict(row, esa_mean=0.3, dt_mean_m=0.4, dq_mean_deg=8.0)
     v = verdict("modality", {"S1,S2": row, "RGBT S1,S2": worse})
     assert v.startswith("Does RGBT beat RGB? No") and "+100 %" in v
+
+
+def test_ground_truth_refined_is_read_or_clearly_missing(tmp_path):
+    """chinet-eval --gt refined reads SS/poses_refined.csv, and names labkit mask --refine
+    when it is not there."""
+    from eval.sequences import ground_truth
+
+    (tmp_path / "03").mkdir()
+    with pytest.raises(EvalError, match="mask --refine"):
+        ground_truth(tmp_path, "03", "refined")
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[:, 2, 3] = [2.0, 2.5, 3.0]
+    write_poses(tmp_path / "03" / "poses_refined.csv",
+                PoseTrack(np.arange(3), np.arange(3) * 0.1, T, np.ones(3, bool)))
+    np.testing.assert_allclose(ground_truth(tmp_path, "03", "refined").T_ct, T)
