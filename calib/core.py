@@ -92,32 +92,130 @@ def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
                            poses, rejected)
 
 
+def _project_with_jacobian(obj, rvec, tvec, K, dist):
+    uv, J = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    return uv.reshape(-1, 2), J
+
+
+def refine_intrinsics(camera: Camera, views: dict, poses: dict, max_iterations: int = 50
+                      ) -> MonoCalibration:
+    """Bundle adjustment of one camera's intrinsics and every view's board pose, at a cost
+    linear in the view count.
+
+    The same model and reprojection error as ``cv2.calibrateCamera`` (fx, fy, cx, cy and the
+    camera's 5 or 8 distortion coefficients; a 6-DoF pose per view), solved by
+    Levenberg-Marquardt on the Schur complement: each view's pose block is eliminated, so
+    each step solves one small intrinsics system instead of OpenCV's dense one over every
+    pose (cubic in the view count: 20 s for 400 views).  Jacobians from
+    ``cv2.projectPoints``.  camera: the starting intrinsics; views: id -> (obj (N, 3), img
+    (N, 2)); poses: id -> starting T_cam_board (4, 4).  std: the intrinsics' standard
+    deviations (reprojection variance times the inverse of the Schur complement, OpenCV's
+    definition), in the order of ``MonoCalibration.std``.
+    """
+    keys = list(views)
+    obj = [np.ascontiguousarray(views[k][0], np.float64).reshape(-1, 1, 3) for k in keys]
+    img = [np.asarray(views[k][1], np.float64).reshape(-1, 2) for k in keys]
+    rvec = np.array([cv2.Rodrigues(poses[k][:3, :3])[0].ravel() for k in keys])
+    tvec = np.array([poses[k][:3, 3] for k in keys])
+    K, dist = camera.K.copy(), camera.dist.copy()
+    n_c = 4 + len(dist)
+
+    def unpack(c):
+        return np.array([[c[0], 0, c[2]], [0, c[1], c[3]], [0, 0, 1.0]]), c[4:]
+
+    def residuals(K, dist, rvec, tvec):
+        return [img[i] - _project_with_jacobian(obj[i], rvec[i], tvec[i], K, dist)[0]
+                for i in range(len(keys))]
+
+    def cost(res):
+        return sum(float((r ** 2).sum()) for r in res)
+
+    c = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], dist])
+    lam = 1e-3
+    res = residuals(K, dist, rvec, tvec)
+    err = cost(res)
+    for _ in range(max_iterations):
+        U = np.zeros((n_c, n_c))
+        g_c = np.zeros(n_c)
+        V, W, g_p = [], [], []
+        for i in range(len(keys)):
+            _, J = _project_with_jacobian(obj[i], rvec[i], tvec[i], K, dist)
+            e = res[i].ravel()
+            Jp, Jc = J[:, :6], J[:, 6:6 + n_c]
+            U += Jc.T @ Jc
+            g_c += Jc.T @ e
+            V.append(Jp.T @ Jp)
+            W.append(Jc.T @ Jp)
+            g_p.append(Jp.T @ e)
+        V, W, g_p = np.array(V), np.array(W), np.array(g_p)
+        while True:
+            Vd = V + lam * np.einsum("nii->ni", V)[:, :, None] * np.eye(6)
+            Vinv = np.linalg.inv(Vd)
+            WV = W @ Vinv
+            S = U + lam * np.diag(np.diag(U)) - np.einsum("nij,nkj->ik", WV, W)
+            rhs = g_c - np.einsum("nij,nj->i", WV, g_p)
+            dc = np.linalg.solve(S, rhs)
+            dp = np.einsum("nij,nj->ni", Vinv, g_p - np.einsum("nji,j->ni", W, dc))
+            c_new = c + dc
+            K_new, dist_new = unpack(c_new)
+            r_new, t_new = rvec + dp[:, :3], tvec + dp[:, 3:]
+            res_new = residuals(K_new, dist_new, r_new, t_new)
+            err_new = cost(res_new)
+            if err_new < err:
+                break
+            lam *= 10
+            if lam > 1e8:
+                break
+        if err_new >= err:
+            break
+        converged = (err - err_new) < 1e-12 * err
+        c, K, dist, rvec, tvec, res, err = c_new, K_new, dist_new, r_new, t_new, res_new, err_new
+        lam = max(lam / 10, 1e-9)
+        if converged:
+            break
+    n_pts = sum(len(r) for r in res)
+    # Covariance of the intrinsics at the solution: the undamped Schur complement.
+    U = np.zeros((n_c, n_c))
+    for i in range(len(keys)):
+        _, J = _project_with_jacobian(obj[i], rvec[i], tvec[i], K, dist)
+        Jp, Jc = J[:, :6], J[:, 6:6 + n_c]
+        U += Jc.T @ Jc - (Jc.T @ Jp) @ np.linalg.solve(Jp.T @ Jp, Jp.T @ Jc)
+    sigma2 = err / max(2 * n_pts - n_c - 6 * len(keys), 1)
+    std = np.sqrt(np.diag(np.linalg.inv(U)) * sigma2)
+    per_view = {k: float(np.sqrt((r ** 2).sum(1).mean())) for k, r in zip(keys, res,
+                                                                             strict=True)}
+    out_poses = {k: geo.make_transform(cv2.Rodrigues(rvec[i])[0], tvec[i])
+                 for i, k in enumerate(keys)}
+    return MonoCalibration(Camera(camera.width, camera.height, K, dist),
+                           float(np.sqrt(err / n_pts)), std, per_view, out_poses)
+
+
 def evenly_spaced(keys: list, count: int) -> list:
     """At most ``count`` of ``keys``, evenly spaced, first one included."""
     return keys[::-(-len(keys) // count)] if keys else keys
 
 
 def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool = False,
-                            max_views: int = 100, seed_views: int = 60,
+                            max_views: int = 2000, seed_views: int = 60,
                             reject_factor: float = 3.0, reject_floor_px: float = 0.5
                             ) -> tuple[MonoCalibration, list]:
-    """Intrinsics from up to ``max_views`` diverse views of a large capture, at bounded cost.
+    """Intrinsics from every good view of a large capture, at a cost linear in the views.
 
     cv2's calibration solves one dense system over every view's pose, so its cost grows
-    with the cube of the view count (0.05 s for 40 views, 1.5 s for 216, each rejection
-    round again).  So: a seed calibration (``calibrate_mono``) on at most ``seed_views``
-    evenly spaced views; every view's pose and RMS under the seed camera (``board_pose``);
-    views above max(reject_factor x median, reject_floor_px) rejected; ``max_views`` diverse
-    views (``select_diverse_views``) calibrated again with rejection.  Views are cheap to
-    add and each one's corner noise is independent: at the city preset, 216 views instead of
-    40 narrow the visible principal point's standard deviation from 0.6 to 0.26 px.
-    Returns the calibration and the chosen ids.
+    with the cube of the view count (0.05 s for 40 views, 20 s for 400).  So: a seed
+    calibration (``calibrate_mono``) on at most ``seed_views`` evenly spaced views; every
+    view's pose and RMS under the seed camera (``board_pose``); views above
+    max(reject_factor x median, reject_floor_px) rejected; at most ``max_views``
+    (``select_diverse_views``) refined together by ``refine_intrinsics``, which rejects the
+    worst view and refines again while it exceeds the same limit.  Each view's corner noise
+    is independent, so every view narrows the principal point, which the pose error at
+    range follows (``lateral_std_per_metre``).  Returns the calibration and the ids used.
     """
     keys = [k for k, v in views.items() if len(v[0]) >= MIN_POINTS]
-    if len(keys) <= min(seed_views, max_views):
+    if len(keys) <= seed_views:
         mono = calibrate_mono({k: views[k] for k in keys}, size, rational, reject_factor,
                               reject_floor_px)
-        return mono, keys
+        return mono, list(mono.per_view_rms)
     seed = calibrate_mono({k: views[k] for k in evenly_spaced(keys, seed_views)}, size,
                           rational, reject_factor, reject_floor_px)
     poses, rms = {}, {}
@@ -134,9 +232,25 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
     kept = [k for k in poses if k not in rejected]
     chosen = select_diverse_views({k: poses[k] for k in kept},
                                   {k: views[k][1] for k in kept}, size, max_views)
-    mono = calibrate_mono({k: views[k] for k in chosen}, size, rational, reject_factor,
-                          reject_floor_px)
-    mono.rejected = {**rejected, **mono.rejected}
+    camera = seed.camera
+    while True:
+        if len(chosen) < MIN_VIEWS:
+            raise CalibError(f"only {len(chosen)} usable views (at least {MIN_VIEWS} needed): "
+                             "capture more views of the whole target")
+        mono = refine_intrinsics(camera, {k: views[k] for k in chosen},
+                                 {k: poses[k] for k in chosen})
+        per_view = mono.per_view_rms
+        worst = max(per_view, key=per_view.get)
+        med = float(np.median(list(per_view.values())))
+        limit = max(reject_factor * med, reject_floor_px)
+        if per_view[worst] <= limit:
+            break
+        rejected[worst] = (f"view RMS {per_view[worst]:.3f} px > {limit:.3f} px "
+                           f"({reject_factor:g} x median {med:.3f} px)")
+        log.info("rejected view %s: %s", worst, rejected[worst])
+        chosen.remove(worst)
+        camera, poses = mono.camera, {**poses, **mono.poses}
+    mono.rejected = rejected
     return mono, chosen
 
 

@@ -250,3 +250,34 @@ def test_lateral_std_predicts_the_pose_error_at_range():
         predicted.append(4.0 * core.lateral_std_per_metre(mono))
     spread, expected = np.std(offsets, axis=0), np.mean(predicted, axis=0)
     np.testing.assert_allclose(spread, expected, rtol=0.35)
+
+
+def test_bundle_adjustment_matches_opencv_calibration():
+    """core.refine_intrinsics, started from a 10-view calibration, lands on
+    cv2.calibrateCameraExtended's solution over all 80 views (0.3 px noise): the same
+    intrinsics, distortion, standard deviations and RMS."""
+    from calib import core
+    from labkit import geometry as geo
+    from labkit.camera import Camera
+
+    rng = np.random.default_rng(11)
+    true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),
+                  np.array([-0.25, 0.12, 0.0006, -0.0002, -0.03]))
+    obj = parse_target("chessboard:9x6:0.06").object_points()
+    views = {}
+    while len(views) < 80:
+        R = geo.axis_angle_to_matrix(rng.normal(0, 0.4, 3) + [np.pi, 0, 0])
+        T = geo.make_transform(R, np.array([*rng.uniform(-0.3, 0.3, 2), rng.uniform(0.7, 1.2)])
+                               - R @ obj.mean(0))
+        uv = true.project(geo.transform_points(T, obj))
+        if (uv > 5).all() and (uv < [739, 485]).all():
+            views[len(views)] = (obj, uv + rng.normal(0, 0.3, uv.shape))
+    start = core.calibrate_mono({k: views[k] for k in range(10)}, (744, 490))
+    poses = {k: core.board_pose(start.camera, v)[0] for k, v in views.items()}
+    ba = core.refine_intrinsics(start.camera, views, poses)
+    ref = core.calibrate_mono(views, (744, 490), reject_factor=1e9)
+    np.testing.assert_allclose(ba.camera.K, ref.camera.K, atol=1e-4)
+    np.testing.assert_allclose(ba.camera.dist, ref.camera.dist, atol=2e-5)
+    np.testing.assert_allclose(ba.std, ref.std, rtol=1e-3)
+    assert ba.rms == pytest.approx(ref.rms, rel=1e-6)
+    assert abs(ba.camera.K[0, 2] - start.camera.K[0, 2]) > 0.05  # it did move
