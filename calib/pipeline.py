@@ -27,14 +27,12 @@ from labkit.fileio import atomic_path, read_image, write_text
 
 log = logging.getLogger(__name__)
 
-# Each view's corner noise is independent, so more views narrow the principal point and
-# with it the pose error, which grows with range: on a city capture (60 s at 10 Hz),
-# 360 views instead of 180 take its standard deviation from 0.25 to 0.18 px and the
-# per-frame pose median at 3.8 m from 2.0 to 0.8 mm.  cv2's solve is cubic in the view
-# count: 400 views calibrate in about 20 s.
-MAX_VIEWS = 400
-# Frames searched for the target in a calibration capture: every frame of 60 s at 10 Hz.
-SEARCHED_FRAMES = 600
+# Views calibrated per camera: all of them.  Each view's corner noise is independent, so
+# every view narrows the principal point and with it the pose error, which grows with
+# range; ``core.refine_intrinsics`` costs little per view (1000 views in a few seconds).
+MAX_VIEWS = 2000
+# Frames searched for the target in a calibration capture: every frame of 120 s at 10 Hz.
+SEARCHED_FRAMES = 1200
 # Stereo views for the polarity test and the uncompensated first solution (cv2's solve is
 # cubic in the view count); the motion-compensated solve then uses every shared view.
 POLARITY_VIEWS = 40
@@ -96,6 +94,26 @@ def _detect_pass(paths: list[str], target: Target, thermal: bool, workers: int |
         if workers > 1:
             pool.shutdown()
     return out
+
+
+def _grow_detections(detections: dict, paths: list[str], target: Target,
+                     workers: int | None, progress: bool) -> None:
+    """Run the exhaustive chain on the frames next to found ones, again and again until
+    no more are found (in place).  A hand-held board enters and leaves the view smoothly,
+    so a frame beside a found one holds the board near an image border, where the fast
+    chain's half-size detector fails: on the simulated city capture it missed about 50 of
+    the 300 frames that show the whole board, the views that reach the borders."""
+    tried: set[str] = set()
+    while True:
+        found = [i for i, p in enumerate(paths) if detections[p]["detection"] is not None]
+        near = {paths[j] for i in found for j in (i - 1, i + 1) if 0 <= j < len(paths)}
+        todo = [p for p in sorted(near - tried) if detections[p]["detection"] is None
+                and detections[p]["error"] is None]
+        if not todo:
+            return
+        tried.update(todo)
+        detections.update(_detect_pass(todo, target, False, workers, "detect rgb (edges)",
+                                       progress, "exhaustive"))
 
 
 def views_from_detections(target: Target, detections: dict, keys: dict) -> dict:
@@ -193,10 +211,12 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     ``dataset/calib_report.json`` and ``dataset/reports/calib/*.png``.  Returns the report.
 
     Every ``stride``-th frame is searched for the target (default: about SEARCHED_FRAMES
-    frames in all); up to ``max_views`` diverse views per camera are calibrated
-    (``core.calibrate_mono_selected``).  Stereo pairs are frames of the same frames.csv row; the
-    thermal exposure is later than the visible one (software sync), so the visible board
-    pose is interpolated to the thermal exposure time before the stereo solve.  With
+    frames in all), and the frames beside found ones again with the exhaustive chain
+    (``_grow_detections``); up to ``max_views`` diverse views per camera (default: all) are
+    calibrated (``core.calibrate_mono_selected``).  Stereo pairs are frames of the same
+    frames.csv row; the thermal exposure is later than the visible one (software sync),
+    so the visible board pose is interpolated to the thermal exposure time before the
+    stereo solve.  With
     ``joint`` (default) the thermal intrinsics are refined in that solve too.
     """
     dataset = Path(dataset)
@@ -211,6 +231,7 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     rgb_paths = {str(cap / frames.rgb_file[i]): int(frames.frame[i]) for i in idx}
     det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress,
                          ENOUGH_VIEWS)
+    _grow_detections(det_rgb, list(rgb_paths), target, workers, progress)
     found = {rgb_paths[p] for p, d in det_rgb.items() if d["detection"] is not None}
     row_of = {int(f): i for i, f in enumerate(frames.frame)}
     lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(found)}

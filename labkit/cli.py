@@ -293,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calib-supersample", type=int, default=2,
                    help="the same for the calibration capture (default 2: sub-pixel corners)")
     s.add_argument("--calib-seconds", type=float, metavar="S",
-                   help="length of the calibration capture (default: the preset's, 60 s for "
+                   help="length of the calibration capture (default: the preset's, 120 s for "
                    "city and demo, 8 s for mini)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
@@ -322,10 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
     c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
     c.add_argument("--max-views", type=int,
-                   help="diverse views calibrated per camera (dataset mode; default 400)")
+                   help="most views calibrated per camera, the most diverse kept (default: all)")
     c.add_argument("--stride", type=int,
                    help="search every Nth calibration frame (dataset mode; default: about "
-                   "600 frames in all)")
+                   "1200 frames in all)")
     c.add_argument("--export", choices=["kalibr", "ros"], help="also write Kalibr or ROS YAML")
     c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
