@@ -32,6 +32,11 @@ log = logging.getLogger(__name__)
 
 RIG_BODY = "CameraRig"
 MAX_PNP_RMS_PX = 2.0
+# Calibration frames searched for board views for the time offset and hand-eye (every
+# second frame of a 120 s capture at 10 Hz).  The hand-eye rotation is noise-limited: on a
+# simulated city capture, 379 views instead of 96 took its error from 0.016 to 0.005 deg
+# (true intrinsics), i.e. from 1.1 to 0.3 mm at 3.8 m.
+SYNC_FRAMES = 600
 TARGET_BODY = "Jason1"
 
 
@@ -111,14 +116,14 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
 
 def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
     from calib.core import board_pose
-    from calib.pipeline import detect_all, views_from_detections
+    from calib.pipeline import ENOUGH_VIEWS, detect_all, views_from_detections
 
     cap = dataset / "calib"
-    stride = max(1, len(frames) // 150)
+    stride = max(1, len(frames) // SYNC_FRAMES)
     idx = np.arange(0, len(frames), stride)
     paths = {str(cap / frames.rgb_file[i]): int(i) for i in idx}
     det = detect_all(list(paths), target, False, options.workers, "detect board",
-                     options.progress)
+                     options.progress, ENOUGH_VIEWS)
     views = views_from_detections(target, det, paths)
     if len(views) < 6:
         raise LabkitError(f"{cap}: the board was found in only {len(views)} visible frames "
@@ -173,8 +178,10 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
         raise LabkitError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
                           "CameraRig rigid body: implausible for a rig; check the units of "
                           "mocap.csv and board.yaml")
-    P = [v[0].astype(np.float64) for v in views]
-    uv = [v[1].astype(np.float64) for v in views]
+    sizes = np.cumsum([0] + [len(v[0]) for v in views])
+    P = np.concatenate([v[0] for v in views]).astype(np.float64)
+    uv = np.concatenate([v[1] for v in views]).astype(np.float64)
+    view_of = np.repeat(np.arange(len(views)), np.diff(sizes))
     # Unknowns: T_rig_cam (6), then the offset and the drift where they are free.
     free = [k for k, f in (("offset", options.time_offset is None),
                            ("drift", options.fit_drift)) if f]
@@ -187,14 +194,12 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     def residual(x):
         X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
         Tr_, Tb_, ok_ = tracks(*clock(x))
-        res = []
-        for i in range(len(P)):
-            if not ok_[i]:
-                res.append(np.zeros(2 * len(P[i])))
-                continue
-            T_cb = geo.invert_transform(Tr_[i] @ X) @ Tb_[i]
-            res.append((camera.project(geo.transform_points(T_cb, P[i])) - uv[i]).ravel())
-        return np.concatenate(res)
+        T_cb = np.tile(geo.make_transform(np.eye(3), [0.0, 0.0, 1.0]), (len(views), 1, 1))
+        T_cb[ok_] = geo.invert_transform(Tr_[ok_] @ X) @ Tb_[ok_]
+        p_cam = np.einsum("nij,nj->ni", T_cb[view_of, :3, :3], P) + T_cb[view_of, :3, 3]
+        res = camera.project(p_cam) - uv
+        res[~ok_[view_of]] = 0.0  # views that lost their mocap at this offset
+        return res.ravel()
 
     x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3],
                          [d0 if k == "offset" else 0.0 for k in free]])
@@ -208,12 +213,11 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     dof = max(len(sol.fun) - len(sol.x), 1)
     cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
     std = {key: float(np.sqrt(cov[6 + i, 6 + i])) for i, key in enumerate(free)}
-    sizes = np.cumsum([0] + [len(p) for p in P])
     per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
-                for i in range(len(P))]
+                for i in range(len(views))]
     return SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
                       float(np.sqrt((r**2).sum(1).mean())), per_view,
-                      _cv2_hand_eye(T_cam_board, *tracks(d, k)), curve, len(P),
+                      _cv2_hand_eye(T_cam_board, *tracks(d, k)), curve, len(views),
                       time_drift=float(k), time_drift_std=std.get("drift", float("nan")))
 
 
