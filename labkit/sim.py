@@ -54,11 +54,11 @@ class Preset:
 
 
 PRESETS = {
-    "city": Preset("city", 1.0, 10.0, 1.0, 60.0),
+    "city": Preset("city", 1.0, 10.0, 1.0, 120.0),
     "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
     # make demo: the city sequences at full length, half resolution and 5 Hz, with
     # antialiased sequence images (cheap at this size, and closer to a real sensor).
-    "demo": Preset("demo", 0.5, 5.0, 1.0, 60.0, supersample=2),
+    "demo": Preset("demo", 0.5, 5.0, 1.0, 120.0, supersample=2),
 }
 
 
@@ -258,13 +258,13 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec, camera: C
     # Only perspective separates the principal point from a rotation of the camera, so the
     # views that carry it are close and tilted: with the board 1.25 m +- 0.35 m away and
     # the same tilts, the visible principal point's standard deviation is 1.6 times wider
-    # (0.26 instead of 0.16 px for 0.14 px corner noise, 60 s at 10 Hz).  Wide sweeps: the
-    # board often leaves the view, but the views that stay in it reach the image borders,
-    # which distortion needs.
+    # (0.26 instead of 0.16 px for 0.14 px corner noise, 60 s at 10 Hz).  The sweeps take
+    # the board to the image borders, which distortion needs, and out of the view at their
+    # ends; half the frames show the whole board.
     pts = board.object_points()
     view = np.array([camera.width / camera.K[0, 0], camera.height / camera.K[1, 1]])
     z0 = float(np.max(np.ptp(pts[:, :2], axis=0) / view)) / 0.6
-    x, y = wave(0.37 * view[0] * z0), wave(0.37 * view[1] * z0)
+    x, y = wave(0.28 * view[0] * z0), wave(0.28 * view[1] * z0)
     z = z0 + wave(0.22 * z0)
     rx, ry, rz = wave(np.radians(45)), wave(np.radians(45)), wave(np.radians(25))
     centre = pts.mean(0)
