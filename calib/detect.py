@@ -148,6 +148,10 @@ def repair_chessboard_corners(gray: np.ndarray, corners: np.ndarray, target: Tar
     bad, predicted = grid_outliers(corners, target)
     if not bad.any():
         return corners
+    h, w = gray.shape[:2]
+    p = predicted[bad]
+    if ((p < win) | (p > [w - 1 - win, h - 1 - win])).any():
+        return None  # the corner's neighbours place it off the image: no window to refine in
     out = corners.copy()
     out[bad] = _subpix(gray, predicted[bad], win)
     return None if grid_outliers(out, target)[0].any() else out

@@ -121,6 +121,11 @@ def test_stray_chessboard_corners_are_found_and_repaired():
     assert set(np.flatnonzero(bad)) == {0, 22, 23}
     repaired = repair_chessboard_corners(gray, moved, t, 5)
     np.testing.assert_allclose(repaired, ref, atol=0.05)
+    # A stray whose neighbours place it off the image is not refined (cv2 would raise).
+    shifted = ref - ref[0] + [-0.4 * step, 60.0]
+    shifted[0] += [0.6 * step, 0.0]
+    assert grid_outliers(shifted, t)[0][0]
+    assert repair_chessboard_corners(gray, shifted, t, 5) is None
 
 
 def test_thermal_target_detected_with_reported_paths(mini):
