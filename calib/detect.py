@@ -136,6 +136,20 @@ def grid_outliers(corners: np.ndarray, target: Target, tol: float = 0.2
     return bad, predicted
 
 
+def _smooth_grid(corners: np.ndarray, target: Target, tol: float) -> bool:
+    """True when every second difference along the rows and columns of the corner grid is
+    under ``tol`` of the local square: no corner can be a stray (a corner d off its place
+    makes one of them at least d), so the homography check (about 9 ms a view) is skipped.
+    Perspective and distortion bend a grid's second differences far less."""
+    grid = corners.reshape(target.rows, target.cols, 2).astype(np.float64)
+    for g in (grid, grid.transpose(1, 0, 2)):  # along columns, then along rows
+        step = np.linalg.norm(np.diff(g, axis=0), axis=2)
+        d2 = np.linalg.norm(np.diff(g, n=2, axis=0), axis=2)
+        if (d2 > tol * np.minimum(step[:-1], step[1:])).any():
+            return False
+    return True
+
+
 def repair_chessboard_corners(gray: np.ndarray, corners: np.ndarray, target: Target,
                               win: int) -> np.ndarray | None:
     """Refined chessboard corners with the classic detector's occasional strays fixed.
@@ -145,6 +159,8 @@ def repair_chessboard_corners(gray: np.ndarray, corners: np.ndarray, target: Tar
     thermal views at 0.7 m: up to 4 of 54 corners, 25 px off).  Strays
     (:func:`grid_outliers`) are refined again from their neighbours' prediction; None if
     any still disagrees (the caller tries its next path)."""
+    if _smooth_grid(corners, target, 0.1):
+        return corners
     bad, predicted = grid_outliers(corners, target)
     if not bad.any():
         return corners

@@ -128,6 +128,30 @@ def test_stray_chessboard_corners_are_found_and_repaired():
     assert repair_chessboard_corners(gray, shifted, t, 5) is None
 
 
+def test_smooth_grid_prefilter_never_passes_a_stray():
+    """The shortcut that skips grid_outliers must not hide a stray: any one corner of a real
+    image's grid moved by grid_outliers' own tolerance (0.2 of a square), in any direction,
+    makes the grid not smooth."""
+    from calib.detect import _smooth_grid, _subpix, to_uint8
+
+    t = parse_target("chessboard:9x6:1.0")
+    smooth = []
+    for path in sorted(glob.glob(str(STEREO / "*.jpg"))):
+        gray = to_uint8(cv2.imread(path))
+        ok, ref = cv2.findChessboardCorners(gray, t.pattern_size)
+        if not ok:
+            continue
+        ref = _subpix(gray, ref, 5).reshape(-1, 2)
+        smooth.append(_smooth_grid(ref, t, 0.1))
+        step = np.linalg.norm(ref[1] - ref[0])
+        for i in range(len(ref)):
+            for angle in np.arange(0, 2 * np.pi, np.pi / 4):
+                moved = ref.copy()
+                moved[i] += 0.2 * step * np.array([np.cos(angle), np.sin(angle)])
+                assert not _smooth_grid(moved, t, 0.1), (path, i, angle)
+    assert sum(smooth) >= len(smooth) // 3  # and it does skip the check on clean grids
+
+
 def test_thermal_target_detected_with_reported_paths(mini):
     t = parse_target("chessboard:9x6:0.06")
     paths = []
