@@ -24,8 +24,9 @@ up in 0.03 s instead of 0.3 s (visible) or 2 s (thermal).  ``findChessboardCorne
 accuracy mode is as close (0.10 px) but biased: 0.04 px off on average and 0.03 % too far
 from the image centre.  Calibrated from its corners, the same capture's visible principal
 point came out 0.65 px off, against 0.15 px from this chain's.  The exhaustive
-chain runs the classic detector at full size (refined the same way), then
-``findChessboardCornersSB`` on the whole image, on every preprocessing path.
+chain runs the classic detector at full size, then ``findChessboardCornersSB`` on the
+whole image (both refined the same way: SB's own corners sit ~0.1 px off on average), on
+every preprocessing path.
 :func:`detect` tries the fast chain on every path, then the exhaustive one;
 ``calib.pipeline.detect_all`` runs the exhaustive chain only when the fast one found too
 few views.  Circle grids use ``findCirclesGrid`` with a
@@ -90,7 +91,12 @@ def _classic(gray: np.ndarray, target: Target, scale: float) -> np.ndarray | Non
         flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok:
         return None
-    corners = (corners + 0.5) / scale - 0.5  # pixel centres
+    return _refine(gray, (corners + 0.5) / scale - 0.5, target)  # pixel centres
+
+
+def _refine(gray: np.ndarray, corners: np.ndarray, target: Target) -> np.ndarray | None:
+    """Corners (N, 2) pixels refined by ``cornerSubPix`` at full size, with a window a third
+    of the smallest square, then repaired (:func:`repair_chessboard_corners`)."""
     grid = corners.reshape(target.rows, target.cols, 2)
     square = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
@@ -183,7 +189,7 @@ def _chessboard(gray: np.ndarray, target: Target) -> np.ndarray | None:
         return corners
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
     ok, corners = cv2.findChessboardCornersSB(gray, target.pattern_size, flags=flags)
-    return corners.reshape(-1, 2) if ok else None
+    return _refine(gray, corners.reshape(-1, 2), target) if ok else None
 
 
 def _square_mean(gray: np.ndarray, quad: np.ndarray) -> float:

@@ -11,7 +11,7 @@ import yaml
 from calib import CalibError
 from calib.detect import detect
 from calib.pipeline import calibrate_dataset, calibrate_generic
-from calib.targets import parse_target
+from calib.targets import parse_target, read_board_yaml
 from labkit.dataset import read_calib
 from labkit.score import score
 from tests.conftest import TEST_DATA, run_cli
@@ -150,6 +150,43 @@ def test_smooth_grid_prefilter_never_passes_a_stray():
                 moved[i] += 0.2 * step * np.array([np.cos(angle), np.sin(angle)])
                 assert not _smooth_grid(moved, t, 0.1), (path, i, angle)
     assert sum(smooth) >= len(smooth) // 3  # and it does skip the check on clean grids
+
+
+def test_sb_corners_are_refined_to_unbiased_positions(mini, monkeypatch):
+    """findChessboardCornersSB's accuracy-mode corners sit ~0.1 px off the true corners on
+    average (a shift, not noise); the exhaustive chain refines them like the classic ones.
+    The classic detector is made to fail so that the chain falls back to SB.  Truth: the
+    simulator's board poses projected through its true camera."""
+    import calib.detect
+
+    monkeypatch.setattr(calib.detect.cv2, "findChessboardCorners", lambda *a, **k: (False, None))
+    from labkit import geometry as geo
+    from labkit.dataset import read_calib, read_frames, read_poses
+
+    cap = mini / "calib"
+    t, _, _ = read_board_yaml(cap / "board.yaml")
+    cam = read_calib(mini / "truth" / "calib.yaml").rgb
+    truth = read_poses(mini / "truth" / "calib" / "poses.csv")
+    frames = read_frames(cap / "frames.csv")
+    obj = t.object_points().astype(np.float64)
+    offsets = {"sb": [], "refined": []}
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
+    for i in range(0, len(frames), 2):
+        image = cv2.imread(str(cap / frames.rgb_file[i]), cv2.IMREAD_UNCHANGED)
+        ok, sb = cv2.findChessboardCornersSB(calib.detect.to_uint8(image), t.pattern_size,
+                                             flags=flags)
+        found = detect(image, t, chain="exhaustive")
+        if not ok or found is None:
+            continue
+        sb, refined = sb.reshape(-1, 2), found.corners
+        uv = cam.project(geo.transform_points(truth.T_ct[i], obj))
+        for name, c in (("sb", sb), ("refined", refined)):
+            nearest = np.linalg.norm(c[:, None] - uv[None], axis=2).argmin(1)
+            offsets[name].append(c - uv[nearest])
+    assert len(offsets["sb"]) >= 20
+    shift = {k: np.linalg.norm(np.concatenate(v).mean(0)) for k, v in offsets.items()}
+    assert shift["sb"] > 0.05
+    assert shift["refined"] < 0.4 * shift["sb"]
 
 
 def test_thermal_target_detected_with_reported_paths(mini):
