@@ -7,7 +7,6 @@ generic mode takes image globs and a target spec.  The math is in :mod:`calib.co
 from __future__ import annotations
 
 import glob
-import json
 import logging
 import os
 from concurrent.futures import ProcessPoolExecutor
@@ -23,7 +22,7 @@ from calib.targets import Target, parse_target, read_board_yaml
 from labkit.camera import Camera
 from labkit.dataset import RigCalibration, read_frames, write_calib
 from labkit.errors import LabkitError
-from labkit.fileio import atomic_path, read_image, write_text
+from labkit.fileio import atomic_path, read_image, write_json
 
 log = logging.getLogger(__name__)
 
@@ -299,7 +298,7 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     report["warnings"] = (_warn_coverage("rgb", report["rgb"]["coverage"], size_rgb) +
                           _warn_coverage("lwir", report["lwir"]["coverage"], size_lwir))
     write_calib(dataset / "calib.yaml", calib)
-    write_text(dataset / "calib_report.json", json.dumps(report, indent=2) + "\n")
+    write_json(dataset / "calib_report.json", report)
     if plots:
         from calib import report as plots_mod
 
@@ -385,5 +384,5 @@ def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | 
                                                 "cam1_rms_px": mono1.rms,
                                                 "stereo_rms_px": stereo.rms}),
                     names=("cam0", "cam1"))
-    write_text(out.with_name(out.stem + "_report.json"), json.dumps(report, indent=2) + "\n")
+    write_json(out.with_name(out.stem + "_report.json"), report)
     return report

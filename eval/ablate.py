@@ -15,7 +15,6 @@ verdict with the numbers into ``--out``/STUDY/, and ``--out``/verdicts.md collec
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,7 +29,7 @@ from eval import report as R
 from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
 from labkit.clitools import configure_logging, run_cli
 from labkit.errors import LabkitError
-from labkit.fileio import atomic_path
+from labkit.fileio import atomic_path, write_json
 
 
 @dataclass(frozen=True)
@@ -209,9 +208,7 @@ def _main(argv: Sequence[str] | None) -> int:
         R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
                       f"{args.data.name}/{args.test}: {study}", spans)
         text = verdict(study, rows)
-        with atomic_path(out / "verdict.json") as tmp:
-            tmp.write_text(json.dumps({"study": study, "verdict": text, "rows": rows},
-                                      indent=2))
+        write_json(out / "verdict.json", {"study": study, "verdict": text, "rows": rows})
         verdicts.append(f"## {study}\n\n{R.markdown(df)}\n\n{text}\n")
         print(f"\n## {study}\n{R.markdown(df)}\n{text}")
     with atomic_path(args.out / "verdicts.md") as tmp:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from eval.metrics import SUMMARY_KEYS
-from labkit.fileio import atomic_path, write_text
+from labkit.fileio import atomic_path, write_json, write_text
 
 HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
           "dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")
@@ -63,7 +62,7 @@ def write_tables(out: Path, df: pd.DataFrame) -> None:
     write_text(out / "table.tex", latex(df))
     metrics = {seq: {k: (int(v) if k in ("frames", "excluded_frames") else float(v))
                      for k, v in r.items()} for seq, r in df.iterrows()}
-    write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    write_json(out / "metrics.json", metrics)
 
 
 def read_table_csv(path: Path) -> pd.DataFrame:

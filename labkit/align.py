@@ -14,7 +14,6 @@ Modes (maps give, for every visible pixel, where to sample the thermal image):
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -25,7 +24,7 @@ from labkit import geometry as geo
 from labkit.camera import Camera
 from labkit.dataset import read_calib, read_frames, read_poses, sequences
 from labkit.errors import LabkitError
-from labkit.fileio import atomic_dir, read_image, write_image, write_text
+from labkit.fileio import atomic_dir, read_image, write_image, write_json
 from labkit.parallel import run_frames
 
 log = logging.getLogger(__name__)
@@ -213,7 +212,7 @@ def align_dataset(dataset: str | Path, seqs: list[str] | None = None, mode: str 
                else None,
                "mutual_information_note": "visible vs aligned thermal on the target (nats); "
                                           "higher is better aligned; needs no truth"}
-        write_text(seq / "align_report.json", json.dumps(rep, indent=2) + "\n")
+        write_json(seq / "align_report.json", rep)
         prev = next(r["preview"] for r in results if "preview" in r)
         write_image(dataset / "reports" / "align" / f"{s}.png", checker_blend(*prev))
         report[s] = rep

@@ -93,15 +93,13 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_score(args: argparse.Namespace) -> int:
-    import json
-
-    from labkit.fileio import write_text
+    from labkit.fileio import write_json
     from labkit.score import format_table, score
 
     result = score(args.data)
     print(format_table(result))
     if args.json:
-        write_text(args.json, json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 

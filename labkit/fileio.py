@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import shutil
 import tempfile
@@ -57,6 +59,23 @@ def write_text(path: str | Path, text: str) -> None:
     """Write a text file atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def _strict_json(obj):
+    """obj with every NaN or infinity made None: strict JSON has no such numbers (jq,
+    JavaScript and most JSON libraries refuse Python's ``NaN``), and an unknown is null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict_json(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | Path, obj) -> None:
+    """Write ``obj`` as indented, strict JSON (non-finite numbers as null), atomically."""
+    write_text(path, json.dumps(_strict_json(obj), indent=2, allow_nan=False) + "\n")
 
 
 def write_image(path: str | Path, image: np.ndarray, atomic: bool = True) -> None:

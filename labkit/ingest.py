@@ -11,7 +11,6 @@ visible camera; ``bb`` the CalibBoard rigid body; ``board`` the target's object-
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ from labkit import mocap as mc
 from labkit.cad import load_cad
 from labkit.dataset import PoseTrack, read_calib, read_frames, sequences, write_calib, write_poses
 from labkit.errors import LabkitError
-from labkit.fileio import write_text
+from labkit.fileio import write_json
 from labkit.motive import MotiveTake, RigidBodyTrack, read_motive_csv
 
 log = logging.getLogger(__name__)
@@ -347,7 +346,7 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
 
             write_tum(dataset / s / "poses.tum", trk)
             write_tum(dataset / s / "poses_lwir.tum", trk_l)
-    write_text(dataset / "ingest_report.json", json.dumps(report, indent=2) + "\n")
+    write_json(dataset / "ingest_report.json", report)
     _plots(dataset / "reports" / "ingest", sync, tracks)
     return report
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import cv2
@@ -19,7 +18,7 @@ import numpy as np
 
 from labkit.dataset import PoseTrack, read_calib, read_frames, read_poses, sequences, write_poses
 from labkit.errors import LabkitError
-from labkit.fileio import atomic_dir, read_image, write_image, write_text
+from labkit.fileio import atomic_dir, read_image, write_image, write_json
 from labkit.parallel import run_frames
 
 COLD_SPACE_COUNTS = 0  # 16-bit thermal value of the masked background (colder than anything)
@@ -156,5 +155,5 @@ def mask_dataset(dataset: str | Path, cad: str | None = None, cad_units: str = "
                      "empty_masks": int(sum(r["pixels"] == 0 for r in results))}
         if refined is not None:
             report[s]["refine"] = refined.report
-    write_text(dataset / "mask_report.json", json.dumps(report, indent=2) + "\n")
+    write_json(dataset / "mask_report.json", report)
     return report

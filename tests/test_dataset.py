@@ -105,3 +105,21 @@ def test_sequence_validation(tmp_path):
         resolve_sequence("CITY/07", tmp_path)
     with pytest.raises(LabkitError, match="DATASET/SEQ"):
         resolve_sequence("CITY", tmp_path)
+
+
+def test_reports_are_strict_json(tmp_path):
+    """NaN and infinities (an unknown drift std, an empty sequence's mean) are written as null:
+    strict parsers (jq, JavaScript) refuse Python's NaN."""
+    import json
+
+    from labkit.fileio import write_json
+
+    def refuse(name):
+        raise ValueError(name)
+
+    path = tmp_path / "r.json"
+    write_json(path, {"a": float("nan"), "b": [1.5, np.float64(np.inf)], "c": (np.nan, "x"),
+                      "d": {"e": -np.inf, "f": 2}})
+    doc = json.loads(path.read_text(), parse_constant=refuse)
+    assert doc == {"a": None, "b": [1.5, None], "c": [None, "x"], "d": {"e": None, "f": 2}}
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]  # no temporary left behind
