@@ -390,6 +390,7 @@ def _plots(folder: Path, sync: SyncResult, tracks: dict) -> None:
             ang[ok] = np.degrees(geo.rotation_angle(np.swapaxes(R0, 0, 1) @ trk.T_ct[ok, :3, :3]))
         axes[0].plot(t, rng)
         axes[0].set_ylabel("range (m)")
+        axes[0].ticklabel_format(axis="y", useOffset=False)  # the range itself, not +3.816
         axes[1].plot(t, ang)
         axes[1].set_ylabel("rotation from first frame (deg)")
         axes[1].set_xlabel("time (s)")
