@@ -164,8 +164,12 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
 
     Tr, Tb, ok = tracks(d0)
     if ok.sum() < 6:
-        raise LabkitError("fewer than 6 board views have motion capture of both the rig and "
-                          "the board around them: does mocap.csv cover the capture?")
+        raise LabkitError(f"only {ok.sum()} of the {len(t_cam)} board views have motion "
+                          "capture of both the rig and the board around them at a time offset "
+                          f"of {1000 * d0:.1f} ms (6 needed): the mocap covers "
+                          f"{t_m.min():.2f}-{t_m.max():.2f} s, the views need "
+                          f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
+                          "a wrong --time-offset?")
     X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
                                    geo.invert_transform(T_cam_board[ok]))
     # Views whose single-view hand-eye disagrees with the others' (bad detection, fast
@@ -244,7 +248,9 @@ def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
 
 
 def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
-                  T_body_cad: np.ndarray, options: IngestOptions, what: str):
+                  T_body_cad: np.ndarray, options: IngestOptions, what: str, camera: str):
+    """T_ct (N, 4, 4) of one camera (``camera``: its name in messages) at its timestamps
+    t_cam (N,) s, camera clock, and valid (N,) bool; NaN where invalid."""
     rig = take.rigid_body(RIG_BODY)
     body = take.rigid_body(TARGET_BODY)
     t_m = take.time
@@ -256,6 +262,11 @@ def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
         raise LabkitError(f"{what}: the mocap covers {t_m.min():.2f}-{t_m.max():.2f} s but the "
                           f"frames need {tq.min():.2f}-{tq.max():.2f} s (mocap clock): wrong "
                           "file, or a wrong --time-offset?")
+    outside = (tq < t_m.min()) | (tq > t_m.max())
+    if outside.any():
+        log.warning("%s: the mocap covers %.2f-%.2f s but %d %s frames fall outside it "
+                    "(the frames span %.2f-%.2f s, mocap clock): they are marked invalid",
+                    what, t_m.min(), t_m.max(), outside.sum(), camera, tq.min(), tq.max())
     Tr, ok_r = mc.interpolate_poses(t_m, T_rig, tq, options.max_gap)
     Tb, ok_b = mc.interpolate_poses(t_m, T_body, tq, options.max_gap)
     ok = ok_r & ok_b
@@ -286,8 +297,11 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
     T_M_board = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s) @ T_bb_board
     rows, views, T_cam_board = _board_views(dataset, calib, target, frames, options)
     t_cam = frames.t_rgb.to_numpy()[rows]
-    sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
-                      T_M_rig, T_M_board, options)
+    try:
+        sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
+                          T_M_rig, T_M_board, options)
+    except LabkitError as e:
+        raise LabkitError(f"{dataset / 'calib' / 'mocap.csv'}: {e}") from None
 
     cad = load_cad(dataset / "cad" / "jason1.obj") if (dataset / "cad" / "jason1.obj").is_file() \
         else None
@@ -323,9 +337,9 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
         fr = read_frames(dataset / s / "frames.csv")
         what = str(dataset / s / "mocap.csv")
         T_rgb, ok_rgb = _camera_track(takes[s], fr.t_rgb.to_numpy(), sync, T_body_cad,
-                                      options, what)
+                                      options, what, "visible")
         T_lw, ok_lw = _camera_track(takes[s], fr.t_lwir.to_numpy(), sync, T_body_cad,
-                                    options, what)
+                                    options, what, "thermal")
         T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
         if not ok_rgb.any():
             raise LabkitError(f"{what}: no frame of sequence {s} has motion capture of both "

@@ -3,6 +3,7 @@
 import shutil
 from unittest import mock
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given
@@ -284,6 +285,34 @@ def test_ingest_bad_input(mini_copy, tmp_path):
     (mini_copy / "calib.yaml").unlink()
     r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit calibrate" in r.stderr
+
+
+def test_mocap_that_misses_frames_or_the_capture_is_named(mini_copy):
+    """A sequence's mocap that ends early: its frames past the end are invalid, with a
+    warning naming the file; a calibration capture the mocap does not cover (a wrong
+    --time-offset), and one without board views: one clear error each, nothing written."""
+    _truth_intrinsics(mini_copy)
+    mocap = mini_copy / "03" / "mocap.csv"
+    lines = mocap.read_text().splitlines(keepends=True)
+    mocap.write_text("".join(lines[:len(lines) // 3]))
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 0, r.stderr
+    assert f"{mocap}: the mocap covers" in r.stderr and "visible frames fall outside" in r.stderr
+    track = read_poses(mini_copy / "03" / "poses.csv")
+    t_mocap = track.t + read_calib(mini_copy / "calib.yaml").time_offset
+    last = float(lines[len(lines) // 3 - 1].split(",")[1])
+    assert not track.valid[t_mocap > last].any() and track.valid[t_mocap < last - 0.1].mean() > 0.5
+    for s in ("00", "01", "02", "03"):
+        (mini_copy / s / "poses.csv").unlink()
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q", "--time-offset", "30"])
+    assert r.returncode == 2 and "calib/mocap.csv: only 0 of the" in r.stderr
+    assert "wrong --time-offset" in r.stderr and "Traceback" not in r.stderr
+    blank = np.zeros_like(cv2.imread(str(next((mini_copy / "calib" / "rgb").glob("*.png")))))
+    for f in (mini_copy / "calib" / "rgb").glob("*.png"):
+        cv2.imwrite(str(f), blank)
+    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "the board was found in only 0 visible frames" in r.stderr
+    assert not list(mini_copy.glob("*/poses.csv"))
 
 
 def test_mocap_info_cli():
