@@ -279,6 +279,27 @@ def board_pose(camera: Camera, view: View) -> tuple[np.ndarray, float]:
     return T, float(np.sqrt(((uv - img) ** 2).sum(1).mean()))
 
 
+def predict_in_other_camera(cam0: Camera, cam1: Camera, T_1_0: np.ndarray, view: View
+                            ) -> np.ndarray:
+    """(N, 2) pixels in camera 1 of a camera-0 view's target points, through the target
+    pose from camera 0 (:func:`board_pose`) and T_1_0 (4, 4), camera-1-from-camera-0 (m);
+    NaN for points behind camera 1."""
+    T_0_target, _ = board_pose(cam0, view)
+    p1 = geo.transform_points(T_1_0 @ T_0_target, view[0].astype(np.float64))
+    uv = cam1.project(p1)
+    uv[p1[:, 2] <= 0] = np.nan
+    return uv
+
+
+def image_margin(uv: np.ndarray, camera: Camera) -> float:
+    """Smallest distance (px) of points (N, 2) from the image border, negative when some
+    fall outside it (-inf if any is NaN)."""
+    if np.isnan(uv).any():
+        return -np.inf
+    return float(min(uv.min(), camera.width - 1 - uv[:, 0].max(),
+                     camera.height - 1 - uv[:, 1].max()))
+
+
 def interpolate_pose(times: np.ndarray, poses: np.ndarray, t: float) -> np.ndarray:
     """Pose at time t from 2 or 3 samples (k, 4, 4) at ``times``: linear/SLERP for 2,
     quadratic (Lagrange, rotation in rotation-vector space about the middle sample) for 3."""

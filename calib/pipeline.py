@@ -19,6 +19,7 @@ from tqdm import tqdm
 from calib import CalibError, core
 from calib.detect import Detection, detect
 from calib.targets import Target, parse_target, read_board_yaml
+from labkit import geometry as geo
 from labkit.camera import Camera
 from labkit.dataset import RigCalibration, read_frames, write_calib
 from labkit.errors import LabkitError
@@ -39,6 +40,13 @@ POLARITY_VIEWS = 40
 # frames it missed (0.3 s each on a visible frame without a board, 2 s on a thermal one).
 # A 300-frame city capture: 150-200 visible views in 9 s.
 ENOUGH_VIEWS = 100
+# Thermal frames searched first, to predict which of the others show the whole pattern,
+# and the views among them needed for the prediction (a rough camera and stereo pair).
+PROBE_VIEWS = 120
+PROBE_MIN_VIEWS = 10
+# Views for the rough stereo pair (cv2's solve grows fast with views: 15 take 0.3 s, 40
+# take 1.6 s); its worst prediction error over the probe is measured, not assumed.
+PROBE_STEREO_VIEWS = 15
 
 
 # ---------------------------------------------------------------------------------------------
@@ -115,6 +123,63 @@ def _grow_detections(detections: dict, paths: list[str], target: Target,
                                        progress, "exhaustive"))
 
 
+def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
+                    workers: int | None, progress: bool, probe_views: int = PROBE_VIEWS
+                    ) -> dict:
+    """Thermal detections (path -> dict, as :func:`detect_all`) on the frames where the
+    visible camera found the target.
+
+    A thermal image whose pattern runs off the image costs the chain ~0.2 s to give up on
+    (six preprocessing paths) and cannot be found: on the simulated city capture, 64 of
+    828.  So a probe of ``probe_views`` evenly spaced frames is searched first; from it a
+    rough thermal camera and stereo pair predict where the other visible views' patterns
+    fall in the thermal image (:func:`core.predict_in_other_camera`).  A frame is not
+    searched (its entry says so) when its pattern is predicted off the image by more than
+    the prediction's worst error on the probe (5 px on the city capture: the board moves
+    between the two exposures), plus a pixel; a corner that close to the border is rarely
+    found anyway.  The exhaustive chain
+    (2 s a miss) then runs on the other misses when fewer than ENOUGH_VIEWS were found, as
+    in :func:`detect_all`."""
+    frame_paths = {f: p for p, f in lwir_paths.items()}
+    probe = set(core.evenly_spaced(sorted(frame_paths), probe_views))
+    out = _detect_pass([frame_paths[f] for f in sorted(probe)], target, True, workers,
+                       "detect lwir (probe)", progress, "fast")
+    rest = [f for f in sorted(frame_paths) if f not in probe]
+    views = views_from_detections(target, out, lwir_paths)
+    skipped = []
+    if target.kind == "chessboard" and rest and len(views) >= PROBE_MIN_VIEWS:
+        rough = {f: views[f] for f in core.evenly_spaced(sorted(views), POLARITY_VIEWS)}
+        cam_lwir = core.calibrate_mono(rough, _image_size(out, "thermal probe")).camera
+        few = {f: views[f] for f in core.evenly_spaced(sorted(views), PROBE_STEREO_VIEWS)}
+        stereo, _ = _stereo_with_polarity(cam_rgb, cam_lwir, views_rgb, few, target)
+        T_lwir_rgb = geo.make_transform(stereo.R, stereo.t)
+
+        def predict(f):
+            return core.predict_in_other_camera(cam_rgb, cam_lwir, T_lwir_rgb, views_rgb[f])
+
+        # Nearest predicted corner: the thermal corners may be numbered from the other end.
+        error = max(np.linalg.norm(predict(f)[:, None] - views[f][1][None], axis=2)
+                    .min(0).max() for f in views)
+        margin = {f: core.image_margin(predict(f), cam_lwir) for f in rest}
+        skipped = [f for f in rest if margin[f] < -(error + 1)]
+        rest = [f for f in rest if f not in set(skipped)]
+        log.debug("thermal probe: %d views, prediction error <= %.1f px; %d of %d other "
+                  "frames predicted off the image", len(views), error, len(skipped),
+                  len(margin))
+    out.update(_detect_pass([frame_paths[f] for f in rest], target, True, workers,
+                            "detect lwir", progress, "fast"))
+    out.update({frame_paths[f]: {"detection": None, "error": None, "size": None,
+                                 "skipped": "the pattern runs off the thermal image"}
+                for f in skipped})
+    found = sum(r["detection"] is not None for r in out.values())
+    if target.kind == "chessboard" and found < ENOUGH_VIEWS:
+        missed = [p for p, r in out.items()
+                  if r["detection"] is None and r["error"] is None and "skipped" not in r]
+        out.update(_detect_pass(missed, target, True, workers, "detect lwir (exhaustive)",
+                                progress, "exhaustive"))
+    return {p: out[p] for p in lwir_paths}
+
+
 def views_from_detections(target: Target, detections: dict, keys: dict) -> dict:
     """key -> (object points, image points) for every image where the target was found."""
     obj_all = target.object_points()
@@ -174,7 +239,7 @@ def _mono_report(mono: core.MonoCalibration, chosen: list, detections: dict, nam
         "coverage": cov,
         "detection": {Path(p).name: (d["detection"].path if d["detection"] else
                                      ("unreadable: " + d["error"] if d["error"] else
-                                      "not found"))
+                                      d.get("skipped", "not found")))
                       for p, d in detections.items()},
     }
 
@@ -231,19 +296,18 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress,
                          ENOUGH_VIEWS)
     _grow_detections(det_rgb, list(rgb_paths), target, workers, progress)
-    found = {rgb_paths[p] for p, d in det_rgb.items() if d["detection"] is not None}
-    row_of = {int(f): i for i, f in enumerate(frames.frame)}
-    lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(found)}
-    det_lwir = detect_all(list(lwir_paths), target, True, workers, "detect lwir", progress,
-                          ENOUGH_VIEWS)
     size_rgb = _image_size(det_rgb, f"{cap / 'rgb'}")
-    size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
     views_rgb = views_from_detections(target, det_rgb, rgb_paths)
+    mono_rgb, chosen_rgb = _mono("rgb", views_rgb, size_rgb, rational, max_views)
+    row_of = {int(f): i for i, f in enumerate(frames.frame)}
+    lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(views_rgb)}
+    det_lwir = _detect_thermal(lwir_paths, target, mono_rgb.camera, views_rgb, workers,
+                               progress)
+    size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
     views_lwir = views_from_detections(target, det_lwir, lwir_paths)
     if size_lwir is None or not views_lwir:
         raise CalibError(f"{cap / 'lwir'}: the target was not found in any thermal image "
                          "where the visible camera saw it")
-    mono_rgb, chosen_rgb = _mono("rgb", views_rgb, size_rgb, rational, max_views)
     mono_lwir, chosen_lwir = _mono("lwir", views_lwir, size_lwir, rational, max_views)
     init, lwir_inverted = _stereo_with_polarity(mono_rgb.camera, mono_lwir.camera, views_rgb,
                                                 views_lwir, target)

@@ -12,6 +12,7 @@ from calib import CalibError
 from calib.detect import detect
 from calib.pipeline import calibrate_dataset, calibrate_generic
 from calib.targets import parse_target, read_board_yaml
+from labkit.camera import Camera
 from labkit.dataset import read_calib
 from labkit.score import score
 from tests.conftest import TEST_DATA, run_cli
@@ -225,6 +226,92 @@ def test_dataset_mode_against_truth(mini_copy):
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
     info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[1].read_text())
     assert info["image_width"] == calib.lwir.width
+
+
+# Columns cut off the left of the mini capture's thermal images, so that the board runs
+# off about a third of them (it never does in the capture as simulated).
+CROP = 45
+
+
+def _cropped_lwir(dataset):
+    """The true thermal camera of images with CROP columns cut off their left side."""
+    cam = read_calib(dataset / "truth" / "calib.yaml").lwir
+    K = cam.K.copy()
+    K[0, 2] -= CROP
+    return Camera(cam.width - CROP, cam.height, K, cam.dist)
+
+
+def _truth_margins(dataset, target, cam):
+    """frame -> smallest distance (px) of the board's corners from the border of ``cam``'s
+    image at the simulator's true thermal poses (negative: off the image)."""
+    from labkit import geometry as geo
+    from labkit.dataset import read_poses
+
+    track = read_poses(dataset / "truth" / "calib" / "poses_lwir.csv")
+    obj = target.object_points().astype(np.float64)
+    out = {}
+    for f, T in zip(track.frame, track.T_ct, strict=True):
+        uv = cam.project(geo.transform_points(T, obj))
+        out[int(f)] = min(uv.min(), cam.width - 1 - uv[:, 0].max(),
+                          cam.height - 1 - uv[:, 1].max())
+    return out
+
+
+def test_thermal_prediction_matches_truth(mini):
+    """Exact visible corners of the truth pose, through the true visible camera and stereo,
+    give the thermal margins that projecting the truth thermal pose gives."""
+    from calib.core import image_margin, predict_in_other_camera
+    from labkit import geometry as geo
+    from labkit.dataset import read_poses
+
+    t, _, _ = read_board_yaml(mini / "calib" / "board.yaml")
+    truth = read_calib(mini / "truth" / "calib.yaml")
+    lwir = _cropped_lwir(mini)
+    track = read_poses(mini / "truth" / "calib" / "poses.csv")
+    obj = t.object_points()
+    expected = _truth_margins(mini, t, lwir)
+    diff = []
+    for f, T in zip(track.frame, track.T_ct, strict=True):
+        uv = truth.rgb.project(geo.transform_points(T, obj.astype(np.float64)))
+        got = image_margin(predict_in_other_camera(truth.rgb, lwir, truth.T_lwir_rgb,
+                                                   (obj, uv.astype(np.float32))), lwir)
+        diff.append(got - expected[int(f)])
+    # The thermal exposure is a few ms after the visible one: the board moves a little.
+    assert np.median(np.abs(diff)) < 1.0
+    assert min(expected.values()) < -10 and max(expected.values()) > 10
+
+
+def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
+    """Thermal images cropped so the board runs off a third of them: with a small probe,
+    the frames not searched are ones where the truth puts the board off the image, and
+    every searched frame gives what a full search gives (both chains: mini has fewer than
+    ENOUGH_VIEWS)."""
+    from calib.pipeline import _detect_thermal, views_from_detections
+    from labkit.dataset import read_frames
+
+    cap = mini_copy / "calib"
+    for png in (cap / "lwir").glob("*.png"):
+        cv2.imwrite(str(png), cv2.imread(str(png), cv2.IMREAD_UNCHANGED)[:, CROP:])
+    t, _, _ = read_board_yaml(cap / "board.yaml")
+    frames = read_frames(cap / "frames.csv")
+    cam_rgb = read_calib(mini_copy / "truth" / "calib.yaml").rgb
+    rgb_paths = {str(cap / r.rgb_file): int(r.frame) for r in frames.itertuples()}
+    det_rgb = {p: {"detection": detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t)}
+               for p in rgb_paths}
+    views_rgb = views_from_detections(t, det_rgb, rgb_paths)
+    lwir_file = dict(zip(frames.frame, frames.lwir_file, strict=True))
+    lwir_paths = {str(cap / lwir_file[f]): f for f in sorted(views_rgb)}
+    det = _detect_thermal(lwir_paths, t, cam_rgb, views_rgb, 1, False, probe_views=40)
+    margins = _truth_margins(mini_copy, t, _cropped_lwir(mini_copy))
+    skipped = [f for p, f in lwir_paths.items() if "skipped" in det[p]]
+    assert len(skipped) >= 5 and all(margins[f] < 2.0 for f in skipped)
+    for p in lwir_paths:
+        if "skipped" not in det[p]:
+            full = detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, thermal=True)  # both chains
+            found = det[p]["detection"]
+            assert (found is None) == (full is None)
+            if found is not None:
+                np.testing.assert_array_equal(found.corners, full.corners)
 
 
 def test_simulated_circle_grid_calibrates(tmp_path):
