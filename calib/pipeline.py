@@ -137,9 +137,8 @@ def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
     searched (its entry says so) when its pattern is predicted off the image by more than
     the prediction's worst error on the probe (5 px on the city capture: the board moves
     between the two exposures), plus a pixel; a corner that close to the border is rarely
-    found anyway.  The exhaustive chain
-    (2 s a miss) then runs on the other misses when fewer than ENOUGH_VIEWS were found, as
-    in :func:`detect_all`."""
+    found anyway.  The exhaustive chain (2 s a miss) then runs on the other misses when
+    fewer than ENOUGH_VIEWS were found, as in :func:`detect_all`."""
     frame_paths = {f: p for p, f in lwir_paths.items()}
     probe = set(core.evenly_spaced(sorted(frame_paths), probe_views))
     out = _detect_pass([frame_paths[f] for f in sorted(probe)], target, True, workers,
@@ -148,24 +147,9 @@ def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
     views = views_from_detections(target, out, lwir_paths)
     skipped = []
     if target.kind == "chessboard" and rest and len(views) >= PROBE_MIN_VIEWS:
-        rough = {f: views[f] for f in core.evenly_spaced(sorted(views), POLARITY_VIEWS)}
-        cam_lwir = core.calibrate_mono(rough, _image_size(out, "thermal probe")).camera
-        few = {f: views[f] for f in core.evenly_spaced(sorted(views), PROBE_STEREO_VIEWS)}
-        stereo, _ = _stereo_with_polarity(cam_rgb, cam_lwir, views_rgb, few, target)
-        T_lwir_rgb = geo.make_transform(stereo.R, stereo.t)
-
-        def predict(f):
-            return core.predict_in_other_camera(cam_rgb, cam_lwir, T_lwir_rgb, views_rgb[f])
-
-        # Nearest predicted corner: the thermal corners may be numbered from the other end.
-        error = max(np.linalg.norm(predict(f)[:, None] - views[f][1][None], axis=2)
-                    .min(0).max() for f in views)
-        margin = {f: core.image_margin(predict(f), cam_lwir) for f in rest}
-        skipped = [f for f in rest if margin[f] < -(error + 1)]
+        skipped = _off_thermal_image(rest, views, views_rgb, cam_rgb, target,
+                                     _image_size(out, "thermal probe"))
         rest = [f for f in rest if f not in set(skipped)]
-        log.debug("thermal probe: %d views, prediction error <= %.1f px; %d of %d other "
-                  "frames predicted off the image", len(views), error, len(skipped),
-                  len(margin))
     out.update(_detect_pass([frame_paths[f] for f in rest], target, True, workers,
                             "detect lwir", progress, "fast"))
     out.update({frame_paths[f]: {"detection": None, "error": None, "size": None,
@@ -178,6 +162,33 @@ def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
         out.update(_detect_pass(missed, target, True, workers, "detect lwir (exhaustive)",
                                 progress, "exhaustive"))
     return {p: out[p] for p in lwir_paths}
+
+
+def _off_thermal_image(frames: list, views_lwir: dict, views_rgb: dict, cam_rgb,
+                       target: Target, size: tuple[int, int]) -> list:
+    """The ``frames`` whose visible view puts the board off the thermal image, by more than
+    the worst prediction error over ``views_lwir`` plus a pixel.  Rough thermal camera and
+    stereo pair from ``views_lwir``; none if they cannot be solved."""
+    rough = {f: views_lwir[f] for f in core.evenly_spaced(sorted(views_lwir), POLARITY_VIEWS)}
+    few = {f: views_lwir[f] for f in core.evenly_spaced(sorted(views_lwir), PROBE_STEREO_VIEWS)}
+    try:
+        cam_lwir = core.calibrate_mono(rough, size).camera
+        stereo, _ = _stereo_with_polarity(cam_rgb, cam_lwir, views_rgb, few, target)
+    except CalibError as e:
+        log.debug("thermal probe: no rough calibration (%s); every frame is searched", e)
+        return []
+    T_lwir_rgb = geo.make_transform(stereo.R, stereo.t)
+
+    def predict(f):
+        return core.predict_in_other_camera(cam_rgb, cam_lwir, T_lwir_rgb, views_rgb[f])
+
+    # Nearest predicted corner: the thermal corners may be numbered from the other end.
+    error = np.max([np.linalg.norm(predict(f)[:, None] - views_lwir[f][1][None], axis=2)
+                    .min(0).max() for f in views_lwir])  # NaN (never skip) if any is
+    off = [f for f in frames if core.image_margin(predict(f), cam_lwir) < -(error + 1)]
+    log.debug("thermal probe: %d views, prediction error <= %.1f px; %d of %d other frames "
+              "predicted off the image", len(views_lwir), error, len(off), len(frames))
+    return off
 
 
 def views_from_detections(target: Target, detections: dict, keys: dict) -> dict:
