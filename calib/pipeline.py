@@ -71,12 +71,21 @@ def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | N
     it missed, unless the fast chain already found ``enough`` (None: always run it).  An
     image without a board costs the fast chain 0.03 s and the exhaustive one 0.3-2 s."""
     out = _detect_pass(paths, target, thermal, workers, desc, progress, "fast")
+    _exhaustive_on_misses(out, target, thermal, workers, desc, progress, enough)
+    return {str(p): out[str(p)] for p in paths}
+
+
+def _exhaustive_on_misses(out: dict, target: Target, thermal: bool, workers: int | None,
+                          desc: str, progress: bool, enough: int | None) -> None:
+    """Chessboards: the exhaustive chain on the images of ``out`` (path -> dict, updated in
+    place) that the fast chain missed, unless ``enough`` were found (None: always).  Images
+    that could not be read, or were not searched (a "skipped" entry), are left as they are."""
     found = sum(r["detection"] is not None for r in out.values())
     if target.kind == "chessboard" and (enough is None or found < enough):
-        missed = [p for p, r in out.items() if r["detection"] is None and r["error"] is None]
+        missed = [p for p, r in out.items()
+                  if r["detection"] is None and r["error"] is None and "skipped" not in r]
         out.update(_detect_pass(missed, target, thermal, workers, f"{desc} (exhaustive)",
                                 progress, "exhaustive"))
-    return {str(p): out[str(p)] for p in paths}
 
 
 def _detect_pass(paths: list[str], target: Target, thermal: bool, workers: int | None,
@@ -149,18 +158,13 @@ def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
     if target.kind == "chessboard" and rest and len(views) >= PROBE_MIN_VIEWS:
         skipped = _off_thermal_image(rest, views, views_rgb, cam_rgb, target,
                                      _image_size(out, "thermal probe"))
-        rest = [f for f in rest if f not in set(skipped)]
+        rest = sorted(set(rest) - set(skipped))
     out.update(_detect_pass([frame_paths[f] for f in rest], target, True, workers,
                             "detect lwir", progress, "fast"))
     out.update({frame_paths[f]: {"detection": None, "error": None, "size": None,
                                  "skipped": "the pattern runs off the thermal image"}
                 for f in skipped})
-    found = sum(r["detection"] is not None for r in out.values())
-    if target.kind == "chessboard" and found < ENOUGH_VIEWS:
-        missed = [p for p, r in out.items()
-                  if r["detection"] is None and r["error"] is None and "skipped" not in r]
-        out.update(_detect_pass(missed, target, True, workers, "detect lwir (exhaustive)",
-                                progress, "exhaustive"))
+    _exhaustive_on_misses(out, target, True, workers, "detect lwir", progress, ENOUGH_VIEWS)
     return {p: out[p] for p in lwir_paths}
 
 
