@@ -25,7 +25,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check labkit calib chinet eval tests
 
 demo: $(STAMP)
-	$(BIN)/python -m labkit.demo --data-root $(DATA)
+	$(BIN)/python -m labkit.apps.demo --data-root $(DATA)
 
 bench: $(STAMP)
 	$(BIN)/python -m eval.bench all

@@ -14,8 +14,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from calib import CalibError
-from labkit import geometry as geo
-from labkit.camera import Camera
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
 
 log = logging.getLogger(__name__)
 

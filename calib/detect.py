@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from calib.targets import Target
+from labkit.core.image import to_uint8
 
 
 @dataclass
@@ -52,18 +53,6 @@ class Detection:
     corners: np.ndarray
     ids: np.ndarray
     path: str
-
-
-def to_uint8(image: np.ndarray, lo_pct: float = 1.0, hi_pct: float = 99.5) -> np.ndarray:
-    """Any-depth image (colour or mono) -> 8-bit mono by robust percentile stretching."""
-    img = image
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.dtype == np.uint8 else img.mean(2)
-    if img.dtype == np.uint8:
-        return img
-    img = img.astype(np.float32)
-    lo, hi = np.percentile(img, [lo_pct, hi_pct])
-    return np.clip((img - lo) * (255.0 / max(hi - lo, 1e-6)), 0, 255).astype(np.uint8)
 
 
 def _paths(gray8: np.ndarray, thermal: bool):

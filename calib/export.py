@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from labkit.camera import Camera
-from labkit.dataset import RigCalibration
-from labkit.fileio import write_text
+from labkit.core.camera import Camera
+from labkit.core.dataset import RigCalibration
+from labkit.core.fileio import write_text
 
 
 def _intrinsics(cam: Camera) -> list[float]:

@@ -10,6 +10,7 @@ import glob
 import logging
 import os
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -19,11 +20,12 @@ from tqdm import tqdm
 from calib import CalibError, core
 from calib.detect import Detection, detect
 from calib.targets import Target, parse_target, read_board_yaml
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.dataset import RigCalibration, read_frames, write_calib
-from labkit.errors import LabkitError
-from labkit.fileio import atomic_path, read_image, write_json
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.dataset import RigCalibration, read_frames, write_calib
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_path, read_image, write_json
+from labkit.core.options import RunOptions, StepReport
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +33,7 @@ log = logging.getLogger(__name__)
 # every view narrows the principal point and with it the pose error, which grows with
 # range; ``core.refine_intrinsics`` costs little per view (1000 views in a few seconds).
 MAX_VIEWS = 2000
+GENERIC_MAX_VIEWS = 1000
 # Frames searched for the target in a calibration capture: every frame of 120 s at 10 Hz.
 SEARCHED_FRAMES = 1200
 # Stereo views for the polarity test and the uncompensated first solution (cv2's solve is
@@ -56,7 +59,7 @@ def _detect_one(args) -> tuple[str, Detection | None, str | None, tuple[int, int
     path, target, thermal, chain = args
     try:
         img = read_image(path)
-    except LabkitError as e:
+    except LabError as e:
         return path, None, str(e), None
     return path, detect(img, target, thermal, chain), None, (img.shape[1], img.shape[0])
 
@@ -281,79 +284,157 @@ def _stereo_with_polarity(cam0, cam1, views0, views1, target: Target):
 
 
 # ---------------------------------------------------------------------------------------------
-# Dataset mode
+# Options and report
 # ---------------------------------------------------------------------------------------------
-def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int | None = None,
-                      max_views: int = MAX_VIEWS, workers: int | None = None,
-                      progress: bool = True, plots: bool = True, joint: bool = True) -> dict:
-    """Calibrate the rig from ``dataset/calib`` and write ``dataset/calib.yaml``,
-    ``dataset/calib_report.json`` and ``dataset/reports/calib/*.png``.  Returns the report.
+@dataclass(frozen=True)
+class CalibrateOptions:
+    """rational: the rational distortion model (k1..k6); stride: search every Nth frame of
+    the calibration capture (None: about SEARCHED_FRAMES in all); max_views: the most
+    diverse views calibrated per camera (None: every view in dataset mode, 1000 in generic
+    mode); joint: refine the thermal intrinsics in the stereo solve; plots: write
+    reports/calib/*.png."""
 
-    Every ``stride``-th frame is searched for the target (default: about SEARCHED_FRAMES
-    frames in all), and the frames beside found ones again with the exhaustive chain
-    (``_grow_detections``); up to ``max_views`` diverse views per camera (default: all) are
-    calibrated (``core.calibrate_mono_selected``).  Stereo pairs are frames of the same
-    frames.csv row; the thermal exposure is later than the visible one (software sync),
-    so the visible board pose is interpolated to the thermal exposure time before the
-    stereo solve.  With
-    ``joint`` (default) the thermal intrinsics are refined in that solve too.
+    rational: bool = False
+    stride: int | None = None
+    max_views: int | None = None
+    joint: bool = True
+    plots: bool = True
+
+
+class CalibrationReport(StepReport):
+    """calib_report.json: per camera (rgb/lwir, or cam0/cam1 in generic mode) intrinsics,
+    standard deviations, per-view RMS, coverage and detections; the stereo solve; warnings.
+    ``out``: the calibration file written."""
+
+    def __init__(self, content: dict, out: Path):
+        super().__init__(content, out.parent)
+        self.out = out
+
+    def summary(self) -> str:
+        r, lines = self.content, []
+        for name in ("rgb", "lwir", "cam0", "cam1"):
+            if name in r:
+                c = r[name]
+                lines.append(f"{name}: RMS {c['rms_px']:.3f} px over "
+                             f"{len(c['per_view_rms_px'])} views ({len(c['rejected_views'])} "
+                             f"rejected), fx {c['K'][0][0]:.2f} +- {c['std']['fx']:.2f}")
+        if "rgb" in r:
+            sx, sy = r["rgb"]["lateral_std_mm_per_m"]
+            lines.append(f"rgb: principal point +- {r['rgb']['std']['cx']:.2f}, "
+                         f"{r['rgb']['std']['cy']:.2f} px, so poses 4 m away are uncertain by "
+                         f"+- {4 * sx:.2f}, {4 * sy:.2f} mm sideways (more close, tilted views "
+                         "narrow it)")
+        if "stereo" in r:
+            st = r["stereo"]
+            if "baseline_m" in st:
+                lines.append(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS "
+                             f"{st['rms_px']:.3f} px ({st['method']})")
+            else:  # generic mode: in the target's units
+                lines.append(f"stereo: |T| {st['baseline']:.4f}, RMS {st['rms_px']:.3f} px")
+        lines.append(f"wrote {self.out}")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset mode: plan (what to search), detect and solve, write
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Capture:
+    """A dataset's calibration capture: its folder, target, frames.csv table, the row of each
+    frame and the visible images to search (path -> frame)."""
+
+    folder: Path
+    target: Target
+    frames: object
+    row_of: dict
+    rgb_paths: dict
+
+
+@dataclass
+class _Solution:
+    """Everything the dataset-mode solve found, before anything is written."""
+
+    calib: RigCalibration
+    report: dict
+    mono: dict
+    first_stereo_view: int
+
+
+def calibrate_dataset(dataset: str | Path, *, options: CalibrateOptions | None = None,
+                      run: RunOptions | None = None) -> CalibrationReport:
+    """Calibrate the rig from ``dataset/calib`` and write ``dataset/calib.yaml``,
+    ``dataset/calib_report.json`` and ``dataset/reports/calib/*.png``.
+
+    Every ``stride``-th frame is searched for the target, and the frames beside found ones
+    again with the exhaustive chain (``_grow_detections``); up to ``max_views`` diverse
+    views per camera are calibrated (``core.calibrate_mono_selected``).  Stereo pairs are
+    frames of the same frames.csv row; the thermal exposure is later than the visible one
+    (software sync), so the visible board pose is interpolated to the thermal exposure
+    time before the stereo solve, in which (with ``joint``) the thermal intrinsics are
+    refined too.
     """
+    options, run = options or CalibrateOptions(), run or RunOptions()
     dataset = Path(dataset)
+    capture = _plan_capture(dataset, options)
+    solution = _solve_capture(capture, options, run)
+    write_calib(dataset / "calib.yaml", solution.calib)
+    write_json(dataset / "calib_report.json", solution.report)
+    if options.plots:
+        from calib import report as plots_mod
+
+        row = capture.row_of[solution.first_stereo_view]
+        plots_mod.write_plots(dataset / "reports" / "calib", solution.calib, solution.report,
+                              mono=solution.mono,
+                              pair=(read_image(capture.folder / capture.frames.rgb_file[row]),
+                                    read_image(capture.folder / capture.frames.lwir_file[row])))
+    return CalibrationReport(solution.report, dataset / "calib.yaml")
+
+
+def _plan_capture(dataset: Path, options: CalibrateOptions) -> _Capture:
     cap = dataset / "calib"
     if not cap.is_dir():
         raise CalibError(f"{cap}: no calibration capture folder (expected calib/ with rgb/, "
                          "lwir/, frames.csv, board.yaml)")
     target, _, _ = read_board_yaml(cap / "board.yaml")
     frames = read_frames(cap / "frames.csv")
-    stride = stride or max(1, len(frames) // SEARCHED_FRAMES)
+    stride = options.stride or max(1, len(frames) // SEARCHED_FRAMES)
     idx = np.arange(0, len(frames), max(stride, 1))
-    rgb_paths = {str(cap / frames.rgb_file[i]): int(frames.frame[i]) for i in idx}
-    det_rgb = detect_all(list(rgb_paths), target, False, workers, "detect rgb", progress,
-                         ENOUGH_VIEWS)
-    _grow_detections(det_rgb, list(rgb_paths), target, workers, progress)
+    return _Capture(cap, target, frames, {int(f): i for i, f in enumerate(frames.frame)},
+                    {str(cap / frames.rgb_file[i]): int(frames.frame[i]) for i in idx})
+
+
+def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
+                   ) -> _Solution:
+    """Detect in both cameras, calibrate each, then the stereo pair."""
+    cap, target, frames, row_of = capture.folder, capture.target, capture.frames, capture.row_of
+    max_views = options.max_views or MAX_VIEWS
+    rgb_paths = capture.rgb_paths
+    det_rgb = detect_all(list(rgb_paths), target, False, run.workers, "detect rgb",
+                         run.progress, ENOUGH_VIEWS)
+    _grow_detections(det_rgb, list(rgb_paths), target, run.workers, run.progress)
     size_rgb = _image_size(det_rgb, f"{cap / 'rgb'}")
     views_rgb = views_from_detections(target, det_rgb, rgb_paths)
-    mono_rgb, chosen_rgb = _mono("rgb", views_rgb, size_rgb, rational, max_views)
-    row_of = {int(f): i for i, f in enumerate(frames.frame)}
+    mono_rgb, chosen_rgb = _mono("rgb", views_rgb, size_rgb, options.rational, max_views)
     lwir_paths = {str(cap / frames.lwir_file[row_of[f]]): f for f in sorted(views_rgb)}
-    det_lwir = _detect_thermal(lwir_paths, target, mono_rgb.camera, views_rgb, workers,
-                               progress)
+    det_lwir = _detect_thermal(lwir_paths, target, mono_rgb.camera, views_rgb, run.workers,
+                               run.progress)
     size_lwir = _image_size(det_lwir, f"{cap / 'lwir'}") if det_lwir else None
     views_lwir = views_from_detections(target, det_lwir, lwir_paths)
     if size_lwir is None or not views_lwir:
         raise CalibError(f"{cap / 'lwir'}: the target was not found in any thermal image "
                          "where the visible camera saw it")
-    mono_lwir, chosen_lwir = _mono("lwir", views_lwir, size_lwir, rational, max_views)
+    mono_lwir, chosen_lwir = _mono("lwir", views_lwir, size_lwir, options.rational, max_views)
     init, lwir_inverted = _stereo_with_polarity(mono_rgb.camera, mono_lwir.camera, views_rgb,
                                                 views_lwir, target)
     if lwir_inverted:
         views_lwir = {k: _half_turn(v) for k, v in views_lwir.items()}
-    # Visible board poses around each stereo frame, interpolated to the thermal exposure.
-    t_rgb = frames.t_rgb.to_numpy()
-    t_lwir = frames.t_lwir.to_numpy()
-    stereo_frames = [f for f in views_rgb if f in views_lwir]
-    searched = set(rgb_paths.values())
-    neighbours = sorted({f + d for f in stereo_frames for d in (-1, 1)
-                         if 0 <= row_of.get(f, -10) + d < len(frames)} - searched)
-    extra_paths = {str(cap / frames.rgb_file[row_of[f]]): f for f in neighbours
-                   if f in row_of}
-    det_extra = detect_all(list(extra_paths), target, False, workers, "detect rgb (stereo)",
-                           progress)
-    all_rgb = {**views_rgb, **views_from_detections(target, det_extra, extra_paths)}
-    board_at_lwir = {}
-    for f in stereo_frames:
-        r = row_of[f]
-        near = [f2 for f2 in (f - 1, f, f + 1) if f2 in all_rgb and f2 in row_of]
-        if len(near) < 2 or f not in near:
-            continue
-        T = np.stack([core.board_pose(mono_rgb.camera, all_rgb[f2])[0] for f2 in near])
-        board_at_lwir[f] = core.interpolate_pose(t_rgb[[row_of[f2] for f2 in near]], T,
-                                                 t_lwir[r])
+    board_at_lwir = _board_at_thermal_exposures(capture, mono_rgb.camera, views_rgb,
+                                                views_lwir, run)
     stereo, lwir_cam = init, mono_lwir.camera
     if len(board_at_lwir) >= 3:
         stereo, lwir_cam = core.stereo_motion_compensated(mono_lwir.camera, board_at_lwir,
                                                           views_lwir, init,
-                                                          refine_intrinsics=joint)
+                                                          refine_intrinsics=options.joint)
     else:
         log.warning("too few consecutive visible detections to compensate the board motion "
                     "between the two exposures; using the uncompensated stereo solution")
@@ -376,17 +457,36 @@ def calibrate_dataset(dataset: str | Path, rational: bool = False, stride: int |
     }
     report["warnings"] = (_warn_coverage("rgb", report["rgb"]["coverage"], size_rgb) +
                           _warn_coverage("lwir", report["lwir"]["coverage"], size_lwir))
-    write_calib(dataset / "calib.yaml", calib)
-    write_json(dataset / "calib_report.json", report)
-    if plots:
-        from calib import report as plots_mod
+    return _Solution(calib, report, {"rgb": (mono_rgb, views_rgb),
+                                     "lwir": (mono_lwir, views_lwir)}, init.views[0])
 
-        plots_mod.write_plots(dataset / "reports" / "calib", calib, report,
-                              mono={"rgb": (mono_rgb, views_rgb), "lwir": (mono_lwir,
-                                                                          views_lwir)},
-                              pair=(read_image(cap / frames.rgb_file[row_of[init.views[0]]]),
-                                    read_image(cap / frames.lwir_file[row_of[init.views[0]]])))
-    return report
+
+def _board_at_thermal_exposures(capture: _Capture, cam_rgb: Camera, views_rgb: dict,
+                                views_lwir: dict, run: RunOptions) -> dict:
+    """frame -> T_cam_board (4, 4) at the thermal exposure time, interpolated from the
+    visible board poses of the frame and its neighbours (searched here when they were not
+    before), for every stereo frame with a neighbour."""
+    cap, frames, row_of, target = capture.folder, capture.frames, capture.row_of, capture.target
+    t_rgb = frames.t_rgb.to_numpy()
+    t_lwir = frames.t_lwir.to_numpy()
+    stereo_frames = [f for f in views_rgb if f in views_lwir]
+    searched = set(capture.rgb_paths.values())
+    neighbours = sorted({f + d for f in stereo_frames for d in (-1, 1)
+                         if 0 <= row_of.get(f, -10) + d < len(frames)} - searched)
+    extra_paths = {str(cap / frames.rgb_file[row_of[f]]): f for f in neighbours
+                   if f in row_of}
+    det_extra = detect_all(list(extra_paths), target, False, run.workers,
+                           "detect rgb (stereo)", run.progress)
+    all_rgb = {**views_rgb, **views_from_detections(target, det_extra, extra_paths)}
+    board_at_lwir = {}
+    for f in stereo_frames:
+        near = [f2 for f2 in (f - 1, f, f + 1) if f2 in all_rgb and f2 in row_of]
+        if len(near) < 2 or f not in near:
+            continue
+        T = np.stack([core.board_pose(cam_rgb, all_rgb[f2])[0] for f2 in near])
+        board_at_lwir[f] = core.interpolate_pose(t_rgb[[row_of[f2] for f2 in near]], T,
+                                                 t_lwir[row_of[f]])
+    return board_at_lwir
 
 
 # ---------------------------------------------------------------------------------------------
@@ -423,16 +523,19 @@ def write_camera_yaml(path: Path, cam: Camera, rms: float) -> None:
         fs.release()
 
 
-def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | None = None,
-                      rational: bool = False, thermal: tuple[bool, bool] = (False, False),
-                      workers: int | None = None, progress: bool = True,
-                      max_views: int = 1000) -> dict:
+def calibrate_generic(cam0: str, target_spec: str, out: str | Path, *, cam1: str | None = None,
+                      thermal: tuple[bool, bool] = (False, False),
+                      options: CalibrateOptions | None = None,
+                      run: RunOptions | None = None) -> CalibrationReport:
     """Calibrate one camera (``cam0``) or a pair (``cam0``, ``cam1``) from image globs.
 
     One camera: ``out`` gets image_width/height, camera_matrix, distortion_coefficients.
     Two: the calib.yaml schema with sections cam0/cam1 and stereo R, t (p1 = R p0 + t).
-    A report JSON is written beside ``out``.  Returns the report.
+    A report JSON is written beside ``out``.
     """
+    options, run = options or CalibrateOptions(), run or RunOptions()
+    rational, max_views = options.rational, options.max_views or GENERIC_MAX_VIEWS
+    workers, progress = run.workers, run.progress
     target = parse_target(target_spec)
     out = Path(out)
     paths0 = _expand(cam0)
@@ -464,4 +567,4 @@ def calibrate_generic(cam0: str, target_spec: str, out: str | Path, cam1: str | 
                                                 "stereo_rms_px": stereo.rms}),
                     names=("cam0", "cam1"))
     write_json(out.with_name(out.stem + "_report.json"), report)
-    return report
+    return CalibrationReport(report, out)

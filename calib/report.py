@@ -11,9 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from calib.detect import to_uint8  # noqa: E402
-from labkit.dataset import RigCalibration  # noqa: E402
-from labkit.fileio import atomic_path, write_image  # noqa: E402
+from labkit.core.dataset import RigCalibration  # noqa: E402
+from labkit.core.fileio import atomic_path, write_image  # noqa: E402
+from labkit.core.image import to_uint8  # noqa: E402
 
 
 def _save(fig, path: Path) -> None:

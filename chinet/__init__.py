@@ -1,7 +1,10 @@
 """ChiNet: recurrent-convolutional multimodal (RGB + thermal) spacecraft pose estimation."""
 
 
-class ChiNetError(Exception):
+from labkit.core.errors import LabError
+
+
+class ChiNetError(LabError):
     """The one exception type of the chinet package: bad configs, data or checkpoints."""
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from labkit import geometry as geo
+from labkit.core import geometry as geo
 
 
 def rotation_homography(K: np.ndarray, R_p: np.ndarray) -> np.ndarray:

@@ -9,8 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from chinet import ChiNetError
-from labkit.clitools import configure_logging, run_cli
-from labkit.errors import LabkitError
+from labkit.core.clitools import configure_logging, run_cli
 
 
 def build_train_parser() -> argparse.ArgumentParser:
@@ -36,7 +35,9 @@ def build_train_parser() -> argparse.ArgumentParser:
 
 
 def _train(argv: Sequence[str] | None) -> int:
-    from chinet.train import Trainer, load_config, stage_list
+    from chinet.checkpoint import load_config
+    from chinet.stages import stage_list
+    from chinet.train import Trainer
 
     args = build_train_parser().parse_args(argv)
     configure_logging(args.verbose)
@@ -74,12 +75,12 @@ def _train(argv: Sequence[str] | None) -> int:
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("chinet-train", _train, argv, errors=(ChiNetError, LabkitError))
+    return run_cli("chinet-train", _train, argv)
 
 
 def _export(argv: Sequence[str] | None) -> int:
+    from chinet.checkpoint import build_model, load_checkpoint
     from chinet.export import TOLERANCE, export_model
-    from chinet.train import build_model, load_checkpoint
 
     ap = argparse.ArgumentParser(
         prog="chinet-export",
@@ -100,7 +101,7 @@ def _export(argv: Sequence[str] | None) -> int:
 
 
 def export_main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("chinet-export", _export, argv, errors=(ChiNetError, LabkitError))
+    return run_cli("chinet-export", _export, argv)
 
 
 if __name__ == "__main__":

@@ -19,10 +19,9 @@ import numpy as np
 import torch
 
 from chinet import ChiNetError
-from labkit.camera import Camera
-from labkit.dataset import read_calib, read_frames, read_poses
-from labkit.errors import LabkitError
-from labkit.fileio import read_image
+from labkit.core.camera import Camera
+from labkit.core.dataset import read_calib, read_frames, read_poses
+from labkit.core.fileio import read_image
 
 log = logging.getLogger(__name__)
 
@@ -99,11 +98,8 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     valid &= have
     jobs = [(masked / "rgb" / n, masked / "lwir" / n, size) for n, h in zip(names, have,
                                                                           strict=True) if h]
-    try:
-        with ThreadPoolExecutor(workers) as pool:
-            loaded = list(pool.map(_load_frame, jobs))
-    except LabkitError as e:
-        raise ChiNetError(str(e)) from None
+    with ThreadPoolExecutor(workers) as pool:
+        loaded = list(pool.map(_load_frame, jobs))
     W, H = size
     rgb = np.zeros((len(names), H, W, 3), np.uint8)
     lwir = np.zeros((len(names), H, W), np.uint16)

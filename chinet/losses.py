@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from labkit import geometry as geo
+from labkit.core import geometry as geo
 
 
 class UncertaintyWeights(nn.Module):

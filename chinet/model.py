@@ -3,7 +3,7 @@ zoneout over time, and fully connected pose heads (Rondao, Aouf, Richardson).
 
 Shapes: images (B, T, C, H, W) float32, any H and W (global pooling); outputs per frame:
 position t (B, T, 3) metres (target origin in the camera frame) and rotation r6 (B, T, 6),
-the first two columns of R_ct (labkit.geometry's 6D convention); Stage 1 also gives class
+the first two columns of R_ct (labkit.core.geometry's 6D convention); Stage 1 also gives class
 logits (B, T, K) over viewsphere cells.  docs/chinet.md records every choice the paper
 leaves open.
 """

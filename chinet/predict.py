@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from chinet.checkpoint import build_model, load_checkpoint
 from chinet.data import to_tensor
 from chinet.model import ChiNet
-from labkit import geometry as geo
+from labkit.core import geometry as geo
 
 
 def outputs_to_poses(t: torch.Tensor, r6: torch.Tensor) -> np.ndarray:
@@ -42,8 +43,6 @@ class Predictor:
     any size: they are resized) -> T_ct (4, 4).  Deterministic (evaluation mode)."""
 
     def __init__(self, checkpoint: str | Path):
-        from chinet.train import build_model, load_checkpoint
-
         self.ckpt = load_checkpoint(checkpoint)
         self.model = build_model(self.ckpt).eval()
         self.size = tuple(self.ckpt["input_size"])

@@ -22,14 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
-from chinet import ChiNetError
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
 from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
-from labkit.clitools import configure_logging, run_cli
-from labkit.errors import LabkitError
-from labkit.fileio import atomic_path, write_json
+from labkit.core.clitools import configure_logging, run_cli
+from labkit.core.fileio import atomic_path, write_json
 
 
 @dataclass(frozen=True)
@@ -71,7 +69,9 @@ def folder(name: str) -> str:
 def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: Path,
                   epochs_scale: float, progress: bool) -> Path:
     """Train (or resume, or skip when finished) one variant; returns its model.pt."""
-    from chinet.train import Trainer, load_config, stage_list
+    from chinet.checkpoint import load_config
+    from chinet.stages import stage_list
+    from chinet.train import Trainer
 
     out = runs / folder(v.name)
     model = out / "model.pt"
@@ -221,7 +221,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("chinet-ablate", _main, argv, errors=(EvalError, LabkitError, ChiNetError))
+    return run_cli("chinet-ablate", _main, argv)
 
 
 if __name__ == "__main__":

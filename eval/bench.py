@@ -38,9 +38,10 @@ def _rate(fn: Callable[[], object], n: int, warmup: int = 3) -> float:
 
 def bench_render(n: int = 100) -> dict[str, float]:
     """Frames per second of the renderer for jason1.obj at 744x490 (distorted camera)."""
-    from labkit.cad import load_cad
-    from labkit.camera import Camera
-    from labkit.render import Light, Renderer, look_at
+    from labkit.core.cad import load_cad
+    from labkit.core.camera import Camera
+    from labkit.core.geometry import look_at
+    from labkit.render import Light, Renderer
 
     cam = Camera(744, 490, [[800, 0, 371.5], [0, 800, 244.5], [0, 0, 1]],
                  [-0.25, 0.1, 0.0005, -0.0003, -0.02])
@@ -72,7 +73,8 @@ def bench_synth(seconds: float = 8.0) -> dict[str, float]:
     import tempfile
 
     from labkit import sim
-    from labkit.synth import synthesize
+    from labkit.core.options import RunOptions
+    from labkit.sim.synth import SynthOptions, synthesize
 
     preset = dataclasses.replace(sim.PRESETS["city"], max_seconds=seconds,
                                  calib_seconds=0.4 * seconds)
@@ -81,7 +83,8 @@ def bench_synth(seconds: float = 8.0) -> dict[str, float]:
     for name, ss in (("default", 1), ("supersample2", 2)):
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            root = synthesize(tmp, preset=preset, progress=False, supersample=ss)
+            root = synthesize(tmp, SynthOptions(preset=preset, supersample=ss),
+                              run=RunOptions(progress=False)).dataset
             elapsed = time.perf_counter() - t0
             pairs = sum(1 for _ in root.glob("*/rgb/*.png"))
         out[f"{name}_pairs_per_s"] = pairs / elapsed
@@ -95,12 +98,13 @@ def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
     from pathlib import Path
 
     from calib.pipeline import calibrate_dataset
+    from labkit.core.options import RunOptions
 
     if not (Path(data) / "calib").is_dir():
         raise SystemExit(f"{data}: no calibration capture; run `labkit synth --out "
                          f"{Path(data).parent}` first (or pass --data)")
     t0 = time.perf_counter()
-    report = calibrate_dataset(data, progress=False)
+    report = calibrate_dataset(data, run=RunOptions(progress=False))
     return {"seconds": time.perf_counter() - t0,
             "rgb_views": len(report["rgb"]["per_view_rms_px"]),
             "lwir_views": len(report["lwir"]["per_view_rms_px"])}
@@ -111,7 +115,7 @@ def _mocap_case(rows: int, markers_per_body: int) -> dict[str, float]:
     import tempfile
     from pathlib import Path
 
-    from labkit.motive import RigidBodyTrack, read_motive_csv, write_motive_csv
+    from labkit.mocap.motive import RigidBodyTrack, read_motive_csv, write_motive_csv
 
     rng = np.random.default_rng(0)
     t = np.arange(rows) / 120.0
@@ -189,19 +193,20 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
     sequence of an ingested dataset, all cores, PNG reading and writing included."""
     import tempfile
 
-    from labkit.align import align_dataset
-    from labkit.dataset import read_calib
-    from labkit.mask import mask_dataset
+    from labkit.core.dataset import read_calib
+    from labkit.core.options import RunOptions
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
         ds = _sequence_copy(data, seq, tmp)
         n = sum(1 for _ in (ds / seq / "rgb").glob("*.png"))
         cam = read_calib(ds / "calib.yaml").rgb
         t0 = time.perf_counter()
-        align_dataset(ds, [seq], progress=False)
+        align_dataset(ds, run=RunOptions(seqs=[seq], progress=False))
         t_align = time.perf_counter() - t0
         t0 = time.perf_counter()
-        mask_dataset(ds, seqs=[seq], progress=False)
+        mask_dataset(ds, run=RunOptions(seqs=[seq], progress=False))
         t_mask = time.perf_counter() - t0
     return {"frames": n, "width": cam.width, "height": cam.height,
             "align_fps": n / t_align, "mask_fps": n / t_mask}
@@ -227,8 +232,8 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
+    from chinet.checkpoint import load_config
     from chinet.model import ChiNet, NetConfig
-    from chinet.train import load_config
 
     out = {"matmul_peak_gflops": matmul_peak_gflops()}
     for name in configs:

@@ -9,14 +9,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from chinet import ChiNetError
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
 from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
-from labkit import geometry as geo
-from labkit.clitools import configure_logging, run_cli
-from labkit.dataset import (
+from labkit.core import geometry as geo
+from labkit.core.clitools import configure_logging, run_cli
+from labkit.core.dataset import (
     PoseTrack,
     data_root,
     read_poses,
@@ -24,8 +23,7 @@ from labkit.dataset import (
     sequences,
     write_poses,
 )
-from labkit.errors import LabkitError
-from labkit.fileio import write_image
+from labkit.core.fileio import write_image
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -50,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
-    from labkit.trajectory import read_tum
+    from labkit.core.trajectory import read_tum
 
     if path.suffix in (".tum", ".txt"):
         t, T = read_tum(path)
@@ -67,8 +65,8 @@ def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndar
                  ok: np.ndarray) -> None:
     """A few frames with the CAD keypoints and their links at the estimate (red) and the
     ground truth (green), over the input image."""
-    from labkit.cad import load_cad
-    from labkit.dataset import read_calib, read_frames
+    from labkit.core.cad import load_cad
+    from labkit.core.dataset import read_calib, read_frames
 
     cad_path = dataset / "cad" / "jason1.obj"
     cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
@@ -151,7 +149,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_cli("chinet-eval", _main, argv, errors=(EvalError, LabkitError, ChiNetError))
+    return run_cli("chinet-eval", _main, argv)
 
 
 if __name__ == "__main__":

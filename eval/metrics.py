@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from eval import EvalError
-from labkit import geometry as geo
+from labkit.core import geometry as geo
 
 SUMMARY_KEYS = ("dt_mean_m", "dt_median_m", "dtr_mean", "dtr_median", "dq_mean_deg",
                 "dq_median_deg", "esa_mean", "frames", "excluded_frames")

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from eval.metrics import SUMMARY_KEYS
-from labkit.fileio import atomic_path, write_json, write_text
+from labkit.core.fileio import atomic_path, write_json, write_text
 
 HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
           "dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from eval import EvalError
-from labkit.dataset import PoseTrack, read_poses
+from labkit.core.dataset import PoseTrack, read_poses
 
 
 def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:

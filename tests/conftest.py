@@ -11,7 +11,7 @@ TEST_DATA = Path(__file__).parent / "data"
 
 @pytest.fixture(scope="session")
 def jason1():
-    from labkit.cad import load_cad
+    from labkit.core.cad import load_cad
 
     return load_cad("jason1.obj")
 
@@ -20,10 +20,11 @@ def jason1():
 def mini(tmp_path_factory):
     """The simulator's mini dataset (seed 3), made once per test session.  Tests only read
     it; a test that writes products works on a copy (``mini_copy``)."""
-    from labkit.synth import synthesize
+    from labkit.core.options import RunOptions
+    from labkit.sim.synth import SynthOptions, synthesize
 
-    return synthesize(tmp_path_factory.mktemp("synth"), preset="mini", seed=3, workers=2,
-                      progress=False)
+    return synthesize(tmp_path_factory.mktemp("synth"), SynthOptions(preset="mini", seed=3),
+                      run=RunOptions(workers=2, progress=False)).dataset
 
 
 @pytest.fixture

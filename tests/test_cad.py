@@ -6,8 +6,8 @@ import logging
 import numpy as np
 import pytest
 
-from labkit.cad import load_cad, shipped_cad_dir
-from labkit.errors import LabkitError
+from labkit.core.cad import load_cad, shipped_cad_dir
+from labkit.core.errors import LabError
 
 
 def test_jason1_parts_scale_keypoints_and_markers(jason1):
@@ -33,7 +33,7 @@ def test_keypoints_are_salient_model_points(jason1):
 
 
 def test_cadgen_reproduces_shipped_files(tmp_path):
-    from labkit import cadgen
+    from labkit.sim import cadgen
 
     cadgen.main(["--out", str(tmp_path)])
     for name in ("jason1.obj", "jason1.mtl", "keypoints.json", "markers.json"):
@@ -62,15 +62,15 @@ def test_units_mm_and_warning(tmp_path, caplog):
 def test_corrupt_obj_is_a_clear_error(tmp_path, content):
     p = tmp_path / "bad.obj"
     p.write_text(content)
-    with pytest.raises(LabkitError, match="bad.obj"):
+    with pytest.raises(LabError, match="bad.obj"):
         load_cad(p)
 
 
 def test_missing_cad_and_bad_keypoints(tmp_path):
-    with pytest.raises(LabkitError, match="no such CAD file"):
+    with pytest.raises(LabError, match="no such CAD file"):
         load_cad(tmp_path / "nope.obj")
     obj = tmp_path / "m.obj"
     obj.write_text((shipped_cad_dir() / "jason1.obj").read_text())
     (tmp_path / "keypoints.json").write_text(json.dumps({"points": {"a": [0, 0]}}))
-    with pytest.raises(LabkitError, match="keypoints.json"):
+    with pytest.raises(LabError, match="keypoints.json"):
         load_cad(obj)

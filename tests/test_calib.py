@@ -12,9 +12,10 @@ from calib import CalibError
 from calib.detect import detect
 from calib.pipeline import calibrate_dataset, calibrate_generic
 from calib.targets import parse_target, read_board_yaml
-from labkit.camera import Camera
-from labkit.dataset import read_calib
-from labkit.score import score
+from labkit.core.camera import Camera
+from labkit.core.dataset import read_calib
+from labkit.core.options import RunOptions
+from labkit.sim.score import score
 from tests.conftest import TEST_DATA, run_cli
 
 STEREO = TEST_DATA / "opencv_stereo"
@@ -53,7 +54,7 @@ def _plain_opencv_rms(pattern: str) -> float:
 def test_real_opencv_stereo_pairs(tmp_path):
     out = tmp_path / "calib.yaml"
     report = calibrate_generic(str(STEREO / "left*.jpg"), "chessboard:9x6:1.0", out,
-                               str(STEREO / "right*.jpg"), progress=False)
+                               cam1=str(STEREO / "right*.jpg"), run=RunOptions(progress=False))
     for cam, side in (("cam0", "left"), ("cam1", "right")):
         det = report[cam]["detection"]
         assert len(det) == 13 and all(v == "raw" for v in det.values())
@@ -74,7 +75,7 @@ def test_one_camera_generic_mode_and_corrupt_images(tmp_path):
         (imgs / f.name).write_bytes(f.read_bytes())
     (imgs / "left99.jpg").write_bytes(b"not a jpeg")
     out = tmp_path / "left.yaml"
-    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(imgs / "*.jpg"), "--target",
+    r = run_cli(["labkit.apps.cli", "calibrate", "--cam0", str(imgs / "*.jpg"), "--target",
                  "chessboard:9x6:1.0", "--out", str(out), "-q"])
     assert r.returncode == 0, r.stderr
     fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
@@ -85,11 +86,11 @@ def test_one_camera_generic_mode_and_corrupt_images(tmp_path):
 
 def test_too_few_views_is_an_error_and_writes_nothing(tmp_path):
     out = tmp_path / "x.yaml"
-    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(STEREO / "left0[1-3].jpg"),
+    r = run_cli(["labkit.apps.cli", "calibrate", "--cam0", str(STEREO / "left0[1-3].jpg"),
                  "--target", "chessboard:9x6:1.0", "--out", str(out), "-q"])
     assert r.returncode == 2 and "usable views" in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
-    r = run_cli(["labkit.cli", "calibrate", "--cam0", str(tmp_path / "*.png"), "--target",
+    r = run_cli(["labkit.apps.cli", "calibrate", "--cam0", str(tmp_path / "*.png"), "--target",
                  "chessboard:9x6:1.0", "--out", str(out)])
     assert r.returncode == 2 and "no files match" in r.stderr
 
@@ -161,8 +162,8 @@ def test_sb_corners_are_refined_to_unbiased_positions(mini, monkeypatch):
     import calib.detect
 
     monkeypatch.setattr(calib.detect.cv2, "findChessboardCorners", lambda *a, **k: (False, None))
-    from labkit import geometry as geo
-    from labkit.dataset import read_calib, read_frames, read_poses
+    from labkit.core import geometry as geo
+    from labkit.core.dataset import read_calib, read_frames, read_poses
 
     cap = mini / "calib"
     t, _, _ = read_board_yaml(cap / "board.yaml")
@@ -210,7 +211,7 @@ def _assert_mini_bounds(s):
 
 
 def test_dataset_mode_against_truth(mini_copy):
-    report = calibrate_dataset(mini_copy, progress=False)
+    report = calibrate_dataset(mini_copy, run=RunOptions(progress=False))
     assert report["stereo"]["lwir_target_polarity"] == "inverted"
     s = score(mini_copy)
     _assert_mini_bounds(s)
@@ -244,8 +245,8 @@ def _cropped_lwir(dataset):
 def _truth_margins(dataset, target, cam):
     """frame -> smallest distance (px) of the board's corners from the border of ``cam``'s
     image at the simulator's true thermal poses (negative: off the image)."""
-    from labkit import geometry as geo
-    from labkit.dataset import read_poses
+    from labkit.core import geometry as geo
+    from labkit.core.dataset import read_poses
 
     track = read_poses(dataset / "truth" / "calib" / "poses_lwir.csv")
     obj = target.object_points().astype(np.float64)
@@ -261,8 +262,8 @@ def test_thermal_prediction_matches_truth(mini):
     """Exact visible corners of the truth pose, through the true visible camera and stereo,
     give the thermal margins that projecting the truth thermal pose gives."""
     from calib.core import image_margin, predict_in_other_camera
-    from labkit import geometry as geo
-    from labkit.dataset import read_poses
+    from labkit.core import geometry as geo
+    from labkit.core.dataset import read_poses
 
     t, _, _ = read_board_yaml(mini / "calib" / "board.yaml")
     truth = read_calib(mini / "truth" / "calib.yaml")
@@ -287,7 +288,7 @@ def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     every searched frame gives what a full search gives (both chains: mini has fewer than
     ENOUGH_VIEWS)."""
     from calib.pipeline import _detect_thermal, views_from_detections
-    from labkit.dataset import read_frames
+    from labkit.core.dataset import read_frames
 
     cap = mini_copy / "calib"
     for png in (cap / "lwir").glob("*.png"):
@@ -319,18 +320,19 @@ def test_simulated_circle_grid_calibrates(tmp_path):
     cameras find it (the thermal one with inverted polarity: warm, bright discs) and the
     calibration meets the chessboard's mini bounds."""
     from labkit import sim
-    from labkit.synth import synthesize
+    from labkit.core.options import RunOptions
+    from labkit.sim.synth import SynthOptions, synthesize
 
     preset = sim.Preset("acircles", 0.5, 10.0, 0.05, 8.0, max_seconds=0.5)
-    ds = synthesize(tmp_path, preset=preset, seed=4, workers=2, progress=False,
-                    board="acircles")
+    ds = synthesize(tmp_path, SynthOptions(preset=preset, seed=4, board="acircles"),
+                    run=RunOptions(workers=2, progress=False)).dataset
     board = yaml.safe_load((ds / "calib" / "board.yaml").read_text())
     assert (board["target"], board["cols"], board["rows"]) == ("acircles", 4, 11)
     t = parse_target("acircles:4x11:0.05")
     found = [detect(cv2.imread(str(f), cv2.IMREAD_UNCHANGED), t, thermal=True)
              for f in sorted((ds / "calib" / "lwir").glob("*.png"))[::10]]
     assert any(d is not None and "inv" in d.path for d in found)
-    calibrate_dataset(ds, progress=False)
+    calibrate_dataset(ds, run=RunOptions(progress=False))
     _assert_mini_bounds(score(ds))
 
 
@@ -339,8 +341,8 @@ def test_many_views_seed_select_and_reject():
     the corrupted ones are rejected whether or not the seed subset held them, and the
     intrinsics agree with the truth and with cv2.calibrateCamera on every clean view."""
     from calib import core
-    from labkit import geometry as geo
-    from labkit.camera import Camera
+    from labkit.core import geometry as geo
+    from labkit.core.camera import Camera
 
     rng = np.random.default_rng(7)
     true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),
@@ -375,8 +377,8 @@ def test_lateral_std_predicts_the_pose_error_at_range():
     camera (points in the true camera frame) moves sideways by the spread that the
     calibrations' principal-point standard deviation predicts."""
     from calib import core
-    from labkit import geometry as geo
-    from labkit.camera import Camera
+    from labkit.core import geometry as geo
+    from labkit.core.camera import Camera
 
     rng = np.random.default_rng(3)
     true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),
@@ -410,8 +412,8 @@ def test_bundle_adjustment_matches_opencv_calibration():
     cv2.calibrateCameraExtended's solution over all 80 views (0.3 px noise): the same
     intrinsics, distortion, standard deviations and RMS."""
     from calib import core
-    from labkit import geometry as geo
-    from labkit.camera import Camera
+    from labkit.core import geometry as geo
+    from labkit.core.camera import Camera
 
     rng = np.random.default_rng(11)
     true = Camera(744, 490, np.array([[820.0, 0, 371.5], [0, 821.0, 244.0], [0, 0, 1]]),

@@ -11,13 +11,16 @@ import torch
 
 from chinet import ChiNetError
 from chinet.augment import perturb_rotation, rotation_homography, zoom
+from chinet.checkpoint import load_checkpoint, load_config
 from chinet.data import to_tensor
 from chinet.losses import UncertaintyWeights, stage2_loss
 from chinet.model import ChiNet, LNLSTMCell, NetConfig
 from chinet.predict import Predictor, outputs_to_poses
-from chinet.train import Trainer, load_checkpoint, load_config, stage_list
+from chinet.stages import stage_list
+from chinet.train import Trainer
 from chinet.viewsphere import balanced_plan, viewing_directions, viewsphere_cells
-from labkit import geometry as geo
+from labkit.core import geometry as geo
+from labkit.core.options import RunOptions
 
 TINY = NetConfig(width=0.125, hidden=16, n_classes=5)
 
@@ -146,8 +149,8 @@ def test_viewsphere_balanced_plan():
 @pytest.fixture(scope="module")
 def trainable(tmp_path_factory, mini):
     """A copy of the mini dataset with truth poses and the masking done on them."""
-    from labkit.align import align_dataset
-    from labkit.mask import mask_dataset
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
 
     ds = tmp_path_factory.mktemp("chinet") / "CITY"
     shutil.copytree(mini, ds)
@@ -155,8 +158,8 @@ def trainable(tmp_path_factory, mini):
     for s in ("00", "01", "02", "03"):
         for f in ("poses.csv", "poses_lwir.csv"):
             shutil.copy(ds / "truth" / s / f, ds / s / f)
-    align_dataset(ds, progress=False, workers=1)
-    mask_dataset(ds, progress=False, workers=1)
+    align_dataset(ds, run=RunOptions(workers=1, progress=False))
+    mask_dataset(ds, run=RunOptions(workers=1, progress=False))
     return ds
 
 
@@ -268,7 +271,7 @@ def test_training_labels_follow_the_refined_poses(trainable):
     """load_sequence: 'auto' takes SS/poses_refined.csv (labkit mask --refine cut the
     masks at those poses) over poses.csv; 'refined' without the file is a clear error."""
     from chinet.data import load_sequence
-    from labkit.dataset import read_poses, write_poses
+    from labkit.core.dataset import read_poses, write_poses
 
     refined = trainable / "03" / "poses_refined.csv"
     with pytest.raises(ChiNetError, match="mask --refine"):

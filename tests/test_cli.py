@@ -6,7 +6,7 @@ import pytest
 from tests.conftest import run_cli
 
 
-@pytest.mark.parametrize("module", ["labkit.cli", "chinet.cli", "eval.cli"])
+@pytest.mark.parametrize("module", ["labkit.apps.cli", "chinet.cli", "eval.cli"])
 def test_help(module):
     r = run_cli([module, "--help"])
     assert r.returncode == 0 and "usage" in r.stdout
@@ -14,7 +14,7 @@ def test_help(module):
 
 def test_render_writes_a_picture(tmp_path):
     out = tmp_path / "x.png"
-    r = run_cli(["labkit.cli", "render", "--cad", "jason1.obj", "--out", str(out)])
+    r = run_cli(["labkit.apps.cli", "render", "--cad", "jason1.obj", "--out", str(out)])
     assert r.returncode == 0, r.stderr
     img = cv2.imread(str(out))
     assert img.shape == (490, 744, 3) and img.max() > 0
@@ -29,7 +29,7 @@ def test_render_writes_a_picture(tmp_path):
 ])
 def test_bad_input_is_one_line_no_traceback(tmp_path, extra, message):
     out = tmp_path / "x.png"
-    r = run_cli(["labkit.cli", "render", "--out", str(out), *extra])
+    r = run_cli(["labkit.apps.cli", "render", "--out", str(out), *extra])
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert message in r.stderr.strip().splitlines()[-1]
@@ -39,12 +39,12 @@ def test_bad_input_is_one_line_no_traceback(tmp_path, extra, message):
 def test_corrupt_obj(tmp_path):
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"\x00\x01garbage")
-    r = run_cli(["labkit.cli", "render", "--cad", str(bad), "--out", str(tmp_path / "x.png")])
+    r = run_cli(["labkit.apps.cli", "render", "--cad", str(bad), "--out", str(tmp_path / "x.png")])
     assert r.returncode == 2 and "bad.obj" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_synth_refuses_an_implausible_calibration_length(tmp_path):
-    r = run_cli(["labkit.cli", "synth", "--out", str(tmp_path), "--preset", "mini",
+    r = run_cli(["labkit.apps.cli", "synth", "--out", str(tmp_path), "--preset", "mini",
                  "--calib-seconds", "1"])
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "--calib-seconds 1" in r.stderr.strip().splitlines()[-1]

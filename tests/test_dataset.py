@@ -5,9 +5,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.dataset import (
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.dataset import (
     PoseTrack,
     RigCalibration,
     read_calib,
@@ -19,7 +19,7 @@ from labkit.dataset import (
     write_frames,
     write_poses,
 )
-from labkit.errors import LabkitError
+from labkit.core.errors import LabError
 
 
 def _calib():
@@ -51,11 +51,11 @@ def test_calib_yaml_round_trip_and_opencv_readable(tmp_path):
 
 
 def test_calib_errors_name_the_file(tmp_path):
-    with pytest.raises(LabkitError, match="labkit calibrate"):
+    with pytest.raises(LabError, match="labkit calibrate"):
         read_calib(tmp_path / "calib.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("%YAML:1.0\nrgb:\n  width: 10\n")
-    with pytest.raises(LabkitError, match="bad.yaml"):
+    with pytest.raises(LabError, match="bad.yaml"):
         read_calib(bad)
 
 
@@ -77,10 +77,10 @@ def test_poses_round_trip_with_invalid_rows(tmp_path):
 def test_poses_reject_nan_and_non_unit_quaternions(tmp_path):
     p = tmp_path / "poses.csv"
     p.write_text("frame,t,tx,ty,tz,qw,qx,qy,qz,valid\n0,0,1,2,3,1,0,0,0,1\n1,0.1,1,2,,1,0,0,0,1\n")
-    with pytest.raises(LabkitError, match="row 3"):
+    with pytest.raises(LabError, match="row 3"):
         read_poses(p)
     p.write_text("frame,t,tx,ty,tz,qw,qx,qy,qz,valid\n0,0,1,2,3,0.9,0,0,0,1\n")
-    with pytest.raises(LabkitError, match="norm"):
+    with pytest.raises(LabError, match="norm"):
         read_poses(p)
 
 
@@ -96,14 +96,14 @@ def test_sequence_validation(tmp_path):
     for i in range(2):
         cv2.imwrite(str(seq / "rgb" / f"{i:06d}.png"), np.zeros((4, 4), np.uint8))
     cv2.imwrite(str(seq / "lwir" / "000000.png"), np.zeros((4, 4), np.uint16))
-    with pytest.raises(LabkitError, match="000001.png"):
+    with pytest.raises(LabError, match="000001.png"):
         validate_sequence(seq)
     cv2.imwrite(str(seq / "lwir" / "000001.png"), np.zeros((4, 4), np.uint16))
     validate_sequence(seq)
     assert resolve_sequence("CITY/03", tmp_path) == (tmp_path / "CITY", "03")
-    with pytest.raises(LabkitError, match="sequences here: 03"):
+    with pytest.raises(LabError, match="sequences here: 03"):
         resolve_sequence("CITY/07", tmp_path)
-    with pytest.raises(LabkitError, match="DATASET/SEQ"):
+    with pytest.raises(LabError, match="DATASET/SEQ"):
         resolve_sequence("CITY", tmp_path)
 
 
@@ -112,7 +112,7 @@ def test_reports_are_strict_json(tmp_path):
     strict parsers (jq, JavaScript) refuse Python's NaN."""
     import json
 
-    from labkit.fileio import write_json
+    from labkit.core.fileio import write_json
 
     def refuse(name):
         raise ValueError(name)

@@ -8,9 +8,9 @@ import pytest
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
-from labkit import geometry as geo
-from labkit.dataset import PoseTrack, read_poses, write_poses
-from labkit.trajectory import write_tum
+from labkit.core import geometry as geo
+from labkit.core.dataset import PoseTrack, read_poses, write_poses
+from labkit.core.trajectory import write_tum
 from tests.conftest import run_cli
 
 
@@ -92,7 +92,7 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     ds = str(mini_copy)
     for cmd in (["calibrate", "--data", ds, "-q"], ["ingest", "--data", ds, "-q"],
                 ["align", "--data", ds, "-q"], ["mask", "--data", ds, "-q"]):
-        r = run_cli(["labkit.cli", *cmd])
+        r = run_cli(["labkit.apps.cli", *cmd])
         assert r.returncode == 0, (cmd, r.stderr)
     r = run_cli(["chinet.cli", "--data", ds, "--config", "tiny", "--out",
                  str(tmp_path / "run"), "-q"])
@@ -103,7 +103,7 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     for f in ("table.md", "table.csv", "table.tex", "metrics.json", "error_vs_time.png",
               "frames.png", "predictions_CITY_03.csv"):
         assert (tmp_path / "res" / f).is_file(), f
-    r = run_cli(["labkit.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
+    r = run_cli(["labkit.apps.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
     # The paper's three comparisons on the same mini split (tiny config): every study

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation, Slerp
 
-from labkit import geometry as geo
+from labkit.core import geometry as geo
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 quats = arrays(np.float64, (4,), elements=finite).filter(lambda q: np.linalg.norm(q) > 0.1)

@@ -10,14 +10,15 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
-from labkit import geometry as geo
-from labkit import mocap as mc
-from labkit import motive
-from labkit.dataset import PoseTrack, RigCalibration, read_calib, read_poses, write_calib
-from labkit.errors import LabkitError
-from labkit.motive import read_motive_csv
-from labkit.score import score
-from labkit.trajectory import read_pose_csv, read_tum, write_tum
+from labkit.core import geometry as geo
+from labkit.core.dataset import PoseTrack, RigCalibration, read_calib, read_poses, write_calib
+from labkit.core.errors import LabError
+from labkit.core.options import RunOptions
+from labkit.core.trajectory import read_pose_csv, read_tum, write_tum
+from labkit.mocap import motive
+from labkit.mocap import tracks as mc
+from labkit.mocap.motive import read_motive_csv
+from labkit.sim.score import score
 from tests.conftest import TEST_DATA, run_cli
 
 REAL = TEST_DATA / "motive" / "rofunc_take_2023-03-29_head.csv"
@@ -34,7 +35,7 @@ def test_real_motive_export_head():
     np.testing.assert_allclose(left.position[0], [-0.07961071, 0.8231225, 0.21248242])
     assert set(left.markers) == {"Marker1", "Marker2", "Marker3", "Marker4"}
     assert len(take.markers) == 12
-    with pytest.raises(LabkitError, match="rigid bodies: Left, Right, Box"):
+    with pytest.raises(LabError, match="rigid bodies: Left, Right, Box"):
         take.rigid_body("Jason1")
 
 
@@ -63,7 +64,7 @@ def test_fuzzed_exports_parse_or_fail_clearly(tmp_path_factory, line, cell, valu
     try:
         with _csv_backend(use_pyarrow):
             take = read_motive_csv(path)
-    except LabkitError as e:
+    except LabError as e:
         assert str(path) in str(e)
         return
     # A parse that succeeds agrees with the clean parse on every data row the mutation left
@@ -218,7 +219,7 @@ def test_tum_and_pose_csv(tmp_path):
     _, T3 = read_pose_csv(tmp_path / "p.csv", units="mm")
     np.testing.assert_allclose(T3[0, :3, 3], [1, 0, 0])
     (tmp_path / "b.csv").write_text("t,x,y,z,qx,qy,qz,qw\n0,1,0,0,0,0,0,2\n")
-    with pytest.raises(LabkitError, match="norm"):
+    with pytest.raises(LabError, match="norm"):
         read_pose_csv(tmp_path / "b.csv")
 
 
@@ -231,10 +232,11 @@ def _truth_intrinsics(dataset):
 
 
 def test_ingest_against_truth(mini_copy):
-    from labkit.ingest import IngestOptions, ingest
+    from labkit.mocap.ingest import IngestOptions, ingest
 
     _truth_intrinsics(mini_copy)
-    report = ingest(mini_copy, IngestOptions(progress=False, export_tum=True))
+    report = ingest(mini_copy, options=IngestOptions(export_tum=True),
+                    run=RunOptions(progress=False))
     s = score(mini_copy)
     assert s["sync"]["time_offset_err_ms"] < 1.0
     assert report["time_offset_std_s"] < 0.001
@@ -247,7 +249,7 @@ def test_ingest_against_truth(mini_copy):
         assert s["poses"][seq]["rot_err_deg_median"] < 0.1
     assert report["cv2_hand_eye_difference"]["trans_mm"] < 20
     # Every frame whose mocap time falls in a long Jason1 gap is invalid.
-    from labkit.dataset import read_frames
+    from labkit.core.dataset import read_frames
 
     calib = read_calib(mini_copy / "calib.yaml")
     for seq in ("00", "01", "02", "03"):
@@ -269,7 +271,7 @@ def test_ingest_bad_input(mini_copy, tmp_path):
     _truth_intrinsics(mini_copy)
     mocap = mini_copy / "03" / "mocap.csv"
     mocap.write_text(mocap.read_text().replace("Jason1", "Jason2"))
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "rigid bodies: CameraRig, Jason2" in r.stderr
     assert "Traceback" not in r.stderr
     assert not (mini_copy / "00" / "poses.csv").exists()  # nothing half-written
@@ -279,11 +281,11 @@ def test_ingest_bad_input(mini_copy, tmp_path):
     doc = yaml.safe_load(board.read_text())
     doc["markers"] = {k: [1000 * v for v in xyz] for k, xyz in doc["markers"].items()}
     board.write_text(yaml.safe_dump(doc))
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "units" in r.stderr
     shutil.rmtree(mini_copy / "calib.yaml", ignore_errors=True)
     (mini_copy / "calib.yaml").unlink()
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit calibrate" in r.stderr
 
 
@@ -295,7 +297,7 @@ def test_mocap_that_misses_frames_or_the_capture_is_named(mini_copy):
     mocap = mini_copy / "03" / "mocap.csv"
     lines = mocap.read_text().splitlines(keepends=True)
     mocap.write_text("".join(lines[:len(lines) // 3]))
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 0, r.stderr
     assert f"{mocap}: the mocap covers" in r.stderr and "visible frames fall outside" in r.stderr
     track = read_poses(mini_copy / "03" / "poses.csv")
@@ -304,19 +306,20 @@ def test_mocap_that_misses_frames_or_the_capture_is_named(mini_copy):
     assert not track.valid[t_mocap > last].any() and track.valid[t_mocap < last - 0.1].mean() > 0.5
     for s in ("00", "01", "02", "03"):
         (mini_copy / s / "poses.csv").unlink()
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q", "--time-offset", "30"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q", "--time-offset",
+                 "30"])
     assert r.returncode == 2 and "calib/mocap.csv: only 0 of the" in r.stderr
     assert "wrong --time-offset" in r.stderr and "Traceback" not in r.stderr
     blank = np.zeros_like(cv2.imread(str(next((mini_copy / "calib" / "rgb").glob("*.png")))))
     for f in (mini_copy / "calib" / "rgb").glob("*.png"):
         cv2.imwrite(str(f), blank)
-    r = run_cli(["labkit.cli", "ingest", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "the board was found in only 0 visible frames" in r.stderr
     assert not list(mini_copy.glob("*/poses.csv"))
 
 
 def test_mocap_info_cli():
-    r = run_cli(["labkit.cli", "mocap", "info", str(REAL)])
+    r = run_cli(["labkit.apps.cli", "mocap", "info", str(REAL)])
     assert r.returncode == 0
     assert "rigid body Left: 4 markers" in r.stdout and "120 Hz" in r.stdout
 
@@ -325,7 +328,7 @@ def test_mocap_info_cli():
 def test_euler_exports_read_as_intrinsic_rotations(tmp_path, order):
     """Euler columns hold the angles about X, Y, Z (degrees); the rotation applies them
     intrinsically in the stated order: R = R_a1(t1) R_a2(t2) R_a3(t3), built here by hand."""
-    from labkit.motive import RigidBodyTrack, write_motive_csv
+    from labkit.mocap.motive import RigidBodyTrack, write_motive_csv
 
     def axis_rot(axis, deg):
         v = np.zeros(3)
@@ -351,7 +354,7 @@ def test_euler_exports_read_as_intrinsic_rotations(tmp_path, order):
     # Euler columns under a quaternion header are refused, naming the rigid body.
     text = path.read_text().replace(f"Rotation Type,{order}", "Rotation Type,Quaternion")
     path.write_text(text)
-    with pytest.raises(LabkitError, match="Jason1"):
+    with pytest.raises(LabError, match="Jason1"):
         read_motive_csv(path)
 
 
@@ -360,17 +363,18 @@ def test_clock_drift_is_simulated_and_fitted(tmp_path):
     capture: ingest without --fit-drift is off by milliseconds; with it, the drift and the
     offset come back and the sequences' poses get better."""
     from labkit import sim
-    from labkit.ingest import IngestOptions, ingest
-    from labkit.synth import synthesize
+    from labkit.core.options import RunOptions
+    from labkit.mocap.ingest import IngestOptions, ingest
+    from labkit.sim.synth import SynthOptions, synthesize
 
     preset = sim.Preset("drift", 0.5, 10.0, 0.05, 12.0, max_seconds=2.0)
-    ds = synthesize(tmp_path, preset=preset, seed=5, workers=2, progress=False,
-                    clock_drift_ppm=400)
+    ds = synthesize(tmp_path, SynthOptions(preset=preset, seed=5, clock_drift_ppm=400),
+                    run=RunOptions(workers=2, progress=False)).dataset
     assert read_calib(ds / "truth" / "calib.yaml").time_drift == pytest.approx(400e-6)
     scores = {}
     for fit in (False, True):
         _truth_intrinsics(ds)
-        report = ingest(ds, IngestOptions(progress=False, fit_drift=fit))
+        report = ingest(ds, options=IngestOptions(fit_drift=fit), run=RunOptions(progress=False))
         scores[fit] = score(ds)
     assert scores[False]["sync"]["time_offset_err_ms"] > 1.0
     assert scores[True]["sync"]["time_offset_err_ms"] < 1.0

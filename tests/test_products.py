@@ -6,12 +6,21 @@ import cv2
 import numpy as np
 import pytest
 
-from labkit import geometry as geo
-from labkit.align import align_dataset, depth_points, maps_from_points, pixel_rays, plane_points
-from labkit.dataset import read_calib, read_poses
-from labkit.mask import mask_dataset
-from labkit.score import score
+from labkit.core import geometry as geo
+from labkit.core.dataset import read_calib, read_poses
+from labkit.core.options import RunOptions
+from labkit.imaging.align import (
+    AlignOptions,
+    align_dataset,
+    depth_points,
+    maps_from_points,
+    plane_points,
+)
+from labkit.imaging.mask import MaskOptions, mask_dataset
+from labkit.sim.score import score
 from tests.conftest import run_cli
+
+QUIET = RunOptions(progress=False)
 
 
 def _with_truth_products(ds):
@@ -23,9 +32,9 @@ def _with_truth_products(ds):
 
 def test_align_and_mask_with_truth_poses(mini_copy):
     _with_truth_products(mini_copy)
-    rep = align_dataset(mini_copy, progress=False)
+    rep = align_dataset(mini_copy, run=QUIET)
     assert all(r["mode"] == "depth" for r in rep.values())
-    mask_dataset(mini_copy, progress=False)
+    mask_dataset(mini_copy, run=QUIET)
     s = score(mini_copy)
     for seq in ("00", "01", "02", "03"):
         assert s["align"][seq]["err_px_median"] <= 0.5
@@ -46,7 +55,7 @@ def test_depth_mode_beats_plane_at_close_range(mini):
     truth = read_calib(mini / "truth" / "calib.yaml")
     p_rgb = read_poses(mini / "truth" / "01" / "poses.csv")
     p_lwir = read_poses(mini / "truth" / "01" / "poses_lwir.csv")
-    rays = pixel_rays(truth.rgb)
+    rays = truth.rgb.pixel_rays()
     errs = {"depth": [], "plane": []}
     for i in (0, 20, 39):
         depth = cv2.imread(str(mini / "truth" / "01" / "depth" / f"{i:06d}.png"),
@@ -64,19 +73,19 @@ def test_depth_mode_beats_plane_at_close_range(mini):
 
 
 def test_bad_input(mini_copy):
-    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit calibrate" in r.stderr  # no calib.yaml yet
     _with_truth_products(mini_copy)
-    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "-q"])
+    r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit align" in r.stderr
     (mini_copy / "03" / "poses.csv").unlink()
-    r = run_cli(["labkit.cli", "align", "--data", str(mini_copy), "--seq", "03", "-q",
+    r = run_cli(["labkit.apps.cli", "align", "--data", str(mini_copy), "--seq", "03", "-q",
                  "--mode", "depth"])
     assert r.returncode == 2 and "labkit ingest" in r.stderr
     assert not (mini_copy / "03" / "lwir_aligned").exists()
-    r = run_cli(["labkit.cli", "align", "--data", str(mini_copy), "--seq", "01", "-q"])
+    r = run_cli(["labkit.apps.cli", "align", "--data", str(mini_copy), "--seq", "01", "-q"])
     assert r.returncode == 0, r.stderr
-    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "--seq", "01", "-q",
+    r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "--seq", "01", "-q",
                  "--cad-units", "mm"])
     assert r.returncode == 2 and "never overlaps" in r.stderr and "Traceback" not in r.stderr
     assert not (mini_copy / "01" / "mask").exists()
@@ -85,7 +94,8 @@ def test_bad_input(mini_copy):
 @pytest.mark.parametrize("mode", ["plane", "infinity"])
 def test_plane_and_infinity_modes_need_no_poses(mini_copy, mode):
     shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
-    rep = align_dataset(mini_copy, ["00"], mode=mode, distance=3.8, progress=False)
+    rep = align_dataset(mini_copy, options=AlignOptions(mode=mode, distance=3.8),
+                        run=RunOptions(seqs=["00"], progress=False))
     assert rep["00"]["mode"] == mode
     assert len(list((mini_copy / "00" / "lwir_aligned").glob("*.png"))) == 40
 
@@ -93,8 +103,8 @@ def test_plane_and_infinity_modes_need_no_poses(mini_copy, mode):
 def _offset_poses(ds, x, seqs):
     """Apply one 6-DoF correction x (rad, m; visible camera frame) to the poses of both
     cameras: a mocap error the way a hand-eye or T_body_cad error makes it."""
-    from labkit.dataset import write_poses
-    from labkit.refine import apply_correction
+    from labkit.core.dataset import write_poses
+    from labkit.imaging.refine import apply_correction
 
     calib = read_calib(ds / "calib.yaml")
     rgb_from_lwir = geo.invert_transform(calib.T_lwir_rgb)
@@ -110,23 +120,25 @@ def _offset_poses(ds, x, seqs):
 def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     seqs = ["00", "01"]  # 3.8 m and 1.1 m
     _with_truth_products(mini_copy)
-    align_dataset(mini_copy, seqs, progress=False)
-    rep = mask_dataset(mini_copy, seqs=seqs, progress=False, refine=True)
+    align_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
+    rep = mask_dataset(mini_copy, options=MaskOptions(refine=True),
+                       run=RunOptions(seqs=seqs, progress=False))
     s = score(mini_copy)
     for seq in seqs:  # true poses: the images show no error, so nothing moves
         assert rep[seq]["refine"]["refined_frames"] == rep[seq]["masked"]
         assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
         assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
     _offset_poses(mini_copy, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
-    mask_dataset(mini_copy, seqs=seqs, progress=False)
+    mask_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
     before = score(mini_copy)
-    r = run_cli(["labkit.cli", "mask", "--data", str(mini_copy), "--seq", "01", "--refine",
+    r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "--seq", "01", "--refine",
                  "-q"])
     assert r.returncode == 0, r.stderr
     assert "01: refine accepted" in r.stdout
     assert (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
     assert (mini_copy / "01" / "mask" / "refine.csv").read_text().startswith("frame,accepted")
-    mask_dataset(mini_copy, seqs=["00"], progress=False, refine=True)
+    mask_dataset(mini_copy, options=MaskOptions(refine=True),
+                 run=RunOptions(seqs=["00"], progress=False))
     after = score(mini_copy)
     for seq in seqs:
         b, a = before["poses"][seq], after["poses_refined"][seq]
@@ -137,8 +149,8 @@ def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
 
 
 def test_pooling_and_shrinking_of_corrections():
-    from labkit.camera import Camera
-    from labkit.refine import outline_shift_px, pool_corrections, shrink
+    from labkit.core.camera import Camera
+    from labkit.imaging.refine import outline_shift_px, pool_corrections, shrink
 
     x = np.zeros((7, 6))
     x[:, 3] = 0.01

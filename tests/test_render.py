@@ -5,10 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.errors import LabkitError
-from labkit.render import Renderer, look_at
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.errors import LabError
+from labkit.core.geometry import look_at
+from labkit.render import Renderer
 
 STRONG = Camera(744, 490, [[800, 0, 371.3], [0, 805, 244.7], [0, 0, 1]],
                 [-0.28, 0.12, 0.001, -0.0005, -0.02])
@@ -85,7 +86,7 @@ def test_nan_pose_is_refused(jason1):
     T[0, 3] = np.nan
     with Renderer(STRONG) as r:
         r.add_object("target", jason1)
-        with pytest.raises(LabkitError, match="finite"):
+        with pytest.raises(LabError, match="finite"):
             r.render({"target": T})
 
 

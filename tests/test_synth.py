@@ -6,12 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from labkit import geometry as geo
-from labkit.cad import load_cad
-from labkit.dataset import read_calib, read_frames, read_poses, sequences, validate_sequence
-from labkit.motive import read_motive_csv
+from labkit.core import geometry as geo
+from labkit.core.cad import load_cad
+from labkit.core.dataset import read_calib, read_frames, read_poses, sequences, validate_sequence
+from labkit.core.options import RunOptions
+from labkit.mocap.motive import read_motive_csv
 from labkit.render import Renderer
-from labkit.synth import synthesize
+from labkit.sim.synth import SynthOptions, synthesize
 
 
 def _digest(root):
@@ -37,7 +38,8 @@ def test_layout_and_frame_counts(mini):
 
 
 def test_same_seed_same_bytes_whatever_the_workers(mini, tmp_path):
-    again = synthesize(tmp_path, preset="mini", seed=3, workers=1, progress=False)
+    again = synthesize(tmp_path, SynthOptions(preset="mini", seed=3),
+                       run=RunOptions(workers=1, progress=False)).dataset
     assert _digest(again) == _digest(mini)
 
 
@@ -116,8 +118,8 @@ def test_heated_bus_is_warmer_than_the_room_in_lwir(mini):
 def test_score_reports_missing_then_exact_and_perturbed_products(mini, tmp_path):
     import shutil
 
-    from labkit.dataset import write_calib
-    from labkit.score import score
+    from labkit.core.dataset import write_calib
+    from labkit.sim.score import score
 
     ds = tmp_path / "CITY"
     shutil.copytree(mini / "truth", ds / "truth")

@@ -12,31 +12,32 @@ from pathlib import Path
 
 import numpy as np
 
-from labkit.clitools import configure_logging, run_cli
-from labkit.errors import LabkitError
+from labkit.core.clitools import configure_logging, run_cli
+from labkit.core.errors import LabError
+from labkit.core.options import CadSpec, RunOptions
 
 
 def _parse_floats(text: str, n: int, what: str) -> np.ndarray:
     try:
         vals = np.array([float(v) for v in text.split(",")])
     except ValueError:
-        raise LabkitError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
+        raise LabError(f"{what}: expected {n} comma-separated numbers, got {text!r}") from None
     if vals.size != n:
-        raise LabkitError(f"{what}: expected {n} comma-separated numbers, got {vals.size}")
+        raise LabError(f"{what}: expected {n} comma-separated numbers, got {vals.size}")
     if not np.isfinite(vals).all():
-        raise LabkitError(f"{what}: values must be finite, got {text!r}")
+        raise LabError(f"{what}: values must be finite, got {text!r}")
     return vals
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
-    from labkit import geometry as geo
-    from labkit.cad import load_cad
-    from labkit.camera import Camera
-    from labkit.dataset import read_calib
-    from labkit.fileio import write_image
-    from labkit.render import Light, Renderer, look_at
+    from labkit.core import geometry as geo
+    from labkit.core.cad import load_cad
+    from labkit.core.camera import Camera
+    from labkit.core.dataset import read_calib
+    from labkit.core.fileio import write_image
+    from labkit.render import Light, Renderer
 
     model = load_cad(args.cad, units=args.cad_units)
     if args.calib:
@@ -48,14 +49,14 @@ def cmd_render(args: argparse.Namespace) -> int:
     if args.pose:
         v = _parse_floats(args.pose, 7, "--pose tx,ty,tz,qw,qx,qy,qz")
         if abs(np.linalg.norm(v[3:]) - 1) > 1e-3:
-            raise LabkitError(f"--pose: quaternion norm {np.linalg.norm(v[3:]):.4f} is not 1")
+            raise LabError(f"--pose: quaternion norm {np.linalg.norm(v[3:]):.4f} is not 1")
         T_ct = geo.pose_to_transform(v[:3], v[3:])
     else:
         centre = model.bounds.mean(0)
         az, el = np.radians(args.azimuth), np.radians(args.elevation)
         eye = centre + args.distance * np.array([np.cos(el) * np.sin(az),
                                                  -np.cos(el) * np.cos(az), np.sin(el)])
-        T_ct = look_at(eye, centre)
+        T_ct = geo.look_at(eye, centre)
     with Renderer(camera, supersample=2.0) as renderer:
         renderer.add_object("target", model)
         key = geo.make_transform(geo.axis_angle_to_matrix(np.array([-0.5, -0.6, 0.0])),
@@ -63,7 +64,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         renderer.set_lights([Light("directional", key, intensity=4.0)])
         out = renderer.render({"target": T_ct}, colour=True)
     if not out.mask.any():
-        raise LabkitError(f"{model.path}: the model is not in view at this pose "
+        raise LabError(f"{model.path}: the model is not in view at this pose "
                           "(check --cad-units and the pose)")
     write_image(args.out, cv2.cvtColor(out.colour, cv2.COLOR_RGB2BGR))
     print(f"wrote {args.out} ({camera.width}x{camera.height}, "
@@ -71,118 +72,87 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> RunOptions:
+    """The RunOptions of the flags every dataset command shares."""
+    seq = getattr(args, "seq", None)
+    return RunOptions(seqs=[seq] if seq else None, workers=getattr(args, "workers", None),
+                      progress=not args.quiet)
+
+
+def _cad(args: argparse.Namespace) -> CadSpec:
+    return CadSpec(args.cad, args.cad_units)
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from labkit import sim
-    from labkit.synth import synthesize
+    from labkit.sim import PRESETS
+    from labkit.sim.synth import SynthOptions, synthesize
 
-    preset = sim.PRESETS[args.preset]
+    preset = PRESETS[args.preset]
     if args.calib_seconds is not None:
         if not 2.0 <= args.calib_seconds <= 600.0:
-            raise LabkitError(f"--calib-seconds {args.calib_seconds:g}: give 2 to 600 s")
+            raise LabError(f"--calib-seconds {args.calib_seconds:g}: give 2 to 600 s")
         preset = dataclasses.replace(preset, calib_seconds=args.calib_seconds)
-    path = synthesize(args.out, preset=preset, seed=args.seed, name=args.name,
-                      workers=args.workers, progress=not args.quiet,
-                      supersample=args.supersample,
-                      calib_supersample=args.calib_supersample, eclipse_from=args.eclipse_from,
-                      clock_drift_ppm=args.clock_drift, board=args.board)
-    print(f"wrote {path} (preset {args.preset}, seed {args.seed}); "
-          f"preview: {path / 'reports' / 'synth_preview.png'}")
+    options = SynthOptions(preset=preset, seed=args.seed, name=args.name,
+                           supersample=args.supersample,
+                           calib_supersample=args.calib_supersample,
+                           eclipse_from=args.eclipse_from, clock_drift_ppm=args.clock_drift,
+                           board=args.board)
+    print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
 
 def cmd_score(args: argparse.Namespace) -> int:
-    from labkit.fileio import write_json
-    from labkit.score import format_table, score
+    from labkit.sim.score import score
 
     result = score(args.data)
-    print(format_table(result))
+    print(result.summary())
     if args.json:
-        write_json(args.json, result)
+        result.write(args.json)
     return 0
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from calib import pipeline
 
-    progress = not args.quiet
-    if args.export and not args.data:
-        raise LabkitError("--export works in dataset mode (--data)")
+    options = pipeline.CalibrateOptions(rational=args.rational, stride=args.stride,
+                                        max_views=args.max_views)
     if args.data:
         if args.cam0 or args.cam1 or args.target:
-            raise LabkitError("--data (dataset mode) takes no --cam0/--cam1/--target")
-        report = pipeline.calibrate_dataset(args.data, rational=args.rational,
-                                            stride=args.stride,
-                                            max_views=args.max_views or pipeline.MAX_VIEWS,
-                                            workers=args.workers,
-                                            progress=progress)
-        out = args.data / "calib.yaml"
-        for name in ("rgb", "lwir"):
-            r = report[name]
-            print(f"{name}: RMS {r['rms_px']:.3f} px over {len(r['per_view_rms_px'])} views "
-                  f"({len(r['rejected_views'])} rejected), fx {r['K'][0][0]:.2f} "
-                  f"+- {r['std']['fx']:.2f}")
-        sx, sy = report["rgb"]["lateral_std_mm_per_m"]
-        print(f"rgb: principal point +- {report['rgb']['std']['cx']:.2f}, "
-              f"{report['rgb']['std']['cy']:.2f} px, so poses 4 m away are uncertain by "
-              f"+- {4 * sx:.2f}, {4 * sy:.2f} mm sideways (more close, tilted views narrow it)")
-        st = report["stereo"]
-        print(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS {st['rms_px']:.3f} px "
-              f"({st['method']})")
+            raise LabError("--data (dataset mode) takes no --cam0/--cam1/--target")
+        report = pipeline.calibrate_dataset(args.data, options=options, run=_run(args))
     else:
+        if args.export:
+            raise LabError("--export works in dataset mode (--data)")
         if not (args.cam0 and args.target and args.out):
-            raise LabkitError("generic mode needs --cam0 GLOB --target SPEC --out FILE "
-                              "(or --data DATASET)")
-        report = pipeline.calibrate_generic(args.cam0, args.target, args.out, args.cam1,
-                                            rational=args.rational,
+            raise LabError("generic mode needs --cam0 GLOB --target SPEC --out FILE "
+                           "(or --data DATASET)")
+        report = pipeline.calibrate_generic(args.cam0, args.target, args.out, cam1=args.cam1,
                                             thermal=(args.thermal0, args.thermal1),
-                                            workers=args.workers, progress=progress)
-        out = args.out
-        for name in ("cam0", "cam1"):
-            if name in report:
-                print(f"{name}: RMS {report[name]['rms_px']:.3f} px over "
-                      f"{len(report[name]['per_view_rms_px'])} views")
-        if "stereo" in report:
-            print(f"stereo: |T| {report['stereo']['baseline']:.4f}, RMS "
-                  f"{report['stereo']['rms_px']:.3f} px")
+                                            options=options, run=_run(args))
+    print(report.summary())
     if args.export:
         from calib.export import export
-        from labkit.dataset import read_calib
+        from labkit.core.dataset import read_calib
 
-        for p in export(read_calib(out), args.export, out.parent / "reports" / "calib"):
+        for p in export(read_calib(report.out), args.export,
+                        report.out.parent / "reports" / "calib"):
             print(f"wrote {p}")
-    print(f"wrote {out}")
     return 0
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
-    from labkit.ingest import IngestOptions, ingest
+    from labkit.mocap.ingest import IngestOptions, ingest
 
-    opts = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
-                         fit_drift=args.fit_drift,
-                         export_tum=args.export == "tum",
-                         sequences=[args.seq] if args.seq else None, workers=args.workers,
-                         progress=not args.quiet)
-    r = ingest(args.data, opts)
-    std = r["time_offset_std_s"]
-    print(f"time offset (mocap - camera): {1000 * r['time_offset_s']:.2f} ms"
-          + (f" +- {1000 * std:.2f} ms" if std == std else " (given)")
-          + f"; hand-eye RMS {r['sync_rms_px']:.3f} px over {r['sync_views']} board views")
-    if args.fit_drift:
-        print(f"clock drift: {r['time_drift_ppm']:.1f} +- {r['time_drift_std_ppm']:.1f} ppm")
-    if "cv2_hand_eye_difference" in r:
-        d = r["cv2_hand_eye_difference"]
-        print(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
-              f"{d['rot_deg']:.3f} deg")
-    for s, v in r["sequences"].items():
-        print(f"{s}: {v['frames']} frames, {v['invalid_frames']} invalid "
-              f"-> {args.data / s / 'poses.csv'}")
+    options = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
+                            fit_drift=args.fit_drift, export_tum=args.export == "tum")
+    print(ingest(args.data, options=options, run=_run(args)).summary())
     return 0
 
 
 def cmd_mocap_info(args: argparse.Namespace) -> int:
-    from labkit.motive import read_motive_csv
+    from labkit.mocap.motive import read_motive_csv
 
     take = read_motive_csv(args.file)
     h = take.header
@@ -201,31 +171,20 @@ def cmd_mocap_info(args: argparse.Namespace) -> int:
 
 
 def cmd_align(args: argparse.Namespace) -> int:
-    from labkit.align import align_dataset
+    from labkit.imaging.align import AlignOptions, align_dataset
 
-    rep = align_dataset(args.data, [args.seq] if args.seq else None, args.mode, args.distance,
-                        args.cad, args.cad_units, args.workers, not args.quiet)
-    for s, r in rep.items():
-        mi = r["mutual_information_mean"]
-        print(f"{s}: {r['frames']} frames aligned ({r['mode']}), mutual information "
-              f"{'n/a' if mi is None else f'{mi:.3f}'} -> {args.data / s / 'lwir_aligned'}")
+    options = AlignOptions(mode=args.mode, distance=args.distance, cad=_cad(args))
+    print(align_dataset(args.data, options=options, run=_run(args)).summary())
     return 0
 
 
 def cmd_mask(args: argparse.Namespace) -> int:
-    from labkit.mask import mask_dataset
+    from labkit.imaging.mask import MaskOptions, mask_dataset
 
-    rep = mask_dataset(args.data, args.cad, args.cad_units, [args.seq] if args.seq else None,
-                       args.dilate, args.workers, not args.quiet, args.refine)
-    for s, r in rep.items():
-        print(f"{s}: {r['masked']} frames masked, {r['skipped']} skipped (invalid pose) "
-              f"-> {args.data / s / 'masked'}")
-        if "refine" in r:
-            f = r["refine"]
-            print(f"{s}: refine accepted {f['accepted_frames']}/{f['refined_frames']} sampled "
-                  f"frames, changed {f['changed_frames']}/{f['valid_frames']} poses (mean "
-                  f"{f['pose_change_mm_mean']:.2f} mm, {f['pose_change_deg_mean']:.3f} deg) "
-                  f"-> {args.data / s / 'poses_refined.csv'}")
+    if args.dilate < 0:
+        raise LabError(f"--dilate {args.dilate}: give 0 or more pixels")
+    options = MaskOptions(dilate=args.dilate, refine=args.refine, cad=_cad(args))
+    print(mask_dataset(args.data, options=options, run=_run(args)).summary())
     return 0
 
 
@@ -389,9 +348,8 @@ def _main(argv: Sequence[str] | None) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from calib import CalibError
 
-    return run_cli("labkit", _main, argv, errors=(LabkitError, CalibError))
+    return run_cli("labkit", _main, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Generate the Jason-1 1:4 laboratory mock-up (``jason1.obj`` + ``.mtl``, keypoints, markers).
 
-Run ``python -m labkit.cadgen --out labkit/data/cad`` to regenerate the shipped files; the
+Run ``python -m labkit.sim.cadgen --out labkit/data/cad`` to regenerate the shipped files; the
 output is deterministic, so a diff shows any change.
 
 Real Jason-1 dimensions used (then divided by 4):

@@ -12,7 +12,7 @@ import argparse
 import time
 from pathlib import Path
 
-from labkit.cli import main as labkit_main
+from labkit.apps.cli import main as labkit_main
 
 TRAIN = "00,01,02"
 TEST = "03"
@@ -27,7 +27,7 @@ def _newer(outputs: list[Path], inputs: list[Path]) -> bool:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m labkit.demo", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m labkit.apps.demo", description=__doc__)
     ap.add_argument("--data-root", type=Path, default=Path("data"))
     ap.add_argument("--results", type=Path, default=Path("results/demo"))
     ap.add_argument("--runs", type=Path, default=Path("runs"))

@@ -36,10 +36,13 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.errors import LabkitError
-from labkit.fileio import read_image
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.errors import LabError
+from labkit.core.fileio import read_image
+from labkit.core.options import CadSpec, RunOptions
+from labkit.core.parallel import run_frames
+from labkit.sim.score import transform_errors
 
 
 @dataclass(frozen=True)
@@ -337,10 +340,9 @@ _W: dict = {}
 
 
 def _init(cfg: dict) -> None:
-    from labkit.cad import load_cad
     from labkit.render import Renderer
 
-    cad = load_cad(cfg["cad"], cfg["cad_units"])
+    cad = cfg["cad"].load()
     renderers = [Renderer(cfg["rgb"]), Renderer(cfg["lwir"])]
     for r in renderers:
         r.add_object("target", cad)
@@ -359,7 +361,7 @@ def _refine_frame(task: dict) -> dict:
                                 (task["lwir"], cfg["lwir"], cv2.IMREAD_UNCHANGED)):
         img = read_image(path, flags)
         if img.shape[:2] != (camera.height, camera.width):
-            raise LabkitError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, calib.yaml "
+            raise LabError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, calib.yaml "
                               f"says {camera.width}x{camera.height}")
         images.append(img)
     T_lwir_rgb = cfg["T_lwir_rgb"]
@@ -388,9 +390,9 @@ class RefinedTrack:
     samples: list
 
 
-def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
-                 cad_units: str = "m", config: RefineConfig | None = None,
-                 workers: int | None = None, progress: bool = True) -> RefinedTrack:
+def refine_track(seq: Path, frames, poses, poses_lwir, calib, *, cad: CadSpec,
+                 config: RefineConfig | None = None, run: RunOptions | None = None
+                 ) -> RefinedTrack:
     """Refine one sequence's mocap poses against its raw images.
 
     frames: its frames.csv table; poses, poses_lwir: its PoseTrack of each camera; calib:
@@ -401,11 +403,7 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
     edge distance before / after on the accepted frames (px), the frames changed, and the
     pose change (mm, deg: mean, max).
     """
-    from labkit.cad import load_cad
-    from labkit.parallel import run_frames
-    from labkit.score import transform_errors
-
-    config = config or RefineConfig()
+    config, run = config or RefineConfig(), run or RunOptions()
     ok = poses.valid & poses_lwir.valid
     valid = np.flatnonzero(ok)
     sampled = valid[np.unique(np.linspace(0, len(valid) - 1, min(config.samples, len(valid)))
@@ -414,13 +412,13 @@ def refine_track(seq: Path, frames, poses, poses_lwir, calib, cad_path: str,
               "lwir": str(seq / frames.lwir_file[r]), "T_rgb": poses.T_ct[r],
               "T_lwir": poses_lwir.T_ct[r]} for r in sampled]
     cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
-           "cad": cad_path, "cad_units": cad_units, "config": config}
-    results = run_frames(_init, _refine_frame, tasks, cfg, workers, f"refine {seq.name}",
-                         progress=progress, close=_close)
+           "cad": cad, "config": config}
+    results = run_frames(_init, _refine_frame, tasks, cfg, run.workers, f"refine {seq.name}",
+                         progress=run.progress, close=_close)
     x = np.array([r["x"] if r["evidence"] else np.full(6, np.nan) for r in results]
                  ).reshape(-1, 6)
     pooled = pool_corrections(sampled, x, len(poses), config.window)
-    mesh = load_cad(cad_path, cad_units).mesh
+    mesh = cad.load().mesh
     points = mesh.vertices[np.linspace(0, len(mesh.vertices) - 1, 200).round().astype(int)]
     T_rgb, T_lwir = poses.T_ct.copy(), poses_lwir.T_ct.copy()
     R_inv = geo.invert_transform(calib.T_lwir_rgb)

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labkit.errors import LabkitError
+from labkit.core.errors import LabError
 
 
 @contextlib.contextmanager
@@ -84,7 +84,7 @@ def write_image(path: str | Path, image: np.ndarray, atomic: bool = True) -> Non
     path = Path(path)
     ok, buf = cv2.imencode(path.suffix or ".png", image)
     if not ok:
-        raise LabkitError(f"{path}: could not encode a {image.dtype} {image.shape} image")
+        raise LabError(f"{path}: could not encode a {image.dtype} {image.shape} image")
     if atomic:
         with atomic_path(path) as tmp:
             tmp.write_bytes(buf.tobytes())
@@ -93,13 +93,13 @@ def write_image(path: str | Path, image: np.ndarray, atomic: bool = True) -> Non
 
 
 def read_image(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
-    """Read an image or raise LabkitError naming the file (missing, unreadable, corrupt)."""
+    """Read an image or raise LabError naming the file (missing, unreadable, corrupt)."""
     path = Path(path)
     try:
         data = np.fromfile(path, dtype=np.uint8)
     except OSError as e:
-        raise LabkitError(f"{path}: cannot read image ({e.strerror})") from None
+        raise LabError(f"{path}: cannot read image ({e.strerror})") from None
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
-        raise LabkitError(f"{path}: not a readable image (empty or corrupt file)")
+        raise LabError(f"{path}: not a readable image (empty or corrupt file)")
     return image

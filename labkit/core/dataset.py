@@ -16,10 +16,10 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.errors import LabkitError
-from labkit.fileio import atomic_path
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_path
 
 FRAMES_COLUMNS = ["frame", "t_rgb", "t_lwir", "rgb_file", "lwir_file"]
 POSES_COLUMNS = ["frame", "t", "tx", "ty", "tz", "qw", "qx", "qy", "qz", "valid"]
@@ -39,15 +39,15 @@ def resolve_sequence(spec: str, root: str | Path | None = None) -> tuple[Path, s
     """``'CITY/03'`` -> (dataset folder, sequence name).  Raises if either is missing."""
     parts = Path(spec).parts
     if len(parts) < 2:
-        raise LabkitError(f"sequence {spec!r}: expected DATASET/SEQ, e.g. CITY/03")
+        raise LabError(f"sequence {spec!r}: expected DATASET/SEQ, e.g. CITY/03")
     dataset = data_root(root).joinpath(*parts[:-1])
     seq = parts[-1]
     if not dataset.is_dir():
-        raise LabkitError(f"{dataset}: no such dataset folder (data root {data_root(root)}; "
+        raise LabError(f"{dataset}: no such dataset folder (data root {data_root(root)}; "
                           "set --data-root or LABKIT_DATA)")
     if not (dataset / seq).is_dir():
         have = ", ".join(sequences(dataset)) or "none"
-        raise LabkitError(f"{dataset / seq}: no such sequence (sequences here: {have})")
+        raise LabError(f"{dataset / seq}: no such sequence (sequences here: {have})")
     return dataset, seq
 
 
@@ -65,14 +65,14 @@ def sequences(dataset: str | Path) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
     if not path.is_file():
-        raise LabkitError(f"{path}: file not found")
+        raise LabError(f"{path}: file not found")
     try:
         df = pd.read_csv(path)
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
-        raise LabkitError(f"{path}: not a readable CSV ({e})") from None
+        raise LabError(f"{path}: not a readable CSV ({e})") from None
     missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise LabkitError(f"{path}: missing column(s) {', '.join(missing)}; expected "
+        raise LabError(f"{path}: missing column(s) {', '.join(missing)}; expected "
                           f"{','.join(columns)}")
     return df
 
@@ -85,11 +85,11 @@ def read_frames(path: str | Path) -> pd.DataFrame:
         vals = pd.to_numeric(df[col], errors="coerce")
         bad = np.flatnonzero(~np.isfinite(vals.to_numpy(np.float64)))
         if bad.size:
-            raise LabkitError(f"{path}: row {bad[0] + 2}: column {col} is not a finite number")
+            raise LabError(f"{path}: row {bad[0] + 2}: column {col} is not a finite number")
         df[col] = vals
     df["frame"] = df["frame"].astype(np.int64)
     if not df["frame"].is_monotonic_increasing or df["frame"].duplicated().any():
-        raise LabkitError(f"{path}: frame indices must be unique and increasing")
+        raise LabError(f"{path}: frame indices must be unique and increasing")
     return df
 
 
@@ -102,22 +102,22 @@ def write_frames(path: str | Path, frames: pd.DataFrame) -> None:
 def validate_sequence(seq_dir: str | Path, check_images: bool = True) -> pd.DataFrame:
     """Check a sequence folder: frames.csv readable, every listed image present.
 
-    Returns the frames table.  Raises LabkitError naming the first problem.
+    Returns the frames table.  Raises LabError naming the first problem.
     """
     seq_dir = Path(seq_dir)
     if not seq_dir.is_dir():
-        raise LabkitError(f"{seq_dir}: sequence folder not found")
+        raise LabError(f"{seq_dir}: sequence folder not found")
     frames = read_frames(seq_dir / "frames.csv")
     if check_images:
         for mod in MODALITIES:
             folder = seq_dir / mod
             if not folder.is_dir():
-                raise LabkitError(f"{folder}: image folder not found")
+                raise LabError(f"{folder}: image folder not found")
             on_disk = {p.name for p in folder.glob("*.png")}
             listed = frames[f"{mod}_file"].map(lambda s: Path(str(s)).name)
             missing = [f for f in listed if f not in on_disk]
             if missing:
-                raise LabkitError(f"{folder}: {len(missing)} image(s) listed in frames.csv are "
+                raise LabError(f"{folder}: {len(missing)} image(s) listed in frames.csv are "
                                   f"missing, first {missing[0]} ({len(on_disk)} on disk, "
                                   f"{len(frames)} listed)")
     return frames
@@ -150,17 +150,17 @@ def read_poses(path: str | Path) -> PoseTrack:
     try:
         arr = df[POSES_COLUMNS].to_numpy(np.float64)
     except ValueError:
-        raise LabkitError(f"{path}: non-numeric values in pose columns") from None
+        raise LabError(f"{path}: non-numeric values in pose columns") from None
     valid = arr[:, 9] == 1
     vals = arr[:, 1:9]
     bad = np.flatnonzero(valid & ~np.isfinite(vals).all(1))
     if bad.size:
-        raise LabkitError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}) is valid "
+        raise LabError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}) is valid "
                           "but has NaN; mark it valid=0 or fix it")
     norms = np.linalg.norm(vals[:, 4:8], axis=1)
     bad = np.flatnonzero(valid & (np.abs(norms - 1) > UNIT_QUAT_TOL))
     if bad.size:
-        raise LabkitError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}): quaternion "
+        raise LabError(f"{path}: row {bad[0] + 2} (frame {int(arr[bad[0], 0])}): quaternion "
                           f"norm {norms[bad[0]]:.4f} is not 1")
     T = np.full((len(arr), 4, 4), np.nan)
     ok = np.isfinite(vals).all(1) & (norms > 0)
@@ -258,45 +258,45 @@ def write_calib(path: str | Path, calib: RigCalibration,
 
 
 def read_calib(path: str | Path) -> RigCalibration:
-    """Read calib.yaml; raises LabkitError naming the file and the missing or bad entry."""
+    """Read calib.yaml; raises LabError naming the file and the missing or bad entry."""
     path = Path(path)
     if not path.is_file():
-        raise LabkitError(f"{path}: file not found (run `labkit calibrate` to make it)")
+        raise LabError(f"{path}: file not found (run `labkit calibrate` to make it)")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except cv2.error as e:
-        raise LabkitError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
+        raise LabError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
     if not fs.isOpened():
-        raise LabkitError(f"{path}: cannot open as OpenCV YAML")
+        raise LabError(f"{path}: cannot open as OpenCV YAML")
 
     def mat(node, key, shape=None, required=True):
         n = node.getNode(key)
         if n.empty():
             if required:
-                raise LabkitError(f"{path}: missing entry {node.name()}.{key}")
+                raise LabError(f"{path}: missing entry {node.name()}.{key}")
             return None
         m = n.mat() if n.isMap() else np.array(n.real())
         if m is None or (shape is not None and m.size != int(np.prod(shape))):
-            raise LabkitError(f"{path}: entry {key} must have shape {shape}")
+            raise LabError(f"{path}: entry {key} must have shape {shape}")
         m = np.asarray(m, np.float64).reshape(shape) if shape else float(m)
         if not np.isfinite(m).all():
-            raise LabkitError(f"{path}: entry {key} has NaN or infinity")
+            raise LabError(f"{path}: entry {key} has NaN or infinity")
         return m
 
     cams = {}
     for name in MODALITIES:
         node = fs.getNode(name)
         if node.empty():
-            raise LabkitError(f"{path}: missing camera section '{name}'")
+            raise LabError(f"{path}: missing camera section '{name}'")
         dist = node.getNode("dist").mat()
         if dist is None:
-            raise LabkitError(f"{path}: missing entry {name}.dist")
+            raise LabError(f"{path}: missing entry {name}.dist")
         try:
             cams[name] = Camera(int(node.getNode("width").real()),
                                 int(node.getNode("height").real()),
                                 mat(node, "K", (3, 3)), dist.ravel())
-        except LabkitError as e:
-            raise LabkitError(f"{path}: camera '{name}': {e}") from None
+        except LabError as e:
+            raise LabError(f"{path}: camera '{name}': {e}") from None
     stereo = fs.getNode("stereo")
     calib = RigCalibration(cams["rgb"], cams["lwir"])
     if not stereo.empty():

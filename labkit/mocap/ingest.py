@@ -19,13 +19,21 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from labkit import geometry as geo
-from labkit import mocap as mc
-from labkit.cad import load_cad
-from labkit.dataset import PoseTrack, read_calib, read_frames, sequences, write_calib, write_poses
-from labkit.errors import LabkitError
-from labkit.fileio import write_json
-from labkit.motive import MotiveTake, RigidBodyTrack, read_motive_csv
+from labkit.core import geometry as geo
+from labkit.core.cad import load_cad
+from labkit.core.dataset import (
+    PoseTrack,
+    read_calib,
+    read_frames,
+    write_calib,
+    write_poses,
+)
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_path, write_json
+from labkit.core.options import RunOptions, StepReport
+from labkit.core.trajectory import write_tum
+from labkit.mocap import tracks as mc
+from labkit.mocap.motive import MotiveTake, RigidBodyTrack, read_motive_csv
 
 log = logging.getLogger(__name__)
 
@@ -39,12 +47,13 @@ SYNC_FRAMES = 600
 TARGET_BODY = "Jason1"
 
 
-@dataclass
+@dataclass(frozen=True)
 class IngestOptions:
     """max_gap (s): longest mocap gap interpolated across; smooth_s (s): Savitzky-Golay
     window applied to rigid-body tracks; max_offset (s): coarse search range;
     time_offset: a known offset (s), skipping its estimation; fit_drift: also estimate a
-    linear clock drift, t_mocap = (1 + drift) t_cam + offset (otherwise drift = 0)."""
+    linear clock drift, t_mocap = (1 + drift) t_cam + offset (otherwise drift = 0);
+    export_tum: also write SS/poses.tum and SS/poses_lwir.tum."""
 
     max_gap: float = 0.1
     smooth_s: float = 0.25
@@ -52,9 +61,6 @@ class IngestOptions:
     time_offset: float | None = None
     fit_drift: bool = False
     export_tum: bool = False
-    sequences: list[str] | None = None
-    workers: int | None = None
-    progress: bool = True
 
 
 @dataclass
@@ -75,7 +81,7 @@ class SyncResult:
 
 def _marker_array(body: RigidBodyTrack) -> np.ndarray:
     if not body.markers:
-        raise LabkitError(f"rigid body {body.name!r} has no 'Rigid Body Marker' columns: "
+        raise LabError(f"rigid body {body.name!r} has no 'Rigid Body Marker' columns: "
                           "export them from Motive (Rigid Body Markers: on)")
     return np.stack([body.markers[k] for k in body.markers], axis=1)  # (N, K, 3)
 
@@ -90,9 +96,9 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
     T_M_body = body.T_world_body
     ok = np.flatnonzero(mc.valid_rows(T_M_body) & np.isfinite(pts).all((1, 2)))
     if len(ok) == 0:
-        raise LabkitError(f"rigid body {body.name!r}: no frame with all markers seen")
+        raise LabError(f"rigid body {body.name!r}: no frame with all markers seen")
     if pts.shape[1] < len(model_markers):
-        raise LabkitError(f"{what}: {len(model_markers)} markers in the model but rigid body "
+        raise LabError(f"{what}: {len(model_markers)} markers in the model but rigid body "
                           f"{body.name!r} has {pts.shape[1]}")
     perm = mc.match_markers(model_markers, pts[ok[0]])
     estimates, rms = [], []
@@ -106,14 +112,14 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
     if fit_rms > 0.05 * spread + 0.003:
         ratio = np.linalg.norm(pts[ok[0], perm] - pts[ok[0], perm].mean(0), axis=1).mean() / \
             max(spread, 1e-9)
-        raise LabkitError(f"{what}: the model's markers do not fit rigid body {body.name!r} "
+        raise LabError(f"{what}: the model's markers do not fit rigid body {body.name!r} "
                           f"(RMS {1000 * fit_rms:.1f} mm; the mocap markers are {ratio:.3g}x "
                           "the model's size): check the units of both")
     T, _ = mc.mean_transform(np.stack(estimates))
     return T, fit_rms
 
 
-def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
+def _board_views(dataset: Path, calib, target, frames, run: RunOptions):
     from calib.core import board_pose
     from calib.pipeline import ENOUGH_VIEWS, detect_all, views_from_detections
 
@@ -121,11 +127,11 @@ def _board_views(dataset: Path, calib, target, frames, options: IngestOptions):
     stride = max(1, len(frames) // SYNC_FRAMES)
     idx = np.arange(0, len(frames), stride)
     paths = {str(cap / frames.rgb_file[i]): int(i) for i in idx}
-    det = detect_all(list(paths), target, False, options.workers, "detect board",
-                     options.progress, ENOUGH_VIEWS)
+    det = detect_all(list(paths), target, False, run.workers, "detect board",
+                     run.progress, ENOUGH_VIEWS)
     views = views_from_detections(target, det, paths)
     if len(views) < 6:
-        raise LabkitError(f"{cap}: the board was found in only {len(views)} visible frames "
+        raise LabError(f"{cap}: the board was found in only {len(views)} visible frames "
                           "(at least 6 needed for the time offset and hand-eye)")
     rows = np.array(sorted(views))
     fits = [board_pose(calib.rgb, views[r]) for r in rows]
@@ -142,61 +148,102 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
                t_m: np.ndarray, T_M_rig: np.ndarray, T_M_board: np.ndarray,
                options: IngestOptions) -> SyncResult:
     """Time offset and T_rig_cam from board views (t_cam (V,), camera-frame board poses,
-    detections) against mocap tracks on the mocap clock (t_m)."""
-    coarse, curve = None, None
-    if options.time_offset is None:
-        tc, w_cam = mc.angular_speed(t_cam, T_cam_board)
-        tm, w_m = mc.angular_speed(t_m, T_M_board)
-        # The rig is static during the calibration capture, so the board's angular speed is
-        # the same in both frames.
-        coarse, offs, corr = mc.coarse_time_offset(tc, w_cam, tm, w_m, options.max_offset,
-                                                   0.002)
-        curve = (offs, corr)
-        d0 = coarse
-    else:
-        d0 = options.time_offset
+    detections) against mocap tracks on the mocap clock (t_m): a coarse offset from the
+    board's angular speed, a first hand-eye from the views' robust mean, then one joint
+    least-squares solve of the board corners' reprojection."""
+    coarse, curve = _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options)
+    d0 = coarse if options.time_offset is None else options.time_offset
+    tracks = _SyncTracks(t_cam, t_m, T_M_rig, T_M_board, options.max_gap)
+    X0, keep = _initial_hand_eye(tracks, T_cam_board, d0)
+    tracks.t_cam = t_cam[keep]
+    T_cam_board = T_cam_board[keep]
+    views = [views[i] for i in keep]
+    sol, free = _joint_sync(tracks, views, camera, X0, d0, options)
+    X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
+    d, k = _clock(sol.x, free, d0)
+    r = sol.fun.reshape(-1, 2)
+    dof = max(len(sol.fun) - len(sol.x), 1)
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
+    std = {key: float(np.sqrt(cov[6 + i, 6 + i])) for i, key in enumerate(free)}
+    sizes = np.cumsum([0] + [len(v[0]) for v in views])
+    per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
+                for i in range(len(views))]
+    return SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
+                      float(np.sqrt((r**2).sum(1).mean())), per_view,
+                      _cv2_hand_eye(T_cam_board, *tracks.at(d, k)), curve, len(views),
+                      time_drift=float(k), time_drift_std=std.get("drift", float("nan")))
 
-    def tracks(d, k=0.0):
-        tq = (1 + k) * t_cam + d
-        Tr, ok_r = mc.interpolate_poses(t_m, T_M_rig, tq, options.max_gap)
-        Tb, ok_b = mc.interpolate_poses(t_m, T_M_board, tq, options.max_gap)
+
+def _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options: IngestOptions):
+    """(coarse offset s, (candidates, correlation)) from the board's angular speed, the same
+    in both frames since the rig is static; (None, None) when the offset is given."""
+    if options.time_offset is not None:
+        return None, None
+    tc, w_cam = mc.angular_speed(t_cam, T_cam_board)
+    tm, w_m = mc.angular_speed(t_m, T_M_board)
+    coarse, offs, corr = mc.coarse_time_offset(tc, w_cam, tm, w_m, options.max_offset, 0.002)
+    return coarse, (offs, corr)
+
+
+class _SyncTracks:
+    """The rig's and the board's mocap tracks at the board views' times under a clock
+    model t_mocap = (1 + k) t_cam + d."""
+
+    def __init__(self, t_cam, t_m, T_M_rig, T_M_board, max_gap: float):
+        self.t_cam, self.t_m, self.max_gap = t_cam, t_m, max_gap
+        self.T_M_rig, self.T_M_board = T_M_rig, T_M_board
+
+    def at(self, d: float, k: float = 0.0):
+        """(T_M_rig (V, 4, 4), T_M_board (V, 4, 4), both-tracked (V,) bool)."""
+        tq = (1 + k) * self.t_cam + d
+        Tr, ok_r = mc.interpolate_poses(self.t_m, self.T_M_rig, tq, self.max_gap)
+        Tb, ok_b = mc.interpolate_poses(self.t_m, self.T_M_board, tq, self.max_gap)
         return Tr, Tb, ok_r & ok_b
 
-    Tr, Tb, ok = tracks(d0)
+
+def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, d0: float):
+    """(T_rig_cam from the views' robust mean, indices of the views that agree with it).
+    Views whose single-view hand-eye disagrees with the others' (bad detection, fast
+    motion) stay out of the joint solve."""
+    Tr, Tb, ok = tracks.at(d0)
+    t_cam, t_m = tracks.t_cam, tracks.t_m
     if ok.sum() < 6:
-        raise LabkitError(f"only {ok.sum()} of the {len(t_cam)} board views have motion "
-                          "capture of both the rig and the board around them at a time offset "
-                          f"of {1000 * d0:.1f} ms (6 needed): the mocap covers "
-                          f"{t_m.min():.2f}-{t_m.max():.2f} s, the views need "
-                          f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
-                          "a wrong --time-offset?")
+        raise LabError(f"only {ok.sum()} of the {len(t_cam)} board views have motion "
+                       "capture of both the rig and the board around them at a time offset "
+                       f"of {1000 * d0:.1f} ms (6 needed): the mocap covers "
+                       f"{t_m.min():.2f}-{t_m.max():.2f} s, the views need "
+                       f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
+                       "a wrong --time-offset?")
     X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
                                    geo.invert_transform(T_cam_board[ok]))
-    # Views whose single-view hand-eye disagrees with the others' (bad detection, fast
-    # motion) stay out of the joint solve.
-    keep = np.flatnonzero(ok)[inlier]
-    t_cam, T_cam_board = t_cam[keep], T_cam_board[keep]
-    views = [views[i] for i in keep]
     if np.linalg.norm(X0[:3, 3]) > 2.0:
-        raise LabkitError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
-                          "CameraRig rigid body: implausible for a rig; check the units of "
-                          "mocap.csv and board.yaml")
+        raise LabError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
+                       "CameraRig rigid body: implausible for a rig; check the units of "
+                       "mocap.csv and board.yaml")
+    return X0, np.flatnonzero(ok)[inlier]
+
+
+def _clock(x: np.ndarray, free: list[str], d0: float) -> tuple[float, float]:
+    """(offset, drift) from the solve's unknowns; the fixed ones keep d0 and 0."""
+    d = x[6 + free.index("offset")] if "offset" in free else d0
+    k = x[6 + free.index("drift")] if "drift" in free else 0.0
+    return d, k
+
+
+def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray, d0: float,
+                options: IngestOptions):
+    """scipy least_squares over T_rig_cam (6) and the free clock terms; returns (solution,
+    names of the free clock terms)."""
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
     P = np.concatenate([v[0] for v in views]).astype(np.float64)
     uv = np.concatenate([v[1] for v in views]).astype(np.float64)
     view_of = np.repeat(np.arange(len(views)), np.diff(sizes))
-    # Unknowns: T_rig_cam (6), then the offset and the drift where they are free.
     free = [k for k, f in (("offset", options.time_offset is None),
                            ("drift", options.fit_drift)) if f]
 
-    def clock(x):
-        d = x[6 + free.index("offset")] if "offset" in free else d0
-        k = x[6 + free.index("drift")] if "drift" in free else 0.0
-        return d, k
-
     def residual(x):
         X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
-        Tr_, Tb_, ok_ = tracks(*clock(x))
+        Tr_, Tb_, ok_ = tracks.at(*_clock(x, free, d0))
         T_cb = np.tile(geo.make_transform(np.eye(3), [0.0, 0.0, 1.0]), (len(views), 1, 1))
         T_cb[ok_] = geo.invert_transform(Tr_[ok_] @ X) @ Tb_[ok_]
         p_cam = np.einsum("nij,nj->ni", T_cb[view_of, :3, :3], P) + T_cb[view_of, :3, 3]
@@ -210,18 +257,7 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     steps = {"offset": 1e-4, "drift": 2e-6}
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
                         diff_step=np.r_[np.full(6, 1e-6), [steps[k] for k in free]])
-    X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
-    d, k = clock(sol.x)
-    r = sol.fun.reshape(-1, 2)
-    dof = max(len(sol.fun) - len(sol.x), 1)
-    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
-    std = {key: float(np.sqrt(cov[6 + i, 6 + i])) for i, key in enumerate(free)}
-    per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
-                for i in range(len(views))]
-    return SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
-                      float(np.sqrt((r**2).sum(1).mean())), per_view,
-                      _cv2_hand_eye(T_cam_board, *tracks(d, k)), curve, len(views),
-                      time_drift=float(k), time_drift_std=std.get("drift", float("nan")))
+    return sol, free
 
 
 def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
@@ -259,7 +295,7 @@ def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
     X = sync.T_rig_cam
     tq = (1 + sync.time_drift) * t_cam + sync.time_offset
     if tq.max() < t_m.min() or tq.min() > t_m.max():
-        raise LabkitError(f"{what}: the mocap covers {t_m.min():.2f}-{t_m.max():.2f} s but the "
+        raise LabError(f"{what}: the mocap covers {t_m.min():.2f}-{t_m.max():.2f} s but the "
                           f"frames need {tq.min():.2f}-{tq.max():.2f} s (mocap clock): wrong "
                           "file, or a wrong --time-offset?")
     outside = (tq < t_m.min()) | (tq > t_m.max())
@@ -275,49 +311,122 @@ def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
     return T, ok
 
 
-def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
-    """Solve the time offset and hand-eye transforms, then write every sequence's
-    poses.csv and poses_lwir.csv, calib.yaml's mocap section, reports/ingest/ and
-    ingest_report.json.  Returns the report."""
-    from calib.targets import read_board_yaml
+class IngestReport(StepReport):
+    """ingest_report.json: the time offset (and drift), the hand-eye solve and its cv2
+    cross-check, T_body_cad, and per sequence its frame counts."""
 
-    options = options or IngestOptions()
+    def summary(self) -> str:
+        r = self.content
+        std = r["time_offset_std_s"]
+        lines = [f"time offset (mocap - camera): {1000 * r['time_offset_s']:.2f} ms"
+                 + (f" +- {1000 * std:.2f} ms" if std == std else " (given)")
+                 + f"; hand-eye RMS {r['sync_rms_px']:.3f} px over {r['sync_views']} board "
+                 "views"]
+        if r["time_drift_std_ppm"] == r["time_drift_std_ppm"]:  # fitted (NaN when not)
+            lines.append(f"clock drift: {r['time_drift_ppm']:.1f} +- "
+                         f"{r['time_drift_std_ppm']:.1f} ppm")
+        if "cv2_hand_eye_difference" in r:
+            d = r["cv2_hand_eye_difference"]
+            lines.append(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
+                         f"{d['rot_deg']:.3f} deg")
+        for s, v in r["sequences"].items():
+            lines.append(f"{s}: {v['frames']} frames, {v['invalid_frames']} invalid -> "
+                         f"{self.dataset / s / 'poses.csv'}")
+        return "\n".join(lines)
+
+
+def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
+           run: RunOptions | None = None) -> IngestReport:
+    """Solve the time offset and hand-eye transforms from the calibration capture and
+    T_body_cad from the mock-up's markers, then write every sequence's poses.csv and
+    poses_lwir.csv, calib.yaml's mocap section, reports/ingest/ and ingest_report.json."""
+    options, run = options or IngestOptions(), run or RunOptions()
     dataset = Path(dataset)
     calib = read_calib(dataset / "calib.yaml")
-    target, board_markers, board_body = read_board_yaml(dataset / "calib" / "board.yaml")
+    sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
+    seqs = run.sequences(dataset)
+    takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
+    T_body_cad = _solve_body_cad(dataset, takes)
+    tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, T_body_cad, options)
+              for s in seqs}
+    report = _report(sync, board_fit, T_body_cad, tracks)
+    # Everything is solved: write.
+    calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
+    calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
+    write_calib(dataset / "calib.yaml", calib)
+    for s, (trk, trk_l) in tracks.items():
+        write_poses(dataset / s / "poses.csv", trk)
+        write_poses(dataset / s / "poses_lwir.csv", trk_l)
+        if options.export_tum:
+            write_tum(dataset / s / "poses.tum", trk)
+            write_tum(dataset / s / "poses_lwir.tum", trk_l)
+    write_json(dataset / "ingest_report.json", report)
+    _plots(dataset / "reports" / "ingest", sync, tracks)
+    return IngestReport(report, dataset)
+
+
+def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
+                               run: RunOptions) -> tuple[SyncResult, float]:
+    """The time offset and T_rig_cam from calib/ (board views against the board's and the
+    rig's rigid bodies); returns them and the board's marker fit RMS (m)."""
+    from calib.targets import read_board_yaml
+
+    cap = dataset / "calib"
+    target, board_markers, board_body = read_board_yaml(cap / "board.yaml")
     if not board_markers:
-        raise LabkitError(f"{dataset / 'calib' / 'board.yaml'}: no 'markers' (the board's mocap "
-                          "marker positions in the board frame) to tie it to the mocap")
-    model = np.stack(list(board_markers.values()))
-    frames = read_frames(dataset / "calib" / "frames.csv")
-    take = read_motive_csv(dataset / "calib" / "mocap.csv")
+        raise LabError(f"{cap / 'board.yaml'}: no 'markers' (the board's mocap marker "
+                       "positions in the board frame) to tie it to the mocap")
+    frames = read_frames(cap / "frames.csv")
+    take = read_motive_csv(cap / "mocap.csv")
     rig, board = take.rigid_body(RIG_BODY), take.rigid_body(board_body)
-    T_bb_board, board_fit = body_to_model(board, model, str(dataset / "calib" / "board.yaml"))
+    T_bb_board, board_fit = body_to_model(board, np.stack(list(board_markers.values())),
+                                          str(cap / "board.yaml"))
     T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
     T_M_board = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s) @ T_bb_board
-    rows, views, T_cam_board = _board_views(dataset, calib, target, frames, options)
+    rows, views, T_cam_board = _board_views(dataset, calib, target, frames, run)
     t_cam = frames.t_rgb.to_numpy()[rows]
     try:
         sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
                           T_M_rig, T_M_board, options)
-    except LabkitError as e:
-        raise LabkitError(f"{dataset / 'calib' / 'mocap.csv'}: {e}") from None
+    except LabError as e:
+        raise LabError(f"{cap / 'mocap.csv'}: {e}") from None
+    return sync, board_fit
 
-    cad = load_cad(dataset / "cad" / "jason1.obj") if (dataset / "cad" / "jason1.obj").is_file() \
-        else None
+
+def _solve_body_cad(dataset: Path, takes: dict) -> np.ndarray:
+    """T_body_cad (4, 4): the mock-up's markers in the CAD frame (cad/markers.json) fitted
+    to its rigid body in every sequence, robustly averaged."""
+    cad_path = dataset / "cad" / "jason1.obj"
+    cad = load_cad(cad_path) if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:
-        raise LabkitError(f"{dataset / 'cad'}: need jason1.obj and markers.json (the mock-up's "
-                          "marker positions in the CAD frame) for T_body_cad")
-    seqs = options.sequences or sequences(dataset)
-    estimates = []
-    takes = {}
-    for s in seqs:
-        takes[s] = read_motive_csv(dataset / s / "mocap.csv")
-        T, _ = body_to_model(takes[s].rigid_body(TARGET_BODY), cad.markers,
-                             str(dataset / "cad" / "markers.json"))
-        estimates.append(T)
+        raise LabError(f"{dataset / 'cad'}: need jason1.obj and markers.json (the mock-up's "
+                       "marker positions in the CAD frame) for T_body_cad")
+    estimates = [body_to_model(take.rigid_body(TARGET_BODY), cad.markers,
+                               str(dataset / "cad" / "markers.json"))[0]
+                 for take in takes.values()]
     T_body_cad, _ = mc.mean_transform(np.stack(estimates))
+    return T_body_cad
 
+
+def _sequence_tracks(dataset: Path, s: str, take: MotiveTake, calib, sync: SyncResult,
+                     T_body_cad: np.ndarray, options: IngestOptions
+                     ) -> tuple[PoseTrack, PoseTrack]:
+    """The visible and thermal pose tracks of one sequence, at each camera's exposures."""
+    fr = read_frames(dataset / s / "frames.csv")
+    what = str(dataset / s / "mocap.csv")
+    T_rgb, ok_rgb = _camera_track(take, fr.t_rgb.to_numpy(), sync, T_body_cad, options, what,
+                                  "visible")
+    T_lw, ok_lw = _camera_track(take, fr.t_lwir.to_numpy(), sync, T_body_cad, options, what,
+                                "thermal")
+    T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
+    if not ok_rgb.any():
+        raise LabError(f"{what}: no frame of sequence {s} has motion capture of both "
+                       f"{RIG_BODY} and {TARGET_BODY}")
+    return (PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb),
+            PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw))
+
+
+def _report(sync: SyncResult, board_fit: float, T_body_cad: np.ndarray, tracks: dict) -> dict:
     report = {"time_offset_s": sync.time_offset, "time_offset_std_s": sync.time_offset_std,
               "time_drift_ppm": 1e6 * sync.time_drift,
               "time_drift_std_ppm": 1e6 * sync.time_drift_std,
@@ -332,36 +441,10 @@ def ingest(dataset: str | Path, options: IngestOptions | None = None) -> dict:
         dr = geo.rotation_angle(sync.T_rig_cam_cv2[:3, :3].T @ sync.T_rig_cam[:3, :3])
         report["cv2_hand_eye_difference"] = {"trans_mm": float(1000 * dt),
                                              "rot_deg": float(np.degrees(dr))}
-    tracks = {}
-    for s in seqs:
-        fr = read_frames(dataset / s / "frames.csv")
-        what = str(dataset / s / "mocap.csv")
-        T_rgb, ok_rgb = _camera_track(takes[s], fr.t_rgb.to_numpy(), sync, T_body_cad,
-                                      options, what, "visible")
-        T_lw, ok_lw = _camera_track(takes[s], fr.t_lwir.to_numpy(), sync, T_body_cad,
-                                    options, what, "thermal")
-        T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
-        if not ok_rgb.any():
-            raise LabkitError(f"{what}: no frame of sequence {s} has motion capture of both "
-                              f"{RIG_BODY} and {TARGET_BODY}")
-        tracks[s] = (PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb),
-                     PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw))
-        report["sequences"][s] = {"frames": int(len(fr)), "invalid_frames": int((~ok_rgb).sum()),
-                                  "invalid_frames_lwir": int((~ok_lw).sum())}
-    # Everything is solved: write.
-    calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
-    calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
-    write_calib(dataset / "calib.yaml", calib)
     for s, (trk, trk_l) in tracks.items():
-        write_poses(dataset / s / "poses.csv", trk)
-        write_poses(dataset / s / "poses_lwir.csv", trk_l)
-        if options.export_tum:
-            from labkit.trajectory import write_tum
-
-            write_tum(dataset / s / "poses.tum", trk)
-            write_tum(dataset / s / "poses_lwir.tum", trk_l)
-    write_json(dataset / "ingest_report.json", report)
-    _plots(dataset / "reports" / "ingest", sync, tracks)
+        report["sequences"][s] = {"frames": int(len(trk)),
+                                  "invalid_frames": int((~trk.valid).sum()),
+                                  "invalid_frames_lwir": int((~trk_l.valid).sum())}
     return report
 
 
@@ -370,8 +453,6 @@ def _plots(folder: Path, sync: SyncResult, tracks: dict) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from labkit.fileio import atomic_path
 
     def save(fig, name):
         with atomic_path(folder / name) as tmp:

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labkit import geometry as geo
-from labkit.errors import LabkitError
-from labkit.fileio import atomic_path
+from labkit.core import geometry as geo
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +106,7 @@ class MotiveTake:
     def rigid_body(self, name: str) -> RigidBodyTrack:
         if name not in self.rigid_bodies:
             have = ", ".join(self.rigid_bodies) or "none"
-            raise LabkitError(f"rigid body {name!r} is not in the export (rigid bodies: {have})")
+            raise LabError(f"rigid body {name!r} is not in the export (rigid bodies: {have})")
         return self.rigid_bodies[name]
 
 
@@ -218,7 +218,7 @@ def _numeric_fast(path: Path, data: bytes, start: int, stop: int,
             source.seek(start)
             block = source.read_buffer(stop - start)
         except OSError as e:
-            raise LabkitError(f"{path}: cannot read ({e})") from None
+            raise LabError(f"{path}: cannot read ({e})") from None
         names = [str(i) for i in range(ncol)]
         try:
             table = pacsv.read_csv(
@@ -254,13 +254,13 @@ def _numeric_careful(path: Path, lines: list[str], ncol: int, first_line: int) -
     rows = list(csv.reader(lines))
     bad = [i for i, r in enumerate(rows) if len(r) != ncol]
     if bad:
-        raise LabkitError(f"{path}: line {first_line + bad[0]} has {len(rows[bad[0]])} cells, "
+        raise LabError(f"{path}: line {first_line + bad[0]} has {len(rows[bad[0]])} cells, "
                           f"the header has {ncol}")
     try:
         return np.array([[float(c) if c.strip() else np.nan for c in r] for r in rows],
                         dtype=np.float64).reshape(len(rows), ncol)
     except ValueError as e:
-        raise LabkitError(f"{path}: non-numeric cell in the data ({e})") from None
+        raise LabError(f"{path}: non-numeric cell in the data ({e})") from None
 
 
 def read_motive_csv(path: str | Path) -> MotiveTake:
@@ -279,7 +279,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise LabkitError(f"{path}: cannot read ({e})") from None
+        raise LabError(f"{path}: cannot read ({e})") from None
     # Offsets into the file's bytes rather than slices: the data block is never copied.
     begin = 3 if data.startswith(b"\xef\xbb\xbf") else 0
     head_end = begin
@@ -292,10 +292,10 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     try:
         head_lines = data[begin:head_end].decode("utf-8").splitlines()
     except UnicodeDecodeError as e:
-        raise LabkitError(f"{path}: cannot read the header as UTF-8 ({e})") from None
+        raise LabError(f"{path}: cannot read the header as UTF-8 ({e})") from None
     head_rows = list(csv.reader(head_lines))
     if not head_rows or not head_rows[0] or head_rows[0][0].strip() != "Format Version":
-        raise LabkitError(f"{path}: not a Motive CSV export (first cell is not "
+        raise LabError(f"{path}: not a Motive CSV export (first cell is not "
                           "'Format Version')")
     first = head_rows[0]
     header = {first[i].strip(): first[i + 1].strip() for i in range(0, len(first) - 1, 2)}
@@ -303,16 +303,16 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     r_name = _find_row(head_rows, "Name", 1)
     r_frame = _find_row(head_rows, "Frame", 0)
     if min(r_type, r_name, r_frame) < 0:
-        raise LabkitError(f"{path}: header rows Type / Name / Frame not found")
+        raise LabError(f"{path}: header rows Type / Name / Frame not found")
     unit = header.get("Length Units")
     if unit is None:
-        raise LabkitError(f"{path}: the first line states no 'Length Units' (Meters, "
+        raise LabError(f"{path}: the first line states no 'Length Units' (Meters, "
                           "Centimeters or Millimeters); without it positions are ambiguous")
     if unit not in LENGTH_UNITS:
-        raise LabkitError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
+        raise LabError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
     rotation = header.get("Rotation Type", "Quaternion")
     if rotation != "Quaternion" and rotation not in EULER_ORDERS:
-        raise LabkitError(f"{path}: Rotation Type {rotation!r} is neither Quaternion nor an "
+        raise LabError(f"{path}: Rotation Type {rotation!r} is neither Quaternion nor an "
                           f"Euler order ({', '.join(EULER_ORDERS)})")
     scale = LENGTH_UNITS[unit]
     types, names = head_rows[r_type], head_rows[r_name]
@@ -320,7 +320,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     ncol = len(axes)
     for r in range(r_type, r_frame):
         if len(head_rows[r]) != ncol:
-            raise LabkitError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
+            raise LabError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
                               f"Frame line has {ncol}: the columns cannot be assigned")
     # Byte offset of the first data line.
     start = begin
@@ -344,14 +344,14 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
         try:
             lines = [ln for ln in data[start:stop].decode("utf-8").splitlines() if ln.strip()]
         except UnicodeDecodeError as e:
-            raise LabkitError(f"{path}: the data is not UTF-8 text ({e})") from None
+            raise LabError(f"{path}: the data is not UTF-8 text ({e})") from None
         arr = _numeric_careful(path, lines, ncol, first_line)
     if np.isinf(arr).any():
         i = int(np.argwhere(np.isinf(arr))[0, 0])
-        raise LabkitError(f"{path}: line {first_line + i} has an infinite value")
+        raise LabError(f"{path}: line {first_line + i} has an infinite value")
     bad = np.flatnonzero(~np.isfinite(arr[:, :2]).all(1))
     if bad.size:
-        raise LabkitError(f"{path}: line {first_line + bad[0]} has no frame number or time")
+        raise LabError(f"{path}: line {first_line + bad[0]} has no frame number or time")
     bodies: dict[str, RigidBodyTrack] = {}
     markers: dict[str, np.ndarray] = {}
     c = 2
@@ -362,7 +362,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             n_rot = 4 if rotation == "Quaternion" else 3
             if axes[c:c + n_rot + 3] != (["X", "Y", "Z", "W"] if n_rot == 4 else
                                          ["X", "Y", "Z"]) + ["X", "Y", "Z"]:
-                raise LabkitError(f"{path}: the columns of rigid body {name!r} do not match "
+                raise LabError(f"{path}: the columns of rigid body {name!r} do not match "
                                   f"Rotation Type {rotation} (axes "
                                   f"{','.join(axes[c:c + n_rot + 3])})")
             if n_rot == 4:
@@ -370,7 +370,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
                 norm = np.linalg.norm(q, axis=1)
                 bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
                 if bad.size:
-                    raise LabkitError(f"{path}: line {first_line + bad[0]}: rigid body "
+                    raise LabError(f"{path}: line {first_line + bad[0]}: rigid body "
                                       f"{name!r} has a quaternion of norm {norm[bad[0]]:.4f}, "
                                       "not 1")
             else:

@@ -15,30 +15,25 @@ Modes (maps give, for every visible pixel, where to sample the thermal image):
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.dataset import read_calib, read_frames, read_poses, sequences
-from labkit.errors import LabkitError
-from labkit.fileio import atomic_dir, read_image, write_image, write_json
-from labkit.parallel import run_frames
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.dataset import read_calib, read_frames, read_poses
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_dir, read_image, write_image, write_json
+from labkit.core.image import to_uint8
+from labkit.core.options import CadSpec, RunOptions, StepReport
+from labkit.core.parallel import run_frames
 
 log = logging.getLogger(__name__)
 
 MODES = ("depth", "plane", "infinity")
 SAMPLES_PER_FRAME = 300  # target pixels whose maps are kept for `labkit score`
-
-
-def pixel_rays(cam: Camera) -> np.ndarray:
-    """(H, W, 3) unit-depth rays (x/z, y/z, 1) of every pixel of a distorted camera."""
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64),
-                       np.arange(cam.height, dtype=np.float64))
-    xy = cam.undistort_pixels(np.stack([u.ravel(), v.ravel()], -1))
-    return np.concatenate([xy, np.ones((len(xy), 1))], 1).reshape(cam.height, cam.width, 3)
 
 
 def maps_from_points(p_lwir: np.ndarray, lwir: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -90,13 +85,12 @@ _W: dict = {}
 
 
 def _init(cfg: dict) -> None:
-    _W.update(cfg=cfg, rays=pixel_rays(cfg["rgb"]))
+    _W.update(cfg=cfg, rays=cfg["rgb"].pixel_rays())
     if cfg["mode"] == "depth":
-        from labkit.cad import load_cad
         from labkit.render import Renderer
 
         r = Renderer(cfg["rgb"])
-        r.add_object("target", load_cad(cfg["cad"], cfg["cad_units"]))
+        r.add_object("target", cfg["cad"].load())
         _W["renderer"] = r
     elif cfg["mode"] == "plane":
         _W["static"] = maps_from_points(plane_points(_W["rays"], cfg["T_lwir_rgb"],
@@ -115,7 +109,7 @@ def _align_frame(task: dict) -> dict:
     cfg = _W["cfg"]
     lwir = read_image(task["lwir_path"])
     if lwir.shape[:2] != (cfg["lwir"].height, cfg["lwir"].width):
-        raise LabkitError(f"{task['lwir_path']}: image is {lwir.shape[1]}x{lwir.shape[0]}, "
+        raise LabError(f"{task['lwir_path']}: image is {lwir.shape[1]}x{lwir.shape[0]}, "
                           f"calib.yaml says {cfg['lwir'].width}x{cfg['lwir'].height}")
     mask = None
     if cfg["mode"] == "depth":
@@ -151,8 +145,6 @@ def _align_frame(task: dict) -> dict:
 
 def checker_blend(rgb_gray: np.ndarray, thermal: np.ndarray, tile: int = 40) -> np.ndarray:
     """Checkerboard of the visible image and the aligned thermal one (8-bit, 3 channels)."""
-    from calib.detect import to_uint8
-
     t8 = to_uint8(thermal)
     yy, xx = np.mgrid[0:rgb_gray.shape[0], 0:rgb_gray.shape[1]]
     checker = ((yy // tile + xx // tile) % 2).astype(bool)
@@ -161,59 +153,103 @@ def checker_blend(rgb_gray: np.ndarray, thermal: np.ndarray, tile: int = 40) -> 
     return np.where(checker[..., None], th, vis)
 
 
-def align_dataset(dataset: str | Path, seqs: list[str] | None = None, mode: str | None = None,
-                  distance: float = 2.0, cad: str | None = None, cad_units: str = "m",
-                  workers: int | None = None, progress: bool = True) -> dict:
+@dataclass(frozen=True)
+class AlignOptions:
+    """mode: 'depth', 'plane' or 'infinity' (None: depth where poses exist, else plane);
+    distance (m): the plane's, for plane mode and for frames without a pose; cad: the
+    target model for depth mode."""
+
+    mode: str | None = None
+    distance: float = 2.0
+    cad: CadSpec = CadSpec()
+
+
+class AlignReport(StepReport):
+    """Per sequence: mode, frames, mutual_information_mean (visible vs aligned thermal on the
+    target, nats; needs no truth)."""
+
+    def summary(self) -> str:
+        lines = []
+        for s, r in self.content.items():
+            mi = r["mutual_information_mean"]
+            lines.append(f"{s}: {r['frames']} frames aligned ({r['mode']}), mutual information "
+                         f"{'n/a' if mi is None else f'{mi:.3f}'} -> "
+                         f"{self.dataset / s / 'lwir_aligned'}")
+        return "\n".join(lines)
+
+
+def align_dataset(dataset: str | Path, *, options: AlignOptions | None = None,
+                  run: RunOptions | None = None) -> AlignReport:
     """Write SS/lwir_aligned/ (16-bit), SS/align_report.json and reports/align/SS.png for
-    each sequence.  mode defaults to depth where poses and the CAD model exist."""
+    each sequence."""
+    options, run = options or AlignOptions(), run or RunOptions()
     dataset = Path(dataset)
     calib = read_calib(dataset / "calib.yaml")
-    seqs = seqs or sequences(dataset)
-    cad_path = cad or str(dataset / "cad" / "jason1.obj")
+    cad = options.cad.resolve(dataset)
     report = {}
-    for s in seqs:
+    for s in run.sequences(dataset):
         seq = dataset / s
         frames = read_frames(seq / "frames.csv")
-        have_poses = (seq / "poses.csv").is_file() and (seq / "poses_lwir.csv").is_file()
-        m = mode or ("depth" if have_poses else "plane")
-        if m not in MODES:
-            raise LabkitError(f"--mode must be one of {', '.join(MODES)}")
-        if m == "depth" and not have_poses:
-            raise LabkitError(f"{seq}: no poses.csv / poses_lwir.csv for --mode depth (run "
-                              "`labkit ingest`), or use --mode plane")
+        mode, poses, poses_l = _plan_sequence(seq, frames, options)
+        results = _align_sequence(seq, frames, mode, poses, poses_l, calib, options, cad, run)
+        report[s] = _write_sequence(dataset, seq, s, mode, results)
+    return AlignReport(report, dataset)
+
+
+def _plan_sequence(seq: Path, frames, options: AlignOptions):
+    """(mode, visible poses, thermal poses) of one sequence; poses None outside depth mode."""
+    have_poses = (seq / "poses.csv").is_file() and (seq / "poses_lwir.csv").is_file()
+    mode = options.mode or ("depth" if have_poses else "plane")
+    if mode not in MODES:
+        raise LabError(f"--mode must be one of {', '.join(MODES)}")
+    if mode == "depth" and not have_poses:
+        raise LabError(f"{seq}: no poses.csv / poses_lwir.csv for --mode depth (run "
+                       "`labkit ingest`), or use --mode plane")
+    if mode != "depth":
+        return mode, None, None
+    poses, poses_l = read_poses(seq / "poses.csv"), read_poses(seq / "poses_lwir.csv")
+    if len(poses) != len(frames):
+        raise LabError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
+    return mode, poses, poses_l
+
+
+def _align_sequence(seq: Path, frames, mode: str, poses, poses_l, calib,
+                    options: AlignOptions, cad: CadSpec, run: RunOptions) -> list[dict]:
+    """Every frame aligned into a fresh SS/lwir_aligned/; returns the per-frame results."""
+    median_range = float(np.nanmedian(poses.T_ct[poses.valid, 2, 3])) \
+        if poses is not None and poses.valid.any() else options.distance
+    with atomic_dir(seq / "lwir_aligned") as out:
         tasks = []
-        poses = read_poses(seq / "poses.csv") if m == "depth" else None
-        poses_l = read_poses(seq / "poses_lwir.csv") if m == "depth" else None
-        if poses is not None and len(poses) != len(frames):
-            raise LabkitError(f"{seq / 'poses.csv'}: {len(poses)} rows for {len(frames)} frames")
-        median_range = float(np.nanmedian(poses.T_ct[poses.valid, 2, 3])) \
-            if poses is not None and poses.valid.any() else distance
-        with atomic_dir(seq / "lwir_aligned") as out:
-            for i in range(len(frames)):
-                ok = poses is not None and poses.valid[i] and poses_l.valid[i]
-                tasks.append({"frame": int(frames.frame[i]), "name": Path(frames.lwir_file[i]).name,
-                              "lwir_path": str(seq / frames.lwir_file[i]),
-                              "rgb_path": str(seq / frames.rgb_file[i]), "out": str(out),
-                              "T_rgb": poses.T_ct[i] if ok else None,
-                              "T_lwir": poses_l.T_ct[i] if ok else None,
-                              "fallback_distance": median_range,
-                              "preview": i == len(frames) // 2})
-            cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
-                   "mode": m, "distance": distance, "cad": cad_path, "cad_units": cad_units}
-            results = run_frames(_init, _align_frame, tasks, cfg, workers, f"align {s}",
-                                 progress=progress, close=_close)
-        mi = np.array([r["mi"] for r in results])
-        samples = [np.column_stack([np.full(len(r["samples"]), r["frame"]), r["samples"]])
-                   for r in results if "samples" in r]
-        if samples:
-            np.save(seq / "lwir_aligned" / "samples.npy", np.concatenate(samples))
-        rep = {"mode": m, "frames": len(results),
-               "mutual_information_mean": float(np.nanmean(mi)) if np.isfinite(mi).any()
-               else None,
-               "mutual_information_note": "visible vs aligned thermal on the target (nats); "
-                                          "higher is better aligned; needs no truth"}
-        write_json(seq / "align_report.json", rep)
-        prev = next(r["preview"] for r in results if "preview" in r)
-        write_image(dataset / "reports" / "align" / f"{s}.png", checker_blend(*prev))
-        report[s] = rep
-    return report
+        for i in range(len(frames)):
+            ok = poses is not None and poses.valid[i] and poses_l.valid[i]
+            tasks.append({"frame": int(frames.frame[i]), "name": Path(frames.lwir_file[i]).name,
+                          "lwir_path": str(seq / frames.lwir_file[i]),
+                          "rgb_path": str(seq / frames.rgb_file[i]), "out": str(out),
+                          "T_rgb": poses.T_ct[i] if ok else None,
+                          "T_lwir": poses_l.T_ct[i] if ok else None,
+                          "fallback_distance": median_range,
+                          "preview": i == len(frames) // 2})
+        cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
+               "mode": mode, "distance": options.distance, "cad": cad}
+        return run_frames(_init, _align_frame, tasks, cfg, run.workers, f"align {seq.name}",
+                          progress=run.progress, close=_close)
+
+
+def _write_sequence(dataset: Path, seq: Path, name: str, mode: str, results: list[dict]
+                    ) -> dict:
+    """samples.npy (for `labkit score`), align_report.json and the preview; returns the
+    sequence's report."""
+    mi = np.array([r["mi"] for r in results])
+    samples = [np.column_stack([np.full(len(r["samples"]), r["frame"]), r["samples"]])
+               for r in results if "samples" in r]
+    if samples:
+        np.save(seq / "lwir_aligned" / "samples.npy", np.concatenate(samples))
+    rep = {"mode": mode, "frames": len(results),
+           "mutual_information_mean": float(np.nanmean(mi)) if np.isfinite(mi).any()
+           else None,
+           "mutual_information_note": "visible vs aligned thermal on the target (nats); "
+                                      "higher is better aligned; needs no truth"}
+    write_json(seq / "align_report.json", rep)
+    prev = next(r["preview"] for r in results if "preview" in r)
+    write_image(dataset / "reports" / "align" / f"{name}.png", checker_blend(*prev))
+    return rep

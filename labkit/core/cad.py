@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from labkit.errors import LabkitError
+from labkit.core.errors import LabError
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +76,8 @@ def resolve_cad_path(spec: str | Path) -> Path:
     if p.name in SHIPPED and not p.parent.parts:
         return shipped_cad_dir() / p.name
     if p.exists():
-        raise LabkitError(f"{p}: is not a file; --cad takes an OBJ file or one of {SHIPPED}")
-    raise LabkitError(f"{p}: no such CAD file (shipped models: {', '.join(SHIPPED)})")
+        raise LabError(f"{p}: is not a file; --cad takes an OBJ file or one of {SHIPPED}")
+    raise LabError(f"{p}: no such CAD file (shipped models: {', '.join(SHIPPED)})")
 
 
 def _read_points(path: Path, key: str, scale: float) -> tuple[list[str], np.ndarray]:
@@ -87,12 +87,12 @@ def _read_points(path: Path, key: str, scale: float) -> tuple[list[str], np.ndar
         names = list(table)
         pts = np.array([table[n] for n in names], np.float64).reshape(-1, 3)
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise LabkitError(f"{path}: expected {{'{key}': {{name: [x, y, z]}}}} ({e})") from None
+        raise LabError(f"{path}: expected {{'{key}': {{name: [x, y, z]}}}} ({e})") from None
     if not np.isfinite(pts).all():
-        raise LabkitError(f"{path}: '{key}' has non-finite coordinates")
+        raise LabError(f"{path}: '{key}' has non-finite coordinates")
     unit_scale = UNITS.get(doc.get("units", "m"))
     if unit_scale is None:
-        raise LabkitError(f"{path}: units must be one of {list(UNITS)}")
+        raise LabError(f"{path}: units must be one of {list(UNITS)}")
     return names, pts * unit_scale if "units" in doc else pts * scale
 
 
@@ -101,11 +101,11 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
 
     ``units`` is the unit of the OBJ's coordinates (m, cm or mm).  keypoints.json and
     markers.json beside the OBJ are read if present (their own ``units`` key wins).
-    Raises LabkitError for a missing, unreadable or empty file; warns when the model's
+    Raises LabError for a missing, unreadable or empty file; warns when the model's
     extent suggests the wrong unit.
     """
     if units not in UNITS:
-        raise LabkitError(f"--cad-units must be one of {', '.join(UNITS)}, got {units!r}")
+        raise LabError(f"--cad-units must be one of {', '.join(UNITS)}, got {units!r}")
     path = resolve_cad_path(spec)
     scale = UNITS[units]
     try:
@@ -113,7 +113,7 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
             warnings.simplefilter("ignore")
             scene = trimesh.load(path, force="scene", group_material=True, process=False)
     except Exception as e:  # trimesh raises many types for corrupt files
-        raise LabkitError(f"{path}: could not read the CAD model "
+        raise LabError(f"{path}: could not read the CAD model "
                           f"({type(e).__name__}: {e})") from None
     parts: dict[str, trimesh.Trimesh] = {}
     colours: dict[str, np.ndarray] = {}
@@ -129,7 +129,7 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
         colours[str(key)] = (np.asarray(diffuse[:3], np.float64) / 255.0
                              if diffuse is not None else np.full(3, 0.7))
     if not parts:
-        raise LabkitError(f"{path}: the file holds no triangles; is it an OBJ mesh?")
+        raise LabError(f"{path}: the file holds no triangles; is it an OBJ mesh?")
     model = CadModel(path=path, parts=parts, colours=colours)
     extent = float(np.max(model.bounds[1] - model.bounds[0]))
     lo, hi = PLAUSIBLE_EXTENT_M

@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 
-from labkit import geometry as geo
-from labkit.camera import Camera
-from labkit.dataset import read_calib, read_poses
-from labkit.errors import LabkitError
-from labkit.fileio import read_image
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
+from labkit.core.dataset import read_calib, read_poses
+from labkit.core.errors import LabError
+from labkit.core.fileio import read_image
+from labkit.core.options import StepReport
 
 
 def camera_errors(est: Camera, true: Camera) -> dict[str, float]:
@@ -44,13 +45,11 @@ def align_errors(dataset: Path, seq: str, truth) -> dict:
     samples_path = dataset / seq / "lwir_aligned" / "samples.npy"
     if not samples_path.is_file():
         return {"err_px_median": None, "err_px_p95": None}
-    from labkit.align import pixel_rays
-
     samples = np.load(samples_path)
     p_rgb_true = read_poses(dataset / "truth" / seq / "poses.csv")
     p_lwir_true = read_poses(dataset / "truth" / seq / "poses_lwir.csv")
     index = {int(f): i for i, f in enumerate(p_rgb_true.frame)}
-    rays = pixel_rays(truth.rgb)
+    rays = truth.rgb.pixel_rays()
     errs = []
     for f in np.unique(samples[:, 0]).astype(int):
         sm = samples[samples[:, 0] == f]
@@ -78,7 +77,7 @@ def _pose_errors(est_path: Path, true_path: Path) -> dict:
         return row
     est_p, true_p = read_poses(est_path), read_poses(true_path)
     if len(est_p) != len(true_p):
-        raise LabkitError(f"{est_path}: {len(est_p)} rows, truth has {len(true_p)}")
+        raise LabError(f"{est_path}: {len(est_p)} rows, truth has {len(true_p)}")
     ok = est_p.valid
     dt, dr = transform_errors(est_p.T_ct[ok], true_p.T_ct[ok])
     if ok.any():
@@ -89,12 +88,12 @@ def _pose_errors(est_path: Path, true_path: Path) -> dict:
     return row
 
 
-def score(dataset: str | Path) -> dict:
-    """Nested dict of every score row (None where the product is missing)."""
+def score(dataset: str | Path) -> ScoreReport:
+    """Every score row, nested by product (None where the product is missing)."""
     dataset = Path(dataset)
     truth_dir = dataset / "truth"
     if not (truth_dir / "calib.yaml").is_file():
-        raise LabkitError(f"{dataset}: no truth/calib.yaml; `labkit score` needs a simulated "
+        raise LabError(f"{dataset}: no truth/calib.yaml; `labkit score` needs a simulated "
                           "dataset (labkit synth)")
     truth = read_calib(truth_dir / "calib.yaml")
     cam_keys = ("focal_err_pct", "pp_err_px", "dist_err_px", "rms_px")
@@ -137,7 +136,16 @@ def score(dataset: str | Path) -> dict:
         out["masks"][seq] = ({"iou_mean": float(np.mean(iou)), "iou_min": float(np.min(iou))}
                              if iou else {"iou_mean": None, "iou_min": None})
         out["align"][seq] = align_errors(dataset, seq, truth)
-    return out
+    return ScoreReport(out, dataset)
+
+
+class ScoreReport(StepReport):
+    """The scores, nested by product: calib (rgb, lwir, stereo), sync, handeye, poses (and
+    poses_refined), masks, align.  ``summary()`` is the Markdown table ``labkit score``
+    prints."""
+
+    def summary(self) -> str:
+        return format_table(self.content)
 
 
 def format_table(result: dict) -> str:

@@ -44,6 +44,7 @@ __all__ = [
     "transform_points",
     "pose_to_transform",
     "transform_to_pose",
+    "look_at",
     "distort_normalized",
     "project_points",
     "project_points_torch",
@@ -259,6 +260,24 @@ def transform_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(..., 4, 4) -> ((..., 3) translation, (..., 4) quaternion w, x, y, z with w >= 0)."""
     T = np.asarray(T, np.float64)
     return T[..., :3, 3].copy(), matrix_to_quat(T[..., :3, :3])
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_cam_world (4, 4) of an OpenCV camera at ``eye`` looking at ``target`` (world, m),
+    image 'up' towards world ``up``."""
+    eye = np.asarray(eye, np.float64)
+    z = np.asarray(target, np.float64) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R_world_cam = np.stack([x, y, z], axis=1)
+    T = np.eye(4)
+    T[:3, :3] = R_world_cam.T
+    T[:3, 3] = -R_world_cam.T @ eye
+    return T
 
 
 # ---------------------------------------------------------------------------------------------

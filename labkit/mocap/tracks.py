@@ -11,8 +11,8 @@ import itertools
 import numpy as np
 from scipy.signal import savgol_filter
 
-from labkit import geometry as geo
-from labkit.errors import LabkitError
+from labkit.core import geometry as geo
+from labkit.core.errors import LabError
 
 
 def valid_rows(T: np.ndarray) -> np.ndarray:
@@ -98,7 +98,7 @@ def coarse_time_offset(t_a: np.ndarray, signal_a: np.ndarray, t_b: np.ndarray,
     lo = max(t_a.min(), t_b.min() + max_offset)
     hi = min(t_a.max(), t_b.max() - max_offset)
     if hi - lo < 4 * max_offset:
-        raise LabkitError("the camera and mocap recordings overlap too little to estimate the "
+        raise LabError("the camera and mocap recordings overlap too little to estimate the "
                           "time offset (need several seconds of common motion)")
     grid = np.arange(lo, hi, step)
     a = np.interp(grid, t_a, signal_a)
@@ -119,7 +119,7 @@ def mean_transform(Ts: np.ndarray, reject_sigmas: float = 3.0, iterations: int =
     (T (4, 4), inlier mask (N,))."""
     Ts = Ts[valid_rows(Ts)]
     if len(Ts) == 0:
-        raise LabkitError("no estimates to average")
+        raise LabError("no estimates to average")
     keep = np.ones(len(Ts), bool)
     for _ in range(iterations):
         _, q = geo.transform_to_pose(Ts[keep])
@@ -148,7 +148,7 @@ def match_markers(model: np.ndarray, measured: np.ndarray) -> np.ndarray:
     K <= 8; NaN rows in ``measured`` are ignored."""
     K = len(model)
     if K > 8:
-        raise LabkitError("marker matching by distances supports up to 8 markers")
+        raise LabError("marker matching by distances supports up to 8 markers")
     dm = np.linalg.norm(model[:, None] - model[None], axis=-1)
     dx = np.linalg.norm(measured[:, None] - measured[None], axis=-1)
     best, best_cost = None, np.inf

@@ -1,0 +1,81 @@
+"""Run configs, checkpoints and models: what training, prediction, export and evaluation share.
+
+Importing this module loads torch and the network, nothing of training (no augmentation,
+no sampler, no progress bars).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import torch
+import yaml
+
+from chinet import ChiNetError
+from chinet.model import ChiNet, NetConfig
+from labkit.core.fileio import atomic_path
+
+
+def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
+    """A shipped config (tiny, cpu, paper) or a YAML file, with dotted overrides."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") and p.is_file():
+        text = p.read_text()
+    else:
+        f = resources.files("chinet") / "configs" / f"{name_or_path}.yaml"
+        if not f.is_file():
+            raise ChiNetError(f"config {name_or_path!r}: not a YAML file nor one of tiny, cpu, "
+                              "paper")
+        text = f.read_text()
+    cfg = yaml.safe_load(text)
+    for key, value in (overrides or {}).items():
+        node = cfg
+        *path, last = key.split(".")
+        for k in path:
+            node = node.setdefault(k, {})
+        node[last] = value
+    return cfg
+
+
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """Write a checkpoint atomically (a crash or a full disk never leaves half a file)."""
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint as data only (``weights_only=True``: a checkpoint is never code)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ChiNetError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for corrupt or unsafe files
+        raise ChiNetError(f"{path}: not a readable ChiNet checkpoint ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:200]})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "net" not in ckpt:
+        raise ChiNetError(f"{path}: not a ChiNet checkpoint (no model or net config)")
+    return ckpt
+
+
+def build_model(ckpt: dict) -> ChiNet:
+    model = ChiNet(NetConfig(**ckpt["net"]))
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' (CUDA when present, else CPU), 'cpu', 'cuda' or 'cuda:N'."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ChiNetError(f"device {name!r}: this machine has no CUDA device (use cpu)")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise ChiNetError(f"device {name!r}: use auto, cpu or cuda[:N]") from None
+
+

@@ -1,0 +1,60 @@
+"""A run folder's log: metrics.csv (one row per epoch) and a loss plot per stage."""
+
+from __future__ import annotations
+
+import csv
+import logging
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+METRIC_KEYS = ["stage", "epoch", "lr", "loss", "ce", "pos_rel", "rot6", "pos_m", "reproj_px",
+               "val_pos_m", "val_att_deg", "s_weights", "seconds"]
+
+
+class RunLog:
+    """Appends epochs to ``folder/metrics.csv`` and draws ``folder/loss_STAGE.png``."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.path = self.folder / "metrics.csv"
+
+    def append(self, metrics: dict) -> None:
+        """One epoch's metrics; a resumed run keeps the columns its file started with."""
+        path = self.path
+        keys = METRIC_KEYS
+        new = not path.is_file()
+        if not new:  # a resumed run keeps the columns its file started with
+            with path.open(newline="") as f:
+                keys = next(csv.reader(f), keys) or keys
+        with path.open("a", newline="") as f:
+            w = csv.DictWriter(f, keys, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(metrics)
+        log.info("%s", {k: metrics.get(k) for k in keys if k in metrics})
+
+    def plot(self, stage: str) -> None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        import pandas as pd
+
+        df = pd.read_csv(self.path)
+        df = df[df.stage == stage]
+        if df.empty:
+            return
+        fig, ax = plt.subplots(figsize=(6, 3))
+        ax.plot(df.epoch, df["loss"], "o-", label="training loss")
+        if "val_pos_m" in df and df.val_pos_m.notna().any():
+            ax2 = ax.twinx()
+            ax2.plot(df.epoch, df.val_pos_m, "s--", color="tab:red", label="val position (m)")
+            ax2.set_ylabel("val position error (m)")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("loss")
+        ax.set_title(f"ChiNet {stage}")
+        fig.savefig(self.folder / f"loss_{stage}.png", dpi=100, bbox_inches="tight")
+        plt.close(fig)
+
+

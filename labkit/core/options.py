@@ -1,0 +1,86 @@
+"""What every dataset step takes besides its own settings, and what every step returns.
+
+A step is called as ``step(dataset, options=StepOptions(...), run=RunOptions(...))`` (both
+keyword-only) and returns a :class:`StepReport`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+from labkit.core.fileio import write_json
+
+DEFAULT_CAD = "jason1.obj"
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a step runs, not what it computes.  seqs: the sequences to process (None: every
+    sequence of the dataset); workers: processes (None: all cores); progress: progress
+    bars on stderr."""
+
+    seqs: list[str] | None = None
+    workers: int | None = None
+    progress: bool = True
+
+    def sequences(self, dataset: str | Path) -> list[str]:
+        from labkit.core.dataset import sequences
+
+        return list(self.seqs) if self.seqs else sequences(dataset)
+
+
+@dataclass(frozen=True)
+class CadSpec:
+    """The target's CAD model: an OBJ path (keypoints.json and markers.json beside it are
+    read too) or a shipped model's name, and the unit of its coordinates (m, cm, mm).
+    path None: the dataset's own ``cad/jason1.obj``."""
+
+    path: str | Path | None = None
+    units: str = "m"
+
+    def resolve(self, dataset: str | Path) -> CadSpec:
+        """This spec with the dataset's model filled in where no path was given."""
+        if self.path is not None:
+            return self
+        return CadSpec(Path(dataset) / "cad" / DEFAULT_CAD, self.units)
+
+    def load(self):
+        """The :class:`labkit.core.cad.CadModel` (path None: the shipped Jason-1)."""
+        from labkit.core.cad import load_cad
+
+        return load_cad(self.path if self.path is not None else DEFAULT_CAD, self.units)
+
+
+class StepReport(Mapping):
+    """A step's result, the way evo's ``Result`` carries its statistics: the content is the
+    strict-JSON report the step writes (``to_json()``, also readable as a read-only
+    mapping), and ``summary()`` (or ``str()``) gives the lines a person reads.  dataset: the
+    folder the step worked on (for the paths in the summary)."""
+
+    def __init__(self, content: dict, dataset: Path | None = None):
+        self.content = content
+        self.dataset = None if dataset is None else Path(dataset)
+
+    def to_json(self) -> dict:
+        return self.content
+
+    def write(self, path: str | Path) -> None:
+        """The content as strict JSON, atomically."""
+        write_json(path, self.content)
+
+    def summary(self) -> str:
+        return "\n".join(f"{k}: {v}" for k, v in self.content.items())
+
+    def __str__(self) -> str:
+        return self.summary()
+
+    def __getitem__(self, key):
+        return self.content[key]
+
+    def __iter__(self) -> Iterator:
+        return iter(self.content)
+
+    def __len__(self) -> int:
+        return len(self.content)

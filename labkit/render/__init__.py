@@ -1,0 +1,15 @@
+"""Headless rendering: :class:`Renderer` (pyrender through EGL), :class:`Light` and
+:class:`RenderResult`.  The GL backend is imported only when a Renderer is asked for, so
+code that only describes scenes (``labkit.render.scene``) never loads it."""
+
+from labkit.render.scene import Light, RenderResult
+
+__all__ = ["Light", "RenderResult", "Renderer"]
+
+
+def __getattr__(name):
+    if name == "Renderer":
+        from labkit.render.renderer import Renderer
+
+        return Renderer
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

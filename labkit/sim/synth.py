@@ -1,0 +1,499 @@
+"""``labkit synth``: write a simulated laboratory capture (raw data + truth/) to disk.
+
+The physics is in :mod:`labkit.sim`; this module plans the captures, renders frames in a
+process pool (one pair of renderers per worker) and writes the dataset atomically.
+Every random draw comes from the seed: per-frame generators are keyed on (seed, capture,
+frame), so the output does not depend on how frames are spread over workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import yaml
+
+from labkit.core import geometry as geo
+from labkit.core.cad import CadModel, load_cad, shipped_cad_dir
+from labkit.core.dataset import PoseTrack, RigCalibration, write_calib, write_frames, write_poses
+from labkit.core.errors import LabError
+from labkit.core.fileio import atomic_dir, read_image, write_image
+from labkit.core.options import RunOptions, StepReport
+from labkit.core.parallel import run_frames
+from labkit.mocap.motive import RigidBodyTrack, write_motive_csv
+from labkit.render.scene import Light
+from labkit.sim.appearance import (
+    THERMAL,
+    VISIBLE_MATERIALS,
+    ThermalSensor,
+    area_downsample,
+    lighting_schedule,
+    thermal_image,
+    visible_image,
+)
+from labkit.sim.motion import T_M_cad, T_M_cam_approach, board_motion
+from labkit.sim.presets import PRESETS, Preset, sequence_plan
+from labkit.sim.rig import Rig, body_frame, draw_rig, exposure_times
+from labkit.sim.room import BoardSpec, room_parts
+
+log = logging.getLogger(__name__)
+
+ROOM_ID_OFFSET = 10
+BOARD_ID_OFFSET = 20
+MARKER_NOISE_M = 0.0002
+DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
+# Calibration images are rendered at twice the sensor resolution and integrated over each
+# pixel by default: without that, edges snap to the pixel grid and detected target corners
+# carry ~0.4 px of bias (in the blurry thermal image).  Sequence images, 90 % of a capture,
+# are point-sampled by default (2x costs 4x the pixels: 6.7 instead of 13.5 pairs/s at the
+# city preset); their truth masks and depth are point-sampled at pixel centres anyway, by a
+# sensor-resolution renderer, the renderer `labkit mask` uses.
+CALIB_SUPERSAMPLE = 2
+
+
+@dataclass
+class FrameTask:
+    """Everything a worker needs to render one frame pair (poses in the camera frames)."""
+
+    capture: str
+    index: int
+    t: float
+    sunlight: bool
+    T_rgb_room: np.ndarray
+    T_lwir_room: np.ndarray
+    T_rgb_target: np.ndarray | None
+    T_lwir_target: np.ndarray | None
+    T_rgb_board: np.ndarray | None
+    T_lwir_board: np.ndarray | None
+
+
+# ---------------------------------------------------------------------------------------------
+# Worker side
+# ---------------------------------------------------------------------------------------------
+_STATE: dict = {}
+
+
+def _init_worker(config: dict) -> None:
+    from labkit.render import Renderer
+
+    cad = load_cad("jason1.obj")
+    room = CadModel(Path("room"), room_parts())
+    board = CadModel(Path("board"), config["board"].mesh_parts())
+    renderers = {}
+    views = [(("truth", 1), config["rgb"])]
+    for ss in sorted(set(config["supersample"].values())):
+        views += [(("rgb", ss), config["rgb"].scaled(ss)),
+                  (("lwir", ss), config["lwir"].scaled(ss))]
+    for key, cam in views:
+        r = Renderer(cam, ambient=0.12)
+        for name, model, off in (("target", cad, 0), ("room", room, ROOM_ID_OFFSET),
+                                 ("board", board, BOARD_ID_OFFSET)):
+            r.add_object(name, model, part_id_offset=off, materials=VISIBLE_MATERIALS)
+        renderers[key] = r
+    props = {}
+    for model, off in ((cad, 0), (room, ROOM_ID_OFFSET), (board, BOARD_ID_OFFSET)):
+        for p in model.part_names:
+            props[model.part_id(p) + off] = THERMAL[p]
+    _STATE.update(config=config, renderers=renderers, props=props, n_target=len(cad.parts))
+
+
+def _close_worker() -> None:
+    for r in _STATE.pop("renderers").values():
+        r.close()
+
+
+def _lights(task: FrameTask, T_cam_room: np.ndarray) -> list[Light]:
+    """The floodlight: on the target (sunlight) or on a wall (eclipse)."""
+    if task.T_rgb_target is not None:
+        aim = task.T_rgb_target[:3, 3] + np.array([0.0, -0.3, 0.0])
+    else:
+        aim = np.array([0.0, 0.0, 1.5])
+    if task.sunlight:
+        pos = np.array([-0.9, -0.6, -0.3])
+        z = aim - pos
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T = geo.make_transform(np.stack([x, np.cross(z, x), z], 1), pos)
+        return [Light("spot", T, intensity=60.0, inner_cone=0.2, outer_cone=0.5)]
+    wall = geo.transform_points(T_cam_room, np.array([[-3.6, 1.8, 1.0]]))[0]
+    return [Light("point", geo.make_transform(np.eye(3), wall), intensity=25.0,
+                  colour=(1.0, 0.95, 0.85))]
+
+
+def _render_frame(task: FrameTask) -> str:
+    cfg = _STATE["config"]
+    rng = np.random.default_rng([cfg["seed"], cfg["capture_ids"][task.capture], task.index])
+    out = Path(cfg["root"]) / task.capture
+    name = f"{task.index:06d}.png"
+    ss = cfg["supersample"]["calib" if task.capture == "calib" else "sequences"]
+    r_rgb, r_lwir = _STATE["renderers"]["rgb", ss], _STATE["renderers"]["lwir", ss]
+    poses = {"room": task.T_rgb_room}
+    if task.T_rgb_target is not None:
+        poses["target"] = task.T_rgb_target
+    if task.T_rgb_board is not None:
+        poses["board"] = task.T_rgb_board
+    r_rgb.set_lights(_lights(task, task.T_rgb_room))
+    res = r_rgb.render(poses, colour=True)
+    colour = area_downsample(res.colour.astype(np.float32), ss)
+    rgb = visible_image(colour, task.sunlight, rng)
+    write_image(out / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), atomic=False)
+    poses = {"room": task.T_lwir_room}
+    if task.T_lwir_target is not None:
+        poses["target"] = task.T_lwir_target
+    if task.T_lwir_board is not None:
+        poses["board"] = task.T_lwir_board
+    res_l = r_lwir.render(poses, parts=True, depth=False)
+    parts = res_l.parts.astype(np.int64)
+    parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
+    lwir = thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng,
+                             ss)
+    write_image(out / "lwir" / name, lwir, atomic=False)
+    if task.T_rgb_target is not None:
+        poses = {"room": task.T_rgb_room, "target": task.T_rgb_target}
+        res_t = _STATE["renderers"]["truth", 1].render(poses, parts=True)
+        target = (res_t.parts >= 1) & (res_t.parts <= _STATE["n_target"])
+        truth = Path(cfg["root"]) / "truth" / task.capture
+        write_image(truth / "mask" / name, target.astype(np.uint8) * 255, atomic=False)
+        depth = np.where(target, np.round(res_t.depth / DEPTH_UNIT_M), 0)
+        write_image(truth / "depth" / name, np.clip(depth, 0, 65535).astype(np.uint16),
+                    atomic=False)
+    return name
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning
+# ---------------------------------------------------------------------------------------------
+def _rigid_body_from_markers(name: str, markers_body: np.ndarray, marker_names: list[str],
+                             T_M_body: np.ndarray, occluded: np.ndarray,
+                             rng: np.random.Generator) -> tuple[RigidBodyTrack, dict]:
+    """Noisy markers -> rigid-body pose by a rigid fit, as Motive solves it.  Returns the
+    track (NaN while occluded) and the labelled markers (measured, NaN while occluded)."""
+    n = len(T_M_body)
+    true_world = geo.transform_points(T_M_body, np.broadcast_to(markers_body,
+                                                                (n, *markers_body.shape)))
+    measured = true_world + rng.normal(0, MARKER_NOISE_M, true_world.shape)
+    pos = np.full((n, 3), np.nan)
+    quat = np.full((n, 4), np.nan)
+    expected = np.full_like(measured, np.nan)
+    for i in np.flatnonzero(~occluded):
+        T, _ = geo.rigid_fit(markers_body, measured[i])
+        pos[i], quat[i] = geo.transform_to_pose(T)
+        expected[i] = geo.transform_points(T, markers_body)
+    measured[occluded] = np.nan
+    track = RigidBodyTrack(name, pos, quat, {m: expected[:, k] for k, m in
+                                             enumerate(marker_names)})
+    labelled = {f"{name}:{m}": measured[:, k] for k, m in enumerate(marker_names)}
+    return track, labelled
+
+
+def _occlusions(n: int, rate: float, rng: np.random.Generator, long_gap: bool) -> np.ndarray:
+    """(n,) bool: a few short dropouts (2-10 samples) and optionally one long gap (0.5-1 s)."""
+    occ = np.zeros(n, bool)
+    for _ in range(3):
+        s = rng.integers(0, max(n - 12, 1))
+        occ[s:s + rng.integers(2, 11)] = True
+    if long_gap and n > rate * 3:
+        length = int(rng.uniform(0.5, 1.0) * rate)
+        s = rng.integers(int(n * 0.3), int(n * 0.7))
+        occ[s:s + length] = True
+    return occ
+
+
+@dataclass(frozen=True)
+class SynthOptions:
+    """A simulated capture.
+
+    preset: 'city' (the paper's sequences at native resolution), 'demo' (the same at half
+    resolution and 5 Hz), 'mini' (half resolution, a few seconds per sequence, for tests),
+    or a :class:`Preset`.  seed: every random draw follows from it.  name: the dataset
+    folder.  supersample, calib_supersample: the sequences' and the calibration capture's
+    images are rendered at this factor of the sensor resolution and integrated over each
+    pixel (1: point-sampled, pixel-snapped edges; 2 costs 4x the pixels; None: the
+    preset's).  eclipse_from: the fraction of each sequence lit by the floodlight on the
+    target before it turns to the wall (0.5: first half sunlight; 1: all sunlight; 0: all
+    eclipse), written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this
+    many parts per million fast (t_mocap = (1 + drift) t_cam + offset; crystal clocks drift
+    by tens of ppm).  board: 'chessboard' (9x6, 6 cm) or 'acircles' (OpenCV's 4x11
+    asymmetric circle grid, 5 cm spacing).
+    """
+
+    preset: str | Preset = "city"
+    seed: int = 0
+    name: str = "CITY"
+    supersample: int | None = None
+    calib_supersample: int = CALIB_SUPERSAMPLE
+    eclipse_from: float = 0.5
+    clock_drift_ppm: float = 0.0
+    board: str = "chessboard"
+
+    def resolved_preset(self) -> Preset:
+        if isinstance(self.preset, Preset):
+            return self.preset
+        if self.preset in PRESETS:
+            return PRESETS[self.preset]
+        raise LabError(f"--preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+
+    def check(self) -> None:
+        if abs(self.clock_drift_ppm) > 1000:
+            raise LabError(f"--clock-drift is in ppm (parts per million) and at most 1000, "
+                           f"got {self.clock_drift_ppm}")
+        if not 0.0 <= self.eclipse_from <= 1.0:
+            raise LabError(f"--eclipse-from must be between 0 and 1, got {self.eclipse_from}")
+        for flag, factor in (("--supersample", self.supersample),
+                             ("--calib-supersample", self.calib_supersample)):
+            if factor is not None and factor not in (1, 2, 3, 4):
+                raise LabError(f"{flag} must be 1 to 4, got {factor}")
+
+
+@dataclass
+class CapturePlan:
+    """One capture (``calib`` or a sequence), drawn and not yet written: frames.csv, the
+    true poses of the object each camera sees (target or board), the lighting (None for the
+    calibration capture), the frames to render and the Motive take."""
+
+    name: str
+    frames: pd.DataFrame
+    truth_rgb: PoseTrack
+    truth_lwir: PoseTrack
+    sunlit: np.ndarray | None
+    tasks: list[FrameTask]
+    mocap_time: np.ndarray
+    bodies: list[RigidBodyTrack]
+    labelled: dict[str, np.ndarray]
+    start_time: str
+
+
+@dataclass
+class SynthPlan:
+    """A whole simulated capture before anything is rendered or written."""
+
+    options: SynthOptions
+    preset: Preset
+    rig: Rig
+    board: BoardSpec
+    captures: list[CapturePlan]
+
+
+class SynthReport(StepReport):
+    """dataset: the folder written; content: preset, seed, frame pairs per capture."""
+
+    def summary(self) -> str:
+        c = self.content
+        return (f"wrote {self.dataset} (preset {c['preset']}, seed {c['seed']}, "
+                f"{sum(c['frame_pairs'].values())} frame pairs); preview: "
+                f"{self.dataset / 'reports' / 'synth_preview.png'}")
+
+
+def synthesize(out: str | Path, options: SynthOptions | None = None, *,
+               run: RunOptions | None = None) -> SynthReport:
+    """Write a simulated capture to ``out/options.name``: plan every draw, write the tables
+    (frames, truth, Motive takes, board, calibration), render the images.  An existing
+    folder is replaced only once the new one is complete."""
+    options, run = options or SynthOptions(), run or RunOptions()
+    plan = plan_synthesis(options)
+    dataset = Path(out) / options.name
+    with atomic_dir(dataset) as tmp:
+        _write_tables(tmp, plan)
+        _render(tmp, plan, run)
+        _preview(tmp, [c.name for c in plan.captures])
+    preset = options.preset if isinstance(options.preset, str) else options.preset.name
+    return SynthReport({"preset": preset, "seed": options.seed,
+                        "frame_pairs": {c.name: len(c.frames) for c in plan.captures}},
+                       dataset)
+
+
+def plan_synthesis(options: SynthOptions) -> SynthPlan:
+    """Draw the rig, the motion of every capture and its motion capture from the seed."""
+    options.check()
+    P = options.resolved_preset()
+    rng = np.random.default_rng(options.seed)
+    rig = draw_rig(P, rng)
+    rig.time_drift = options.clock_drift_ppm * 1e-6
+    board = BoardSpec.default(options.board)
+    # The rig during the calibration capture; rigid bodies are created there (axes = world).
+    T_M_cam_calib = geo.invert_transform(geo.look_at([0.4, 1.3, 3.2], [0.4, 1.3, 0.0],
+                                                     up=(0.0, 1.0, 0.0)))
+    rig_markers_M = geo.transform_points(T_M_cam_calib, rig.rig_markers_cam)
+    rig.T_rig_cam = geo.invert_transform(body_frame(rig_markers_M)) @ T_M_cam_calib
+    cad = load_cad("jason1.obj")
+    spin_create = rng.uniform(0, 2 * np.pi)
+    T_M_cad_create = T_M_cad(np.array([0.0]), spin_create)[0]
+    rig.T_body_cad = geo.invert_transform(body_frame(
+        geo.transform_points(T_M_cad_create, cad.markers))) @ T_M_cad_create
+    sequences = sequence_plan(P)
+    captures = [_plan_capture(options, P, rig, board, cad, T_M_cam_calib, cap_i, cap,
+                              sequences.get(cap))
+                for cap_i, cap in enumerate(["calib", *sequences])]
+    return SynthPlan(options, P, rig, board, captures)
+
+
+def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
+                    T_M_cam_calib: np.ndarray):
+    """(visible camera pose at times t, board pose at times t or None), both (N, 4, 4) in
+    the M frame, of one capture; draws the capture's motion parameters from ``crng``."""
+    if cap == "calib":
+        board_seed = crng.integers(1 << 31)
+
+        def cam_at(t):
+            return np.broadcast_to(T_M_cam_calib, (len(t), 4, 4)).copy()
+
+        def board_at(t):
+            return board_motion(t, T_M_cam_calib, board, rig.rgb,
+                                np.random.default_rng(board_seed))
+        return cam_at, board_at
+    _, d0, d1, _, dur = sequence
+    az = crng.uniform(-0.4, 0.4)
+
+    def cam_approach(t):
+        return T_M_cam_approach(np.asarray(t) - 1.0, d0, d1, dur, az)
+    return cam_approach, None
+
+
+def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
+                  cad: CadModel, T_M_cam_calib: np.ndarray, cap_i: int, cap: str,
+                  sequence) -> CapturePlan:
+    """One capture's exposures, true poses, frames to render and motion capture."""
+    crng = np.random.default_rng([options.seed, 1000 + cap_i])
+    is_calib = cap == "calib"
+    duration = P.calib_seconds if is_calib else sequence[4]
+    n = max(int(round(duration * P.rate_hz)), 2)
+    t_rgb, t_lwir = exposure_times(n, P.rate_hz, rig, crng, t0=1.0)
+    spin0 = crng.uniform(0, 2 * np.pi)
+    cam_at, board_at = _capture_motion(cap, sequence, crng, rig, board, T_M_cam_calib)
+    T_rgb_M = geo.invert_transform(cam_at(t_rgb))
+    T_lwir_M = rig.T_lwir_rgb @ geo.invert_transform(cam_at(t_lwir))
+    if is_calib:
+        obj_rgb, obj_lwir = T_rgb_M @ board_at(t_rgb), T_lwir_M @ board_at(t_lwir)
+    else:
+        obj_rgb = T_rgb_M @ T_M_cad(t_rgb, spin0)
+        obj_lwir = T_lwir_M @ T_M_cad(t_lwir, spin0)
+    frames = pd.DataFrame({"frame": np.arange(n), "t_rgb": t_rgb, "t_lwir": t_lwir,
+                           "rgb_file": [f"rgb/{i:06d}.png" for i in range(n)],
+                           "lwir_file": [f"lwir/{i:06d}.png" for i in range(n)]})
+    sunlit = None if is_calib else lighting_schedule(n, options.eclipse_from)
+    tasks = [FrameTask(cap, i, float(t_rgb[i]), sunlight=True if is_calib else bool(sunlit[i]),
+                       T_rgb_room=T_rgb_M[i], T_lwir_room=T_lwir_M[i],
+                       T_rgb_target=None if is_calib else obj_rgb[i],
+                       T_lwir_target=None if is_calib else obj_lwir[i],
+                       T_rgb_board=obj_rgb[i] if is_calib else None,
+                       T_lwir_board=obj_lwir[i] if is_calib else None) for i in range(n)]
+    tau, bodies, labelled = _plan_mocap(options.seed, P, rig, board, cad, cap_i, cap, t_rgb,
+                                        spin0, cam_at, board_at)
+    ones = np.ones(n, bool)
+    return CapturePlan(cap, frames, PoseTrack(np.arange(n), t_rgb, obj_rgb, ones),
+                       PoseTrack(np.arange(n), t_lwir, obj_lwir, ones), sunlit, tasks, tau,
+                       bodies, labelled, f"2026-03-{12 + cap_i:02d} 02.15.40.000 PM")
+
+
+def _plan_mocap(seed: int, P: Preset, rig: Rig, board: BoardSpec, cad: CadModel, cap_i: int,
+                cap: str, t_rgb: np.ndarray, spin0: float, cam_at, board_at):
+    """The capture's Motive take on its own clock, tau = (1 + drift) t + offset, covering
+    the frames: (tau (M,) s, rigid bodies, labelled markers)."""
+    tau = np.arange(0.0, (1 + rig.time_drift) * t_rgb[-1] + rig.time_offset + 1.0,
+                    1.0 / P.mocap_hz)
+    t_true = (tau - rig.time_offset) / (1 + rig.time_drift)
+    mrng = np.random.default_rng([seed, 2000 + cap_i])
+    rig_names = [f"Marker{i + 1}" for i in range(len(rig.rig_markers_cam))]
+    rig_track, labelled = _rigid_body_from_markers(
+        "CameraRig", geo.transform_points(rig.T_rig_cam, rig.rig_markers_cam), rig_names,
+        cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam),
+        _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+    if cap == "calib":
+        T_M_board = board_at(t_true)
+        bb = geo.invert_transform(body_frame(
+            geo.transform_points(T_M_board[0], board.markers())))
+        bb = bb @ T_M_board[0]  # T_bodyframe_board
+        track, lab = _rigid_body_from_markers(
+            "CalibBoard", geo.transform_points(bb, board.markers()),
+            [f"Marker{i + 1}" for i in range(4)], T_M_board @ geo.invert_transform(bb),
+            _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+    else:
+        T_M_body = T_M_cad(t_true, spin0) @ geo.invert_transform(rig.T_body_cad)
+        track, lab = _rigid_body_from_markers(
+            "Jason1", geo.transform_points(rig.T_body_cad, cad.markers), cad.marker_names,
+            T_M_body, _occlusions(len(tau), P.mocap_hz, mrng, long_gap=True), mrng)
+    return tau, [rig_track, track], {**labelled, **lab}
+
+
+def _write_tables(root: Path, plan: SynthPlan) -> None:
+    """Everything but the images: cad/, per capture frames.csv, mocap.csv and truth/, the
+    calibration board's board.yaml and the true calib.yaml."""
+    shutil.copytree(shipped_cad_dir(), root / "cad")
+    for c in plan.captures:
+        for mod in ("rgb", "lwir"):
+            (root / c.name / mod).mkdir(parents=True)
+        truth_dir = root / "truth" / c.name
+        truth_dir.mkdir(parents=True)
+        write_frames(root / c.name / "frames.csv", c.frames)
+        write_poses(truth_dir / "poses.csv", c.truth_rgb)
+        write_poses(truth_dir / "poses_lwir.csv", c.truth_lwir)
+        if c.sunlit is not None:
+            (truth_dir / "mask").mkdir()
+            (truth_dir / "depth").mkdir()
+            (truth_dir / "lighting.csv").write_text("frame,sunlight\n" + "".join(
+                f"{i},{int(v)}\n" for i, v in enumerate(c.sunlit)))
+        write_motive_csv(root / c.name / "mocap.csv", c.mocap_time, c.bodies, c.labelled,
+                         plan.preset.mocap_hz, take_name=f"Take {plan.options.name} {c.name}",
+                         start_time=c.start_time)
+    board, rig = plan.board, plan.rig
+    board_doc = {"target": board.kind, "cols": board.cols, "rows": board.rows,
+                 "square": board.square, "units": "m", "rigid_body": "CalibBoard",
+                 "frame": "OpenCV object points: first inner corner at the origin, x "
+                          "along columns, y along rows, z into the board",
+                 "markers": {f"Marker{i + 1}": [round(float(v), 6) for v in m]
+                             for i, m in enumerate(board.markers())}}
+    (root / "calib" / "board.yaml").write_text(yaml.safe_dump(board_doc, sort_keys=False))
+    T_lwir_rgb = rig.T_lwir_rgb
+    write_calib(root / "truth" / "calib.yaml",
+                RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
+                               time_offset=rig.time_offset, time_drift=rig.time_drift,
+                               T_rig_cam=rig.T_rig_cam, T_body_cad=rig.T_body_cad,
+                               lwir_lag=rig.lwir_lag))
+
+
+def _render(root: Path, plan: SynthPlan, run: RunOptions) -> None:
+    """Every frame pair (and the truth masks and depth) in a process pool."""
+    options, rig = plan.options, plan.rig
+    sensor = ThermalSensor()
+    frng = np.random.default_rng([options.seed, 3000])
+    supersample = plan.preset.supersample if options.supersample is None \
+        else options.supersample
+    config = {"seed": options.seed, "root": str(root), "rgb": rig.rgb, "lwir": rig.lwir,
+              "supersample": {"calib": options.calib_supersample, "sequences": supersample},
+              "board": plan.board, "sensor": sensor,
+              "capture_ids": {c.name: i for i, c in enumerate(plan.captures)},
+              "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),
+                      frng.normal(0, sensor.fpn_row, rig.lwir.height))}
+    tasks = [task for c in plan.captures for task in c.tasks]
+    run_frames(_init_worker, _render_frame, tasks, config, run.workers, "synth", "pair",
+               run.progress, close=_close_worker)
+
+
+def _preview(root: Path, captures: list[str]) -> None:
+    """reports/synth_preview.png: visible and thermal frames of each capture, side by side."""
+    tiles = []
+    for cap in captures:
+        frames = sorted((root / cap / "rgb").glob("*.png"))
+        pick = [frames[0], frames[len(frames) * 3 // 4]]
+        for f in pick:
+            rgb = read_image(f, cv2.IMREAD_COLOR)
+            lw = read_image(root / cap / "lwir" / f.name).astype(np.float32)
+            lo, hi = np.percentile(lw, [1, 99.5])
+            lw8 = np.clip((lw - lo) / max(hi - lo, 1) * 255, 0, 255).astype(np.uint8)
+            lw8 = cv2.resize(cv2.applyColorMap(lw8, cv2.COLORMAP_INFERNO),
+                             (rgb.shape[1], rgb.shape[0]))
+            tile = np.hstack([rgb, lw8])
+            cv2.putText(tile, f"{cap}/{f.stem}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
+                        (0, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    rows = [np.hstack(tiles[i:i + 2]) for i in range(0, len(tiles), 2)]
+    sheet = np.vstack(rows)
+    scale = min(1.0, 1600 / sheet.shape[1])
+    sheet = cv2.resize(sheet, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    write_image(root / "reports" / "synth_preview.png", sheet)

@@ -1,0 +1,146 @@
+"""The package layers, read from the source: no module imports from a layer above its own,
+and no two modules import each other (directly or round a longer circle)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("labkit", "calib", "chinet", "eval")
+# Bottom to top (DEVELOPERS.md, "Shape"); a module belongs to the longest prefix listed.
+LAYERS = [
+    ("labkit.core", "labkit"),
+    ("labkit.render",),
+    ("calib",),
+    ("labkit.mocap",),
+    ("labkit.sim",),
+    ("labkit.imaging",),
+    ("chinet",),
+    ("eval",),
+    ("labkit.apps", "labkit.__main__"),
+]
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            out[name] = path
+    return out
+
+
+def layer(module: str) -> int:
+    best, rank = -1, None
+    for i, prefixes in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > best:
+                best, rank = len(p), i
+    assert rank is not None, f"{module}: in no layer"
+    return rank
+
+
+def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """Project modules that ``name`` imports anywhere in its source (deferred imports in
+    functions included)."""
+    tree = ast.parse(path.read_text(), str(path))
+    pkg = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                up = pkg.split(".")[:len(pkg.split(".")) - node.level + 1]
+                base = ".".join([*up, base] if base else up)
+            # `from pkg import mod` imports the module pkg.mod; `from pkg import name`, pkg.
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in known else base
+                       for a in node.names]
+        else:
+            continue
+        for t in targets:
+            while t and t not in known:
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                found.add(t)
+    return found
+
+
+GRAPH = {name: imports(name, path, modules()) for name, path in modules().items()}
+
+
+def test_every_module_has_a_layer():
+    for name in GRAPH:
+        layer(name)
+
+
+def test_no_module_imports_from_a_layer_above():
+    upward = [f"{a} ({LAYERS[layer(a)][0]}) imports {b} ({LAYERS[layer(b)][0]})"
+              for a, deps in GRAPH.items() for b in deps if layer(b) > layer(a)]
+    assert not upward, "\n".join(upward)
+
+
+def test_no_import_circles():
+    state: dict[str, int] = {}
+    circles = []
+
+    def visit(node, trail):
+        state[node] = 1
+        for dep in sorted(GRAPH[node]):
+            if state.get(dep) == 1:
+                circles.append(" -> ".join([*trail[trail.index(dep):], dep]))
+            elif dep not in state:
+                visit(dep, [*trail, dep])
+        state[node] = 2
+
+    for node in sorted(GRAPH):
+        if node not in state:
+            visit(node, [node])
+    assert not circles, "\n".join(circles)
+
+
+def test_the_checker_sees_an_upward_and_a_circular_import(tmp_path):
+    """The checks can fail: a core module importing the apps, and two modules importing
+    each other, are both found."""
+    known = {"labkit.core.a": tmp_path / "a.py", "labkit.apps.cli": tmp_path / "cli.py",
+             "labkit.core.b": tmp_path / "b.py"}
+    known["labkit.core.a"].write_text("def f():\n    from labkit.apps.cli import main\n"
+                                      "from labkit.core import b\n")
+    known["labkit.core.b"].write_text("from . import a\n")
+    known["labkit.apps.cli"].write_text("")
+    deps = {n: imports(n, p, known) for n, p in known.items()}
+    assert deps["labkit.core.a"] == {"labkit.apps.cli", "labkit.core.b"}
+    assert deps["labkit.core.b"] == {"labkit.core.a"}
+    assert layer("labkit.apps.cli") > layer("labkit.core.a")
+
+
+def _loaded_by(statement: str) -> set[str]:
+    code = f"import sys; {statement}; print('\\n'.join(sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT)
+    return set(out.stdout.split())
+
+
+@pytest.mark.parametrize("module", ["labkit.sim", "labkit.sim.motion", "labkit.render.scene",
+                                    "labkit.mocap", "calib.pipeline"])
+def test_describing_a_scene_loads_no_renderer(module):
+    loaded = _loaded_by(f"import {module}")
+    assert "pyrender" not in loaded and "labkit.render.renderer" not in loaded
+
+
+def test_inference_loads_nothing_of_training():
+    """chinet.predict needs the model and its checkpoint, not the trainer, the augmentation
+    or the stages; tqdm and torch.distributed come with torch itself (torch.hub imports
+    tqdm), so they are compared against a plain `import torch`."""
+    loaded = _loaded_by("import chinet.predict")
+    assert not loaded & {"chinet.train", "chinet.stages", "chinet.augment", "chinet.runlog"}
+    extra = loaded - _loaded_by("import torch, numpy, cv2")
+    assert not {m for m in extra if m.split(".")[0] == "tqdm" or
+                m.startswith("torch.distributed")}
