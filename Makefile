@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 TORCH   := torch==2.13.0
 DATA    ?= data
 
-.PHONY: test demo lint bench clean venv
+.PHONY: test test-fast demo lint bench clean venv
 
 venv: $(STAMP)
 
@@ -20,6 +20,10 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# The fast tier: no simulated capture, no training (under a minute).
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not integration"
 
 lint: $(STAMP)
 	$(BIN)/ruff check labkit calib chinet eval tests

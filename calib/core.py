@@ -106,7 +106,7 @@ def refine_intrinsics(camera: Camera, views: dict, poses: dict, max_iterations: 
     camera's 5 or 8 distortion coefficients; a 6-DoF pose per view), solved by
     Levenberg-Marquardt on the Schur complement: each view's pose block is eliminated, so
     each step solves one small intrinsics system instead of OpenCV's dense one over every
-    pose (cubic in the view count: 20 s for 400 views).  Jacobians from
+    pose (cubic in the view count).  Jacobians from
     ``cv2.projectPoints``.  camera: the starting intrinsics; views: id -> (obj (N, 3), img
     (N, 2)); poses: id -> starting T_cam_board (4, 4).  std: the intrinsics' standard
     deviations (reprojection variance times the inverse of the Schur complement, OpenCV's
@@ -202,7 +202,7 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
     """Intrinsics from every good view of a large capture, at a cost linear in the views.
 
     cv2's calibration solves one dense system over every view's pose, so its cost grows
-    with the cube of the view count (0.05 s for 40 views, 20 s for 400).  So: a seed
+    with the cube of the view count.  So: a seed
     calibration (``calibrate_mono``) on at most ``seed_views`` evenly spaced views; every
     view's pose and RMS under the seed camera (``board_pose``); views above
     max(reject_factor x median, reject_floor_px) rejected; at most ``max_views``

@@ -18,12 +18,11 @@ half a turn from the visible one; the stereo solver tests and records that.
 Chessboards go through two chains.  The fast one finds the board with the classic detector
 on a half-size copy (quick to find, and quick to give up on an image without a board), then
 refines the corners at full size with ``cornerSubPix``, its window a third of the smallest
-square.  On the simulator's city capture it finds 65 % of the visible frames against 72 %
-for the exhaustive chain, with unbiased corners 0.10 px from the truth (median), and gives
-up in 0.03 s instead of 0.3 s (visible) or 2 s (thermal).  ``findChessboardCornersSB`` in
-accuracy mode is as close (0.10 px) but biased: 0.04 px off on average and 0.03 % too far
-from the image centre.  Calibrated from its corners, the same capture's visible principal
-point came out 0.65 px off, against 0.15 px from this chain's.  The exhaustive
+square.  It finds most of the frames the exhaustive chain finds, with unbiased corners,
+and gives up on an image without a board ten times sooner.  ``findChessboardCornersSB``
+in accuracy mode is as close but biased (its corners sit a little too far from the image
+centre, which moves the principal point); docs/calibration.md has the figures.  The
+exhaustive
 chain runs the classic detector at full size, then ``findChessboardCornersSB`` on the
 whole image (both refined the same way: SB's own corners sit ~0.1 px off on average), on
 every preprocessing path.
@@ -134,7 +133,7 @@ def grid_outliers(corners: np.ndarray, target: Target, tol: float = 0.2
 def _smooth_grid(corners: np.ndarray, target: Target, tol: float) -> bool:
     """True when every second difference along the rows and columns of the corner grid is
     under ``tol`` of the local square: no corner can be a stray (a corner d off its place
-    makes one of them at least d), so the homography check (about 9 ms a view) is skipped.
+    makes one of them at least d), so the homography check is skipped.
     Perspective and distortion bend a grid's second differences far less."""
     grid = corners.reshape(target.rows, target.cols, 2).astype(np.float64)
     for g in (grid, grid.transpose(1, 0, 2)):  # along columns, then along rows

@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 
 # Views calibrated per camera: all of them.  Each view's corner noise is independent, so
 # every view narrows the principal point and with it the pose error, which grows with
-# range; ``core.refine_intrinsics`` costs little per view (1000 views in a few seconds).
+# range; ``core.refine_intrinsics`` costs little per view (its cost is linear in views).
 MAX_VIEWS = 2000
 GENERIC_MAX_VIEWS = 1000
 # Frames searched for the target in a calibration capture: every frame of 120 s at 10 Hz.
@@ -40,15 +40,15 @@ SEARCHED_FRAMES = 1200
 # cubic in the view count); the motion-compensated solve then uses every shared view.
 POLARITY_VIEWS = 40
 # Views the fast detection chain must find for the exhaustive chain to be skipped on the
-# frames it missed (0.3 s each on a visible frame without a board, 2 s on a thermal one).
-# A 300-frame city capture: 150-200 visible views in 9 s.
+# frames it missed (the exhaustive chain is ten to a hundred times slower on a frame
+# without a board; docs/benchmarks.md).
 ENOUGH_VIEWS = 100
 # Thermal frames searched first, to predict which of the others show the whole pattern,
 # and the views among them needed for the prediction (a rough camera and stereo pair).
 PROBE_VIEWS = 120
 PROBE_MIN_VIEWS = 10
-# Views for the rough stereo pair (cv2's solve grows fast with views: 15 take 0.3 s, 40
-# take 1.6 s); its worst prediction error over the probe is measured, not assumed.
+# Views for the rough stereo pair (cv2's solve grows fast with views); its worst
+# prediction error over the probe is measured, not assumed.
 PROBE_STEREO_VIEWS = 15
 
 
@@ -71,8 +71,8 @@ def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | N
     error, size); unreadable images get an error instead of stopping the run.
 
     Chessboards: the fast chain runs on every image, then the exhaustive chain on the images
-    it missed, unless the fast chain already found ``enough`` (None: always run it).  An
-    image without a board costs the fast chain 0.03 s and the exhaustive one 0.3-2 s."""
+    it missed, unless the fast chain already found ``enough`` (None: always run it): on an
+    image without a board the exhaustive chain is far slower to give up."""
     out = _detect_pass(paths, target, thermal, workers, desc, progress, "fast")
     _exhaustive_on_misses(out, target, thermal, workers, desc, progress, enough)
     return {str(p): out[str(p)] for p in paths}
@@ -141,16 +141,15 @@ def _detect_thermal(lwir_paths: dict, target: Target, cam_rgb, views_rgb: dict,
     """Thermal detections (path -> dict, as :func:`detect_all`) on the frames where the
     visible camera found the target.
 
-    A thermal image whose pattern runs off the image costs the chain ~0.2 s to give up on
-    (six preprocessing paths) and cannot be found: on the simulated city capture, 64 of
-    828.  So a probe of ``probe_views`` evenly spaced frames is searched first; from it a
-    rough thermal camera and stereo pair predict where the other visible views' patterns
-    fall in the thermal image (:func:`core.predict_in_other_camera`).  A frame is not
-    searched (its entry says so) when its pattern is predicted off the image by more than
-    the prediction's worst error on the probe (5 px on the city capture: the board moves
-    between the two exposures), plus a pixel; a corner that close to the border is rarely
-    found anyway.  The exhaustive chain (2 s a miss) then runs on the other misses when
-    fewer than ENOUGH_VIEWS were found, as in :func:`detect_all`."""
+    A thermal image whose pattern runs off the image costs the chain six preprocessing
+    paths to give up on and cannot be found.  So a probe of ``probe_views`` evenly spaced
+    frames is searched first; from it a rough thermal camera and stereo pair predict where
+    the other visible views' patterns fall in the thermal image
+    (:func:`core.predict_in_other_camera`).  A frame is not searched (its entry says so)
+    when its pattern is predicted off the image by more than the prediction's worst error
+    on the probe (the board moves between the two exposures), plus a pixel; a corner that
+    close to the border is rarely found anyway.  The exhaustive chain then runs on the
+    other misses when fewer than ENOUGH_VIEWS were found, as in :func:`detect_all`."""
     frame_paths = {f: p for p, f in lwir_paths.items()}
     probe = set(core.evenly_spaced(sorted(frame_paths), probe_views))
     out = _detect_pass([frame_paths[f] for f in sorted(probe)], target, True, workers,

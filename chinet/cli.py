@@ -68,9 +68,11 @@ def _train(argv: Sequence[str] | None) -> int:
     if trainer.rank > 0:
         return 0
     last = result["history"][-1] if result["history"] else {}
+    held_out = [f"position {last['val_pos_m']:.3f} m"] if "val_pos_m" in last else []
+    if "val_att_deg" in last:  # Stage 1 trains no attitude head
+        held_out.append(f"attitude {last['val_att_deg']:.2f} deg")
     print(f"wrote {result['model']}"
-          + (f" (held-out: position {last['val_pos_m']:.3f} m, attitude "
-             f"{last['val_att_deg']:.2f} deg)" if "val_pos_m" in last else ""))
+          + (f" (held-out: {', '.join(held_out)})" if held_out else ""))
     return 0
 
 

@@ -34,6 +34,17 @@ def mini_copy(mini, tmp_path):
     return Path(shutil.copytree(mini, tmp_path / "CITY"))
 
 
+# Fixtures that synthesize the mini capture (or train on it): a test that uses one is in the
+# integration tier, the rest is the fast tier (`pytest -m "not integration"`).
+INTEGRATION_FIXTURES = {"mini", "mini_copy", "trainable"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.integration)
+
+
 def run_cli(args, cwd=None, env=None):
     """Run a console command in a subprocess; returns CompletedProcess (text)."""
     import subprocess

@@ -8,8 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("labkit", "calib", "chinet", "eval")
 # Bottom to top (DEVELOPERS.md, "Shape"); a module belongs to the longest prefix listed.
@@ -128,10 +126,11 @@ def _loaded_by(statement: str) -> set[str]:
     return set(out.stdout.split())
 
 
-@pytest.mark.parametrize("module", ["labkit.sim", "labkit.sim.motion", "labkit.render.scene",
-                                    "labkit.mocap", "calib.pipeline"])
-def test_describing_a_scene_loads_no_renderer(module):
-    loaded = _loaded_by(f"import {module}")
+def test_describing_a_scene_loads_no_renderer():
+    """The simulator's physics, the scene types, motion capture and calibration import no
+    GL backend (one interpreter for all: a module that pulls it in fails the test)."""
+    loaded = _loaded_by("import labkit.sim, labkit.sim.motion, labkit.render.scene, "
+                        "labkit.mocap, calib.pipeline")
     assert "pyrender" not in loaded and "labkit.render.renderer" not in loaded
 
 

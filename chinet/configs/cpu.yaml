@@ -1,4 +1,4 @@
-# The demo's configuration: about 8 minutes of training on 2 CPU cores (demo preset, 2026-12-12).
+# The demo's configuration, sized for 2 CPU cores (its training time: docs/benchmarks.md).
 input: {width: 186, height: 122}
 net: {width: 0.25, hidden: 128, lstm_layers: 2, dropout: 0.2, zoneout_h: 0.15, zoneout_c: 0.15}
 stage1: {epochs: 15, samples: 2000, az_step: 30, el_step: 30, depth_bins: 4, batch: 32, lr: 0.002, cycles: 5}

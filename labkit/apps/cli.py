@@ -203,14 +203,7 @@ def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = Fals
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="labkit",
-        description="Turn a visible-thermal motion-capture laboratory capture into a "
-                    "training-ready spacecraft pose dataset.")
-    ap.add_argument("-v", "--verbose", action="store_true", help="print progress details")
-    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
-
+def _add_render(sub) -> None:
     r = sub.add_parser("render", help="draw a CAD model at a pose into a camera (PNG)",
                        description="Render a CAD model headless. The pose is either explicit "
                        "(--pose, T_ct: target in camera, OpenCV axes) or a viewpoint around "
@@ -232,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--elevation", type=float, default=15.0, help="viewpoint elevation (deg)")
     r.set_defaults(func=cmd_render)
 
+
+def _add_synth(sub) -> None:
     s = sub.add_parser("synth", help="simulate a laboratory capture with exact truth",
                        description="Write a simulated visible-thermal + motion-capture "
                        "laboratory capture (calibration and rendezvous sequences 00-03, "
@@ -263,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 
+
+def _add_calibrate(sub) -> None:
     c = sub.add_parser("calibrate", help="calibrate the visible-thermal camera pair",
                        description="Dataset mode (--data): calibrate from DATASET/calib "
                        "(frames.csv, board.yaml, rgb/, lwir/) and write DATASET/calib.yaml, "
@@ -288,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=cmd_calibrate)
 
+
+def _add_ingest(sub) -> None:
     ig = sub.add_parser("ingest", help="mocap -> time offset, hand-eye, per-frame poses",
                         description="Solve the mocap-to-camera time offset and T_rig_cam from "
                         "the calibration capture, T_body_cad from the mock-up's markers, then "
@@ -303,12 +302,16 @@ def build_parser() -> argparse.ArgumentParser:
     ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")
     ig.set_defaults(func=cmd_ingest)
 
+
+def _add_mocap(sub) -> None:
     mo = sub.add_parser("mocap", help="motion-capture file tools")
     mo_sub = mo.add_subparsers(dest="mocap_command", metavar="ACTION", required=True)
     info = mo_sub.add_parser("info", help="rigid bodies, markers, rate, units, gaps")
     info.add_argument("file", type=Path, help="Motive CSV export")
     info.set_defaults(func=cmd_mocap_info)
 
+
+def _add_align(sub) -> None:
     al = sub.add_parser("align", help="resample thermal images onto the visible pixel grid",
                         description="Write SS/lwir_aligned/ (16-bit), SS/align_report.json and "
                         "reports/align/SS.png. depth: per-pixel with the CAD at the ground-truth "
@@ -320,6 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--distance", type=float, default=2.0, help="plane distance (m)")
     al.set_defaults(func=cmd_align)
 
+
+def _add_mask(sub) -> None:
     mk = sub.add_parser("mask", help="mask the laboratory background (render the CAD)",
                         description="Render the CAD at SS/poses.csv into the visible camera: "
                         "SS/mask/ (binary PNG), SS/masked/rgb/ and SS/masked/lwir/ (background "
@@ -331,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "(SS/poses_refined.csv, SS/poses_refined_lwir.csv) and mask with them")
     mk.set_defaults(func=cmd_mask)
 
+
+def _add_score(sub) -> None:
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "
                         "simulated dataset with its truth/ (missing products are reported as "
@@ -338,6 +345,23 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
     sc.add_argument("--json", type=Path, help="also write the scores as JSON")
     sc.set_defaults(func=cmd_score)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="labkit",
+        description="Turn a visible-thermal motion-capture laboratory capture into a "
+                    "training-ready spacecraft pose dataset.")
+    ap.add_argument("-v", "--verbose", action="store_true", help="print progress details")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_render(sub)
+    _add_synth(sub)
+    _add_calibrate(sub)
+    _add_ingest(sub)
+    _add_mocap(sub)
+    _add_align(sub)
+    _add_mask(sub)
+    _add_score(sub)
     return ap
 
 

@@ -268,50 +268,52 @@ def read_calib(path: str | Path) -> RigCalibration:
         raise LabError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
     if not fs.isOpened():
         raise LabError(f"{path}: cannot open as OpenCV YAML")
-
-    def mat(node, key, shape=None, required=True):
-        n = node.getNode(key)
-        if n.empty():
-            if required:
-                raise LabError(f"{path}: missing entry {node.name()}.{key}")
-            return None
-        m = n.mat() if n.isMap() else np.array(n.real())
-        if m is None or (shape is not None and m.size != int(np.prod(shape))):
-            raise LabError(f"{path}: entry {key} must have shape {shape}")
-        m = np.asarray(m, np.float64).reshape(shape) if shape else float(m)
-        if not np.isfinite(m).all():
-            raise LabError(f"{path}: entry {key} has NaN or infinity")
-        return m
-
-    cams = {}
-    for name in MODALITIES:
-        node = fs.getNode(name)
-        if node.empty():
-            raise LabError(f"{path}: missing camera section '{name}'")
-        dist = node.getNode("dist").mat()
-        if dist is None:
-            raise LabError(f"{path}: missing entry {name}.dist")
-        try:
-            cams[name] = Camera(int(node.getNode("width").real()),
-                                int(node.getNode("height").real()),
-                                mat(node, "K", (3, 3)), dist.ravel())
-        except LabError as e:
-            raise LabError(f"{path}: camera '{name}': {e}") from None
+    calib = RigCalibration(*(_read_camera(path, fs, name) for name in MODALITIES))
     stereo = fs.getNode("stereo")
-    calib = RigCalibration(cams["rgb"], cams["lwir"])
     if not stereo.empty():
-        calib.R_lwir_rgb = mat(stereo, "R_lwir_rgb", (3, 3))
-        calib.t_lwir_rgb = mat(stereo, "t_lwir_rgb", (3,))
+        calib.R_lwir_rgb = _read_matrix(path, stereo, "R_lwir_rgb", (3, 3))
+        calib.t_lwir_rgb = _read_matrix(path, stereo, "t_lwir_rgb", (3,))
     mocap = fs.getNode("mocap")
     if not mocap.empty():
         for key in ("time_offset", "time_drift", "lwir_lag"):
             n = mocap.getNode(key)
             if not n.empty():
                 setattr(calib, key, float(n.real()))
-        calib.T_rig_cam = mat(mocap, "T_rig_cam", (4, 4), required=False)
-        calib.T_body_cad = mat(mocap, "T_body_cad", (4, 4), required=False)
+        calib.T_rig_cam = _read_matrix(path, mocap, "T_rig_cam", (4, 4), required=False)
+        calib.T_body_cad = _read_matrix(path, mocap, "T_body_cad", (4, 4), required=False)
     extras = fs.getNode("extras")
     if not extras.empty():
         calib.extras = {k: float(extras.getNode(k).real()) for k in extras.keys()}
     fs.release()
     return calib
+
+
+def _read_matrix(path: Path, node, key: str, shape, required: bool = True):
+    """Entry ``key`` of a FileStorage map as a finite float64 array of ``shape`` (None if
+    absent and not required)."""
+    n = node.getNode(key)
+    if n.empty():
+        if required:
+            raise LabError(f"{path}: missing entry {node.name()}.{key}")
+        return None
+    m = n.mat() if n.isMap() else np.array(n.real())
+    if m is None or (shape is not None and m.size != int(np.prod(shape))):
+        raise LabError(f"{path}: entry {key} must have shape {shape}")
+    m = np.asarray(m, np.float64).reshape(shape) if shape else float(m)
+    if not np.isfinite(m).all():
+        raise LabError(f"{path}: entry {key} has NaN or infinity")
+    return m
+
+
+def _read_camera(path: Path, fs, name: str) -> Camera:
+    node = fs.getNode(name)
+    if node.empty():
+        raise LabError(f"{path}: missing camera section '{name}'")
+    dist = node.getNode("dist").mat()
+    if dist is None:
+        raise LabError(f"{path}: missing entry {name}.dist")
+    try:
+        return Camera(int(node.getNode("width").real()), int(node.getNode("height").real()),
+                      _read_matrix(path, node, "K", (3, 3)), dist.ravel())
+    except LabError as e:
+        raise LabError(f"{path}: camera '{name}': {e}") from None

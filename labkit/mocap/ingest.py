@@ -40,9 +40,8 @@ log = logging.getLogger(__name__)
 RIG_BODY = "CameraRig"
 MAX_PNP_RMS_PX = 2.0
 # Calibration frames searched for board views for the time offset and hand-eye (every
-# second frame of a 120 s capture at 10 Hz).  The hand-eye rotation is noise-limited: on a
-# simulated city capture, 379 views instead of 96 took its error from 0.016 to 0.005 deg
-# (true intrinsics), i.e. from 1.1 to 0.3 mm at 3.8 m.
+# second frame of a 120 s capture at 10 Hz).  The hand-eye rotation is noise-limited, so
+# every view narrows it, and its error grows with range (docs/ingest.md has the figures).
 SYNC_FRAMES = 600
 TARGET_BODY = "Jason1"
 

@@ -229,7 +229,7 @@ def _numeric_fast(path: Path, data: bytes, start: int, stop: int,
                     strings_can_be_null=False))
         except (pa.ArrowInvalid, pa.ArrowTypeError):
             return None  # a row of the wrong length or a non-numeric cell
-        # Column-major, as the caller slices it by column: 2x faster at 1e6 x 59.
+        # Column-major, as the caller slices it by column.
         out = np.empty((ncol, table.num_rows), np.float64).T
         for i, col in enumerate(table.columns):
             out[:, i] = col.to_numpy(zero_copy_only=False)
@@ -271,15 +271,41 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     three angles in degrees, read as intrinsic rotations in that order, as OptiTrack's NatNet
     samples compute them).  Length Units Meters / Centimeters / Millimeters.  Blank cells
     become NaN; a truncated last line is dropped with a warning.  Large exports go through
-    pyarrow's multithreaded CSV reader (the `fast` extra) or pandas' C parser (1e6 rows in a
-    few seconds); a file they cannot vouch for is re-read line by line so the error names
-    the line.
+    pyarrow's multithreaded CSV reader (the `fast` extra) or pandas' C parser; a file they
+    cannot vouch for is re-read line by line so the error names the line.
     """
     path = Path(path)
     try:
         data = path.read_bytes()
     except OSError as e:
         raise LabError(f"{path}: cannot read ({e})") from None
+    head = _read_header(path, data)
+    arr = _read_data(path, data, head)
+    bodies, markers = _assign_columns(path, arr, head)
+    return MotiveTake(arr[:, 0].astype(np.int64), arr[:, 1], bodies, markers, head.fields)
+
+
+@dataclass
+class _Header:
+    """What the header rows say: the first line's key/value pairs, the Type / Name / axis
+    rows (one cell per column), the length scale (m per unit), the rotation type, the byte
+    offset of the first data line and its line number (1-based)."""
+
+    fields: dict[str, str]
+    types: list[str]
+    names: list[str]
+    axes: list[str]
+    scale: float
+    rotation: str
+    start: int
+    first_line: int
+
+    @property
+    def ncol(self) -> int:
+        return len(self.axes)
+
+
+def _read_header(path: Path, data: bytes) -> _Header:
     # Offsets into the file's bytes rather than slices: the data block is never copied.
     begin = 3 if data.startswith(b"\xef\xbb\xbf") else 0
     head_end = begin
@@ -296,41 +322,50 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     head_rows = list(csv.reader(head_lines))
     if not head_rows or not head_rows[0] or head_rows[0][0].strip() != "Format Version":
         raise LabError(f"{path}: not a Motive CSV export (first cell is not "
-                          "'Format Version')")
+                       "'Format Version')")
     first = head_rows[0]
-    header = {first[i].strip(): first[i + 1].strip() for i in range(0, len(first) - 1, 2)}
+    fields = {first[i].strip(): first[i + 1].strip() for i in range(0, len(first) - 1, 2)}
     r_type = _find_row(head_rows, "Type", 1)
     r_name = _find_row(head_rows, "Name", 1)
     r_frame = _find_row(head_rows, "Frame", 0)
     if min(r_type, r_name, r_frame) < 0:
         raise LabError(f"{path}: header rows Type / Name / Frame not found")
-    unit = header.get("Length Units")
-    if unit is None:
-        raise LabError(f"{path}: the first line states no 'Length Units' (Meters, "
-                          "Centimeters or Millimeters); without it positions are ambiguous")
-    if unit not in LENGTH_UNITS:
-        raise LabError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
-    rotation = header.get("Rotation Type", "Quaternion")
-    if rotation != "Quaternion" and rotation not in EULER_ORDERS:
-        raise LabError(f"{path}: Rotation Type {rotation!r} is neither Quaternion nor an "
-                          f"Euler order ({', '.join(EULER_ORDERS)})")
-    scale = LENGTH_UNITS[unit]
-    types, names = head_rows[r_type], head_rows[r_name]
+    scale, rotation = _units(path, fields)
     axes = head_rows[r_frame]
-    ncol = len(axes)
     for r in range(r_type, r_frame):
-        if len(head_rows[r]) != ncol:
+        if len(head_rows[r]) != len(axes):
             raise LabError(f"{path}: header line {r + 1} has {len(head_rows[r])} cells, the "
-                              f"Frame line has {ncol}: the columns cannot be assigned")
-    # Byte offset of the first data line.
+                           f"Frame line has {len(axes)}: the columns cannot be assigned")
     start = begin
     for _ in range(r_frame + 1):
         nl = data.find(b"\n", start)
         start = len(data) if nl < 0 else nl + 1
+    return _Header(fields, head_rows[r_type], head_rows[r_name], axes, scale, rotation, start,
+                   r_frame + 2)
+
+
+def _units(path: Path, fields: dict[str, str]) -> tuple[float, str]:
+    """(metres per length unit, rotation type) from the header's first line."""
+    unit = fields.get("Length Units")
+    if unit is None:
+        raise LabError(f"{path}: the first line states no 'Length Units' (Meters, "
+                       "Centimeters or Millimeters); without it positions are ambiguous")
+    if unit not in LENGTH_UNITS:
+        raise LabError(f"{path}: Length Units {unit!r} not one of {', '.join(LENGTH_UNITS)}")
+    rotation = fields.get("Rotation Type", "Quaternion")
+    if rotation != "Quaternion" and rotation not in EULER_ORDERS:
+        raise LabError(f"{path}: Rotation Type {rotation!r} is neither Quaternion nor an "
+                       f"Euler order ({', '.join(EULER_ORDERS)})")
+    return LENGTH_UNITS[unit], rotation
+
+
+def _read_data(path: Path, data: bytes, head: _Header) -> np.ndarray:
+    """The data block as an (N, ncol) float64 array (blank cells NaN), every row with a
+    frame number and a time."""
+    start, ncol = head.start, head.ncol
     stop = len(data)
     while stop > start and data[stop - 1] in b"\r\n":
         stop -= 1
-    first_line = r_frame + 2
     # A truncated last line (an export cut short) is dropped.
     last_nl = data.rfind(b"\n", start, stop)
     last_start = start if last_nl < 0 else last_nl + 1
@@ -345,43 +380,31 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             lines = [ln for ln in data[start:stop].decode("utf-8").splitlines() if ln.strip()]
         except UnicodeDecodeError as e:
             raise LabError(f"{path}: the data is not UTF-8 text ({e})") from None
-        arr = _numeric_careful(path, lines, ncol, first_line)
+        arr = _numeric_careful(path, lines, ncol, head.first_line)
     if np.isinf(arr).any():
         i = int(np.argwhere(np.isinf(arr))[0, 0])
-        raise LabError(f"{path}: line {first_line + i} has an infinite value")
+        raise LabError(f"{path}: line {head.first_line + i} has an infinite value")
     bad = np.flatnonzero(~np.isfinite(arr[:, :2]).all(1))
     if bad.size:
-        raise LabError(f"{path}: line {first_line + bad[0]} has no frame number or time")
+        raise LabError(f"{path}: line {head.first_line + bad[0]} has no frame number or time")
+    return arr
+
+
+def _assign_columns(path: Path, arr: np.ndarray, head: _Header
+                    ) -> tuple[dict[str, RigidBodyTrack], dict[str, np.ndarray]]:
+    """Rigid bodies (with their "Rigid Body Marker" columns) and labelled markers."""
+    types, names, axes = head.types, head.names, head.axes
     bodies: dict[str, RigidBodyTrack] = {}
     markers: dict[str, np.ndarray] = {}
     c = 2
-    while c < ncol:
+    while c < head.ncol:
         kind = types[c].strip() if c < len(types) else ""
         name = names[c].strip() if c < len(names) else ""
         if kind == "Rigid Body" and name not in bodies:
-            n_rot = 4 if rotation == "Quaternion" else 3
-            if axes[c:c + n_rot + 3] != (["X", "Y", "Z", "W"] if n_rot == 4 else
-                                         ["X", "Y", "Z"]) + ["X", "Y", "Z"]:
-                raise LabError(f"{path}: the columns of rigid body {name!r} do not match "
-                                  f"Rotation Type {rotation} (axes "
-                                  f"{','.join(axes[c:c + n_rot + 3])})")
-            if n_rot == 4:
-                q = arr[:, c:c + 4][:, [3, 0, 1, 2]]
-                norm = np.linalg.norm(q, axis=1)
-                bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
-                if bad.size:
-                    raise LabError(f"{path}: line {first_line + bad[0]}: rigid body "
-                                      f"{name!r} has a quaternion of norm {norm[bad[0]]:.4f}, "
-                                      "not 1")
-            else:
-                q = euler_to_quat(arr[:, c:c + 3], rotation)
-            pos = arr[:, c + n_rot:c + n_rot + 3] * scale
-            lost = ~(np.isfinite(q).all(1) & np.isfinite(pos).all(1))
-            q[lost], pos[lost] = np.nan, np.nan  # a partly blank row is an occlusion
-            bodies[name] = RigidBodyTrack(name, pos, q)
-            c += n_rot + 3
+            bodies[name], width = _rigid_body(path, arr, head, c, name)
+            c += width
         elif kind in ("Rigid Body Marker", "Marker") and axes[c:c + 3] == ["X", "Y", "Z"]:
-            pos = arr[:, c:c + 3] * scale
+            pos = arr[:, c:c + 3] * head.scale
             if kind == "Marker":
                 markers[name] = pos
             else:
@@ -391,4 +414,29 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             c += 3
         else:
             c += 1  # columns we do not use (e.g. Mean Marker Error)
-    return MotiveTake(arr[:, 0].astype(np.int64), arr[:, 1], bodies, markers, header)
+    return bodies, markers
+
+
+def _rigid_body(path: Path, arr: np.ndarray, head: _Header, c: int, name: str
+                ) -> tuple[RigidBodyTrack, int]:
+    """The rigid body whose columns start at ``c``, and how many columns it takes."""
+    rotation = head.rotation
+    n_rot = 4 if rotation == "Quaternion" else 3
+    if head.axes[c:c + n_rot + 3] != (["X", "Y", "Z", "W"] if n_rot == 4 else
+                                      ["X", "Y", "Z"]) + ["X", "Y", "Z"]:
+        raise LabError(f"{path}: the columns of rigid body {name!r} do not match "
+                       f"Rotation Type {rotation} (axes "
+                       f"{','.join(head.axes[c:c + n_rot + 3])})")
+    if n_rot == 4:
+        q = arr[:, c:c + 4][:, [3, 0, 1, 2]]
+        norm = np.linalg.norm(q, axis=1)
+        bad = np.flatnonzero(np.isfinite(norm) & (np.abs(norm - 1) > 1e-3))
+        if bad.size:
+            raise LabError(f"{path}: line {head.first_line + bad[0]}: rigid body {name!r} "
+                           f"has a quaternion of norm {norm[bad[0]]:.4f}, not 1")
+    else:
+        q = euler_to_quat(arr[:, c:c + 3], rotation)
+    pos = arr[:, c + n_rot:c + n_rot + 3] * head.scale
+    lost = ~(np.isfinite(q).all(1) & np.isfinite(pos).all(1))
+    q[lost], pos[lost] = np.nan, np.nan  # a partly blank row is an occlusion
+    return RigidBodyTrack(name, pos, q), n_rot + 3

@@ -61,9 +61,8 @@ def board_motion(t: np.ndarray, T_M_cam: np.ndarray, board: BoardSpec, camera: C
             / w.sum()
 
     # Only perspective separates the principal point from a rotation of the camera, so the
-    # views that carry it are close and tilted: with the board 1.25 m +- 0.35 m away and
-    # the same tilts, the visible principal point's standard deviation is 1.6 times wider
-    # (0.26 instead of 0.16 px for 0.14 px corner noise, 60 s at 10 Hz).  The sweeps take
+    # views that carry it are close and tilted (a board held farther leaves the principal
+    # point's standard deviation wider: docs/calibration.md).  The sweeps take
     # the board to the image borders, which distortion needs, and out of the view at their
     # ends; half the frames show the whole board.
     pts = board.object_points()

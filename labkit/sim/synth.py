@@ -49,9 +49,9 @@ MARKER_NOISE_M = 0.0002
 DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
 # Calibration images are rendered at twice the sensor resolution and integrated over each
 # pixel by default: without that, edges snap to the pixel grid and detected target corners
-# carry ~0.4 px of bias (in the blurry thermal image).  Sequence images, 90 % of a capture,
-# are point-sampled by default (2x costs 4x the pixels: 6.7 instead of 13.5 pairs/s at the
-# city preset); their truth masks and depth are point-sampled at pixel centres anyway, by a
+# carry a bias of a fraction of a pixel (in the blurry thermal image).  Sequence images, most
+# of a capture, are point-sampled by default (2x costs 4x the pixels; docs/benchmarks.md);
+# their truth masks and depth are point-sampled at pixel centres anyway, by a
 # sensor-resolution renderer, the renderer `labkit mask` uses.
 CALIB_SUPERSAMPLE = 2
 

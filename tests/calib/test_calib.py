@@ -315,6 +315,7 @@ def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
                 np.testing.assert_array_equal(found.corners, full.corners)
 
 
+@pytest.mark.integration  # synthesizes its own capture
 def test_simulated_circle_grid_calibrates(tmp_path):
     """labkit synth --board acircles: the heated circle grid comes out in board.yaml, both
     cameras find it (the thermal one with inverted polarity: warm, bright discs) and the

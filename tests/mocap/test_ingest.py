@@ -1,0 +1,138 @@
+"""`labkit ingest` against the simulator's truth, its refusals, clock drift."""
+
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from labkit.core.dataset import RigCalibration, read_calib, read_poses, write_calib
+from labkit.core.options import RunOptions
+from labkit.mocap.motive import read_motive_csv
+from labkit.sim.score import score
+from tests.conftest import run_cli
+
+
+def _truth_intrinsics(dataset):
+    """calib.yaml with the true cameras and stereo but no mocap results, so ingest is scored
+    on its own (calibration has its own tests)."""
+    t = read_calib(dataset / "truth" / "calib.yaml")
+    write_calib(dataset / "calib.yaml", RigCalibration(t.rgb, t.lwir, t.R_lwir_rgb,
+                                                       t.t_lwir_rgb))
+
+
+def test_ingest_against_truth(mini_copy):
+    from labkit.mocap.ingest import IngestOptions, ingest
+
+    _truth_intrinsics(mini_copy)
+    report = ingest(mini_copy, options=IngestOptions(export_tum=True),
+                    run=RunOptions(progress=False))
+    s = score(mini_copy)
+    assert s["sync"]["time_offset_err_ms"] < 1.0
+    assert report["time_offset_std_s"] < 0.001
+    assert s["handeye"]["rig_cam_trans_err_mm"] < 2.0
+    assert s["handeye"]["rig_cam_rot_err_deg"] < 0.1
+    assert s["handeye"]["body_cad_trans_err_mm"] < 1.0
+    assert s["handeye"]["body_cad_rot_err_deg"] < 0.05
+    for seq in ("00", "01", "02", "03"):
+        assert s["poses"][seq]["trans_err_mm_median"] < 5.0
+        assert s["poses"][seq]["rot_err_deg_median"] < 0.1
+    assert report["cv2_hand_eye_difference"]["trans_mm"] < 20
+    # Every frame whose mocap time falls in a long Jason1 gap is invalid.
+    from labkit.core.dataset import read_frames
+
+    calib = read_calib(mini_copy / "calib.yaml")
+    for seq in ("00", "01", "02", "03"):
+        take = read_motive_csv(mini_copy / seq / "mocap.csv")
+        lost = ~take.rigid_body("Jason1").valid
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], lost.astype(int), [0]])))
+        tq = read_frames(mini_copy / seq / "frames.csv").t_rgb.to_numpy() + calib.time_offset
+        poses = read_poses(mini_copy / seq / "poses.csv")
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if take.time[min(b, len(lost) - 1)] - take.time[max(a - 1, 0)] > 0.1:
+                inside = (tq > take.time[max(a - 1, 0)]) & (tq < take.time[min(b, len(lost) - 1)])
+                assert not poses.valid[inside].any()
+        assert (mini_copy / seq / "poses_lwir.csv").is_file()
+        assert (mini_copy / seq / "poses.tum").is_file()
+    assert (mini_copy / "reports" / "ingest" / "offset_search.png").is_file()
+
+
+def test_ingest_bad_input(mini_copy, tmp_path):
+    _truth_intrinsics(mini_copy)
+    mocap = mini_copy / "03" / "mocap.csv"
+    mocap.write_text(mocap.read_text().replace("Jason1", "Jason2"))
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "rigid bodies: CameraRig, Jason2" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (mini_copy / "00" / "poses.csv").exists()  # nothing half-written
+    board = mini_copy / "calib" / "board.yaml"
+    import yaml
+
+    doc = yaml.safe_load(board.read_text())
+    doc["markers"] = {k: [1000 * v for v in xyz] for k, xyz in doc["markers"].items()}
+    board.write_text(yaml.safe_dump(doc))
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "units" in r.stderr
+    shutil.rmtree(mini_copy / "calib.yaml", ignore_errors=True)
+    (mini_copy / "calib.yaml").unlink()
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "labkit calibrate" in r.stderr
+
+
+def test_mocap_that_misses_frames_or_the_capture_is_named(mini_copy):
+    """A sequence's mocap that ends early: its frames past the end are invalid, with a
+    warning naming the file; a calibration capture the mocap does not cover (a wrong
+    --time-offset), and one without board views: one clear error each, nothing written."""
+    _truth_intrinsics(mini_copy)
+    mocap = mini_copy / "03" / "mocap.csv"
+    lines = mocap.read_text().splitlines(keepends=True)
+    mocap.write_text("".join(lines[:len(lines) // 3]))
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 0, r.stderr
+    assert f"{mocap}: the mocap covers" in r.stderr and "visible frames fall outside" in r.stderr
+    track = read_poses(mini_copy / "03" / "poses.csv")
+    t_mocap = track.t + read_calib(mini_copy / "calib.yaml").time_offset
+    last = float(lines[len(lines) // 3 - 1].split(",")[1])
+    assert not track.valid[t_mocap > last].any() and track.valid[t_mocap < last - 0.1].mean() > 0.5
+    for s in ("00", "01", "02", "03"):
+        (mini_copy / s / "poses.csv").unlink()
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q", "--time-offset",
+                 "30"])
+    assert r.returncode == 2 and "calib/mocap.csv: only 0 of the" in r.stderr
+    assert "wrong --time-offset" in r.stderr and "Traceback" not in r.stderr
+    blank = np.zeros_like(cv2.imread(str(next((mini_copy / "calib" / "rgb").glob("*.png")))))
+    for f in (mini_copy / "calib" / "rgb").glob("*.png"):
+        cv2.imwrite(str(f), blank)
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(mini_copy), "-q"])
+    assert r.returncode == 2 and "the board was found in only 0 visible frames" in r.stderr
+    assert not list(mini_copy.glob("*/poses.csv"))
+
+
+@pytest.mark.integration  # synthesizes its own capture
+def test_clock_drift_is_simulated_and_fitted(tmp_path):
+    """A mocap clock 400 ppm fast (t_mocap = (1 + k) t_cam + offset) over a 12 s calibration
+    capture: ingest without --fit-drift is off by milliseconds; with it, the drift and the
+    offset come back and the sequences' poses get better."""
+    from labkit import sim
+    from labkit.core.options import RunOptions
+    from labkit.mocap.ingest import IngestOptions, ingest
+    from labkit.sim.synth import SynthOptions, synthesize
+
+    preset = sim.Preset("drift", 0.5, 10.0, 0.05, 12.0, max_seconds=2.0)
+    ds = synthesize(tmp_path, SynthOptions(preset=preset, seed=5, clock_drift_ppm=400),
+                    run=RunOptions(workers=2, progress=False)).dataset
+    assert read_calib(ds / "truth" / "calib.yaml").time_drift == pytest.approx(400e-6)
+    scores = {}
+    for fit in (False, True):
+        _truth_intrinsics(ds)
+        report = ingest(ds, options=IngestOptions(fit_drift=fit), run=RunOptions(progress=False))
+        scores[fit] = score(ds)
+    assert scores[False]["sync"]["time_offset_err_ms"] > 1.0
+    assert scores[True]["sync"]["time_offset_err_ms"] < 1.0
+    assert scores[True]["sync"]["time_drift_err_ppm"] < 100
+    assert report["time_drift_std_ppm"] < 50
+    assert read_calib(ds / "calib.yaml").time_drift == pytest.approx(
+        report["time_drift_ppm"] * 1e-6)
+    for seq in ("02", "03"):  # the moving rig: a clock error is a pose error
+        assert (scores[True]["poses"][seq]["trans_err_mm_median"]
+                < scores[False]["poses"][seq]["trans_err_mm_median"])
