@@ -24,7 +24,7 @@ from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import RigCalibration, read_frames, write_calib
 from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_path, read_image, write_json
+from labkit.core.fileio import atomic_path, dataset_lock, read_image, write_json
 from labkit.core.options import RunOptions, StepReport
 
 log = logging.getLogger(__name__)
@@ -374,19 +374,20 @@ def calibrate_dataset(dataset: str | Path, *, options: CalibrateOptions | None =
     """
     options, run = options or CalibrateOptions(), run or RunOptions()
     dataset = Path(dataset)
-    capture = _plan_capture(dataset, options)
-    solution = _solve_capture(capture, options, run)
-    write_calib(dataset / "calib.yaml", solution.calib)
-    write_json(dataset / "calib_report.json", solution.report)
-    if options.plots:
-        from calib import report as plots_mod
+    with dataset_lock(dataset, "calibrate"):
+        capture = _plan_capture(dataset, options)
+        solution = _solve_capture(capture, options, run)
+        write_calib(dataset / "calib.yaml", solution.calib)
+        write_json(dataset / "calib_report.json", solution.report)
+        if options.plots:
+            from calib import report as plots_mod
 
-        row = capture.row_of[solution.first_stereo_view]
-        plots_mod.write_plots(dataset / "reports" / "calib", solution.calib, solution.report,
-                              mono=solution.mono,
-                              pair=(read_image(capture.folder / capture.frames.rgb_file[row]),
-                                    read_image(capture.folder / capture.frames.lwir_file[row])))
-    return CalibrationReport(solution.report, dataset / "calib.yaml")
+            row = capture.row_of[solution.first_stereo_view]
+            plots_mod.write_plots(dataset / "reports" / "calib", solution.calib, solution.report,
+                                  mono=solution.mono,
+                                  pair=(read_image(capture.folder / capture.frames.rgb_file[row]),
+                                        read_image(capture.folder / capture.frames.lwir_file[row])))
+        return CalibrationReport(solution.report, dataset / "calib.yaml")
 
 
 def _plan_capture(dataset: Path, options: CalibrateOptions) -> _Capture:

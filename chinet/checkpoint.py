@@ -13,29 +13,39 @@ import torch
 import yaml
 
 from chinet import ChiNetError
+from chinet.config import check_config, config_keys, suggest_key
 from chinet.model import ChiNet, NetConfig
 from labkit.core.fileio import atomic_path
 
 
 def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
-    """A shipped config (tiny, cpu, paper) or a YAML file, with dotted overrides."""
+    """A shipped config (tiny, cpu, paper) or a YAML file, with dotted overrides
+    (``{"stage1.epochs": 3}``), checked against :data:`chinet.config.SCHEMA`."""
     p = Path(name_or_path)
-    if p.suffix in (".yaml", ".yml") and p.is_file():
-        text = p.read_text()
+    if p.suffix in (".yaml", ".yml"):
+        if not p.is_file():
+            raise ChiNetError(f"{p}: config file not found")
+        text, where = p.read_text(), str(p)
     else:
         f = resources.files("chinet") / "configs" / f"{name_or_path}.yaml"
         if not f.is_file():
             raise ChiNetError(f"config {name_or_path!r}: not a YAML file nor one of tiny, cpu, "
                               "paper")
-        text = f.read_text()
-    cfg = yaml.safe_load(text)
+        text, where = f.read_text(), f"config {name_or_path}"
+    try:
+        cfg = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        raise ChiNetError(f"{where}: not valid YAML ({str(e).splitlines()[0]})") from None
+    check_config(cfg, where)
     for key, value in (overrides or {}).items():
+        if key not in config_keys():
+            raise ChiNetError(f"--set {key}: unknown key" + suggest_key(key))
         node = cfg
         *path, last = key.split(".")
         for k in path:
             node = node.setdefault(k, {})
         node[last] = value
-    return cfg
+    return check_config(cfg, f"{where} with --set" if overrides else where)
 
 
 

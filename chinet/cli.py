@@ -58,8 +58,13 @@ def _train(argv: Sequence[str] | None) -> int:
         import torch.distributed as dist
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    trainer = Trainer(args.data, [s.strip() for s in args.train.split(",") if s.strip()], cfg,
-                      args.out, args.modality, args.arch, progress=not args.quiet)
+    train = [s.strip() for s in args.train.split(",") if s.strip()]
+    if not train:
+        raise ChiNetError(f"--train {args.train!r}: name at least one sequence, e.g. 00,01,02")
+    if len(set(train)) != len(train):
+        raise ChiNetError(f"--train {args.train!r}: a sequence is named twice")
+    trainer = Trainer(args.data, train, cfg, args.out, args.modality, args.arch,
+                      progress=not args.quiet)
     try:
         result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
     finally:

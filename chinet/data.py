@@ -75,6 +75,8 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     the images), else ingest, else truth with a warning."""
     seq = dataset / name
     frames = read_frames(seq / "frames.csv")
+    if len(frames) == 0:
+        raise ChiNetError(f"{seq / 'frames.csv'}: the sequence has no frames")
     p_refined, p_ingest = seq / "poses_refined.csv", seq / "poses.csv"
     p_truth = dataset / "truth" / name / "poses.csv"
     if poses == "refined" or (poses == "auto" and p_refined.is_file()):
@@ -92,6 +94,9 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     masked = seq / "masked"
     if not (masked / "rgb").is_dir() or not (masked / "lwir").is_dir():
         raise ChiNetError(f"{masked}: no masked frames (run `labkit align` and `labkit mask`)")
+    if len(track) != len(frames):
+        raise ChiNetError(f"{seq}: the poses have {len(track)} rows for {len(frames)} frames "
+                          "(rerun `labkit ingest`)")
     names = [Path(f).name for f in frames.rgb_file]
     valid = track.valid.copy()
     have = np.array([(masked / "rgb" / n).is_file() for n in names])

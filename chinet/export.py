@@ -12,7 +12,7 @@ size; r6 is the 6D rotation (first two columns of R_ct), Gram-Schmidt left to th
 
 from __future__ import annotations
 
-import os
+import shutil
 import warnings
 from pathlib import Path
 
@@ -22,6 +22,7 @@ from torch import nn
 
 from chinet import ChiNetError
 from chinet.model import MODALITY_CHANNELS, ChiNet
+from labkit.core.fileio import atomic_path
 
 TOLERANCE = 1e-4
 
@@ -71,14 +72,20 @@ def export_model(model: ChiNet, size: tuple[int, int], out: Path, fmt: str) -> f
     step = StreamingStep(model)
     inputs = example_inputs(model, size)
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
-    with torch.no_grad(), warnings.catch_warnings():
+    if fmt not in ("torchscript", "onnx"):
+        raise ChiNetError(f"--format {fmt!r}: use onnx or torchscript")
+    if not out.parent.is_dir():
+        raise ChiNetError(f"{out.parent}: no such folder for --out")
+    _check_free_space(model, out)
+    # The file goes to a temporary name and is renamed only once it matches PyTorch; any
+    # failure (a full disk mid-write included) removes the temporary file.
+    with atomic_path(out) as tmp, torch.no_grad(), warnings.catch_warnings():
         # torch.jit is deprecated upstream (still the format C++ deployments load) and the
         # exporters warn about internals a user cannot act on.
         warnings.simplefilter("ignore")
         if fmt == "torchscript":
             torch.jit.trace(step, inputs, check_trace=False).save(str(tmp))
-        elif fmt == "onnx":
+        else:
             try:
                 import onnxruntime  # noqa: F401  (needed below to check the export)
             except ImportError:
@@ -90,19 +97,21 @@ def export_model(model: ChiNet, size: tuple[int, int], out: Path, fmt: str) -> f
                                                                {1: batch})
             torch.onnx.export(step, inputs, str(tmp), input_names=ins, output_names=outs,
                               dynamic_shapes=dynamic, dynamo=True, verbose=False)
-        else:
-            raise ChiNetError(f"--format {fmt!r}: use onnx or torchscript")
-    try:
         diff = max_difference(step, tmp, fmt, example_inputs(model, size, batch=2, seed=1))
-    except Exception:
-        tmp.unlink(missing_ok=True)
-        raise
-    if diff > TOLERANCE:
-        tmp.unlink(missing_ok=True)
-        raise ChiNetError(f"{out}: exported model differs from PyTorch by {diff:.2e} "
-                          f"(> {TOLERANCE:g}); nothing written")
-    os.replace(tmp, out)
+        if diff > TOLERANCE:
+            raise ChiNetError(f"{out}: exported model differs from PyTorch by {diff:.2e} "
+                              f"(> {TOLERANCE:g}); nothing written")
     return diff
+
+
+def _check_free_space(model: ChiNet, out: Path) -> None:
+    """Refuse before writing when the folder has not room for twice the weights (the
+    exporters abort in C++ on a full disk, past any Python handler)."""
+    need = 2 * sum(p.numel() * p.element_size() for p in model.parameters()) + (1 << 20)
+    free = shutil.disk_usage(out.parent).free
+    if free < need:
+        raise ChiNetError(f"{out.parent}: {free / 1e6:.1f} MB free, the export needs about "
+                          f"{need / 1e6:.1f} MB; free some space or choose another --out")
 
 
 def max_difference(step: StreamingStep, path: Path, fmt: str, inputs) -> float:

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+import yaml
 
 from chinet import ChiNetError
 from chinet import losses as L
@@ -29,6 +30,7 @@ from chinet.stages import StageSteps
 from chinet.viewsphere import balanced_plan
 from labkit.core import geometry as geo
 from labkit.core.cad import load_cad
+from labkit.core.fileio import write_text
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +93,8 @@ class Trainer(StageSteps):
         self.out.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.out / "checkpoint.pt"
         self.runlog = RunLog(self.out)
+        if self.rank == 0:  # the config as run, after --set (what a reader needs to repeat it)
+            write_text(self.out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
         self._cache: list[tuple[torch.Tensor, np.ndarray]] | None = None
 
     @torch.no_grad()
@@ -184,6 +188,9 @@ class Trainer(StageSteps):
         self.model.load_state_dict(ckpt["model"])
         for k, w in self.weights.items():
             w.load_state_dict(ckpt["weights"][k])
+        # The torch RNG (dropout, zoneout) continues from the checkpoint also when its stage
+        # was complete and the next one starts afresh.
+        torch.set_rng_state(ckpt["torch_rng"])
         return (stages.index(ckpt["stage"]) if ckpt["stage"] in stages else 0), ckpt
 
     def _optimiser(self, stage: str, epochs: int):

@@ -55,10 +55,27 @@ def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, n
     else:
         tr = read_poses(path)
         t, T = tr.t[tr.valid], tr.T_ct[tr.valid]
+    t, T = _unique_times(path, t, T)
     gi, ei = M.associate(gt.t, t, max_diff)
     est = np.full((len(gt), 4, 4), np.nan)
     est[gi] = T[ei]
     return est, np.isin(np.arange(len(gt)), gi)
+
+
+def _unique_times(path: Path, t: np.ndarray, T: np.ndarray):
+    """The predictions in time order, a repeated timestamp kept once when its poses agree
+    (to 1e-9); a repeated timestamp with different poses is refused, naming the rows."""
+    order = np.argsort(t, kind="stable")
+    t, T = t[order], T[order]
+    same = np.flatnonzero(np.diff(t) == 0)
+    for i in same:
+        if not np.allclose(T[i], T[i + 1], rtol=0, atol=1e-9):
+            a, b = sorted((int(order[i]) + 1, int(order[i + 1]) + 1))
+            raise EvalError(f"{path}: prediction rows {a} and {b} share the timestamp "
+                            f"{t[i]:.6f} s but give different poses; keep one of them")
+    keep = np.ones(len(t), bool)
+    keep[same + 1] = False
+    return t[keep], T[keep]
 
 
 def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,

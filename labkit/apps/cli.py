@@ -98,7 +98,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
                            supersample=args.supersample,
                            calib_supersample=args.calib_supersample,
                            eclipse_from=args.eclipse_from, clock_drift_ppm=args.clock_drift,
-                           board=args.board)
+                           board=args.board, overwrite=args.overwrite)
     print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
@@ -255,6 +255,9 @@ def _add_synth(sub) -> None:
     s.add_argument("--board", choices=["chessboard", "acircles"], default="chessboard",
                    help="calibration target: 9x6 chessboard (default) or OpenCV's 4x11 "
                    "asymmetric circle grid")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace a dataset folder that holds more than a previous synth's "
+                   "output (its calibration, poses, masks are deleted)")
     s.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

@@ -6,6 +6,7 @@ order of ``CadModel.part_names``; id 0 is background in every rendered part map.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import warnings
@@ -24,6 +25,7 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 SHIPPED = ("jason1.obj",)
 # A laboratory target between 5 cm and 20 m across; outside that the unit is probably wrong.
 PLAUSIBLE_EXTENT_M = (0.05, 20.0)
+_WARNED_EXTENT: set[tuple[str, str]] = set()
 
 
 @dataclass
@@ -96,6 +98,21 @@ def _read_points(path: Path, key: str, scale: float) -> tuple[list[str], np.ndar
     return names, pts * unit_scale if "units" in doc else pts * scale
 
 
+def _load_scene(path: Path) -> trimesh.Scene:
+    """The file as a trimesh Scene.  An OBJ is read as bytes and decoded here (UTF-8, else
+    Latin-1, which any byte decodes as), so a stray byte in a comment does not send trimesh
+    to a character-set detector that may not be installed; its MTL is found beside it."""
+    if path.suffix.lower() != ".obj":
+        return trimesh.load(path, force="scene", group_material=True, process=False)
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    return trimesh.load(io.StringIO(text), file_type="obj", force="scene", group_material=True,
+                        process=False, resolver=trimesh.resolvers.FilePathResolver(path.parent))
+
+
 def load_cad(spec: str | Path, units: str = "m") -> CadModel:
     """Load an OBJ (path or shipped name) as a :class:`CadModel` in metres.
 
@@ -111,7 +128,7 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            scene = trimesh.load(path, force="scene", group_material=True, process=False)
+            scene = _load_scene(path)
     except Exception as e:  # trimesh raises many types for corrupt files
         raise LabError(f"{path}: could not read the CAD model "
                           f"({type(e).__name__}: {e})") from None
@@ -133,7 +150,8 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
     model = CadModel(path=path, parts=parts, colours=colours)
     extent = float(np.max(model.bounds[1] - model.bounds[0]))
     lo, hi = PLAUSIBLE_EXTENT_M
-    if not lo <= extent <= hi:
+    if not lo <= extent <= hi and (str(path), units) not in _WARNED_EXTENT:
+        _WARNED_EXTENT.add((str(path), units))  # once per process, however often it loads
         log.warning("%s: the model is %.3g m across with --cad-units %s; a laboratory target is "
                     "%g-%g m: check the units", path, extent, units, lo, hi)
     kp = path.parent / "keypoints.json"

@@ -30,6 +30,6 @@ def run_cli(prog: str, main: Callable[[Sequence[str] | None], int],
         reason = e.strerror or (os.strerror(e.errno) if e.errno else str(e))
         print(f"{prog}: error: {where}: {reason}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        print(f"{prog}: interrupted" + (f"; {e}" if str(e) else ""), file=sys.stderr)
         return 130

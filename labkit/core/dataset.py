@@ -90,6 +90,12 @@ def read_frames(path: str | Path) -> pd.DataFrame:
     df["frame"] = df["frame"].astype(np.int64)
     if not df["frame"].is_monotonic_increasing or df["frame"].duplicated().any():
         raise LabError(f"{path}: frame indices must be unique and increasing")
+    for col in ("t_rgb", "t_lwir"):
+        back = np.flatnonzero(np.diff(df[col].to_numpy(np.float64)) < 0)
+        if back.size:
+            raise LabError(f"{path}: row {back[0] + 3}: {col} goes back in time "
+                           f"({df[col].iloc[back[0]]:.6f} -> {df[col].iloc[back[0] + 1]:.6f} s); "
+                           "the frames must be listed in the order they were recorded")
     return df
 
 
@@ -151,6 +157,9 @@ def read_poses(path: str | Path) -> PoseTrack:
         arr = df[POSES_COLUMNS].to_numpy(np.float64)
     except ValueError:
         raise LabError(f"{path}: non-numeric values in pose columns") from None
+    bad = np.flatnonzero(~np.isfinite(arr[:, 0]) | (arr[:, 0] != np.round(arr[:, 0])))
+    if bad.size:
+        raise LabError(f"{path}: row {bad[0] + 2}: frame {arr[bad[0], 0]} is not a whole number")
     valid = arr[:, 9] == 1
     vals = arr[:, 1:9]
     bad = np.flatnonzero(valid & ~np.isfinite(vals).all(1))
@@ -266,12 +275,30 @@ def read_calib(path: str | Path) -> RigCalibration:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except cv2.error as e:
         raise LabError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
+    except SystemError:  # the YAML parser's own error, as the binding passes it on
+        raise LabError(f"{path}: truncated or malformed calib.yaml (rerun `labkit "
+                       "calibrate`, or restore the file)") from None
     if not fs.isOpened():
         raise LabError(f"{path}: cannot open as OpenCV YAML")
+    try:
+        return _read_calib(path, fs)
+    except (cv2.error, SystemError):
+        # OpenCV raises either on a file cut short or a node of the wrong kind.
+        raise LabError(f"{path}: truncated or malformed calib.yaml (rerun `labkit "
+                       "calibrate`, or restore the file)") from None
+    finally:
+        fs.release()
+
+
+ROTATION_TOL = 1e-6
+
+
+def _read_calib(path: Path, fs) -> RigCalibration:
     calib = RigCalibration(*(_read_camera(path, fs, name) for name in MODALITIES))
     stereo = fs.getNode("stereo")
     if not stereo.empty():
-        calib.R_lwir_rgb = _read_matrix(path, stereo, "R_lwir_rgb", (3, 3))
+        calib.R_lwir_rgb = _check_rotation(path, "stereo.R_lwir_rgb",
+                                           _read_matrix(path, stereo, "R_lwir_rgb", (3, 3)))
         calib.t_lwir_rgb = _read_matrix(path, stereo, "t_lwir_rgb", (3,))
     mocap = fs.getNode("mocap")
     if not mocap.empty():
@@ -279,13 +306,30 @@ def read_calib(path: str | Path) -> RigCalibration:
             n = mocap.getNode(key)
             if not n.empty():
                 setattr(calib, key, float(n.real()))
-        calib.T_rig_cam = _read_matrix(path, mocap, "T_rig_cam", (4, 4), required=False)
-        calib.T_body_cad = _read_matrix(path, mocap, "T_body_cad", (4, 4), required=False)
+        for key in ("T_rig_cam", "T_body_cad"):
+            T = _read_matrix(path, mocap, key, (4, 4), required=False)
+            setattr(calib, key, None if T is None else _check_transform(path, f"mocap.{key}", T))
     extras = fs.getNode("extras")
     if not extras.empty():
         calib.extras = {k: float(extras.getNode(k).real()) for k in extras.keys()}
-    fs.release()
     return calib
+
+
+def _check_rotation(path: Path, key: str, R: np.ndarray) -> np.ndarray:
+    """R itself when it is a rotation (orthonormal, det +1, to ROTATION_TOL)."""
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > ROTATION_TOL or np.linalg.det(R) < 0:
+        raise LabError(f"{path}: {key} is not a rotation (|R^T R - I| = {err:.2g}, det "
+                       f"{np.linalg.det(R):.3g}); recalibrate, or restore the file")
+    return R
+
+
+def _check_transform(path: Path, key: str, T: np.ndarray) -> np.ndarray:
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=ROTATION_TOL, rtol=0):
+        raise LabError(f"{path}: {key} is not a rigid transform (last row "
+                       f"{T[3].tolist()}, not 0 0 0 1); rerun `labkit ingest`")
+    _check_rotation(path, key, T[:3, :3])
+    return T
 
 
 def _read_matrix(path: Path, node, key: str, shape, required: bool = True):
@@ -312,8 +356,9 @@ def _read_camera(path: Path, fs, name: str) -> Camera:
     dist = node.getNode("dist").mat()
     if dist is None:
         raise LabError(f"{path}: missing entry {name}.dist")
+    K = _read_matrix(path, node, "K", (3, 3))
     try:
         return Camera(int(node.getNode("width").real()), int(node.getNode("height").real()),
-                      _read_matrix(path, node, "K", (3, 3)), dist.ravel())
+                      K, dist.ravel())
     except LabError as e:
         raise LabError(f"{path}: camera '{name}': {e}") from None

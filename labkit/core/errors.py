@@ -7,6 +7,19 @@ Each package has its own subclass (``calib.CalibError``, ``chinet.ChiNetError``,
 catches this one type: it prints the message on one line and exits with code 2.
 """
 
+from __future__ import annotations
+
 
 class LabError(Exception):
     """A problem with the user's input or data, explained in the message."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a step that writes sequence by sequence; the message says which
+    sequences were updated and which keep their old outputs.  Exit code 130, as Ctrl-C."""
+
+    @classmethod
+    def after(cls, done: list[str], todo: list[str]) -> Interrupted:
+        rest = [s for s in todo if s not in done]
+        return cls(f"sequences updated: {', '.join(done) or 'none'}; not updated (old "
+                   f"outputs intact): {', '.join(rest) or 'none'}")

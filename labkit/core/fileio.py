@@ -27,9 +27,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
                                dir=path.parent)
     os.close(fd)
     tmp = Path(tmp)
+    # mkstemp makes the file 0600; a lab's shared dataset needs the mode the umask gives.
+    os.chmod(tmp, 0o666 & ~_umask())
     try:
-        yield tmp
-        os.replace(tmp, path)
+        with _naming(tmp, path):
+            yield tmp
+            os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -41,18 +44,74 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes it 0700
     try:
-        yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        with _naming(tmp, path):
+            yield tmp
+            if path.exists():
+                old = path.with_name(f".{path.name}.old")
+                shutil.rmtree(old, ignore_errors=True)
+                os.replace(path, old)
+                try:
+                    os.replace(tmp, path)
+                except OSError:
+                    os.replace(old, path)  # the old folder stays where it was
+                    raise
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _naming(tmp: Path, path: Path) -> Iterator[None]:
+    """An OS error on the temporary name (a full disk, a read-only folder) is reported on
+    the name the user asked for: the temporary file is an implementation detail."""
+    try:
+        yield
+    except OSError as e:
+        names = [str(n) for n in (e.filename, getattr(e, "filename2", None)) if n]
+        if e.errno and any(n.startswith(str(tmp)) for n in names):
+            raise OSError(e.errno, e.strerror or os.strerror(e.errno), str(path)) from None
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+@contextlib.contextmanager
+def dataset_lock(dataset: str | Path, step: str) -> Iterator[None]:
+    """An advisory lock on a dataset for a step that writes into it (``dataset/.labkit.lock``,
+    ``fcntl.flock``): a second writer refuses at once with the first one's pid and step,
+    instead of both leaving a mix of their outputs.  The lock goes with the process, so a
+    killed run leaves none behind."""
+    import fcntl
+
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        yield
+        return
+    path = dataset / ".labkit.lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            raise LabError(f"{dataset}: {holder} is writing this dataset; wait for it to "
+                           "finish (or stop it) and run again") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"`labkit {step}` (pid {os.getpid()})".encode(), 0)
+        try:
+            yield
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)
 
 
 def write_text(path: str | Path, text: str) -> None:
@@ -102,4 +161,16 @@ def read_image(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarra
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise LabError(f"{path}: not a readable image (empty or corrupt file)")
+    return image
+
+
+def read_thermal(path: str | Path) -> np.ndarray:
+    """A thermal frame of the dataset layout: (H, W) uint16 (counts, or the unit lab.yaml
+    states).  Anything else (8-bit, colour) is refused: a dataset never mixes bit depths."""
+    image = read_image(path)
+    if image.ndim != 2 or image.dtype != np.uint16:
+        channels = 1 if image.ndim == 2 else image.shape[2]
+        raise LabError(f"{path}: the thermal frame is {image.dtype} with {channels} "
+                       "channel(s); the layout's thermal frames are 16-bit single-channel PNG "
+                       "(convert the capture's thermal stream to 16-bit grey first)")
     return image

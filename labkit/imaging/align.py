@@ -24,8 +24,15 @@ import numpy as np
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib, read_frames, read_poses
-from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_dir, read_image, write_image, write_json
+from labkit.core.errors import Interrupted, LabError
+from labkit.core.fileio import (
+    atomic_dir,
+    dataset_lock,
+    read_image,
+    read_thermal,
+    write_image,
+    write_json,
+)
 from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
@@ -107,7 +114,7 @@ def _close() -> None:
 
 def _align_frame(task: dict) -> dict:
     cfg = _W["cfg"]
-    lwir = read_image(task["lwir_path"])
+    lwir = read_thermal(task["lwir_path"])
     if lwir.shape[:2] != (cfg["lwir"].height, cfg["lwir"].width):
         raise LabError(f"{task['lwir_path']}: image is {lwir.shape[1]}x{lwir.shape[0]}, "
                           f"calib.yaml says {cfg['lwir'].width}x{cfg['lwir'].height}")
@@ -184,16 +191,25 @@ def align_dataset(dataset: str | Path, *, options: AlignOptions | None = None,
     each sequence."""
     options, run = options or AlignOptions(), run or RunOptions()
     dataset = Path(dataset)
-    calib = read_calib(dataset / "calib.yaml")
-    cad = options.cad.resolve(dataset)
-    report = {}
-    for s in run.sequences(dataset):
-        seq = dataset / s
-        frames = read_frames(seq / "frames.csv")
-        mode, poses, poses_l = _plan_sequence(seq, frames, options)
-        results = _align_sequence(seq, frames, mode, poses, poses_l, calib, options, cad, run)
-        report[s] = _write_sequence(dataset, seq, s, mode, results)
-    return AlignReport(report, dataset)
+    with dataset_lock(dataset, "align"):
+        calib = read_calib(dataset / "calib.yaml")
+        cad = options.cad.resolve(dataset)
+        report, seqs = {}, run.sequences(dataset)
+        try:
+            for s in seqs:
+                report[s] = _align_one(dataset, s, calib, options, cad, run)
+        except KeyboardInterrupt:
+            raise Interrupted.after(list(report), seqs) from None
+        return AlignReport(report, dataset)
+
+
+def _align_one(dataset: Path, s: str, calib, options: AlignOptions, cad: CadSpec,
+               run: RunOptions) -> dict:
+    seq = dataset / s
+    frames = read_frames(seq / "frames.csv")
+    mode, poses, poses_l = _plan_sequence(seq, frames, options)
+    results = _align_sequence(seq, frames, mode, poses, poses_l, calib, options, cad, run)
+    return _write_sequence(dataset, seq, s, mode, results)
 
 
 def _plan_sequence(seq: Path, frames, options: AlignOptions):

@@ -24,8 +24,8 @@ from labkit.core.dataset import (
     read_poses,
     write_poses,
 )
-from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_dir, read_image, write_image, write_json
+from labkit.core.errors import Interrupted, LabError
+from labkit.core.fileio import atomic_dir, dataset_lock, read_image, write_image, write_json
 from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
@@ -133,26 +133,36 @@ def mask_dataset(dataset: str | Path, *, options: MaskOptions | None = None,
     those, and the report holds each sequence's refinement summary."""
     options, run = options or MaskOptions(), run or RunOptions()
     dataset = Path(dataset)
-    calib = read_calib(dataset / "calib.yaml")
-    cad = options.cad.resolve(dataset)
-    cad.load()  # fail here, once, if the model does not load
-    report = {}
-    for s in run.sequences(dataset):
-        seq = dataset / s
-        frames, poses, poses_lwir = _read_sequence(seq)
-        refined = None
-        if options.refine:
-            from labkit.imaging.refine import refine_track
+    with dataset_lock(dataset, "mask"):
+        calib = read_calib(dataset / "calib.yaml")
+        cad = options.cad.resolve(dataset)
+        cad.load()  # fail here, once, if the model does not load
+        report, seqs = {}, run.sequences(dataset)
+        try:
+            for s in seqs:
+                report[s] = _mask_one(dataset, s, calib, options, cad, run)
+        except KeyboardInterrupt:
+            raise Interrupted.after(list(report), seqs) from None
+        write_json(dataset / "mask_report.json", report)
+        return MaskReport(report, dataset)
 
-            if poses_lwir is None:
-                raise LabError(f"{seq / 'poses_lwir.csv'}: not found (run `labkit ingest`)")
-            refined = refine_track(seq, frames, poses, poses_lwir, calib, cad=cad,
-                                   config=options.refine_config, run=run)
-            poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
-        results = _mask_sequence(seq, frames, poses, refined, calib, options, cad, run)
-        report[s] = _write_sequence(dataset, s, poses, poses_lwir, refined, results)
-    write_json(dataset / "mask_report.json", report)
-    return MaskReport(report, dataset)
+
+def _mask_one(dataset: Path, s: str, calib, options: MaskOptions, cad: CadSpec,
+              run: RunOptions) -> dict:
+    """One sequence: refine (on request), mask, write; returns its report."""
+    seq = dataset / s
+    frames, poses, poses_lwir = _read_sequence(seq)
+    refined = None
+    if options.refine:
+        from labkit.imaging.refine import refine_track
+
+        if poses_lwir is None:
+            raise LabError(f"{seq / 'poses_lwir.csv'}: not found (run `labkit ingest`)")
+        refined = refine_track(seq, frames, poses, poses_lwir, calib, cad=cad,
+                               config=options.refine_config, run=run)
+        poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
+    results = _mask_sequence(seq, frames, poses, refined, calib, options, cad, run)
+    return _write_sequence(dataset, s, poses, poses_lwir, refined, results)
 
 
 def _read_sequence(seq: Path):

@@ -29,7 +29,7 @@ from labkit.core.dataset import (
     write_poses,
 )
 from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_path, write_json
+from labkit.core.fileio import atomic_path, dataset_lock, write_json
 from labkit.core.options import RunOptions, StepReport
 from labkit.core.trajectory import write_tum
 from labkit.mocap import tracks as mc
@@ -86,11 +86,11 @@ def _marker_array(body: RigidBodyTrack) -> np.ndarray:
 
 
 def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
-                  stride: int = 10) -> tuple[np.ndarray, float]:
+                  stride: int = 10, mocap: str | Path = "mocap.csv") -> tuple[np.ndarray, float]:
     """T_body_model (4, 4): from a rigid body's exported marker positions and the same
     markers' coordinates in a model frame (board.yaml, cad/markers.json), robustly averaged
     over frames.  Returns it and the fit RMS (m).  Units that disagree show up as a large
-    RMS and are refused."""
+    RMS and are refused; ``what`` and ``mocap`` name the two files in the message."""
     pts = _marker_array(body)
     T_M_body = body.T_world_body
     ok = np.flatnonzero(mc.valid_rows(T_M_body) & np.isfinite(pts).all((1, 2)))
@@ -112,8 +112,9 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
         ratio = np.linalg.norm(pts[ok[0], perm] - pts[ok[0], perm].mean(0), axis=1).mean() / \
             max(spread, 1e-9)
         raise LabError(f"{what}: the model's markers do not fit rigid body {body.name!r} "
-                          f"(RMS {1000 * fit_rms:.1f} mm; the mocap markers are {ratio:.3g}x "
-                          "the model's size): check the units of both")
+                       f"of {mocap} (RMS {1000 * fit_rms:.1f} mm; the mocap markers are "
+                       f"{ratio:.3g}x the model's size): check the Length Units of {mocap} "
+                       f"and the units of {what}")
     T, _ = mc.mean_transform(np.stack(estimates))
     return T, fit_rms
 
@@ -341,27 +342,28 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
     poses_lwir.csv, calib.yaml's mocap section, reports/ingest/ and ingest_report.json."""
     options, run = options or IngestOptions(), run or RunOptions()
     dataset = Path(dataset)
-    calib = read_calib(dataset / "calib.yaml")
-    sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
-    seqs = run.sequences(dataset)
-    takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
-    T_body_cad = _solve_body_cad(dataset, takes)
-    tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, T_body_cad, options)
-              for s in seqs}
-    report = _report(sync, board_fit, T_body_cad, tracks)
-    # Everything is solved: write.
-    calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
-    calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
-    write_calib(dataset / "calib.yaml", calib)
-    for s, (trk, trk_l) in tracks.items():
-        write_poses(dataset / s / "poses.csv", trk)
-        write_poses(dataset / s / "poses_lwir.csv", trk_l)
-        if options.export_tum:
-            write_tum(dataset / s / "poses.tum", trk)
-            write_tum(dataset / s / "poses_lwir.tum", trk_l)
-    write_json(dataset / "ingest_report.json", report)
-    _plots(dataset / "reports" / "ingest", sync, tracks)
-    return IngestReport(report, dataset)
+    with dataset_lock(dataset, "ingest"):
+        calib = read_calib(dataset / "calib.yaml")
+        sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
+        seqs = run.sequences(dataset)
+        takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
+        T_body_cad = _solve_body_cad(dataset, takes)
+        tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, T_body_cad, options)
+                  for s in seqs}
+        report = _report(sync, board_fit, T_body_cad, tracks)
+        # Everything is solved: write.
+        calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
+        calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
+        write_calib(dataset / "calib.yaml", calib)
+        for s, (trk, trk_l) in tracks.items():
+            write_poses(dataset / s / "poses.csv", trk)
+            write_poses(dataset / s / "poses_lwir.csv", trk_l)
+            if options.export_tum:
+                write_tum(dataset / s / "poses.tum", trk)
+                write_tum(dataset / s / "poses_lwir.tum", trk_l)
+        write_json(dataset / "ingest_report.json", report)
+        _plots(dataset / "reports" / "ingest", sync, tracks)
+        return IngestReport(report, dataset)
 
 
 def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
@@ -379,7 +381,7 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
     take = read_motive_csv(cap / "mocap.csv")
     rig, board = take.rigid_body(RIG_BODY), take.rigid_body(board_body)
     T_bb_board, board_fit = body_to_model(board, np.stack(list(board_markers.values())),
-                                          str(cap / "board.yaml"))
+                                          str(cap / "board.yaml"), mocap=cap / "mocap.csv")
     T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
     T_M_board = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s) @ T_bb_board
     rows, views, T_cam_board = _board_views(dataset, calib, target, frames, run)
@@ -401,7 +403,7 @@ def _solve_body_cad(dataset: Path, takes: dict) -> np.ndarray:
         raise LabError(f"{dataset / 'cad'}: need jason1.obj and markers.json (the mock-up's "
                        "marker positions in the CAD frame) for T_body_cad")
     estimates = [body_to_model(take.rigid_body(TARGET_BODY), cad.markers,
-                               str(dataset / "cad" / "markers.json"))[0]
+                               str(dataset / "cad" / "markers.json"), mocap=take.path)[0]
                  for take in takes.values()]
     T_body_cad, _ = mc.mean_transform(np.stack(estimates))
     return T_body_cad

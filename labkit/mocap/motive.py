@@ -91,13 +91,15 @@ class RigidBodyTrack:
 @dataclass
 class MotiveTake:
     """A parsed export: frame numbers, times (s, mocap clock), rigid bodies, labelled markers
-    (name -> (N, 3) m), and the header's key/value pairs (strings, e.g. Capture Start Time)."""
+    (name -> (N, 3) m), the header's key/value pairs (strings, e.g. Capture Start Time) and
+    the file it came from (for messages)."""
 
     frame: np.ndarray
     time: np.ndarray
     rigid_bodies: dict[str, RigidBodyTrack]
     markers: dict[str, np.ndarray]
     header: dict[str, str]
+    path: Path | None = None
 
     @property
     def frame_rate(self) -> float:
@@ -106,7 +108,9 @@ class MotiveTake:
     def rigid_body(self, name: str) -> RigidBodyTrack:
         if name not in self.rigid_bodies:
             have = ", ".join(self.rigid_bodies) or "none"
-            raise LabError(f"rigid body {name!r} is not in the export (rigid bodies: {have})")
+            where = f"{self.path}: " if self.path else ""
+            raise LabError(f"{where}rigid body {name!r} is not in the export (rigid bodies: "
+                           f"{have}); name the lab's rigid body, or export it from Motive")
         return self.rigid_bodies[name]
 
 
@@ -256,11 +260,23 @@ def _numeric_careful(path: Path, lines: list[str], ncol: int, first_line: int) -
     if bad:
         raise LabError(f"{path}: line {first_line + bad[0]} has {len(rows[bad[0]])} cells, "
                           f"the header has {ncol}")
+    out = np.empty((len(rows), ncol))
+    for i, r in enumerate(rows):
+        try:
+            out[i] = [float(c) if c.strip() else np.nan for c in r]
+        except ValueError:
+            bad = next(k for k, c in enumerate(r) if c.strip() and not _is_number(c))
+            raise LabError(f"{path}: line {first_line + i}, column {bad + 1}: {r[bad]!r} is "
+                           "not a number") from None
+    return out
+
+
+def _is_number(text: str) -> bool:
     try:
-        return np.array([[float(c) if c.strip() else np.nan for c in r] for r in rows],
-                        dtype=np.float64).reshape(len(rows), ncol)
-    except ValueError as e:
-        raise LabError(f"{path}: non-numeric cell in the data ({e})") from None
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def read_motive_csv(path: str | Path) -> MotiveTake:
@@ -282,7 +298,8 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
     head = _read_header(path, data)
     arr = _read_data(path, data, head)
     bodies, markers = _assign_columns(path, arr, head)
-    return MotiveTake(arr[:, 0].astype(np.int64), arr[:, 1], bodies, markers, head.fields)
+    return MotiveTake(arr[:, 0].astype(np.int64), arr[:, 1], bodies, markers, head.fields,
+                      path)
 
 
 @dataclass
@@ -384,6 +401,9 @@ def _read_data(path: Path, data: bytes, head: _Header) -> np.ndarray:
     if np.isinf(arr).any():
         i = int(np.argwhere(np.isinf(arr))[0, 0])
         raise LabError(f"{path}: line {head.first_line + i} has an infinite value")
+    if len(arr) == 0:
+        raise LabError(f"{path}: the export holds a header but no data rows (export the take "
+                       "again from Motive)")
     bad = np.flatnonzero(~np.isfinite(arr[:, :2]).all(1))
     if bad.size:
         raise LabError(f"{path}: line {head.first_line + bad[0]} has no frame number or time")

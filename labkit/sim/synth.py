@@ -220,7 +220,8 @@ class SynthOptions:
     eclipse), written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this
     many parts per million fast (t_mocap = (1 + drift) t_cam + offset; crystal clocks drift
     by tens of ppm).  board: 'chessboard' (9x6, 6 cm) or 'acircles' (OpenCV's 4x11
-    asymmetric circle grid, 5 cm spacing).
+    asymmetric circle grid, 5 cm spacing).  overwrite: replace a dataset folder that holds
+    more than a previous synth's output (calibrations, poses, masks, a lab's own files).
     """
 
     preset: str | Preset = "city"
@@ -231,6 +232,7 @@ class SynthOptions:
     eclipse_from: float = 0.5
     clock_drift_ppm: float = 0.0
     board: str = "chessboard"
+    overwrite: bool = False
 
     def resolved_preset(self) -> Preset:
         if isinstance(self.preset, Preset):
@@ -296,8 +298,11 @@ def synthesize(out: str | Path, options: SynthOptions | None = None, *,
     (frames, truth, Motive takes, board, calibration), render the images.  An existing
     folder is replaced only once the new one is complete."""
     options, run = options or SynthOptions(), run or RunOptions()
-    plan = plan_synthesis(options)
     dataset = Path(out) / options.name
+    if dataset.exists() and not options.overwrite:
+        options.check()
+        _refuse_processed(dataset, ["calib", *sequence_plan(options.resolved_preset())])
+    plan = plan_synthesis(options)
     with atomic_dir(dataset) as tmp:
         _write_tables(tmp, plan)
         _render(tmp, plan, run)
@@ -306,6 +311,31 @@ def synthesize(out: str | Path, options: SynthOptions | None = None, *,
     return SynthReport({"preset": preset, "seed": options.seed,
                         "frame_pairs": {c.name: len(c.frames) for c in plan.captures}},
                        dataset)
+
+
+def _refuse_processed(dataset: Path, capture_names: list[str]) -> None:
+    """Refuse to replace a folder holding anything a synth does not write: replacing it
+    would delete a calibration, poses, masks or a lab's own data without a word."""
+    if not dataset.is_dir():
+        raise LabError(f"{dataset}: exists and is not a folder; choose another --out/--name")
+    captures = set(capture_names)
+
+    def synth_wrote(rel: Path) -> bool:
+        top, parts = rel.parts[0], rel.parts
+        if top in ("cad", "truth") or rel == Path("reports", "synth_preview.png"):
+            return True
+        if top not in captures or len(parts) < 2:
+            return False
+        return (parts[1] in ("frames.csv", "mocap.csv") and len(parts) == 2) or \
+            (rel == Path("calib", "board.yaml")) or \
+            (parts[1] in ("rgb", "lwir") and len(parts) == 3 and rel.suffix == ".png")
+
+    other = sorted(str(p.relative_to(dataset)) for p in dataset.rglob("*")
+                   if p.is_file() and not synth_wrote(p.relative_to(dataset)))
+    if other:
+        raise LabError(f"{dataset}: holds {len(other)} file(s) a synth did not write (first "
+                       f"{other[0]}); replacing it would delete them: choose another "
+                       "--out/--name, or pass --overwrite")
 
 
 def plan_synthesis(options: SynthOptions) -> SynthPlan:

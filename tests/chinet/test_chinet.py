@@ -73,6 +73,7 @@ def test_windows_with_carried_state_equal_the_whole_sequence():
     torch.testing.assert_close(o2["t"], o["t"][:, 4:8])
 
 
+@pytest.mark.integration  # trains for several seconds
 def test_tiny_overfits_32_frames_and_uncertainty_weights_move():
     torch.manual_seed(2)
     rng = np.random.default_rng(0)
@@ -180,6 +181,46 @@ def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
     p.reset()
     T1 = np.stack([p.step(a, b) for a, b in zip(seq.rgb, seq.lwir, strict=True)])
     np.testing.assert_allclose(T1, T, atol=1e-5)
+
+
+def test_resume_after_an_interrupt_anywhere_is_bit_exact(trainable, tmp_path, monkeypatch):
+    """Ctrl-C at a random step of every stage, then --resume, each time from a fresh
+    process state: the final weights equal an uninterrupted run's bit for bit (the
+    interrupted epoch is redone from the last epoch-end checkpoint, RNG included)."""
+    import torch
+
+    from chinet.stages import StageSteps
+
+    cfg = load_config("tiny")
+    stages = stage_list("1,2,3", "drcnn")
+    Trainer(trainable, ["00", "02"], cfg, tmp_path / "full", progress=False).run(stages)
+    rng = np.random.default_rng(7)
+    calls = {"stage": None, "n": 0, "at": None}
+    originals = {m: getattr(StageSteps, m) for m in ("_frame_step", "_sequence_step")}
+
+    def counting(method):
+        def step(self, stage, *args):
+            if stage == calls["stage"]:
+                calls["n"] += 1
+                if calls["n"] == calls["at"]:
+                    raise KeyboardInterrupt
+            return originals[method](self, stage, *args)
+        return step
+
+    for m in originals:
+        monkeypatch.setattr(StageSteps, m, counting(m))
+    for stage in stages:
+        calls.update(stage=stage, n=0, at=int(rng.integers(1, 4)))
+        with pytest.raises(KeyboardInterrupt):
+            Trainer(trainable, ["00", "02"], cfg, tmp_path / "cut", progress=False).run(
+                stages, resume=True)
+    calls["stage"] = None
+    Trainer(trainable, ["00", "02"], cfg, tmp_path / "cut", progress=False).run(
+        stages, resume=True)
+    a = torch.load(tmp_path / "full" / "model.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "cut" / "model.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):

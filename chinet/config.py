@@ -1,0 +1,119 @@
+"""The training config's schema: every key a config (shipped or a user's YAML) and ``--set``
+may give, its type and its range.  An unknown key, a wrong type or a value out of range is
+refused with the key's name (and the nearest valid key for a typo), before anything runs.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass
+
+from chinet import ChiNetError
+
+
+@dataclass(frozen=True)
+class Key:
+    """kind: 'int', 'float', 'bool', 'str' or 'ints' (a non-empty list of ints); lo, hi:
+    inclusive bounds (None: open); required: every config must give it."""
+
+    kind: str
+    lo: float | None = None
+    hi: float | None = None
+    required: bool = True
+
+
+def _epochs(required: bool = True) -> Key:
+    return Key("int", 0, required=required)
+
+
+_POS_INT, _RATE = Key("int", 1), Key("float", 0.0, 1.0)
+_LR, _SCALE = Key("float", 1e-12, 10.0), Key("float", 0.0, 1.0, required=False)
+SCHEMA: dict[str, dict[str, Key] | Key] = {
+    "input": {"width": Key("int", 8, 8192), "height": Key("int", 8, 8192)},
+    "net": {"width": Key("float", 0.01, 8.0), "hidden": _POS_INT, "lstm_layers": _POS_INT,
+            "dropout": _RATE, "zoneout_h": _RATE, "zoneout_c": _RATE},
+    "stage1": {"epochs": _epochs(), "samples": _POS_INT, "az_step": Key("float", 1.0, 180.0),
+               "el_step": Key("float", 1.0, 90.0), "depth_bins": _POS_INT, "batch": _POS_INT,
+               "lr": _LR, "cycles": Key("int", 1, required=False)},
+    "stage2": {"epochs_cnn": _epochs(), "epochs_rnn": _epochs(), "batch": _POS_INT, "lr": _LR,
+               "cycles": Key("int", 1, required=False), "window": Key("int", 2),
+               "stride": _POS_INT, "chunk_lengths": Key("ints", 2),
+               "chunks": Key("int", 1, required=False),
+               "feature_copies": Key("int", 0, required=False)},
+    "stage3": {"epochs": _epochs(), "lr": _LR, "step_every": Key("int", 1, required=False),
+               "gamma": Key("float", 1e-6, 1.0, required=False),
+               "patience": Key("int", 1, required=False),
+               "train_cnn": Key("bool", required=False)},
+    "augment": {"zoom": Key("float", 0.0, 0.9, required=False), "brightness": _SCALE,
+                "contrast": _SCALE, "blur_p": _SCALE, "noise": _SCALE, "dropout_p": _SCALE,
+                "rot_deg": Key("float", 0.0, 45.0, required=False)},
+    "val_fraction": Key("float", 0.0, 0.9, required=False),
+    "seed": Key("int", 0, required=False),
+    "device": Key("str", required=False),
+    "amp": Key("bool", required=False),
+}
+
+
+def config_keys(schema=SCHEMA, prefix: str = "") -> list[str]:
+    """Every valid dotted key, e.g. 'stage1.epochs'."""
+    out = []
+    for k, v in schema.items():
+        out += config_keys(v, f"{prefix}{k}.") if isinstance(v, dict) else [prefix + k]
+    return out
+
+
+def suggest_key(key: str) -> str:
+    """'; did you mean X?' for the nearest valid key, else the list of them."""
+    near = difflib.get_close_matches(key, config_keys(), n=1, cutoff=0.6)
+    return f"; did you mean {near[0]}?" if near else f" (valid keys: {', '.join(config_keys())})"
+
+
+def _check_value(key: str, spec: Key, value, where: str):
+    ok = {"int": isinstance(value, int) and not isinstance(value, bool),
+          "float": isinstance(value, (int, float)) and not isinstance(value, bool),
+          "bool": isinstance(value, bool), "str": isinstance(value, str),
+          "ints": isinstance(value, list) and bool(value) and all(
+              isinstance(v, int) and not isinstance(v, bool) for v in value)}[spec.kind]
+    if not ok:
+        kind = {"ints": "a list of whole numbers", "int": "a whole number", "float": "a number",
+                "bool": "true or false", "str": "text"}[spec.kind]
+        raise ChiNetError(f"{where}: {key} must be {kind}, got {value!r}")
+    for v in value if spec.kind == "ints" else [value]:
+        if spec.kind in ("int", "float", "ints") and not math.isfinite(v):
+            raise ChiNetError(f"{where}: {key} must be finite, got {v!r}")
+        if spec.lo is not None and v < spec.lo or spec.hi is not None and v > spec.hi:
+            bounds = (f"at least {spec.lo:g}" if spec.hi is None else
+                      f"between {spec.lo:g} and {spec.hi:g}")
+            raise ChiNetError(f"{where}: {key} must be {bounds}, got {v!r}")
+
+
+def check_config(cfg, where: str) -> dict:
+    """``cfg`` itself when it matches SCHEMA; ``where`` names the config in messages."""
+    if not isinstance(cfg, dict):
+        raise ChiNetError(f"{where}: a config is a YAML mapping of sections, got "
+                          f"{type(cfg).__name__}")
+    for name, spec in SCHEMA.items():
+        if isinstance(spec, dict):
+            section = cfg.get(name)
+            if not isinstance(section, dict):
+                raise ChiNetError(f"{where}: section {name} is missing or not a mapping")
+            unknown = [k for k in section if k not in spec]
+            if unknown:
+                raise ChiNetError(f"{where}: unknown key {name}.{unknown[0]}"
+                                  + suggest_key(f"{name}.{unknown[0]}"))
+            items = spec.items()
+            values = section
+            prefix = f"{name}."
+        else:
+            items, values, prefix = [(name, spec)], cfg, ""
+        for key, k_spec in items:
+            if key not in values:
+                if k_spec.required:
+                    raise ChiNetError(f"{where}: missing key {prefix}{key}")
+                continue
+            _check_value(prefix + key, k_spec, values[key], where)
+    unknown = [k for k in cfg if k not in SCHEMA]
+    if unknown:
+        raise ChiNetError(f"{where}: unknown key {unknown[0]}" + suggest_key(unknown[0]))
+    return cfg

@@ -1,0 +1,113 @@
+"""Faults injected into real runs on the mini capture: Ctrl-C at random points of a
+multi-sequence step, and two writers at once.  After each: no temporary file, every
+sequence holds either its old outputs or a complete new set, and the rerun succeeds."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labkit.core.errors import LabError
+from labkit.core.options import RunOptions
+from labkit.imaging.align import align_dataset
+from labkit.imaging.mask import MaskOptions, mask_dataset
+
+SEQS = ("00", "01", "02", "03")
+
+
+def _digest(folder: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(folder)).encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture
+def masked(mini_copy):
+    """The mini capture with truth poses, aligned and masked once (dilate 0)."""
+    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
+    for s in SEQS:
+        for f in ("poses.csv", "poses_lwir.csv"):
+            shutil.copy(mini_copy / "truth" / s / f, mini_copy / s / f)
+    align_dataset(mini_copy, run=RunOptions(progress=False))
+    mask_dataset(mini_copy, run=RunOptions(progress=False))
+    return mini_copy
+
+
+def test_ctrl_c_anywhere_in_mask_leaves_old_or_new_and_says_which(masked, tmp_path):
+    old = {s: _digest(masked / s / "mask") for s in SEQS}
+    reference = tmp_path / "ref"
+    shutil.copytree(masked, reference)
+    mask_dataset(reference, options=MaskOptions(dilate=2), run=RunOptions(progress=False))
+    new = {s: _digest(reference / s / "mask") for s in SEQS}
+    assert all(old[s] != new[s] for s in SEQS)
+    rng = np.random.default_rng(0)
+    for delay in sorted(rng.uniform(1.0, 8.0, 3)):
+        proc = subprocess.Popen([sys.executable, "-m", "labkit.apps.cli", "mask", "--data",
+                                 str(masked), "--dilate", "2", "--workers", "1", "-q"],
+                                stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+        assert "Traceback" not in err, err
+        if proc.returncode == 130:
+            assert "interrupted; sequences updated:" in err, err
+        else:
+            assert proc.returncode == 0, err
+        assert not [p for p in masked.rglob("*") if ".tmp" in p.name]
+        for s in SEQS:
+            assert _digest(masked / s / "mask") in (old[s], new[s]), s
+        for s in SEQS:  # back to the old state for the next interrupt
+            shutil.rmtree(masked / s / "mask")
+            shutil.rmtree(masked / s / "masked")
+        mask_dataset(masked, run=RunOptions(progress=False))
+    mask_dataset(masked, options=MaskOptions(dilate=2), run=RunOptions(progress=False))
+    assert {s: _digest(masked / s / "mask") for s in SEQS} == new
+
+
+def test_two_writers_at_once_the_second_is_refused(masked):
+    proc = subprocess.Popen([sys.executable, "-m", "labkit.apps.cli", "mask", "--data",
+                             str(masked), "--workers", "1", "-q"], stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        lock = masked / ".labkit.lock"
+        for _ in range(200):  # until the first run holds the lock
+            if lock.is_file() and lock.read_text().strip():
+                break
+            time.sleep(0.05)
+        with pytest.raises(LabError, match=rf"`labkit mask` \(pid {proc.pid}\) is writing"):
+            align_dataset(masked, run=RunOptions(progress=False))
+    finally:
+        proc.wait(timeout=300)
+    assert proc.returncode == 0, proc.stderr.read()
+    align_dataset(masked, run=RunOptions(progress=False))  # free again
+
+
+def test_a_write_the_system_refuses_leaves_the_old_outputs(masked, monkeypatch):
+    """A full disk (or a read-only folder: as root no mode bit refuses, so the error is
+    injected) while align writes a sequence: the old aligned frames stay, nothing is left
+    behind, and the message names the sequence."""
+    before = _digest(masked / "02" / "lwir_aligned")
+    real = os.replace
+
+    def refuse(src, dst, *a, **k):
+        if Path(dst).name == "lwir_aligned" and Path(src).name.endswith(".tmp"):
+            raise OSError(28, "No space left on device", str(src))
+        return real(src, dst, *a, **k)
+
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(OSError) as e:
+        align_dataset(masked, run=RunOptions(seqs=["02"], progress=False))
+    assert e.value.filename == str(masked / "02" / "lwir_aligned")
+    assert _digest(masked / "02" / "lwir_aligned") == before
+    assert not [p for p in masked.rglob("*") if ".tmp" in p.name or p.name.endswith(".old")]
