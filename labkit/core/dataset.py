@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
+import yaml
 
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
@@ -267,52 +268,80 @@ def write_calib(path: str | Path, calib: RigCalibration,
 
 
 def read_calib(path: str | Path) -> RigCalibration:
-    """Read calib.yaml; raises LabError naming the file and the missing or bad entry."""
+    """Read calib.yaml; raises LabError naming the file and the missing or bad entry.
+
+    The file is OpenCV FileStorage YAML (:func:`write_calib`), read here with a YAML parser
+    that knows OpenCV's ``!!opencv-matrix`` tag: OpenCV's own reader aborts the process on
+    some malformed files, past any Python handler."""
     path = Path(path)
     if not path.is_file():
         raise LabError(f"{path}: file not found (run `labkit calibrate` to make it)")
+    doc = read_opencv_yaml(path)
+    calib = RigCalibration(*(_read_camera(path, doc, name) for name in MODALITIES))
+    stereo = _section(path, doc, "stereo")
+    if stereo:
+        calib.R_lwir_rgb = _check_rotation(path, "stereo.R_lwir_rgb",
+                                           _read_matrix(path, stereo, "stereo", "R_lwir_rgb",
+                                                        (3, 3)))
+        calib.t_lwir_rgb = _read_matrix(path, stereo, "stereo", "t_lwir_rgb", (3,))
+    mocap = _section(path, doc, "mocap")
+    for key in ("time_offset", "time_drift", "lwir_lag"):
+        if key in mocap:
+            setattr(calib, key, _read_matrix(path, mocap, "mocap", key, None))
+    for key in ("T_rig_cam", "T_body_cad"):
+        T = _read_matrix(path, mocap, "mocap", key, (4, 4), required=False)
+        setattr(calib, key, None if T is None else _check_transform(path, f"mocap.{key}", T))
+    extras = _section(path, doc, "extras")
+    calib.extras = {str(k): _read_matrix(path, extras, "extras", k, None) for k in extras}
+    return calib
+
+
+class _OpenCVLoader(yaml.SafeLoader):
+    """PyYAML's safe loader plus OpenCV's matrix tag."""
+
+
+def _opencv_matrix(loader, node):
+    m = loader.construct_mapping(node, deep=True)
     try:
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise LabError(f"{path}: not an OpenCV YAML file ({e.msg.strip()})") from None
-    except SystemError:  # the YAML parser's own error, as the binding passes it on
-        raise LabError(f"{path}: truncated or malformed calib.yaml (rerun `labkit "
-                       "calibrate`, or restore the file)") from None
-    if not fs.isOpened():
-        raise LabError(f"{path}: cannot open as OpenCV YAML")
+        return np.array(m["data"], np.float64).reshape(int(m["rows"]), int(m["cols"]))
+    except (KeyError, TypeError, ValueError):
+        raise yaml.YAMLError("an !!opencv-matrix needs rows, cols and rows x cols numbers "
+                             f"(line {node.start_mark.line + 1})") from None
+
+
+_OpenCVLoader.add_constructor("tag:yaml.org,2002:opencv-matrix", _opencv_matrix)
+
+
+def read_opencv_yaml(path: str | Path) -> dict:
+    """An OpenCV FileStorage YAML file as a dict (matrices as float64 arrays)."""
+    path = Path(path)
     try:
-        return _read_calib(path, fs)
-    except (cv2.error, SystemError):
-        # OpenCV raises either on a file cut short or a node of the wrong kind.
-        raise LabError(f"{path}: truncated or malformed calib.yaml (rerun `labkit "
-                       "calibrate`, or restore the file)") from None
-    finally:
-        fs.release()
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise LabError(f"{path}: not a text file (expected OpenCV YAML)") from None
+    # OpenCV's version line ("%YAML:1.0", "%YAML 1.2") is not one PyYAML takes.
+    lines = [ln for ln in text.splitlines() if not ln.startswith("%YAML")]
+    try:
+        doc = yaml.load("\n".join(lines), Loader=_OpenCVLoader)  # a safe loader
+    except yaml.YAMLError as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise LabError(f"{path}: truncated or malformed calib.yaml ({first}); rerun `labkit "
+                       "calibrate`, or restore the file") from None
+    if not isinstance(doc, dict):
+        raise LabError(f"{path}: not an OpenCV YAML file (expected sections rgb, lwir, ...)")
+    return doc
+
+
+def _section(path: Path, doc: dict, name: str) -> dict:
+    node = doc.get(name)
+    if node is None:
+        return {}
+    if not isinstance(node, dict):
+        raise LabError(f"{path}: section {name} must be a map of entries")
+    return node
 
 
 ROTATION_TOL = 1e-6
-
-
-def _read_calib(path: Path, fs) -> RigCalibration:
-    calib = RigCalibration(*(_read_camera(path, fs, name) for name in MODALITIES))
-    stereo = fs.getNode("stereo")
-    if not stereo.empty():
-        calib.R_lwir_rgb = _check_rotation(path, "stereo.R_lwir_rgb",
-                                           _read_matrix(path, stereo, "R_lwir_rgb", (3, 3)))
-        calib.t_lwir_rgb = _read_matrix(path, stereo, "t_lwir_rgb", (3,))
-    mocap = fs.getNode("mocap")
-    if not mocap.empty():
-        for key in ("time_offset", "time_drift", "lwir_lag"):
-            n = mocap.getNode(key)
-            if not n.empty():
-                setattr(calib, key, float(n.real()))
-        for key in ("T_rig_cam", "T_body_cad"):
-            T = _read_matrix(path, mocap, key, (4, 4), required=False)
-            setattr(calib, key, None if T is None else _check_transform(path, f"mocap.{key}", T))
-    extras = fs.getNode("extras")
-    if not extras.empty():
-        calib.extras = {k: float(extras.getNode(k).real()) for k in extras.keys()}
-    return calib
 
 
 def _check_rotation(path: Path, key: str, R: np.ndarray) -> np.ndarray:
@@ -332,33 +361,43 @@ def _check_transform(path: Path, key: str, T: np.ndarray) -> np.ndarray:
     return T
 
 
-def _read_matrix(path: Path, node, key: str, shape, required: bool = True):
-    """Entry ``key`` of a FileStorage map as a finite float64 array of ``shape`` (None if
-    absent and not required)."""
-    n = node.getNode(key)
-    if n.empty():
+def _read_matrix(path: Path, node: dict, section: str, key: str, shape,
+                 required: bool = True):
+    """Entry ``key`` of a section as a finite float64 array of ``shape``, or a float when
+    ``shape`` is None (None if absent and not required)."""
+    if key not in node:
         if required:
-            raise LabError(f"{path}: missing entry {node.name()}.{key}")
+            raise LabError(f"{path}: missing entry {section}.{key}")
         return None
-    m = n.mat() if n.isMap() else np.array(n.real())
-    if m is None or (shape is not None and m.size != int(np.prod(shape))):
-        raise LabError(f"{path}: entry {key} must have shape {shape}")
-    m = np.asarray(m, np.float64).reshape(shape) if shape else float(m)
+    try:
+        m = np.asarray(node[key], np.float64)
+    except (TypeError, ValueError):
+        raise LabError(f"{path}: entry {section}.{key} is not numeric") from None
+    if shape is None:
+        if m.size != 1:
+            raise LabError(f"{path}: entry {section}.{key} must be one number")
+        m = float(m.ravel()[0])
+    elif m.size == 0 or (-1 not in shape and m.size != int(np.prod(shape))):
+        raise LabError(f"{path}: entry {section}.{key} must have shape {shape}")
+    else:
+        m = m.reshape(shape)
     if not np.isfinite(m).all():
-        raise LabError(f"{path}: entry {key} has NaN or infinity")
+        raise LabError(f"{path}: entry {section}.{key} has NaN or infinity")
     return m
 
 
-def _read_camera(path: Path, fs, name: str) -> Camera:
-    node = fs.getNode(name)
-    if node.empty():
+def _read_camera(path: Path, doc: dict, name: str) -> Camera:
+    node = doc.get(name)
+    if not node:
         raise LabError(f"{path}: missing camera section '{name}'")
-    dist = node.getNode("dist").mat()
-    if dist is None:
-        raise LabError(f"{path}: missing entry {name}.dist")
-    K = _read_matrix(path, node, "K", (3, 3))
+    if not isinstance(node, dict):
+        raise LabError(f"{path}: camera section '{name}' must be a map of entries")
+    K = _read_matrix(path, node, name, "K", (3, 3))
+    dist = _read_matrix(path, node, name, "dist", (-1,))
+    size = [_read_matrix(path, node, name, k, None) for k in ("width", "height")]
+    if any(v != int(v) for v in size):
+        raise LabError(f"{path}: camera '{name}': width and height must be whole pixels")
     try:
-        return Camera(int(node.getNode("width").real()), int(node.getNode("height").real()),
-                      K, dist.ravel())
+        return Camera(int(size[0]), int(size[1]), K, dist)
     except LabError as e:
         raise LabError(f"{path}: camera '{name}': {e}") from None

@@ -47,6 +47,14 @@ def test_calib_yaml_round_trip_and_opencv_readable(tmp_path):
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)  # plain OpenCV reads it too
     np.testing.assert_allclose(fs.getNode("rgb").getNode("K").mat(), c.rgb.K)
     assert int(fs.getNode("lwir").getNode("width").real()) == 640
+    # Our reader (PyYAML with OpenCV's matrix tag) gives OpenCV's numbers to the bit.
+    for cam in ("rgb", "lwir"):
+        node = fs.getNode(cam)
+        assert np.array_equal(back.camera(cam).K, node.getNode("K").mat())
+        assert np.array_equal(back.camera(cam).dist, node.getNode("dist").mat().ravel())
+    assert np.array_equal(back.R_lwir_rgb, fs.getNode("stereo").getNode("R_lwir_rgb").mat())
+    assert np.array_equal(back.T_rig_cam, fs.getNode("mocap").getNode("T_rig_cam").mat())
+    assert back.time_offset == fs.getNode("mocap").getNode("time_offset").real()
     assert not list(tmp_path.glob(".*tmp*"))  # no temporary left behind
 
 
