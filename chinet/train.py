@@ -29,8 +29,8 @@ from chinet.runlog import RunLog
 from chinet.stages import StageSteps
 from chinet.viewsphere import balanced_plan
 from labkit.core import geometry as geo
-from labkit.core.cad import load_cad
 from labkit.core.fileio import write_text
+from labkit.core.options import CadSpec
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +47,7 @@ class Trainer(StageSteps):
         self.K_in, _ = input_camera(calib.rgb, self.size)
         self.seqs: list[Sequence] = [load_sequence(self.dataset, s, self.size) for s in train]
         self.fingerprint = fingerprint(self.dataset, train, self.size)
-        cad_path = self.dataset / "cad" / "jason1.obj"
-        cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
+        cad = CadSpec().resolve_or_shipped(self.dataset).load()
         # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
         self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
                                  if dist.is_available() and dist.is_initialized() else (0, 1))

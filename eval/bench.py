@@ -212,6 +212,47 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
             "align_fps": n / t_align, "mask_fps": n / t_mask}
 
 
+def bench_import(pairs: int = 300) -> dict[str, float]:
+    """Frame pairs per second of ``labkit import`` from two PNG folders (744x490 8-bit
+    colour, 640x512 16-bit thermal, times in the file names), decoding every frame, on all
+    cores; and the same with the thermal as 16-bit TIFF (decoded and re-encoded)."""
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+    import tifffile
+
+    from labkit.capture.importer import import_lab_folders
+    from labkit.core.dataset import LabConfig
+    from labkit.core.options import RunOptions
+
+    rng = np.random.default_rng(0)
+    motive = Path(__file__).resolve().parents[1] / "tests" / "data" / "motive" / \
+        "rofunc_take_2023-03-29_head.csv"
+    out: dict[str, float] = {"pairs": float(pairs)}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        vis, ir, irt = tmp / "vis", tmp / "ir", tmp / "irt"
+        for d in (vis, ir, irt):
+            d.mkdir()
+        rgb = rng.integers(0, 256, (490, 744, 3), np.uint8)
+        lwir = (6000 + rng.normal(0, 30, (512, 640))).astype(np.uint16)
+        for i in range(pairs):
+            cv2.imwrite(str(vis / f"v_{i * 100000}.png"), np.roll(rgb, i, 1))
+            cv2.imwrite(str(ir / f"i_{i * 100000 + 10000}.png"), np.roll(lwir, i, 1))
+            tifffile.imwrite(irt / f"i_{i * 100000 + 10000}.tiff", np.roll(lwir, i, 1))
+        lab = LabConfig(rig_body="Left", target_body="Box")
+        from labkit.capture.importer import ImportOptions
+
+        for label, folder in (("png", ir), ("tiff", irt)):
+            t0 = time.perf_counter()
+            import_lab_folders(tmp / f"DS_{label}", "00", vis, folder, motive, time_unit="us",
+                               options=ImportOptions(lab=lab),
+                               run=RunOptions(workers=os.cpu_count(), progress=False))
+            out[f"{label}_pairs_per_s"] = pairs / (time.perf_counter() - t0)
+    return out
+
+
 def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
     """This CPU's float32 matrix-multiply rate through torch (the practical peak)."""
     import torch
@@ -283,7 +324,8 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
 
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
-    "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask}
+    "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
+    "import": bench_import}
 
 
 def main(argv=None) -> int:

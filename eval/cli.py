@@ -82,11 +82,10 @@ def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndar
                  ok: np.ndarray) -> None:
     """A few frames with the CAD keypoints and their links at the estimate (red) and the
     ground truth (green), over the input image."""
-    from labkit.core.cad import load_cad
     from labkit.core.dataset import read_calib, read_frames
+    from labkit.core.options import CadSpec
 
-    cad_path = dataset / "cad" / "jason1.obj"
-    cad = load_cad(cad_path if cad_path.is_file() else "jason1.obj")
+    cad = CadSpec().resolve_or_shipped(dataset).load()
     calib_path = dataset / "calib.yaml"
     cam = read_calib(calib_path if calib_path.is_file() else
                      dataset / "truth" / "calib.yaml").rgb

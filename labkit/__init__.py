@@ -5,7 +5,8 @@ The package is layered; a module imports only from its own layer or those below 
 * ``labkit.core``: geometry conventions, cameras, CAD models, the dataset layout, file I/O;
 * ``labkit.render``: the headless renderer;
 * ``calib`` (its own package): visible-thermal calibration;
-* ``labkit.mocap``: Motive exports, pose-track math, ``labkit ingest``;
+* ``labkit.mocap``: Motive exports, pose-track math, ``labkit ingest``; ``labkit.capture``:
+  ``labkit import`` and ``labkit validate``, a real lab's files into the layout;
 * ``labkit.sim``: the simulated laboratory, ``labkit synth`` and ``labkit score``;
 * ``labkit.imaging``: ``labkit align``, ``labkit mask`` and pose refinement;
 * ``chinet`` and ``eval`` (their own packages): the network and its evaluation;

@@ -15,7 +15,7 @@ LAYERS = [
     ("labkit.core", "labkit"),
     ("labkit.render",),
     ("calib",),
-    ("labkit.mocap",),
+    ("labkit.mocap", "labkit.capture"),
     ("labkit.sim",),
     ("labkit.imaging",),
     ("chinet",),

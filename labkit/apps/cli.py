@@ -146,8 +146,41 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     from labkit.mocap.ingest import IngestOptions, ingest
 
     options = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
-                            fit_drift=args.fit_drift, export_tum=args.export == "tum")
+                            fit_drift=args.fit_drift, export_tum=args.export == "tum",
+                            rig_body=args.rig_body, target_body=args.target_body)
     print(ingest(args.data, options=options, run=_run(args)).summary())
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from labkit.capture.importer import ImportOptions, import_lab_folders
+    from labkit.core.dataset import LabConfig
+
+    if args.calib == bool(args.seq):
+        raise LabError("give --seq NAME for a sequence, or --calib for the calibration capture")
+    lab = LabConfig(args.rig_body, args.target_body, args.board_body, args.thermal_unit,
+                    args.thermal_bits)
+    options = ImportOptions(max_pair_dt=args.max_pair_dt, lab=lab, target=args.target,
+                            board_markers=args.board_markers, cad=args.cad)
+    report = import_lab_folders(args.out, "calib" if args.calib else args.seq, args.rgb,
+                                args.lwir, args.mocap, time_unit=args.time_unit,
+                                time_pattern=args.time_pattern, rgb_times=args.rgb_times,
+                                lwir_times=args.lwir_times, options=options,
+                                run=RunOptions(workers=args.workers, progress=False))
+    print(report.summary())
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from labkit.capture.validate import validate_dataset
+
+    report = validate_dataset(args.data, decode=not args.quick)
+    print(report.summary())
+    if args.json:
+        report.write(args.json)
+    if not report.ok:
+        raise LabError(f"{args.data}: the dataset has problems (listed above); fix them "
+                       "before calibrating")
     return 0
 
 
@@ -195,8 +228,8 @@ def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = Fals
     if seq:
         p.add_argument("--seq", help="only this sequence (e.g. 03)")
     if cad:
-        p.add_argument("--cad", help="OBJ or shipped model name (default: the dataset's "
-                       "cad/jason1.obj)")
+        p.add_argument("--cad", help="OBJ or shipped model name (default: the dataset's, "
+                       "lab.yaml's cad or cad/jason1.obj)")
         p.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
                        help="unit of the OBJ coordinates (default: m)")
     p.add_argument("--workers", type=int, help=f"{workers} (default: all cores)")
@@ -303,6 +336,10 @@ def _add_ingest(sub) -> None:
     ig.add_argument("--max-gap", type=float, default=0.1,
                     help="longest mocap gap interpolated across (s, default 0.1)")
     ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")
+    ig.add_argument("--rig-body", help="Motive rigid body of the camera rig (default: lab.yaml's, "
+                    "else CameraRig)")
+    ig.add_argument("--target-body", help="Motive rigid body of the mock-up (default: "
+                    "lab.yaml's, else Jason1)")
     ig.set_defaults(func=cmd_ingest)
 
 
@@ -312,6 +349,64 @@ def _add_mocap(sub) -> None:
     info = mo_sub.add_parser("info", help="rigid bodies, markers, rate, units, gaps")
     info.add_argument("file", type=Path, help="Motive CSV export")
     info.set_defaults(func=cmd_mocap_info)
+
+
+def _add_import(sub) -> None:
+    im = sub.add_parser("import", help="a lab's own recording into the dataset layout",
+                        description="Import one sequence (--seq) or the calibration capture "
+                        "(--calib) from two image folders whose file names carry the time (the "
+                        "last number, in --time-unit, or --time-pattern's group) or from "
+                        "timestamps CSVs (columns file, t in s). The streams may run at "
+                        "different rates: each visible frame takes the nearest thermal frame "
+                        "within --max-pair-dt. Writes DATASET/SS/ (frames.csv, rgb/, lwir/ "
+                        "16-bit PNG, mocap.csv) and DATASET/lab.yaml (docs/real_lab.md).")
+    im.add_argument("--out", type=Path, required=True, help="dataset folder, e.g. data/LAB")
+    im.add_argument("--seq", help="sequence name, e.g. 00")
+    im.add_argument("--calib", action="store_true", help="the calibration capture")
+    im.add_argument("--rgb", type=Path, required=True, help="visible image folder")
+    im.add_argument("--lwir", type=Path, required=True, help="thermal image folder")
+    im.add_argument("--mocap", type=Path, required=True, help="the take's Motive CSV export")
+    im.add_argument("--rgb-times", help="timestamps CSV of the visible frames (file, t)")
+    im.add_argument("--lwir-times", help="timestamps CSV of the thermal frames (file, t)")
+    im.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
+                    help="unit of the times in the file names (default s)")
+    im.add_argument("--time-pattern", help="regex whose first group is the time in a file "
+                    "name (default: the last number)")
+    im.add_argument("--max-pair-dt", type=float,
+                    help="largest visible-thermal time difference of a pair (s; default half "
+                    "the visible frame period)")
+    im.add_argument("--thermal-unit", default="counts",
+                    choices=["counts", "centikelvin", "celsius", "agc8"],
+                    help="what a thermal pixel is (default counts; agc8: 8-bit automatic-gain "
+                    "frames, radiometry lost)")
+    im.add_argument("--thermal-bits", type=int, default=14,
+                    help="significant bits of the thermal values (default 14)")
+    im.add_argument("--rig-body", default="CameraRig", help="Motive rigid body of the rig")
+    im.add_argument("--target-body", default="Jason1", help="Motive rigid body of the mock-up")
+    im.add_argument("--board-body", default="CalibBoard",
+                    help="Motive rigid body of the calibration board")
+    im.add_argument("--target", help="calibration target spec (with --calib), e.g. "
+                    "chessboard:9x6:0.03 (metres)")
+    im.add_argument("--board-markers", help="YAML of the board's mocap markers in the board "
+                    "frame, {name: [x, y, z]} m (with --calib)")
+    im.add_argument("--cad", help="the target's OBJ (with its keypoints.json and markers.json "
+                    "beside it), copied into DATASET/cad/ and recorded in lab.yaml")
+    im.add_argument("--workers", type=int, help="threads (default 2)")
+    im.set_defaults(func=cmd_import)
+
+
+def _add_validate(sub) -> None:
+    va = sub.add_parser("validate", help="check a dataset's files, sizes, times and mocap",
+                        description="Check the calibration capture and every sequence: each "
+                        "listed image exists and decodes, sizes agree with calib.yaml, thermal "
+                        "frames are 16-bit grey, times increase, rates and pairing gaps, the "
+                        "Motive take has the lab's rigid bodies and spans the frames. Prints "
+                        "a table; exits 2 when anything is wrong.")
+    va.add_argument("--data", type=Path, required=True, help="dataset folder")
+    va.add_argument("--quick", action="store_true", help="check that images exist, not that "
+                    "they decode")
+    va.add_argument("--json", type=Path, help="also write the report as JSON")
+    va.set_defaults(func=cmd_validate)
 
 
 def _add_align(sub) -> None:
@@ -362,6 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_calibrate(sub)
     _add_ingest(sub)
     _add_mocap(sub)
+    _add_import(sub)
+    _add_validate(sub)
     _add_align(sub)
     _add_mask(sub)
     _add_score(sub)

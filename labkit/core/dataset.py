@@ -401,3 +401,58 @@ def _read_camera(path: Path, doc: dict, name: str) -> Camera:
         return Camera(int(size[0]), int(size[1]), K, dist)
     except LabError as e:
         raise LabError(f"{path}: camera '{name}': {e}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# lab.yaml: what a laboratory names and measures its own way
+# ---------------------------------------------------------------------------------------------
+THERMAL_UNITS = ("counts", "centikelvin", "celsius", "agc8")
+
+
+@dataclass(frozen=True)
+class LabConfig:
+    """A dataset's ``lab.yaml`` (written by ``labkit import``, read by every tool; the
+    simulator's defaults when it is absent).  rig_body, target_body, board_body: the Motive
+    rigid-body names of the camera rig, the mock-up and the calibration board.
+    thermal_unit: what a thermal pixel value is ('counts' raw sensor counts, 'centikelvin',
+    'celsius' (x100, 16-bit), 'agc8' 8-bit automatic-gain frames with no radiometry);
+    thermal_bits: the significant bits of the stored 16-bit values.  cad: the target's
+    model, relative to the dataset (keypoints.json and markers.json beside it)."""
+
+    rig_body: str = "CameraRig"
+    target_body: str = "Jason1"
+    board_body: str = "CalibBoard"
+    thermal_unit: str = "counts"
+    thermal_bits: int = 14
+    cad: str = "cad/jason1.obj"
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump({"rig_body": self.rig_body, "target_body": self.target_body,
+                               "board_body": self.board_body,
+                               "thermal": {"unit": self.thermal_unit,
+                                           "bits": self.thermal_bits},
+                               "cad": self.cad}, sort_keys=False)
+
+
+def read_lab(dataset: str | Path) -> LabConfig:
+    """The dataset's lab.yaml, or the defaults when there is none."""
+    path = Path(dataset) / "lab.yaml"
+    if not path.is_file():
+        return LabConfig()
+    try:
+        doc = yaml.safe_load(path.read_text()) or {}
+        thermal = doc.get("thermal") or {}
+        lab = LabConfig(str(doc.get("rig_body", "CameraRig")),
+                        str(doc.get("target_body", "Jason1")),
+                        str(doc.get("board_body", "CalibBoard")),
+                        str(thermal.get("unit", "counts")), int(thermal.get("bits", 14)),
+                        str(doc.get("cad", "cad/jason1.obj")))
+    except (yaml.YAMLError, AttributeError, TypeError, ValueError) as e:
+        raise LabError(f"{path}: expected rig_body, target_body, board_body and thermal: "
+                       f"{{unit, bits}} ({type(e).__name__})") from None
+    if lab.thermal_unit not in THERMAL_UNITS:
+        raise LabError(f"{path}: thermal unit {lab.thermal_unit!r} is not one of "
+                       f"{', '.join(THERMAL_UNITS)}")
+    if not 8 <= lab.thermal_bits <= 16:
+        raise LabError(f"{path}: thermal bits must be 8 to 16, got {lab.thermal_bits}")
+    return lab

@@ -35,7 +35,7 @@ class RunOptions:
 class CadSpec:
     """The target's CAD model: an OBJ path (keypoints.json and markers.json beside it are
     read too) or a shipped model's name, and the unit of its coordinates (m, cm, mm).
-    path None: the dataset's own ``cad/jason1.obj``."""
+    path None: the dataset's own model (lab.yaml's ``cad``, else ``cad/jason1.obj``)."""
 
     path: str | Path | None = None
     units: str = "m"
@@ -44,7 +44,15 @@ class CadSpec:
         """This spec with the dataset's model filled in where no path was given."""
         if self.path is not None:
             return self
-        return CadSpec(Path(dataset) / "cad" / DEFAULT_CAD, self.units)
+        from labkit.core.dataset import read_lab
+
+        return CadSpec(Path(dataset) / read_lab(dataset).cad, self.units)
+
+    def resolve_or_shipped(self, dataset: str | Path) -> CadSpec:
+        """As :meth:`resolve`, falling back to the shipped Jason-1 when the dataset has no
+        model file (a simulated dataset's truth is enough for training)."""
+        spec = self.resolve(dataset)
+        return spec if Path(spec.path).is_file() else CadSpec(DEFAULT_CAD, self.units)
 
     def load(self):
         """The :class:`labkit.core.cad.CadModel` (path None: the shipped Jason-1)."""

@@ -11,6 +11,7 @@ visible camera; ``bb`` the CalibBoard rigid body; ``board`` the target's object-
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,25 +26,24 @@ from labkit.core.dataset import (
     PoseTrack,
     read_calib,
     read_frames,
+    read_lab,
     write_calib,
     write_poses,
 )
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path, dataset_lock, write_json
-from labkit.core.options import RunOptions, StepReport
+from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.trajectory import write_tum
 from labkit.mocap import tracks as mc
 from labkit.mocap.motive import MotiveTake, RigidBodyTrack, read_motive_csv
 
 log = logging.getLogger(__name__)
 
-RIG_BODY = "CameraRig"
 MAX_PNP_RMS_PX = 2.0
 # Calibration frames searched for board views for the time offset and hand-eye (every
 # second frame of a 120 s capture at 10 Hz).  The hand-eye rotation is noise-limited, so
 # every view narrows it, and its error grows with range (docs/ingest.md has the figures).
 SYNC_FRAMES = 600
-TARGET_BODY = "Jason1"
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,9 @@ class IngestOptions:
     window applied to rigid-body tracks; max_offset (s): coarse search range;
     time_offset: a known offset (s), skipping its estimation; fit_drift: also estimate a
     linear clock drift, t_mocap = (1 + drift) t_cam + offset (otherwise drift = 0);
-    export_tum: also write SS/poses.tum and SS/poses_lwir.tum."""
+    export_tum: also write SS/poses.tum and SS/poses_lwir.tum; rig_body, target_body: the
+    Motive rigid bodies of the camera rig and the mock-up (None: the dataset's lab.yaml, else
+    CameraRig and Jason1)."""
 
     max_gap: float = 0.1
     smooth_s: float = 0.25
@@ -60,6 +62,8 @@ class IngestOptions:
     time_offset: float | None = None
     fit_drift: bool = False
     export_tum: bool = False
+    rig_body: str | None = None
+    target_body: str | None = None
 
 
 @dataclass
@@ -287,8 +291,8 @@ def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
                   T_body_cad: np.ndarray, options: IngestOptions, what: str, camera: str):
     """T_ct (N, 4, 4) of one camera (``camera``: its name in messages) at its timestamps
     t_cam (N,) s, camera clock, and valid (N,) bool; NaN where invalid."""
-    rig = take.rigid_body(RIG_BODY)
-    body = take.rigid_body(TARGET_BODY)
+    rig = take.rigid_body(options.rig_body)
+    body = take.rigid_body(options.target_body)
     t_m = take.time
     T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
     T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
@@ -342,12 +346,15 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
     poses_lwir.csv, calib.yaml's mocap section, reports/ingest/ and ingest_report.json."""
     options, run = options or IngestOptions(), run or RunOptions()
     dataset = Path(dataset)
+    lab = read_lab(dataset)
+    options = dataclasses.replace(options, rig_body=options.rig_body or lab.rig_body,
+                                  target_body=options.target_body or lab.target_body)
     with dataset_lock(dataset, "ingest"):
         calib = read_calib(dataset / "calib.yaml")
         sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
         seqs = run.sequences(dataset)
         takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
-        T_body_cad = _solve_body_cad(dataset, takes)
+        T_body_cad = _solve_body_cad(dataset, takes, options)
         tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, T_body_cad, options)
                   for s in seqs}
         report = _report(sync, board_fit, T_body_cad, tracks)
@@ -379,7 +386,7 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
                        "positions in the board frame) to tie it to the mocap")
     frames = read_frames(cap / "frames.csv")
     take = read_motive_csv(cap / "mocap.csv")
-    rig, board = take.rigid_body(RIG_BODY), take.rigid_body(board_body)
+    rig, board = take.rigid_body(options.rig_body), take.rigid_body(board_body)
     T_bb_board, board_fit = body_to_model(board, np.stack(list(board_markers.values())),
                                           str(cap / "board.yaml"), mocap=cap / "mocap.csv")
     T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
@@ -394,16 +401,16 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
     return sync, board_fit
 
 
-def _solve_body_cad(dataset: Path, takes: dict) -> np.ndarray:
+def _solve_body_cad(dataset: Path, takes: dict, options: IngestOptions) -> np.ndarray:
     """T_body_cad (4, 4): the mock-up's markers in the CAD frame (cad/markers.json) fitted
     to its rigid body in every sequence, robustly averaged."""
-    cad_path = dataset / "cad" / "jason1.obj"
+    cad_path = Path(CadSpec().resolve(dataset).path)
     cad = load_cad(cad_path) if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:
-        raise LabError(f"{dataset / 'cad'}: need jason1.obj and markers.json (the mock-up's "
-                       "marker positions in the CAD frame) for T_body_cad")
-    estimates = [body_to_model(take.rigid_body(TARGET_BODY), cad.markers,
-                               str(dataset / "cad" / "markers.json"), mocap=take.path)[0]
+        raise LabError(f"{cad_path.parent}: need {cad_path.name} and markers.json (the "
+                       "mock-up's marker positions in the CAD frame) for T_body_cad")
+    estimates = [body_to_model(take.rigid_body(options.target_body), cad.markers,
+                               str(cad_path.parent / "markers.json"), mocap=take.path)[0]
                  for take in takes.values()]
     T_body_cad, _ = mc.mean_transform(np.stack(estimates))
     return T_body_cad
@@ -422,7 +429,7 @@ def _sequence_tracks(dataset: Path, s: str, take: MotiveTake, calib, sync: SyncR
     T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
     if not ok_rgb.any():
         raise LabError(f"{what}: no frame of sequence {s} has motion capture of both "
-                       f"{RIG_BODY} and {TARGET_BODY}")
+                       f"{options.rig_body} and {options.target_body}")
     return (PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb),
             PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw))
 

@@ -1,0 +1,187 @@
+"""A laboratory's recorded image streams: where their frames are, when each was taken, and
+how a thermal frame becomes the layout's 16-bit single-channel image.
+
+A stream is a list of (time s, source) in time order, where the source is an image file.
+Times come from the file names (the last number in the name, or a ``--time-pattern``
+regex with one group) in a stated unit, or from a timestamps CSV (columns ``file`` and
+``t``, seconds).
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from labkit.core.errors import LabError
+from labkit.core.fileio import read_image
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm")
+TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+_LAST_NUMBER = re.compile(r"(\d+(?:\.\d+)?)(?!.*\d)")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One recorded frame: t (s, the camera's clock) and its image file."""
+
+    t: float
+    path: Path
+
+
+def folder_stream(folder: str | Path, time_unit: str = "s", pattern: str | None = None,
+                  times_csv: str | Path | None = None) -> list[Frame]:
+    """The image files of ``folder`` with their times, in time order.
+
+    times_csv: a CSV with columns file (a name in the folder) and t (s); otherwise each
+    file name's last number (or ``pattern``'s first group) in ``time_unit``."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise LabError(f"{folder}: no such image folder")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise LabError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    if times_csv is not None:
+        frames = _times_from_csv(Path(times_csv), folder)
+    else:
+        frames = _times_from_names(files, time_unit, pattern)
+    frames.sort(key=lambda f: f.t)
+    times = np.array([f.t for f in frames])
+    dup = np.flatnonzero(np.diff(times) <= 0)
+    if dup.size:
+        a, b = frames[dup[0]], frames[dup[0] + 1]
+        raise LabError(f"{folder}: {a.path.name} and {b.path.name} have the same time "
+                       f"({a.t:.6f} s); give --time-pattern, or a timestamps CSV")
+    return frames
+
+
+def _times_from_names(files: list[Path], time_unit: str, pattern: str | None) -> list[Frame]:
+    if time_unit not in TIME_UNITS:
+        raise LabError(f"--time-unit must be one of {', '.join(TIME_UNITS)}, got {time_unit!r}")
+    rx = re.compile(pattern) if pattern else None
+    if rx is not None and rx.groups < 1:
+        raise LabError(f"--time-pattern {pattern!r}: needs one group, e.g. 'img_(\\d+)'")
+    out = []
+    for f in files:
+        m = rx.search(f.stem) if rx is not None else _LAST_NUMBER.search(f.stem)
+        if m is None:
+            how = f"--time-pattern {pattern!r}" if pattern else "a number"
+            raise LabError(f"{f}: the file name holds no time ({how}); name the frames by "
+                           "their time or give a timestamps CSV")
+        out.append(Frame(float(m.group(1)) * TIME_UNITS[time_unit], f))
+    return out
+
+
+def _times_from_csv(path: Path, folder: Path) -> list[Frame]:
+    if not path.is_file():
+        raise LabError(f"{path}: timestamps CSV not found")
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise LabError(f"{path}: not a readable CSV ({e})") from None
+    if not {"file", "t"} <= set(df.columns):
+        raise LabError(f"{path}: needs columns file and t (seconds)")
+    t = pd.to_numeric(df["t"], errors="coerce").to_numpy(np.float64)
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise LabError(f"{path}: row {bad[0] + 2}: t is not a finite number")
+    out = []
+    for i, (name, ti) in enumerate(zip(df["file"].astype(str), t, strict=True)):
+        f = folder / name
+        if not f.is_file():
+            raise LabError(f"{path}: row {i + 2}: {f} not found")
+        out.append(Frame(float(ti), f))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Pairing
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Pairing:
+    """Each visible frame with its nearest thermal frame within max_dt: rgb[i] goes with
+    lwir[match[i]] (-1: unpaired); unpaired_lwir: thermal frames no visible one took."""
+
+    match: np.ndarray
+    max_dt: float
+    unpaired_lwir: list[int]
+
+    @property
+    def paired(self) -> np.ndarray:
+        return np.flatnonzero(self.match >= 0)
+
+
+def pair_streams(t_rgb: np.ndarray, t_lwir: np.ndarray, max_dt: float | None = None
+                 ) -> Pairing:
+    """Pair two streams that may run at different rates: each visible frame takes the
+    thermal frame nearest in time if it is within ``max_dt`` (default: half the visible
+    frame period) and no nearer visible frame claims it."""
+    t_rgb, t_lwir = np.asarray(t_rgb, np.float64), np.asarray(t_lwir, np.float64)
+    if max_dt is None:
+        max_dt = 0.5 * float(np.median(np.diff(t_rgb))) if len(t_rgb) > 1 else np.inf
+    j = np.clip(np.searchsorted(t_lwir, t_rgb), 1, max(len(t_lwir) - 1, 1))
+    candidates = np.stack([j - 1, np.minimum(j, len(t_lwir) - 1)], 1)
+    dt = np.abs(t_lwir[candidates] - t_rgb[:, None])
+    best = candidates[np.arange(len(t_rgb)), dt.argmin(1)]
+    dist = dt.min(1)
+    match = np.where(dist <= max_dt, best, -1)
+    # A thermal frame goes to the one visible frame nearest to it.
+    for k in np.unique(match[match >= 0]):
+        rows = np.flatnonzero(match == k)
+        if len(rows) > 1:
+            keep = rows[np.argmin(dist[rows])]
+            match[rows[rows != keep]] = -1
+    used = set(match[match >= 0].tolist())
+    return Pairing(match, float(max_dt), [k for k in range(len(t_lwir)) if k not in used])
+
+
+# ---------------------------------------------------------------------------------------------
+# Thermal frames
+# ---------------------------------------------------------------------------------------------
+def read_source_image(path: Path) -> np.ndarray:
+    """Any image the streams hold; TIFF through tifffile (16-bit and float TIFFs that
+    OpenCV reads poorly), the rest through OpenCV."""
+    if path.suffix.lower() in (".tif", ".tiff"):
+        import tifffile
+
+        try:
+            return np.asarray(tifffile.imread(path))
+        except (OSError, ValueError, tifffile.TiffFileError) as e:
+            raise LabError(f"{path}: not a readable TIFF ({e})") from None
+    return read_image(path)
+
+
+def thermal_to_layout(image: np.ndarray, path: Path, unit: str) -> np.ndarray:
+    """A source thermal frame as the layout's (H, W) uint16 image, in ``unit``.
+
+    agc8: 8-bit frames (colour ones reduced to grey) stored as their 0-255 values; counts,
+    centikelvin, celsius: 16-bit single-channel frames as they are (celsius is stored x100).
+    A frame that contradicts the unit (16-bit values under agc8, 8-bit frames under a
+    radiometric unit) is refused."""
+    if image.ndim == 3:
+        if unit != "agc8":
+            raise LabError(f"{path}: a {image.shape[2]}-channel thermal frame cannot be "
+                           f"{unit}; an 8-bit colour-mapped stream is --thermal-unit agc8")
+        image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+    if unit == "agc8":
+        if image.dtype != np.uint8:
+            raise LabError(f"{path}: --thermal-unit agc8 declared, but the frame is "
+                           f"{image.dtype} (max {int(image.max())}): give its radiometric unit "
+                           "(counts, centikelvin, celsius)")
+        return image.astype(np.uint16)
+    if image.dtype == np.uint8:
+        raise LabError(f"{path}: an 8-bit thermal frame cannot be {unit}; 8-bit "
+                       "automatic-gain frames are --thermal-unit agc8")
+    if unit == "celsius" and image.dtype.kind == "f":
+        return np.clip(np.round(image * 100.0), 0, 65535).astype(np.uint16)
+    if image.dtype != np.uint16:
+        raise LabError(f"{path}: thermal frames must be 16-bit (or float celsius), got "
+                       f"{image.dtype}")
+    return image

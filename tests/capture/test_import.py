@@ -1,0 +1,170 @@
+"""`labkit import` and `labkit validate` on a lab's own files: the simulator's mini capture
+rewritten the way a lab records it (timestamped folders, TIFF or 8-bit thermal, thermal at
+another rate, the lab's own rigid-body names), and bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+import yaml
+
+from labkit.apps.cli import main as labkit_main
+from labkit.capture.streams import folder_stream, pair_streams, thermal_to_layout
+from labkit.core.dataset import read_frames, read_lab
+from labkit.core.errors import LabError
+
+NAMES = {"CameraRig": "Rig7", "Jason1": "SatMockup", "CalibBoard": "Board3"}
+
+
+def _lab_files(native: Path, out: Path, capture: str, thermal: str = "png",
+               thermal_every: int = 1, jitter_s: float = 0.0) -> dict:
+    """One capture of the native dataset as a lab records it: vis/vis_<us>.png,
+    ir/ir_<us>.<ext> (every thermal_every-th frame, times jittered), take.csv with the lab's
+    rigid-body names."""
+    frames = read_frames(native / capture / "frames.csv")
+    vis, ir = out / capture / "vis", out / capture / "ir"
+    vis.mkdir(parents=True)
+    ir.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i, row in frames.iterrows():
+        shutil.copy(native / capture / row.rgb_file, vis / f"vis_{round(row.t_rgb * 1e6)}.png")
+        if i % thermal_every:
+            continue
+        t = row.t_lwir + rng.normal(0, jitter_s) if jitter_s else row.t_lwir
+        src = native / capture / row.lwir_file
+        if thermal == "png":
+            shutil.copy(src, ir / f"ir_{round(t * 1e6)}.png")
+        elif thermal == "tiff":
+            tifffile.imwrite(ir / f"ir_{round(t * 1e6)}.tiff",
+                             cv2.imread(str(src), cv2.IMREAD_UNCHANGED))
+        else:  # 8-bit automatic gain
+            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED).astype(np.float32)
+            agc = cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+            cv2.imwrite(str(ir / f"ir_{round(t * 1e6)}.png"), agc)
+    text = (native / capture / "mocap.csv").read_text()
+    for a, b in NAMES.items():
+        text = text.replace(f",{a},", f",{b},").replace(f",{a}:", f",{b}:")
+        text = text.replace(f",{a}\r", f",{b}\r")
+    (out / capture / "take.csv").write_text(text)
+    return {"rgb": vis, "lwir": ir, "mocap": out / capture / "take.csv"}
+
+
+def _import(ds: Path, capture: str, files: dict, *extra: str) -> int:
+    where = ["--calib"] if capture == "calib" else ["--seq", capture]
+    return labkit_main(["import", "--out", str(ds), *where, "--rgb", str(files["rgb"]),
+                        "--lwir", str(files["lwir"]), "--mocap", str(files["mocap"]),
+                        "--time-unit", "us", "--rig-body", "Rig7", "--target-body",
+                        "SatMockup", "--board-body", "Board3", *extra])
+
+
+def _board_markers(native: Path, tmp: Path) -> str:
+    doc = yaml.safe_load((native / "calib" / "board.yaml").read_text())
+    path = tmp / "board_markers.yaml"
+    path.write_text(yaml.safe_dump(doc["markers"]))
+    return str(path)
+
+
+def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tmp_path):
+    """Same frames, times and images, the lab's own names: calibrate and ingest give the
+    native dataset's calib.yaml and poses to the byte."""
+    native = tmp_path / "native"
+    shutil.copytree(mini, native)
+    ds = tmp_path / "LAB"
+    model = tmp_path / "lab_cad"  # the lab's own file name for its model
+    shutil.copytree(native / "cad", model)
+    (model / "jason1.obj").rename(model / "mockup.obj")
+    target = ["--target", "chessboard:9x6:0.06", "--board-markers",
+              _board_markers(native, tmp_path), "--cad", str(model / "mockup.obj")]
+    assert _import(ds, "calib", _lab_files(native, tmp_path / "lab", "calib"), *target) == 0
+    for s in ("00", "01", "02", "03"):
+        assert _import(ds, s, _lab_files(native, tmp_path / "lab", s)) == 0
+    lab = read_lab(ds)
+    assert (lab.rig_body, lab.cad) == ("Rig7", "cad/mockup.obj")
+    assert (ds / "cad" / "markers.json").is_file()
+    assert labkit_main(["validate", "--data", str(ds)]) == 0
+    for d in (native, ds):
+        assert labkit_main(["calibrate", "--data", str(d), "-q"]) == 0
+        assert labkit_main(["ingest", "--data", str(d), "-q"]) == 0
+    assert (ds / "calib.yaml").read_bytes() == (native / "calib.yaml").read_bytes()
+    for s in ("00", "03"):
+        assert (ds / s / "poses.csv").read_bytes() == (native / s / "poses.csv").read_bytes()
+    assert labkit_main(["validate", "--data", str(ds)]) == 0  # with calib.yaml's checks
+    for d in (native, ds):  # the lab's model, found through lab.yaml
+        assert labkit_main(["align", "--data", str(d), "--seq", "03", "-q"]) == 0
+        assert labkit_main(["mask", "--data", str(d), "--seq", "03", "-q"]) == 0
+    masks = [sorted((d / "03" / "mask").glob("*.png")) for d in (native, ds)]
+    assert [p.read_bytes() for p in masks[0]] == [p.read_bytes() for p in masks[1]]
+
+
+@pytest.mark.parametrize("thermal, unit", [("tiff", "counts"), ("agc8", "agc8")])
+def test_thermal_at_half_rate_with_jitter_tiff_and_agc(mini, tmp_path, thermal, unit, caplog):
+    files = _lab_files(mini, tmp_path / "lab", "02", thermal, thermal_every=2, jitter_s=0.003)
+    ds = tmp_path / "LAB"
+    assert _import(ds, "02", files, "--thermal-unit", unit) == 0
+    frames = read_frames(ds / "02" / "frames.csv")
+    native = read_frames(mini / "02" / "frames.csv")
+    assert len(frames) == (len(native) + 1) // 2  # every visible frame with its own thermal
+    assert np.abs(frames.t_lwir - frames.t_rgb).max() < 0.05  # half the 10 Hz period
+    lwir = cv2.imread(str(ds / "02" / frames.lwir_file[0]), cv2.IMREAD_UNCHANGED)
+    assert lwir.dtype == np.uint16 and lwir.ndim == 2
+    if unit == "agc8":
+        assert lwir.max() <= 255 and read_lab(ds).thermal_unit == "agc8"
+    else:
+        src = cv2.imread(str(mini / "02" / native.lwir_file[0]), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(lwir, src)
+
+
+def test_pairing_rules():
+    t_rgb = np.arange(10) * 0.1
+    t_lwir = np.array([0.01, 0.21, 0.22, 0.48, 0.9, 2.0])
+    p = pair_streams(t_rgb, t_lwir)
+    assert p.max_dt == pytest.approx(0.05)
+    # 0.2 takes 0.21, the nearer of 0.21 and 0.22; 0.48 pairs with 0.5; 2.0 with nothing.
+    assert p.match.tolist() == [0, -1, 1, -1, -1, 3, -1, -1, -1, 4]
+    assert p.unpaired_lwir == [2, 5]
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    vis, ir = tmp_path / "vis", tmp_path / "ir"
+    vis.mkdir()
+    ir.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(vis / f"v_{i * 100}.png"), np.zeros((8, 8, 3), np.uint8))
+        cv2.imwrite(str(ir / f"i_{i * 100 + 5000}.png"), np.zeros((8, 8), np.uint16))
+    take = tmp_path / "take.csv"
+    shutil.copy(Path(__file__).parents[1] / "data" / "motive" /
+                "rofunc_take_2023-03-29_head.csv", take)
+    base = ["import", "--out", str(tmp_path / "DS"), "--seq", "00", "--rgb", str(vis),
+            "--lwir", str(ir), "--mocap", str(take), "--time-unit", "ms"]
+    # The export has rigid bodies Left, Right, Box: the default names are not there.
+    assert labkit_main(base) == 2
+    assert "rigid body 'CameraRig' is not in the export" in capsys.readouterr().err
+    named = base + ["--rig-body", "Left", "--target-body", "Box"]
+    assert labkit_main(named) == 2  # thermal 5 s after the visible frames
+    assert "only 0 visible frame(s) have a thermal frame" in capsys.readouterr().err
+    for i in range(5):  # the thermal frames 5 ms after the visible ones
+        (ir / f"i_{i * 100 + 5000}.png").rename(ir / f"i_{i * 100 + 5}.png")
+    assert labkit_main(named + ["--thermal-unit", "agc8"]) == 2
+    assert "agc8 declared, but the frame is uint16" in capsys.readouterr().err
+    assert not (tmp_path / "DS" / "00").exists()
+    assert labkit_main(named) == 0  # and as raw counts they import
+    cv2.imwrite(str(ir / "dup_5.png"), np.zeros((8, 8), np.uint16))
+    with pytest.raises(LabError, match="have the same time"):
+        folder_stream(ir, "ms")
+    with pytest.raises(LabError, match="holds no time"):
+        cv2.imwrite(str(vis / "cover.png"), np.zeros((8, 8, 3), np.uint8))
+        folder_stream(vis, "ms")
+
+
+def test_thermal_units_contradicting_the_data():
+    with pytest.raises(LabError, match="8-bit thermal frame cannot be counts"):
+        thermal_to_layout(np.zeros((4, 4), np.uint8), Path("t.png"), "counts")
+    with pytest.raises(LabError, match="3-channel thermal frame cannot be centikelvin"):
+        thermal_to_layout(np.zeros((4, 4, 3), np.uint8), Path("t.png"), "centikelvin")
+    out = thermal_to_layout(np.full((2, 2), 21.5, np.float32), Path("t.tiff"), "celsius")
+    assert out.dtype == np.uint16 and out[0, 0] == 2150
