@@ -26,6 +26,7 @@ from labkit.core.dataset import RigCalibration, read_frames, write_calib
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path, dataset_lock, read_image, write_json
 from labkit.core.options import RunOptions, StepReport
+from labkit.core.timing import pair_streams, time_from_name
 
 log = logging.getLogger(__name__)
 
@@ -311,9 +312,8 @@ class CalibrationReport(StepReport):
 
     def summary(self) -> str:
         r, lines = self.content, []
-        for name in ("rgb", "lwir", "cam0", "cam1"):
-            if name in r:
-                c = r[name]
+        for name, c in r.items():
+            if isinstance(c, dict) and "per_view_rms_px" in c and name != "stereo":
                 lines.append(f"{name}: RMS {c['rms_px']:.3f} px over "
                              f"{len(c['per_view_rms_px'])} views ({len(c['rejected_views'])} "
                              f"rejected), fx {c['K'][0][0]:.2f} +- {c['std']['fx']:.2f}")
@@ -500,14 +500,29 @@ def _expand(pattern: str) -> list[str]:
 
 
 def _pair_keys(paths0: list[str], paths1: list[str]) -> tuple[dict, dict]:
-    """Stereo pairing: identical file stems if both sides share them, else sorted order."""
+    """Stereo pairing: identical file stems if both sides share them; else by the time each
+    file name carries (its last number), each camera-0 image with the nearest camera-1 image
+    within half camera 0's frame period, as ``labkit import`` pairs streams; else sorted
+    order for equally many files.  Unpaired images get keys of their own (used for their
+    camera's intrinsics only)."""
     stems0 = {Path(p).stem: p for p in paths0}
     stems1 = {Path(p).stem: p for p in paths1}
     if set(stems0) == set(stems1):
         return {p: s for s, p in stems0.items()}, {p: s for s, p in stems1.items()}
+    t0 = [time_from_name(Path(p).stem) for p in paths0]
+    t1 = [time_from_name(Path(p).stem) for p in paths1]
+    if None not in t0 and None not in t1 and len(set(t0)) == len(t0) and \
+            len(set(t1)) == len(t1):
+        o0, o1 = np.argsort(t0), np.argsort(t1)
+        pairing = pair_streams(np.array(t0)[o0], np.array(t1)[o1])
+        keys0 = {paths0[i]: f"pair{k}" for k, i in enumerate(o0)}
+        keys1 = {paths1[i]: f"{Path(paths1[i]).stem}" for i in o1}
+        for k in pairing.paired:
+            keys1[paths1[o1[pairing.match[k]]]] = f"pair{k}"
+        return keys0, keys1
     if len(paths0) != len(paths1):
         raise CalibError(f"cannot pair the cameras' images: {len(paths0)} vs {len(paths1)} "
-                         "files and different file names")
+                         "files, different file names and no time in them")
     return {p: i for i, p in enumerate(paths0)}, {p: i for i, p in enumerate(paths1)}
 
 
@@ -525,46 +540,49 @@ def write_camera_yaml(path: Path, cam: Camera, rms: float) -> None:
 
 def calibrate_generic(cam0: str, target_spec: str, out: str | Path, *, cam1: str | None = None,
                       thermal: tuple[bool, bool] = (False, False),
+                      names: tuple[str, str] = ("rgb", "lwir"),
                       options: CalibrateOptions | None = None,
                       run: RunOptions | None = None) -> CalibrationReport:
     """Calibrate one camera (``cam0``) or a pair (``cam0``, ``cam1``) from image globs.
 
     One camera: ``out`` gets image_width/height, camera_matrix, distortion_coefficients.
-    Two: the calib.yaml schema with sections cam0/cam1 and stereo R, t (p1 = R p0 + t).
-    A report JSON is written beside ``out``.
+    Two: the calib.yaml schema with sections ``names`` (default rgb/lwir, what the dataset
+    tools read) and the stereo R, t (p1 = R p0 + t).  A report JSON is written beside
+    ``out``, its sections named as the cameras.
     """
     options, run = options or CalibrateOptions(), run or RunOptions()
     rational, max_views = options.rational, options.max_views or GENERIC_MAX_VIEWS
     workers, progress = run.workers, run.progress
     target = parse_target(target_spec)
     out = Path(out)
+    n0, n1 = names if cam1 else ("cam0", None)
     paths0 = _expand(cam0)
     paths1 = _expand(cam1) if cam1 else []
     keys0, keys1 = _pair_keys(paths0, paths1) if cam1 else ({p: Path(p).stem for p in paths0},
                                                            {})
-    det0 = detect_all(paths0, target, thermal[0], workers, "detect cam0", progress)
+    det0 = detect_all(paths0, target, thermal[0], workers, f"detect {n0}", progress)
     size0 = _image_size(det0, cam0)
     views0 = views_from_detections(target, det0, keys0)
-    mono0, chosen0 = _mono("cam0", views0, size0, rational, max_views)
-    report = {"target": vars(target), "cam0": _mono_report(mono0, chosen0, det0, keys0, size0)}
-    report["warnings"] = _warn_coverage("cam0", report["cam0"]["coverage"], size0)
+    mono0, chosen0 = _mono(n0, views0, size0, rational, max_views)
+    report = {"target": vars(target), n0: _mono_report(mono0, chosen0, det0, keys0, size0)}
+    report["warnings"] = _warn_coverage(n0, report[n0]["coverage"], size0)
     if not cam1:
         write_camera_yaml(out, mono0.camera, mono0.rms)
     else:
-        det1 = detect_all(paths1, target, thermal[1], workers, "detect cam1", progress)
+        det1 = detect_all(paths1, target, thermal[1], workers, f"detect {n1}", progress)
         size1 = _image_size(det1, cam1)
         views1 = views_from_detections(target, det1, keys1)
-        mono1, chosen1 = _mono("cam1", views1, size1, rational, max_views)
+        mono1, chosen1 = _mono(n1, views1, size1, rational, max_views)
         stereo, _ = _stereo_with_polarity(mono0.camera, mono1.camera, views0, views1, target)
-        report["cam1"] = _mono_report(mono1, chosen1, det1, keys1, size1)
-        report["warnings"] += _warn_coverage("cam1", report["cam1"]["coverage"], size1)
+        report[n1] = _mono_report(mono1, chosen1, det1, keys1, size1)
+        report["warnings"] += _warn_coverage(n1, report[n1]["coverage"], size1)
         report["stereo"] = {"R": stereo.R.tolist(), "t": stereo.t.tolist(),
                             "baseline": float(np.linalg.norm(stereo.t)), "rms_px": stereo.rms,
                             "views": [str(v) for v in stereo.views], "method": stereo.method}
         write_calib(out, RigCalibration(mono0.camera, mono1.camera, stereo.R, stereo.t,
-                                        extras={"cam0_rms_px": mono0.rms,
-                                                "cam1_rms_px": mono1.rms,
+                                        extras={f"{n0}_rms_px": mono0.rms,
+                                                f"{n1}_rms_px": mono1.rms,
                                                 "stereo_rms_px": stereo.rms}),
-                    names=("cam0", "cam1"))
+                    names=(n0, n1))
     write_json(out.with_name(out.stem + "_report.json"), report)
     return CalibrationReport(report, out)

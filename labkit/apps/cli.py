@@ -122,22 +122,26 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if args.cam0 or args.cam1 or args.target:
             raise LabError("--data (dataset mode) takes no --cam0/--cam1/--target")
         report = pipeline.calibrate_dataset(args.data, options=options, run=_run(args))
+        folder = args.data / "reports" / "calib"
     else:
-        if args.export:
-            raise LabError("--export works in dataset mode (--data)")
         if not (args.cam0 and args.target and args.out):
             raise LabError("generic mode needs --cam0 GLOB --target SPEC --out FILE "
                            "(or --data DATASET)")
+        names = tuple(n.strip() for n in args.names.split(","))
+        if len(names) != 2 or not all(names) or names[0] == names[1]:
+            raise LabError(f"--names {args.names!r}: two different names, e.g. rgb,lwir")
+        if args.export and (not args.cam1 or names != ("rgb", "lwir")):
+            raise LabError("--export in generic mode needs a pair (--cam1) named rgb,lwir")
         report = pipeline.calibrate_generic(args.cam0, args.target, args.out, cam1=args.cam1,
                                             thermal=(args.thermal0, args.thermal1),
-                                            options=options, run=_run(args))
+                                            names=names, options=options, run=_run(args))
+        folder = args.out.parent
     print(report.summary())
     if args.export:
         from calib.export import export
         from labkit.core.dataset import read_calib
 
-        for p in export(read_calib(report.out), args.export,
-                        report.out.parent / "reports" / "calib"):
+        for p in export(read_calib(report.out), args.export, folder):
             print(f"wrote {p}")
     return 0
 
@@ -310,6 +314,9 @@ def _add_calibrate(sub) -> None:
     c.add_argument("--out", type=Path, help="output YAML (generic mode)")
     c.add_argument("--thermal0", action="store_true", help="cam0 is thermal (generic mode)")
     c.add_argument("--thermal1", action="store_true", help="cam1 is thermal (generic mode)")
+    c.add_argument("--names", default="rgb,lwir",
+                   help="section names of the two cameras in the output (generic mode; default "
+                   "rgb,lwir, which the dataset tools read)")
     c.add_argument("--rational", action="store_true", help="rational distortion (k1..k6)")
     c.add_argument("--max-views", type=int,
                    help="most views calibrated per camera, the most diverse kept (default: all)")

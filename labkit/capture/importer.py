@@ -20,17 +20,12 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from labkit.capture.streams import (
-    Frame,
-    folder_stream,
-    pair_streams,
-    read_source_image,
-    thermal_to_layout,
-)
+from labkit.capture.streams import Frame, folder_stream, read_source_image, thermal_to_layout
 from labkit.core.dataset import THERMAL_UNITS, LabConfig, read_lab, write_frames
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, write_image, write_json, write_text
 from labkit.core.options import RunOptions, StepReport
+from labkit.core.timing import pair_streams
 from labkit.mocap.motive import read_motive_csv
 
 log = logging.getLogger(__name__)
@@ -104,7 +99,7 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
                   "max_pair_dt_s": pairing.max_dt,
                   "rgb_rate_hz": _rate(t_rgb), "lwir_rate_hz": _rate(t_lwir),
                   "unpaired_rgb": [rgb[i].path.name for i in np.flatnonzero(pairing.match < 0)],
-                  "unpaired_lwir": [lwir[k].path.name for k in pairing.unpaired_lwir],
+                  "unpaired_lwir": [lwir[k].path.name for k in pairing.unpaired_b],
                   "thermal_unit": options.lab.thermal_unit}
         write_json(tmp / "import_report.json", report)
     if options.cad is not None:

@@ -20,12 +20,12 @@ import pandas as pd
 
 from labkit.core.errors import LabError
 from labkit.core.fileio import read_image
+from labkit.core.timing import time_from_name
 
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
-_LAST_NUMBER = re.compile(r"(\d+(?:\.\d+)?)(?!.*\d)")
 
 
 @dataclass(frozen=True)
@@ -70,12 +70,12 @@ def _times_from_names(files: list[Path], time_unit: str, pattern: str | None) ->
         raise LabError(f"--time-pattern {pattern!r}: needs one group, e.g. 'img_(\\d+)'")
     out = []
     for f in files:
-        m = rx.search(f.stem) if rx is not None else _LAST_NUMBER.search(f.stem)
-        if m is None:
+        value = time_from_name(f.stem, rx)
+        if value is None:
             how = f"--time-pattern {pattern!r}" if pattern else "a number"
             raise LabError(f"{f}: the file name holds no time ({how}); name the frames by "
                            "their time or give a timestamps CSV")
-        out.append(Frame(float(m.group(1)) * TIME_UNITS[time_unit], f))
+        out.append(Frame(value * TIME_UNITS[time_unit], f))
     return out
 
 
@@ -99,47 +99,6 @@ def _times_from_csv(path: Path, folder: Path) -> list[Frame]:
             raise LabError(f"{path}: row {i + 2}: {f} not found")
         out.append(Frame(float(ti), f))
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Pairing
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class Pairing:
-    """Each visible frame with its nearest thermal frame within max_dt: rgb[i] goes with
-    lwir[match[i]] (-1: unpaired); unpaired_lwir: thermal frames no visible one took."""
-
-    match: np.ndarray
-    max_dt: float
-    unpaired_lwir: list[int]
-
-    @property
-    def paired(self) -> np.ndarray:
-        return np.flatnonzero(self.match >= 0)
-
-
-def pair_streams(t_rgb: np.ndarray, t_lwir: np.ndarray, max_dt: float | None = None
-                 ) -> Pairing:
-    """Pair two streams that may run at different rates: each visible frame takes the
-    thermal frame nearest in time if it is within ``max_dt`` (default: half the visible
-    frame period) and no nearer visible frame claims it."""
-    t_rgb, t_lwir = np.asarray(t_rgb, np.float64), np.asarray(t_lwir, np.float64)
-    if max_dt is None:
-        max_dt = 0.5 * float(np.median(np.diff(t_rgb))) if len(t_rgb) > 1 else np.inf
-    j = np.clip(np.searchsorted(t_lwir, t_rgb), 1, max(len(t_lwir) - 1, 1))
-    candidates = np.stack([j - 1, np.minimum(j, len(t_lwir) - 1)], 1)
-    dt = np.abs(t_lwir[candidates] - t_rgb[:, None])
-    best = candidates[np.arange(len(t_rgb)), dt.argmin(1)]
-    dist = dt.min(1)
-    match = np.where(dist <= max_dt, best, -1)
-    # A thermal frame goes to the one visible frame nearest to it.
-    for k in np.unique(match[match >= 0]):
-        rows = np.flatnonzero(match == k)
-        if len(rows) > 1:
-            keep = rows[np.argmin(dist[rows])]
-            match[rows[rows != keep]] = -1
-    used = set(match[match >= 0].tolist())
-    return Pairing(match, float(max_dt), [k for k in range(len(t_lwir)) if k not in used])
 
 
 # ---------------------------------------------------------------------------------------------

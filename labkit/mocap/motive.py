@@ -348,6 +348,7 @@ def _read_header(path: Path, data: bytes) -> _Header:
     if min(r_type, r_name, r_frame) < 0:
         raise LabError(f"{path}: header rows Type / Name / Frame not found")
     scale, rotation = _units(path, fields)
+    _check_space_and_version(path, fields)
     axes = head_rows[r_frame]
     for r in range(r_type, r_frame):
         if len(head_rows[r]) != len(axes):
@@ -359,6 +360,23 @@ def _read_header(path: Path, data: bytes) -> _Header:
         start = len(data) if nl < 0 else nl + 1
     return _Header(fields, head_rows[r_type], head_rows[r_name], axes, scale, rotation, start,
                    r_frame + 2)
+
+
+KNOWN_FORMAT_VERSIONS = ("1.2", "1.21", "1.22", "1.23", "1.24", "1.25")
+
+
+def _check_space_and_version(path: Path, fields: dict[str, str]) -> None:
+    """Poses in a Local coordinate space are relative to each body's parent, not the mocap
+    world the tools assume: refused.  A format version this reader was not written for is
+    read, with one warning."""
+    space = fields.get("Coordinate Space", "Global")
+    if space != "Global":
+        raise LabError(f"{path}: Coordinate Space {space!r}: export the take from Motive with "
+                       "Coordinate Space Global (the poses must be in the mocap world)")
+    version = fields.get("Format Version", "")
+    if version not in KNOWN_FORMAT_VERSIONS:
+        log.warning("%s: Format Version %s: this reader knows %s; check the result (labkit "
+                    "mocap info)", path, version or "(none)", ", ".join(KNOWN_FORMAT_VERSIONS))
 
 
 def _units(path: Path, fields: dict[str, str]) -> tuple[float, str]:

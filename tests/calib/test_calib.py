@@ -55,7 +55,7 @@ def test_real_opencv_stereo_pairs(tmp_path):
     out = tmp_path / "calib.yaml"
     report = calibrate_generic(str(STEREO / "left*.jpg"), "chessboard:9x6:1.0", out,
                                cam1=str(STEREO / "right*.jpg"), run=RunOptions(progress=False))
-    for cam, side in (("cam0", "left"), ("cam1", "right")):
+    for cam, side in (("rgb", "left"), ("lwir", "right")):
         det = report[cam]["detection"]
         assert len(det) == 13 and all(v == "raw" for v in det.values())
         # Our corners (findChessboardCornersSB) fit at least as well as OpenCV's sample.
@@ -63,9 +63,17 @@ def test_real_opencv_stereo_pairs(tmp_path):
     assert len(report["stereo"]["views"]) == 13
     assert report["stereo"]["baseline"] == pytest.approx(3.35, abs=0.05)
     fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
-    assert fs.getNode("cam0").getNode("K").mat().shape == (3, 3)
-    assert np.linalg.norm(fs.getNode("stereo").getNode("t_cam1_cam0").mat()) == \
+    assert fs.getNode("rgb").getNode("K").mat().shape == (3, 3)
+    assert np.linalg.norm(fs.getNode("stereo").getNode("t_lwir_rgb").mat()) == \
         pytest.approx(3.35, abs=0.05)
+    # The dataset tools read it; the pairs came by the numbers in the names (left01 with
+    # right01, ...), and the Kalibr / ROS exports work in generic mode too.
+    assert read_calib(out).rgb.width == 640
+    r = run_cli(["labkit.apps.cli", "calibrate", "--cam0", str(STEREO / "left*.jpg"), "--cam1",
+                 str(STEREO / "right*.jpg"), "--target", "chessboard:9x6:1.0", "--out",
+                 str(tmp_path / "pair.yaml"), "--export", "ros", "-q"])
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rgb_camera_info.yaml").is_file()
 
 
 def test_one_camera_generic_mode_and_corrupt_images(tmp_path):

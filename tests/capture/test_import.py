@@ -14,9 +14,10 @@ import tifffile
 import yaml
 
 from labkit.apps.cli import main as labkit_main
-from labkit.capture.streams import folder_stream, pair_streams, thermal_to_layout
+from labkit.capture.streams import folder_stream, thermal_to_layout
 from labkit.core.dataset import read_frames, read_lab
 from labkit.core.errors import LabError
+from labkit.core.timing import pair_streams
 
 NAMES = {"CameraRig": "Rig7", "Jason1": "SatMockup", "CalibBoard": "Board3"}
 
@@ -126,7 +127,7 @@ def test_pairing_rules():
     assert p.max_dt == pytest.approx(0.05)
     # 0.2 takes 0.21, the nearer of 0.21 and 0.22; 0.48 pairs with 0.5; 2.0 with nothing.
     assert p.match.tolist() == [0, -1, 1, -1, -1, 3, -1, -1, -1, 4]
-    assert p.unpaired_lwir == [2, 5]
+    assert p.unpaired_b == [2, 5]
 
 
 def test_bad_input_is_one_line(tmp_path, capsys):

@@ -188,3 +188,15 @@ def test_euler_exports_read_as_intrinsic_rotations(tmp_path, order):
     path.write_text(text)
     with pytest.raises(LabError, match="Jason1"):
         read_motive_csv(path)
+
+
+def test_a_local_export_is_refused_and_an_unknown_version_warns(tmp_path, caplog):
+    lines = REAL.read_text(encoding="utf-8").splitlines()
+    local = tmp_path / "local.csv"
+    local.write_text("\n".join([lines[0].replace("Global", "Local"), *lines[1:]]) + "\n")
+    with pytest.raises(LabError, match="local.csv: Coordinate Space 'Local'"):
+        read_motive_csv(local)
+    future = tmp_path / "future.csv"
+    future.write_text("\n".join([lines[0].replace(",1.23,", ",9.1,"), *lines[1:]]) + "\n")
+    assert len(read_motive_csv(future).time) == 4
+    assert any("Format Version 9.1" in r.getMessage() for r in caplog.records)
