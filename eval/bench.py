@@ -215,14 +215,15 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
 def bench_import(pairs: int = 300) -> dict[str, float]:
     """Frame pairs per second of ``labkit import`` from two PNG folders (744x490 8-bit
     colour, 640x512 16-bit thermal, times in the file names), decoding every frame, on all
-    cores; and the same with the thermal as 16-bit TIFF (decoded and re-encoded)."""
+    cores; the same with the thermal as 16-bit TIFF (decoded and re-encoded); and from a
+    ROS1 bag of raw Images (bgr8, mono16), reading included."""
     import tempfile
     from pathlib import Path
 
     import cv2
     import tifffile
 
-    from labkit.capture.importer import import_lab_folders
+    from labkit.capture.importer import import_bag, import_lab_folders
     from labkit.core.dataset import LabConfig
     from labkit.core.options import RunOptions
 
@@ -244,13 +245,45 @@ def bench_import(pairs: int = 300) -> dict[str, float]:
         lab = LabConfig(rig_body="Left", target_body="Box")
         from labkit.capture.importer import ImportOptions
 
+        run = RunOptions(workers=os.cpu_count(), progress=False)
         for label, folder in (("png", ir), ("tiff", irt)):
             t0 = time.perf_counter()
             import_lab_folders(tmp / f"DS_{label}", "00", vis, folder, motive, time_unit="us",
-                               options=ImportOptions(lab=lab),
-                               run=RunOptions(workers=os.cpu_count(), progress=False))
+                               options=ImportOptions(lab=lab), run=run)
             out[f"{label}_pairs_per_s"] = pairs / (time.perf_counter() - t0)
+        bag = tmp / "run.bag"
+        _write_ros1_bag(bag, [(i * 0.1, np.roll(rgb, i, 1), i * 0.1 + 0.01, np.roll(lwir, i, 1))
+                              for i in range(pairs)])
+        t0 = time.perf_counter()
+        import_bag(tmp / "DS_bag", "00", bag, "/vis", "/ir", motive,
+                   options=ImportOptions(lab=lab), run=run)
+        out["ros1_bag_pairs_per_s"] = pairs / (time.perf_counter() - t0)
     return out
+
+
+def _write_ros1_bag(path, pairs) -> None:
+    """A ROS1 bag of raw Images: /vis (bgr8) and /ir (mono16), header-stamped."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    Image, Header, Time = (ts.types[k] for k in ("sensor_msgs/msg/Image", "std_msgs/msg/Header",
+                                                "builtin_interfaces/msg/Time"))
+    kind = "sensor_msgs/msg/Image"
+
+    def message(t, img, encoding):
+        stamp = Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+        return Image(header=Header(seq=0, stamp=stamp, frame_id="cam"), height=img.shape[0],
+                     width=img.shape[1], encoding=encoding, is_bigendian=0,
+                     step=img.shape[1] * img.itemsize * (img.shape[2] if img.ndim == 3 else 1),
+                     data=img.reshape(-1).view(np.uint8))
+
+    with Writer(path) as w:
+        c_vis = w.add_connection("/vis", kind, typestore=ts)
+        c_ir = w.add_connection("/ir", kind, typestore=ts)
+        for t_v, vis, t_i, ir in pairs:
+            w.write(c_vis, int(t_v * 1e9), ts.serialize_ros1(message(t_v, vis, "bgr8"), kind))
+            w.write(c_ir, int(t_i * 1e9), ts.serialize_ros1(message(t_i, ir, "mono16"), kind))
 
 
 def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:

@@ -157,7 +157,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from labkit.capture.importer import ImportOptions, import_lab_folders
+    from labkit.capture.importer import ImportOptions, import_bag, import_lab_folders
     from labkit.core.dataset import LabConfig
 
     if args.calib == bool(args.seq):
@@ -166,11 +166,21 @@ def cmd_import(args: argparse.Namespace) -> int:
                     args.thermal_bits)
     options = ImportOptions(max_pair_dt=args.max_pair_dt, lab=lab, target=args.target,
                             board_markers=args.board_markers, cad=args.cad)
-    report = import_lab_folders(args.out, "calib" if args.calib else args.seq, args.rgb,
-                                args.lwir, args.mocap, time_unit=args.time_unit,
-                                time_pattern=args.time_pattern, rgb_times=args.rgb_times,
-                                lwir_times=args.lwir_times, options=options,
-                                run=RunOptions(workers=args.workers, progress=False))
+    name, run = "calib" if args.calib else args.seq, RunOptions(workers=args.workers,
+                                                                progress=False)
+    if args.bag:
+        if not (args.rgb_topic and args.lwir_topic) or args.rgb or args.lwir:
+            raise LabError("--bag takes --rgb-topic and --lwir-topic (not --rgb/--lwir)")
+        report = import_bag(args.out, name, args.bag, args.rgb_topic, args.lwir_topic,
+                            args.mocap, options=options, run=run)
+    else:
+        if not (args.rgb and args.lwir):
+            raise LabError("give --rgb DIR and --lwir DIR, or --bag with --rgb-topic and "
+                           "--lwir-topic")
+        report = import_lab_folders(args.out, name, args.rgb, args.lwir, args.mocap,
+                                    time_unit=args.time_unit, time_pattern=args.time_pattern,
+                                    rgb_times=args.rgb_times, lwir_times=args.lwir_times,
+                                    options=options, run=run)
     print(report.summary())
     return 0
 
@@ -370,8 +380,13 @@ def _add_import(sub) -> None:
     im.add_argument("--out", type=Path, required=True, help="dataset folder, e.g. data/LAB")
     im.add_argument("--seq", help="sequence name, e.g. 00")
     im.add_argument("--calib", action="store_true", help="the calibration capture")
-    im.add_argument("--rgb", type=Path, required=True, help="visible image folder")
-    im.add_argument("--lwir", type=Path, required=True, help="thermal image folder")
+    im.add_argument("--rgb", type=Path, help="visible image folder")
+    im.add_argument("--lwir", type=Path, help="thermal image folder")
+    im.add_argument("--bag", type=Path, help="a ROS1 .bag or ROS2 bag folder (sqlite3, mcap) "
+                    "instead of the folders")
+    im.add_argument("--rgb-topic", help="the bag's visible image topic (sensor_msgs/Image or "
+                    "CompressedImage)")
+    im.add_argument("--lwir-topic", help="the bag's thermal image topic")
     im.add_argument("--mocap", type=Path, required=True, help="the take's Motive CSV export")
     im.add_argument("--rgb-times", help="timestamps CSV of the visible frames (file, t)")
     im.add_argument("--lwir-times", help="timestamps CSV of the thermal frames (file, t)")

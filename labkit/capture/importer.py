@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from labkit.capture.streams import Frame, folder_stream, read_source_image, thermal_to_layout
+from labkit.capture.streams import Frame, bag_stream, folder_stream, thermal_to_layout
 from labkit.core.dataset import THERMAL_UNITS, LabConfig, read_lab, write_frames
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, write_image, write_json, write_text
@@ -75,7 +75,7 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
     pairing = pair_streams(t_rgb, t_lwir, options.max_pair_dt)
     rows = pairing.paired
     if len(rows) < 2:
-        raise LabError(f"{rgb[0].path.parent} and {lwir[0].path.parent}: only {len(rows)} "
+        raise LabError(f"{_source(rgb)} and {_source(lwir)}: only {len(rows)} "
                        f"visible frame(s) have a thermal frame within "
                        f"{1000 * pairing.max_dt:.1f} ms: are the streams from the same "
                        "recording, on the same clock? (or raise --max-pair-dt)")
@@ -84,7 +84,7 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
     with dataset_lock(dataset, "import"), atomic_dir(dataset / name) as tmp:
         for sub in ("rgb", "lwir"):
             (tmp / sub).mkdir()
-        jobs = [(k, rgb[i].path, lwir[pairing.match[i]].path) for k, i in enumerate(rows)]
+        jobs = [(k, rgb[i], lwir[pairing.match[i]]) for k, i in enumerate(rows)]
         with ThreadPoolExecutor(run.workers or 2) as pool:
             list(pool.map(lambda job: _write_pair(tmp, *job, options.lab.thermal_unit), jobs))
         frames = pd.DataFrame({"frame": np.arange(len(rows)), "t_rgb": t_rgb[rows],
@@ -106,6 +106,12 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
         _copy_cad(Path(options.cad), dataset / "cad")
     write_text(dataset / "lab.yaml", lab.to_yaml())
     return ImportReport(report, dataset)
+
+
+def _source(stream: list[Frame]) -> str:
+    """The folder, or the bag and topic, a stream comes from."""
+    first = stream[0]
+    return str(first.path.parent) if first.image is None else str(first.path).rsplit("@", 1)[0]
 
 
 def _check_lab(dataset: Path, lab: LabConfig, cad) -> LabConfig:
@@ -146,23 +152,24 @@ def _rate(t: np.ndarray) -> float:
     return float(1.0 / np.median(np.diff(t))) if len(t) > 1 else float("nan")
 
 
-def _write_pair(folder: Path, k: int, rgb_path: Path, lwir_path: Path, unit: str) -> None:
-    """Frame k: the visible image as 8-bit PNG, the thermal as 16-bit grey PNG.  A source
+def _write_pair(folder: Path, k: int, rgb: Frame, lwir: Frame, unit: str) -> None:
+    """Frame k: the visible image as 8-bit PNG, the thermal as 16-bit grey PNG.  A PNG file
     already in the layout's form is copied byte for byte (it was decoded to check it)."""
-    rgb = read_source_image(rgb_path)
-    if rgb.dtype != np.uint8:
-        raise LabError(f"{rgb_path}: the visible frame is {rgb.dtype}; 8-bit images expected")
+    image = rgb.read()
+    if image.dtype != np.uint8:
+        raise LabError(f"{rgb.path}: the visible frame is {image.dtype}; 8-bit images "
+                       "expected")
     name = f"{k:06d}.png"
-    if rgb_path.suffix.lower() == ".png":
-        shutil.copyfile(rgb_path, folder / "rgb" / name)
+    if rgb.image is None and rgb.path.suffix.lower() == ".png":
+        shutil.copyfile(rgb.path, folder / "rgb" / name)
     else:
-        write_image(folder / "rgb" / name, rgb, atomic=False)
-    raw = read_source_image(lwir_path)
-    lwir = thermal_to_layout(raw, lwir_path, unit)
-    if lwir is raw and lwir_path.suffix.lower() == ".png":
-        shutil.copyfile(lwir_path, folder / "lwir" / name)
+        write_image(folder / "rgb" / name, image, atomic=False)
+    raw = lwir.read()
+    thermal = thermal_to_layout(raw, lwir.path, unit)
+    if thermal is raw and lwir.image is None and lwir.path.suffix.lower() == ".png":
+        shutil.copyfile(lwir.path, folder / "lwir" / name)
     else:
-        write_image(folder / "lwir" / name, lwir, atomic=False)
+        write_image(folder / "lwir" / name, thermal, atomic=False)
 
 
 def _board_doc(options: ImportOptions) -> dict:
@@ -205,3 +212,18 @@ def import_lab_folders(dataset: str | Path, name: str, rgb_dir: str | Path,
     rgb = folder_stream(rgb_dir, time_unit, time_pattern, rgb_times)
     lwir = folder_stream(lwir_dir, time_unit, time_pattern, lwir_times)
     return import_sequence(dataset, name, rgb, lwir, mocap, options=options, run=run)
+
+
+def import_bag(dataset: str | Path, name: str, bag: str | Path, rgb_topic: str,
+               lwir_topic: str, mocap: str | Path, *, options: ImportOptions | None = None,
+               run: RunOptions | None = None) -> ImportReport:
+    """:func:`import_sequence` from two image topics of a ROS1 or ROS2 bag (header
+    stamps)."""
+    from labkit.capture.bags import read_bag_topics
+
+    if rgb_topic == lwir_topic:
+        raise LabError(f"--rgb-topic and --lwir-topic are both {rgb_topic}")
+    topics = read_bag_topics(bag, [rgb_topic, lwir_topic])
+    return import_sequence(dataset, name, bag_stream(bag, rgb_topic, topics[rgb_topic]),
+                           bag_stream(bag, lwir_topic, topics[lwir_topic]), mocap,
+                           options=options, run=run)

@@ -30,10 +30,25 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 @dataclass(frozen=True)
 class Frame:
-    """One recorded frame: t (s, the camera's clock) and its image file."""
+    """One recorded frame: t (s, the camera's clock) and its image file, or for a frame
+    from a bag the image itself (path then names the bag, topic and time, for messages)."""
 
     t: float
     path: Path
+    image: np.ndarray | None = None
+
+    def read(self) -> np.ndarray:
+        return self.image if self.image is not None else read_source_image(self.path)
+
+
+def bag_stream(bag: str | Path, topic: str, frames: list[tuple[float, np.ndarray]]
+               ) -> list[Frame]:
+    """A bag topic's (stamp, image) messages as a stream."""
+    dup = np.flatnonzero(np.diff([t for t, _ in frames]) <= 0)
+    if dup.size:
+        raise LabError(f"{bag}: topic {topic}: messages {dup[0] + 1} and {dup[0] + 2} have "
+                       f"the same header stamp ({frames[dup[0]][0]:.6f} s)")
+    return [Frame(t, Path(f"{bag}#{topic}@{t:.6f}"), img) for t, img in frames]
 
 
 def folder_stream(folder: str | Path, time_unit: str = "s", pattern: str | None = None,

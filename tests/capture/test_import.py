@@ -169,3 +169,68 @@ def test_thermal_units_contradicting_the_data():
         thermal_to_layout(np.zeros((4, 4, 3), np.uint8), Path("t.png"), "centikelvin")
     out = thermal_to_layout(np.full((2, 2), 21.5, np.float32), Path("t.tiff"), "celsius")
     assert out.dtype == np.uint16 and out[0, 0] == 2150
+
+
+def _write_bag(path: Path, native: Path, capture: str, ros2: bool) -> None:
+    """The capture's two streams as a bag: ROS1 with raw Images (rgb8, mono16), or ROS2
+    (sqlite3) with a CompressedImage (png) visible stream and a 16UC1 thermal one."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+    T = ts.types
+    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+
+    def header(t):
+        return Header(stamp=Time(sec=int(t), nanosec=int(round((t - int(t)) * 1e9))),
+                      frame_id="cam") if ros2 else Header(seq=0, stamp=Time(
+                          sec=int(t), nanosec=int(round((t - int(t)) * 1e9))), frame_id="cam")
+
+    frames = read_frames(native / capture / "frames.csv")
+    if ros2:
+        from rosbags.rosbag2 import Writer
+        writer, serialize = Writer(path, version=9), ts.serialize_cdr
+    else:
+        from rosbags.rosbag1 import Writer
+        writer, serialize = Writer(path), ts.serialize_ros1
+    with writer:
+        vis_type = "sensor_msgs/msg/CompressedImage" if ros2 else "sensor_msgs/msg/Image"
+        c_vis = writer.add_connection("/vis/image", vis_type, typestore=ts)
+        c_ir = writer.add_connection("/ir/image", "sensor_msgs/msg/Image", typestore=ts)
+        for _, row in frames.iterrows():
+            bgr = cv2.imread(str(native / capture / row.rgb_file))
+            ir = cv2.imread(str(native / capture / row.lwir_file), cv2.IMREAD_UNCHANGED)
+            if ros2:
+                vis = T[vis_type](header=header(row.t_rgb), format="png", data=np.frombuffer(
+                    cv2.imencode(".png", bgr)[1].tobytes(), np.uint8))
+            else:
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                vis = T[vis_type](header=header(row.t_rgb), height=rgb.shape[0],
+                                  width=rgb.shape[1], encoding="rgb8", is_bigendian=0,
+                                  step=rgb.shape[1] * 3, data=rgb.reshape(-1))
+            therm = T["sensor_msgs/msg/Image"](
+                header=header(row.t_lwir), height=ir.shape[0], width=ir.shape[1],
+                encoding="16UC1" if ros2 else "mono16", is_bigendian=0, step=ir.shape[1] * 2,
+                data=ir.reshape(-1).view(np.uint8))
+            writer.write(c_vis, int(row.t_rgb * 1e9), serialize(vis, vis_type))
+            writer.write(c_ir, int(row.t_lwir * 1e9),
+                         serialize(therm, "sensor_msgs/msg/Image"))
+
+
+@pytest.mark.parametrize("ros2", [False, True], ids=["ros1", "ros2-sqlite3"])
+def test_bags_import_the_same_frames(mini, tmp_path, ros2, capsys):
+    bag = tmp_path / ("run02" if ros2 else "run02.bag")
+    _write_bag(bag, mini, "02", ros2)
+    take = tmp_path / "take.csv"
+    shutil.copy(mini / "02" / "mocap.csv", take)
+    ds = tmp_path / "LAB"
+    base = ["import", "--out", str(ds), "--seq", "02", "--bag", str(bag), "--mocap", str(take)]
+    assert labkit_main([*base, "--rgb-topic", "/vis/image", "--lwir-topic", "/nope"]) == 2
+    assert "no topic /nope (topics: /ir/image" in capsys.readouterr().err
+    assert labkit_main([*base, "--rgb-topic", "/vis/image", "--lwir-topic", "/ir/image"]) == 0
+    got, want = read_frames(ds / "02" / "frames.csv"), read_frames(mini / "02" / "frames.csv")
+    np.testing.assert_allclose(got.t_rgb, want.t_rgb, atol=1e-6)
+    np.testing.assert_allclose(got.t_lwir, want.t_lwir, atol=1e-6)
+    for col, flags in (("rgb_file", cv2.IMREAD_COLOR), ("lwir_file", cv2.IMREAD_UNCHANGED)):
+        for a, b in zip(got[col][:5], want[col][:5], strict=True):
+            assert np.array_equal(cv2.imread(str(ds / "02" / a), flags),
+                                  cv2.imread(str(mini / "02" / b), flags))
