@@ -20,7 +20,7 @@ import torch
 
 from chinet import ChiNetError
 from labkit.core.camera import Camera
-from labkit.core.dataset import read_calib, read_frames, read_poses
+from labkit.core.dataset import read_calib, read_frames, read_poses, thermal_name
 from labkit.core.fileio import read_image
 
 log = logging.getLogger(__name__)
@@ -101,8 +101,8 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     valid = track.valid.copy()
     have = np.array([(masked / "rgb" / n).is_file() for n in names])
     valid &= have
-    jobs = [(masked / "rgb" / n, masked / "lwir" / n, size) for n, h in zip(names, have,
-                                                                          strict=True) if h]
+    jobs = [(masked / "rgb" / n, masked / "lwir" / thermal_name(n), size)
+            for n, h in zip(names, have, strict=True) if h]
     with ThreadPoolExecutor(workers) as pool:
         loaded = list(pool.map(_load_frame, jobs))
     W, H = size

@@ -32,30 +32,39 @@ def _digest(folder: Path) -> str:
     return h.hexdigest()
 
 
-@pytest.fixture
-def masked(mini_copy):
-    """The mini capture with truth poses, aligned and masked once (dilate 0)."""
-    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
+@pytest.fixture(scope="module")
+def masked(mini, tmp_path_factory):
+    """The mini capture with truth poses, aligned and masked (dilate 0); each test leaves
+    it aligned and masked as it found it."""
+    ds = Path(shutil.copytree(mini, tmp_path_factory.mktemp("faults") / "CITY"))
+    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
     for s in SEQS:
         for f in ("poses.csv", "poses_lwir.csv"):
-            shutil.copy(mini_copy / "truth" / s / f, mini_copy / s / f)
-    align_dataset(mini_copy, run=RunOptions(progress=False))
-    mask_dataset(mini_copy, run=RunOptions(progress=False))
-    return mini_copy
+            shutil.copy(ds / "truth" / s / f, ds / s / f)
+    align_dataset(ds, run=RunOptions(progress=False))
+    mask_dataset(ds, run=RunOptions(progress=False))
+    return ds
 
 
 def test_ctrl_c_anywhere_in_mask_leaves_old_or_new_and_says_which(masked, tmp_path):
     old = {s: _digest(masked / s / "mask") for s in SEQS}
+    saved = tmp_path / "old"
+    for s in SEQS:
+        for d in ("mask", "masked"):
+            shutil.copytree(masked / s / d, saved / s / d)
     reference = tmp_path / "ref"
     shutil.copytree(masked, reference)
     mask_dataset(reference, options=MaskOptions(dilate=2), run=RunOptions(progress=False))
     new = {s: _digest(reference / s / "mask") for s in SEQS}
     assert all(old[s] != new[s] for s in SEQS)
     rng = np.random.default_rng(0)
-    for delay in sorted(rng.uniform(1.0, 8.0, 3)):
+    for delay in sorted(rng.uniform(0.0, 5.0, 3)):
         proc = subprocess.Popen([sys.executable, "-m", "labkit.apps.cli", "mask", "--data",
                                  str(masked), "--dilate", "2", "--workers", "1", "-q"],
                                 stderr=subprocess.PIPE, text=True)
+        # From the moment the step holds the dataset (before that the interpreter is still
+        # importing, where a Ctrl-C is Python's own), a random time into it.
+        _wait_for_lock(masked, proc)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
@@ -68,11 +77,23 @@ def test_ctrl_c_anywhere_in_mask_leaves_old_or_new_and_says_which(masked, tmp_pa
         for s in SEQS:
             assert _digest(masked / s / "mask") in (old[s], new[s]), s
         for s in SEQS:  # back to the old state for the next interrupt
-            shutil.rmtree(masked / s / "mask")
-            shutil.rmtree(masked / s / "masked")
-        mask_dataset(masked, run=RunOptions(progress=False))
+            for d in ("mask", "masked"):
+                shutil.rmtree(masked / s / d)
+                shutil.copytree(saved / s / d, masked / s / d)
     mask_dataset(masked, options=MaskOptions(dilate=2), run=RunOptions(progress=False))
-    assert {s: _digest(masked / s / "mask") for s in SEQS} == new
+    assert {s: _digest(masked / s / "mask") for s in SEQS} == new  # the rerun completes it
+    for s in SEQS:
+        for d in ("mask", "masked"):
+            shutil.rmtree(masked / s / d)
+            shutil.copytree(saved / s / d, masked / s / d)
+
+
+def _wait_for_lock(dataset: Path, proc) -> None:
+    lock = dataset / ".labkit.lock"
+    for _ in range(600):
+        if lock.is_file() and lock.read_text().strip() or proc.poll() is not None:
+            return
+        time.sleep(0.05)
 
 
 def test_two_writers_at_once_the_second_is_refused(masked):
@@ -80,11 +101,7 @@ def test_two_writers_at_once_the_second_is_refused(masked):
                              str(masked), "--workers", "1", "-q"], stderr=subprocess.PIPE,
                             text=True)
     try:
-        lock = masked / ".labkit.lock"
-        for _ in range(200):  # until the first run holds the lock
-            if lock.is_file() and lock.read_text().strip():
-                break
-            time.sleep(0.05)
+        _wait_for_lock(masked, proc)
         with pytest.raises(LabError, match=rf"`labkit mask` \(pid {proc.pid}\) is writing"):
             align_dataset(masked, run=RunOptions(progress=False))
     finally:

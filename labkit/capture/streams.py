@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from labkit.core.dataset import read_table
 from labkit.core.errors import LabError
 from labkit.core.fileio import read_image
 from labkit.core.timing import time_from_name
@@ -95,14 +96,7 @@ def _times_from_names(files: list[Path], time_unit: str, pattern: str | None) ->
 
 
 def _times_from_csv(path: Path, folder: Path) -> list[Frame]:
-    if not path.is_file():
-        raise LabError(f"{path}: timestamps CSV not found")
-    try:
-        df = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
-        raise LabError(f"{path}: not a readable CSV ({e})") from None
-    if not {"file", "t"} <= set(df.columns):
-        raise LabError(f"{path}: needs columns file and t (seconds)")
+    df = read_table(path, ["file", "t"])
     t = pd.to_numeric(df["t"], errors="coerce").to_numpy(np.float64)
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:

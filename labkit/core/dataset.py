@@ -64,7 +64,8 @@ def sequences(dataset: str | Path) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # frames.csv
 # ---------------------------------------------------------------------------------------------
-def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
+def read_table(path: Path, columns: list[str]) -> pd.DataFrame:
+    """A CSV with at least ``columns``, or a LabError naming the file and what is missing."""
     if not path.is_file():
         raise LabError(f"{path}: file not found")
     try:
@@ -81,7 +82,7 @@ def _read_csv(path: Path, columns: list[str]) -> pd.DataFrame:
 def read_frames(path: str | Path) -> pd.DataFrame:
     """frames.csv -> DataFrame with FRAMES_COLUMNS (times in seconds, camera clock)."""
     path = Path(path)
-    df = _read_csv(path, FRAMES_COLUMNS)
+    df = read_table(path, FRAMES_COLUMNS)
     for col in ("frame", "t_rgb", "t_lwir"):
         vals = pd.to_numeric(df[col], errors="coerce")
         bad = np.flatnonzero(~np.isfinite(vals.to_numpy(np.float64)))
@@ -98,6 +99,13 @@ def read_frames(path: str | Path) -> pd.DataFrame:
                            f"({df[col].iloc[back[0]]:.6f} -> {df[col].iloc[back[0] + 1]:.6f} s); "
                            "the frames must be listed in the order they were recorded")
     return df
+
+
+def thermal_name(name: str) -> str:
+    """The file name a derived thermal image (aligned, masked) takes: the frame's name as a
+    PNG, the one format here that keeps 16 bits whatever the source's extension (a JPEG
+    visible stream's names would otherwise turn it into 8 bits)."""
+    return Path(str(name)).with_suffix(".png").name
 
 
 def write_frames(path: str | Path, frames: pd.DataFrame) -> None:
@@ -153,7 +161,7 @@ def read_poses(path: str | Path) -> PoseTrack:
     Valid rows must have finite values and unit quaternions; invalid rows may hold NaN.
     """
     path = Path(path)
-    df = _read_csv(path, POSES_COLUMNS)
+    df = read_table(path, POSES_COLUMNS)
     try:
         arr = df[POSES_COLUMNS].to_numpy(np.float64)
     except ValueError:

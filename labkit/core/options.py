@@ -30,6 +30,19 @@ class RunOptions:
 
         return list(self.seqs) if self.seqs else sequences(dataset)
 
+    def each_sequence(self, dataset: str | Path, step) -> dict:
+        """{sequence: step(sequence)} for the sequences in order; Ctrl-C part-way raises
+        :class:`Interrupted` saying which sequences were done and which were not."""
+        from labkit.core.errors import Interrupted
+
+        seqs, done = self.sequences(dataset), {}
+        try:
+            for s in seqs:
+                done[s] = step(s)
+        except KeyboardInterrupt:
+            raise Interrupted.after(list(done), seqs) from None
+        return done
+
 
 @dataclass(frozen=True)
 class CadSpec:

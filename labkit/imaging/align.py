@@ -23,8 +23,8 @@ import numpy as np
 
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
-from labkit.core.dataset import read_calib, read_frames, read_poses
-from labkit.core.errors import Interrupted, LabError
+from labkit.core.dataset import read_calib, read_frames, read_poses, thermal_name
+from labkit.core.errors import LabError
 from labkit.core.fileio import (
     atomic_dir,
     dataset_lock,
@@ -194,12 +194,8 @@ def align_dataset(dataset: str | Path, *, options: AlignOptions | None = None,
     with dataset_lock(dataset, "align"):
         calib = read_calib(dataset / "calib.yaml")
         cad = options.cad.resolve(dataset)
-        report, seqs = {}, run.sequences(dataset)
-        try:
-            for s in seqs:
-                report[s] = _align_one(dataset, s, calib, options, cad, run)
-        except KeyboardInterrupt:
-            raise Interrupted.after(list(report), seqs) from None
+        report = run.each_sequence(
+            dataset, lambda s: _align_one(dataset, s, calib, options, cad, run))
         return AlignReport(report, dataset)
 
 
@@ -238,7 +234,7 @@ def _align_sequence(seq: Path, frames, mode: str, poses, poses_l, calib,
         tasks = []
         for i in range(len(frames)):
             ok = poses is not None and poses.valid[i] and poses_l.valid[i]
-            tasks.append({"frame": int(frames.frame[i]), "name": Path(frames.lwir_file[i]).name,
+            tasks.append({"frame": int(frames.frame[i]), "name": thermal_name(frames.lwir_file[i]),
                           "lwir_path": str(seq / frames.lwir_file[i]),
                           "rgb_path": str(seq / frames.rgb_file[i]), "out": str(out),
                           "T_rgb": poses.T_ct[i] if ok else None,

@@ -22,9 +22,10 @@ from labkit.core.dataset import (
     read_calib,
     read_frames,
     read_poses,
+    thermal_name,
     write_poses,
 )
-from labkit.core.errors import Interrupted, LabError
+from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, read_image, write_image, write_json
 from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
@@ -65,7 +66,7 @@ def _mask_frame(task: dict) -> dict:
                 atomic=False)
     write_image(out / "rgb" / task["name"], np.where(mask[..., None], rgb, 0).astype(np.uint8),
                 atomic=False)
-    write_image(out / "lwir" / task["name"],
+    write_image(out / "lwir" / thermal_name(task["name"]),
                 np.where(mask, lwir, COLD_SPACE_COUNTS).astype(np.uint16), atomic=False)
     return {"frame": task["frame"], "pixels": int(mask.sum()),
             "preview": (rgb, mask, lwir) if task["preview"] else None}
@@ -137,12 +138,8 @@ def mask_dataset(dataset: str | Path, *, options: MaskOptions | None = None,
         calib = read_calib(dataset / "calib.yaml")
         cad = options.cad.resolve(dataset)
         cad.load()  # fail here, once, if the model does not load
-        report, seqs = {}, run.sequences(dataset)
-        try:
-            for s in seqs:
-                report[s] = _mask_one(dataset, s, calib, options, cad, run)
-        except KeyboardInterrupt:
-            raise Interrupted.after(list(report), seqs) from None
+        report = run.each_sequence(
+            dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run))
         write_json(dataset / "mask_report.json", report)
         return MaskReport(report, dataset)
 
@@ -189,7 +186,7 @@ def _mask_sequence(seq: Path, frames, poses, refined, calib, options: MaskOption
             (masked / d).mkdir()
         tasks = [{"frame": int(frames.frame[i]), "name": Path(frames.rgb_file[i]).name,
                   "rgb": str(seq / frames.rgb_file[i]),
-                  "lwir": str(seq / "lwir_aligned" / Path(frames.lwir_file[i]).name),
+                  "lwir": str(seq / "lwir_aligned" / thermal_name(frames.lwir_file[i])),
                   "T": poses.T_ct[i], "out": str(masked), "mask_out": str(mask_dir),
                   "preview": k == len(valid) // 2}
                  for k, i in enumerate(valid)]

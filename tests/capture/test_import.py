@@ -100,6 +100,18 @@ def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tm
         assert labkit_main(["mask", "--data", str(d), "--seq", "03", "-q"]) == 0
     masks = [sorted((d / "03" / "mask").glob("*.png")) for d in (native, ds)]
     assert [p.read_bytes() for p in masks[0]] == [p.read_bytes() for p in masks[1]]
+    # A tiny training and its evaluation run on the imported dataset (the lab's model
+    # gives the keypoints).
+    from chinet.cli import train_main
+    from eval.cli import main as eval_main
+
+    assert labkit_main(["align", "--data", str(ds), "--seq", "00", "-q"]) == 0
+    assert labkit_main(["mask", "--data", str(ds), "--seq", "00", "-q"]) == 0
+    assert train_main(["--data", str(ds), "--train", "00", "--config", "tiny", "--stages",
+                       "2,3", "--arch", "cnn", "--out", str(tmp_path / "run"), "-q"]) == 0
+    assert eval_main(["--seq", "LAB/03", "--run", str(tmp_path / "run"), "--data-root",
+                      str(tmp_path), "--out", str(tmp_path / "res")]) == 0
+    assert (tmp_path / "res" / "metrics.json").is_file()
 
 
 @pytest.mark.parametrize("thermal, unit", [("tiff", "counts"), ("agc8", "agc8")])
