@@ -71,6 +71,9 @@ def test_ctrl_c_anywhere_in_mask_leaves_old_or_new_and_says_which(masked, tmp_pa
         assert "Traceback" not in err, err
         if proc.returncode == 130:
             assert "interrupted; sequences updated:" in err, err
+        elif proc.returncode == -signal.SIGINT:
+            # The signal came as the interpreter shut down, after the step had finished.
+            assert all(_digest(masked / s / "mask") == new[s] for s in SEQS)
         else:
             assert proc.returncode == 0, err
         assert not [p for p in masked.rglob("*") if ".tmp" in p.name]
