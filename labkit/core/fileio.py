@@ -51,17 +51,35 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             if path.exists():
                 old = path.with_name(f".{path.name}.old")
                 shutil.rmtree(old, ignore_errors=True)
-                os.replace(path, old)
-                try:
-                    os.replace(tmp, path)
-                except OSError:
-                    os.replace(old, path)  # the old folder stays where it was
-                    raise
+                with _signals_held():  # a Ctrl-C between the two renames would lose both
+                    os.replace(path, old)
+                    try:
+                        os.replace(tmp, path)
+                    except OSError:
+                        os.replace(old, path)  # the old folder stays where it was
+                        raise
                 shutil.rmtree(old, ignore_errors=True)
             else:
                 os.replace(tmp, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM wait (in the main thread) until the block is done."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {signal.SIGINT, signal.SIGTERM}
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 @contextlib.contextmanager
