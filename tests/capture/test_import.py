@@ -183,9 +183,10 @@ def test_thermal_units_contradicting_the_data():
     assert out.dtype == np.uint16 and out[0, 0] == 2150
 
 
-def _write_bag(path: Path, native: Path, capture: str, ros2: bool) -> None:
+def _write_bag(path: Path, native: Path, capture: str, ros2: str | None) -> None:
     """The capture's two streams as a bag: ROS1 with raw Images (rgb8, mono16), or ROS2
-    (sqlite3) with a CompressedImage (png) visible stream and a 16UC1 thermal one."""
+    (storage ``ros2``: sqlite3 or mcap) with a CompressedImage (png) visible stream and a
+    16UC1 thermal one."""
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
@@ -199,8 +200,9 @@ def _write_bag(path: Path, native: Path, capture: str, ros2: bool) -> None:
 
     frames = read_frames(native / capture / "frames.csv")
     if ros2:
-        from rosbags.rosbag2 import Writer
-        writer, serialize = Writer(path, version=9), ts.serialize_cdr
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        plugin = StoragePlugin.MCAP if ros2 == "mcap" else StoragePlugin.SQLITE3
+        writer, serialize = Writer(path, version=9, storage_plugin=plugin), ts.serialize_cdr
     else:
         from rosbags.rosbag1 import Writer
         writer, serialize = Writer(path), ts.serialize_ros1
@@ -228,7 +230,8 @@ def _write_bag(path: Path, native: Path, capture: str, ros2: bool) -> None:
                          serialize(therm, "sensor_msgs/msg/Image"))
 
 
-@pytest.mark.parametrize("ros2", [False, True], ids=["ros1", "ros2-sqlite3"])
+@pytest.mark.parametrize("ros2", [None, "sqlite3", "mcap"], ids=["ros1", "ros2-sqlite3",
+                                                                 "ros2-mcap"])
 def test_bags_import_the_same_frames(mini, tmp_path, ros2, capsys):
     bag = tmp_path / ("run02" if ros2 else "run02.bag")
     _write_bag(bag, mini, "02", ros2)
