@@ -79,6 +79,10 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
                        f"visible frame(s) have a thermal frame within "
                        f"{1000 * pairing.max_dt:.1f} ms: are the streams from the same "
                        "recording, on the same clock? (or raise --max-pair-dt)")
+    if lab.thermal_unit == "agc8":
+        log.warning("%s: 8-bit automatic-gain thermal frames: radiometry is lost (the gain "
+                    "changes from frame to frame); stored as 16-bit PNG of their 0-255 values",
+                    _source(lwir))
     board_doc = _board_doc(options) if name == "calib" else None
     dataset.mkdir(parents=True, exist_ok=True)
     with dataset_lock(dataset, "import"), atomic_dir(dataset / name) as tmp:

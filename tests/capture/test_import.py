@@ -115,7 +115,7 @@ def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tm
 
 
 @pytest.mark.parametrize("thermal, unit", [("tiff", "counts"), ("agc8", "agc8")])
-def test_thermal_at_half_rate_with_jitter_tiff_and_agc(mini, tmp_path, thermal, unit, caplog):
+def test_thermal_at_half_rate_with_jitter_tiff_and_agc(mini, tmp_path, thermal, unit, capsys):
     files = _lab_files(mini, tmp_path / "lab", "02", thermal, thermal_every=2, jitter_s=0.003)
     ds = tmp_path / "LAB"
     assert _import(ds, "02", files, "--thermal-unit", unit) == 0
@@ -127,6 +127,7 @@ def test_thermal_at_half_rate_with_jitter_tiff_and_agc(mini, tmp_path, thermal, 
     assert lwir.dtype == np.uint16 and lwir.ndim == 2
     if unit == "agc8":
         assert lwir.max() <= 255 and read_lab(ds).thermal_unit == "agc8"
+        assert capsys.readouterr().err.count("radiometry is lost") == 1
     else:
         src = cv2.imread(str(mini / "02" / native.lwir_file[0]), cv2.IMREAD_UNCHANGED)
         assert np.array_equal(lwir, src)
