@@ -80,6 +80,22 @@ def parse_target(spec: str) -> Target:
     return Target(kind, cols, rows, size, marker, dictionary)
 
 
+def board_yaml(target: Target, rigid_body: str, markers: dict[str, list[float]] | None
+               ) -> str:
+    """calib/board.yaml's text, the file :func:`read_board_yaml` reads: the target, its
+    rigid body's name and its mocap markers in the board frame (m), if any."""
+    doc = {"target": target.kind, "cols": target.cols, "rows": target.rows,
+           "square": target.size}
+    if target.kind == "charuco":
+        doc.update(marker=target.marker, dictionary=target.dictionary)
+    doc.update(units="m", rigid_body=rigid_body,
+               frame="OpenCV object points: first inner corner at the origin, x along "
+                     "columns, y along rows, z into the board")
+    if markers:
+        doc["markers"] = markers
+    return yaml.safe_dump(doc, sort_keys=False)
+
+
 def read_board_yaml(path: str | Path) -> tuple[Target, dict[str, np.ndarray], str]:
     """calib/board.yaml -> (target, mocap marker positions in the board frame (m), rigid
     body name)."""

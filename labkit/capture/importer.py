@@ -83,7 +83,7 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
         log.warning("%s: 8-bit automatic-gain thermal frames: radiometry is lost (the gain "
                     "changes from frame to frame); stored as 16-bit PNG of their 0-255 values",
                     _source(lwir))
-    board_doc = _board_doc(options) if name == "calib" else None
+    board = _board_yaml(options) if name == "calib" else None
     dataset.mkdir(parents=True, exist_ok=True)
     with dataset_lock(dataset, "import"), atomic_dir(dataset / name) as tmp:
         for sub in ("rgb", "lwir"):
@@ -97,8 +97,8 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
                                "lwir_file": [f"lwir/{k:06d}.png" for k in range(len(rows))]})
         write_frames(tmp / "frames.csv", frames)
         shutil.copyfile(mocap, tmp / "mocap.csv")
-        if board_doc is not None:
-            write_text(tmp / "board.yaml", yaml.safe_dump(board_doc, sort_keys=False))
+        if board is not None:
+            write_text(tmp / "board.yaml", board)
         report = {"sequence": name, "pairs": int(len(rows)),
                   "max_pair_dt_s": pairing.max_dt,
                   "rgb_rate_hz": _rate(t_rgb), "lwir_rate_hz": _rate(t_lwir),
@@ -176,19 +176,14 @@ def _write_pair(folder: Path, k: int, rgb: Frame, lwir: Frame, unit: str) -> Non
         write_image(folder / "lwir" / name, thermal, atomic=False)
 
 
-def _board_doc(options: ImportOptions) -> dict:
+def _board_yaml(options: ImportOptions) -> str:
     """board.yaml of the calibration capture, from --target and --board-markers."""
-    from calib.targets import parse_target
+    from calib.targets import board_yaml, parse_target
 
     if options.target is None:
         raise LabError("--calib needs --target (e.g. chessboard:9x6:0.03, metres)")
     target = parse_target(options.target)
-    doc = {"target": target.kind, "cols": target.cols, "rows": target.rows,
-           "square": target.size, "units": "m", "rigid_body": options.lab.board_body,
-           "frame": "OpenCV object points: first inner corner at the origin, x along "
-                    "columns, y along rows, z into the board"}
-    if target.kind == "charuco":
-        doc.update(marker=target.marker, dictionary=target.dictionary)
+    markers = None
     if options.board_markers is not None:
         path = Path(options.board_markers)
         try:
@@ -199,11 +194,10 @@ def _board_doc(options: ImportOptions) -> dict:
                            f"frame ({type(e).__name__})") from None
         if len(markers) < 3 or any(len(v) != 3 for v in markers.values()):
             raise LabError(f"{path}: at least 3 markers of 3 coordinates each are needed")
-        doc["markers"] = markers
     else:
         log.warning("no --board-markers: `labkit ingest` needs the board's marker positions "
                     "in calib/board.yaml (markers: {name: [x, y, z]}) to tie it to the mocap")
-    return doc
+    return board_yaml(target, options.lab.board_body, markers)
 
 
 def import_lab_folders(dataset: str | Path, name: str, rgb_dir: str | Path,

@@ -16,7 +16,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pandas as pd
-import yaml
 
 from labkit.core import geometry as geo
 from labkit.core.cad import CadModel, load_cad, shipped_cad_dir
@@ -472,13 +471,12 @@ def _write_tables(root: Path, plan: SynthPlan) -> None:
                          plan.preset.mocap_hz, take_name=f"Take {plan.options.name} {c.name}",
                          start_time=c.start_time)
     board, rig = plan.board, plan.rig
-    board_doc = {"target": board.kind, "cols": board.cols, "rows": board.rows,
-                 "square": board.square, "units": "m", "rigid_body": "CalibBoard",
-                 "frame": "OpenCV object points: first inner corner at the origin, x "
-                          "along columns, y along rows, z into the board",
-                 "markers": {f"Marker{i + 1}": [round(float(v), 6) for v in m]
-                             for i, m in enumerate(board.markers())}}
-    (root / "calib" / "board.yaml").write_text(yaml.safe_dump(board_doc, sort_keys=False))
+    from calib.targets import board_yaml
+
+    markers = {f"Marker{i + 1}": [round(float(v), 6) for v in m]
+               for i, m in enumerate(board.markers())}
+    (root / "calib" / "board.yaml").write_text(board_yaml(board.target(), "CalibBoard",
+                                                          markers))
     T_lwir_rgb = rig.T_lwir_rgb
     write_calib(root / "truth" / "calib.yaml",
                 RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
