@@ -26,8 +26,8 @@ version, and a patch whose target has changed shape is skipped rather than force
 
 from __future__ import annotations
 
-import atexit
 import functools
+import hashlib
 import logging
 import os
 import shutil
@@ -101,19 +101,31 @@ def exact_light_count_shader(src: str) -> str:
 
 @functools.cache
 def _exact_light_shader_dir() -> str | None:
-    """A per-process folder of pyrender's shaders with :func:`exact_light_count_shader`
-    applied to mesh.frag (None, keeping pyrender's own, if its shader has changed shape)."""
+    """A folder of pyrender's shaders with :func:`exact_light_count_shader` applied to
+    mesh.frag (None, keeping pyrender's own, if its shader has changed shape).
+
+    The folder is named by the hash of its contents and shared by every process: frame
+    workers leave through ``os._exit``, which skips atexit, so a per-process folder would be
+    left behind by each of them."""
     src_dir = Path(install().__file__).parent / "shaders"
     try:
         frag = exact_light_count_shader((src_dir / "mesh.frag").read_text())
     except (StopIteration, ValueError, IndexError):
         return None
-    folder = tempfile.mkdtemp(prefix="labkit-shaders-")
-    atexit.register(shutil.rmtree, folder, True)
-    for f in src_dir.iterdir():
-        shutil.copy(f, folder)
-    Path(folder, "mesh.frag").write_text(frag)
-    return folder
+    files = {f.name: f.read_bytes() for f in sorted(src_dir.iterdir()) if f.is_file()}
+    files["mesh.frag"] = frag.encode()
+    digest = hashlib.sha256(b"".join(n.encode() + b"\0" + b + b"\0"
+                                     for n, b in sorted(files.items()))).hexdigest()[:16]
+    folder = Path(tempfile.gettempdir()) / f"labkit-shaders-{digest}-{os.getuid()}"
+    if not folder.is_dir():
+        staging = Path(tempfile.mkdtemp(prefix=folder.name + ".", dir=folder.parent))
+        for name, data in files.items():
+            (staging / name).write_bytes(data)
+        try:
+            staging.rename(folder)
+        except OSError:  # another process got there first, with the same contents
+            shutil.rmtree(staging, ignore_errors=True)
+    return str(folder)
 
 
 class _InsertionOrderedSet(dict):

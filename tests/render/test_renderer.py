@@ -1,5 +1,7 @@
 """Renderer: geometry against cv2.projectPoints, part ids, reuse, bad input."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -95,3 +97,23 @@ def test_look_at_axes():
     # World +z (up) appears as image up (-y); the target is straight ahead.
     np.testing.assert_allclose(T[:3, :3] @ [0, 0, 1], [0, -1, 0], atol=1e-12)
     np.testing.assert_allclose(geo.transform_points(T, np.zeros((1, 3)))[0], [0, 0, 3])
+
+
+def _shader_dir_in_worker(_):
+    from labkit.render import _pyrender_compat
+
+    return _pyrender_compat._exact_light_shader_dir()
+
+
+def test_worker_processes_share_one_shader_folder(tmp_path, monkeypatch):
+    """Frame workers leave through os._exit; each used to leave a shader folder in /tmp."""
+    import multiprocessing as mp
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(2) as pool:
+        folders = set(pool.map(_shader_dir_in_worker, range(4)))
+    assert len(folders) == 1 and None not in folders
+    folder = Path(folders.pop())
+    assert [p.name for p in tmp_path.iterdir()] == [folder.name]
+    assert "#if" in (folder / "mesh.frag").read_text()
