@@ -18,7 +18,6 @@ from labkit.core.clitools import configure_logging, run_cli
 from labkit.core.dataset import (
     PoseTrack,
     data_root,
-    read_poses,
     resolve_sequence,
     sequences,
     write_poses,
@@ -34,7 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seq", required=True, help="sequence(s), e.g. CITY/03 or 'CITY/*'")
     ap.add_argument("--run", type=Path, help="training run folder (runs/NAME)")
     ap.add_argument("--checkpoint", type=Path, help="checkpoint file instead of --run")
-    ap.add_argument("--predictions", type=Path, help="poses.csv or TUM file of any estimator")
+    ap.add_argument("--predictions", type=Path,
+                    help="any estimator's poses: poses.csv, TUM, KITTI, EuRoC, BOP scene_gt.json "
+                    "or results CSV, SPEED+ labels (the format is read from "
+                    "the file)")
     ap.add_argument("--compare", nargs="+", type=Path, help="several runs, overlaid")
     ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "refined", "truth"],
                     help="ground truth: SS/poses.csv (ingest), SS/poses_refined.csv "
@@ -47,35 +49,41 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _external(path: Path, gt: PoseTrack, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
-    from labkit.core.trajectory import read_tum
+def _external(path: Path, gt: PoseTrack, max_diff: float, seq: str
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """An estimator's poses on the ground truth's frames: matched by frame number where the
+    file has them (BOP, SPEED+), else by time within ``max_diff``."""
+    from labkit.export.formats import read_trajectory
 
-    if path.suffix in (".tum", ".txt"):
-        t, T = read_tum(path)
-    else:
-        tr = read_poses(path)
-        t, T = tr.t[tr.valid], tr.T_ct[tr.valid]
-    t, T = _unique_times(path, t, T)
-    gi, ei = M.associate(gt.t, t, max_diff)
+    traj = read_trajectory(path, seq)
     est = np.full((len(gt), 4, 4), np.nan)
-    est[gi] = T[ei]
+    if traj.frame is not None:
+        frame, T = _unique_keys(path, traj.frame, traj.T, "frame")
+        gi = np.flatnonzero(np.isin(gt.frame, frame))
+        est[gi] = T[np.searchsorted(frame, gt.frame[gi])]
+    else:
+        t, T = _unique_keys(path, traj.t, traj.T, "timestamp")
+        gi, ei = M.associate(gt.t, t, max_diff)
+        est[gi] = T[ei]
     return est, np.isin(np.arange(len(gt)), gi)
 
 
-def _unique_times(path: Path, t: np.ndarray, T: np.ndarray):
-    """The predictions in time order, a repeated timestamp kept once when its poses agree
-    (to 1e-9); a repeated timestamp with different poses is refused, naming the rows."""
-    order = np.argsort(t, kind="stable")
-    t, T = t[order], T[order]
-    same = np.flatnonzero(np.diff(t) == 0)
+def _unique_keys(path: Path, key: np.ndarray, T: np.ndarray, what: str):
+    """The predictions in ``key`` order (time or frame), a repeated key kept once when its
+    poses agree (to 1e-9); a repeated key with different poses is refused, naming the
+    rows."""
+    order = np.argsort(key, kind="stable")
+    key, T = key[order], T[order]
+    same = np.flatnonzero(np.diff(key) == 0)
     for i in same:
         if not np.allclose(T[i], T[i + 1], rtol=0, atol=1e-9):
             a, b = sorted((int(order[i]) + 1, int(order[i + 1]) + 1))
-            raise EvalError(f"{path}: prediction rows {a} and {b} share the timestamp "
-                            f"{t[i]:.6f} s but give different poses; keep one of them")
-    keep = np.ones(len(t), bool)
+            shown = f"{key[i]:.6f} s" if what == "timestamp" else str(int(key[i]))
+            raise EvalError(f"{path}: prediction rows {a} and {b} share the {what} {shown} "
+                            "but give different poses; keep one of them")
+    keep = np.ones(len(key), bool)
     keep[same + 1] = False
-    return t[keep], T[keep]
+    return key[keep], T[keep]
 
 
 def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,
@@ -139,7 +147,7 @@ def _main(argv: Sequence[str] | None) -> int:
         for src in sources:
             label = src.name if args.compare else None
             if args.predictions and not args.compare:
-                est, have = _external(src, gt, args.max_diff)
+                est, have = _external(src, gt, args.max_diff, seq)
             else:
                 ckpt = src / "model.pt" if src.is_dir() else src
                 est = predict_checkpoint(ckpt, dataset, seq, gt)

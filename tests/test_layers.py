@@ -17,7 +17,7 @@ LAYERS = [
     ("calib",),
     ("labkit.mocap", "labkit.capture"),
     ("labkit.sim",),
-    ("labkit.imaging",),
+    ("labkit.imaging", "labkit.export"),
     ("chinet",),
     ("eval",),
     ("labkit.apps", "labkit.__main__"),

@@ -235,6 +235,34 @@ def cmd_mask(args: argparse.Namespace) -> int:
     return 0
 
 
+def _splits(specs: list[str] | None) -> dict[str, list[str]] | None:
+    """``--split train=00,01,02 --split test=03`` -> {"train": [...], "test": [...]}."""
+    if not specs:
+        return None
+    out: dict[str, list[str]] = {}
+    for spec in specs:
+        name, eq, seqs = spec.partition("=")
+        if not eq or not name:
+            raise LabError(f"--split {spec!r}: expected NAME=SEQ[,SEQ...], e.g. train=00,01")
+        if name in out:
+            raise LabError(f"--split {name} is given twice")
+        out[name] = [s for s in seqs.split(",") if s]
+    return out
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from labkit.export import ExportOptions, export_dataset
+
+    splits = _splits(args.split)
+    seqs = [s for s in (args.seq or "").split(",") if s] or (
+        [s for v in splits.values() for s in v] if splits else None)
+    options = ExportOptions(format=args.format, out=args.out, modality=args.modality,
+                            splits=splits, overwrite=args.overwrite, cad=_cad(args))
+    run = RunOptions(seqs=seqs, workers=args.workers, progress=not args.quiet)
+    print(export_dataset(args.data, options=options, run=run).summary())
+    return 0
+
+
 def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = False,
                   workers: str = "processes") -> None:
     """The flags the dataset commands share."""
@@ -457,6 +485,30 @@ def _add_mask(sub) -> None:
     mk.set_defaults(func=cmd_mask)
 
 
+def _add_export(sub) -> None:
+    ex = sub.add_parser("export", help="write the dataset as BOP, SPEED+, TUM, KITTI or EuRoC",
+                        description="Write the dataset in a format other tools read "
+                        "(docs/export.md): bop (scenes with undistorted images, masks, "
+                        "scene_gt/scene_camera/scene_gt_info.json and the model in mm), "
+                        "speedplus (camera.json, images/, split label JSON), or the tum, kitti "
+                        "and euroc trajectories of the ground truth (camera clock).")
+    _dataset_args(ex, seq=False, cad=True)
+    ex.add_argument("--format", required=True, choices=["bop", "speedplus", "tum", "kitti",
+                                                         "euroc"])
+    ex.add_argument("--out", type=Path, required=True,
+                    help="export folder (new or empty, or an earlier export with --overwrite)")
+    ex.add_argument("--seq", help="only these sequences (e.g. 03 or 00,01)")
+    ex.add_argument("--modality", default="rgb", choices=["rgb", "lwir", "rgbt"],
+                    help="rgb: visible camera; lwir: thermal (BOP: the aligned thermal as "
+                    "gray/; else the thermal camera itself); rgbt: BOP with both (default rgb)")
+    ex.add_argument("--split", action="append", metavar="NAME=SEQ[,SEQ]",
+                    help="put sequences into a split, e.g. --split train=00,01,02 --split "
+                    "test=03 (default: every exported sequence in test)")
+    ex.add_argument("--overwrite", action="store_true",
+                    help="replace an earlier labkit export in --out")
+    ex.set_defaults(func=cmd_export)
+
+
 def _add_score(sub) -> None:
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "
@@ -483,6 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_validate(sub)
     _add_align(sub)
     _add_mask(sub)
+    _add_export(sub)
     _add_score(sub)
     return ap
 

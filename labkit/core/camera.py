@@ -105,3 +105,25 @@ class Camera:
         map_y = (K[1, 1] * xy[:, 1] + K[1, 2]).reshape(self.height, self.width)
         return (Camera(Wr, Hr, K, np.zeros(5)), map_x.astype(np.float32),
                 map_y.astype(np.float32))
+
+    def pinhole_inside(self) -> tuple[Camera, np.ndarray, np.ndarray]:
+        """An ideal pinhole camera of this one's size whose every pixel sees through this
+        one's image (no black border), and the ``cv2.remap`` maps ((H, W) float32 each,
+        distorted pixel coordinates) that resample this camera's image into it.
+
+        Starts from ``cv2.getOptimalNewCameraMatrix`` with alpha 0, whose sparse border
+        samples can leave a sliver outside the image under strong distortion; the pinhole
+        is then zoomed about the image centre until every map sample lies on the image."""
+        size = self.size
+        K, _ = cv2.getOptimalNewCameraMatrix(self.K, self.dist, size, 0.0, size)
+        centre = np.array([(self.width - 1) / 2, (self.height - 1) / 2])
+        for _ in range(200):
+            map_x, map_y = cv2.initUndistortRectifyMap(self.K, self.dist, None, K, size,
+                                                       cv2.CV_32FC1)
+            if (map_x.min() >= 0 and map_y.min() >= 0 and map_x.max() <= self.width - 1
+                    and map_y.max() <= self.height - 1):
+                return Camera(self.width, self.height, K, np.zeros(5)), map_x, map_y
+            K = K.copy()
+            K[:2, :2] *= 1.002
+            K[:2, 2] = centre + (K[:2, 2] - centre) * 1.002
+        raise LabError("no pinhole view lies inside the image: is the distortion plausible?")
