@@ -141,8 +141,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         from calib.export import export
         from labkit.core.dataset import read_calib
 
-        for p in export(read_calib(report.out), args.export, folder):
+        paths, notes = export(read_calib(report.out), args.export, folder, args.export_max_px)
+        for p in paths:
             print(f"wrote {p}")
+        for n in notes:
+            print(f"note: {n}")
     return 0
 
 
@@ -361,7 +364,12 @@ def _add_calibrate(sub) -> None:
     c.add_argument("--stride", type=int,
                    help="search every Nth calibration frame (dataset mode; default: about "
                    "1200 frames in all)")
-    c.add_argument("--export", choices=["kalibr", "ros"], help="also write Kalibr or ROS YAML")
+    c.add_argument("--export", choices=["kalibr", "ros"],
+                   help="also write a Kalibr camchain or a ROS stereo pair of camera_info YAMLs")
+    c.add_argument("--export-max-px", type=float, default=1.0, metavar="PX",
+                   help="Kalibr: the largest pixel difference a refitted 4-coefficient lens "
+                   "may have from the calibration (default 1.0; beyond it the export is "
+                   "refused)")
     c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=cmd_calibrate)

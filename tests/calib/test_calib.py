@@ -230,10 +230,10 @@ def test_dataset_mode_against_truth(mini_copy):
     calib = read_calib(mini_copy / "calib.yaml")
     from calib.export import export
 
-    chain = yaml.safe_load(export(calib, "kalibr", mini_copy / "k")[0].read_text())
+    chain = yaml.safe_load(export(calib, "kalibr", mini_copy / "k")[0][0].read_text())
     assert chain["cam0"]["intrinsics"][0] == pytest.approx(calib.rgb.K[0, 0])
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
-    info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[1].read_text())
+    info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[0][1].read_text())
     assert info["image_width"] == calib.lwir.width
 
 
