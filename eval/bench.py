@@ -212,6 +212,32 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
             "align_fps": n / t_align, "mask_fps": n / t_mask}
 
 
+def bench_export(data: str = "data/CITY") -> dict[str, float]:
+    """Seconds and frames per second of ``labkit export --format bop --modality rgbt`` of a
+    masked dataset (every sequence, all cores, undistortion and PNG writing included), and
+    of the TUM trajectories."""
+    import tempfile
+    from pathlib import Path
+
+    from labkit.core.options import RunOptions
+    from labkit.export import ExportOptions, export_dataset
+
+    if not (Path(data) / "mask_report.json").is_file():
+        raise SystemExit(f"{data}: needs labkit mask (run make demo, or the demo's steps)")
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for fmt, modality in (("bop", "rgbt"), ("tum", "rgb")):
+            t0 = time.perf_counter()
+            rep = export_dataset(data, options=ExportOptions(format=fmt, out=Path(tmp) / fmt,
+                                                             modality=modality),
+                                 run=RunOptions(progress=False))
+            seconds = time.perf_counter() - t0
+            n = sum(rep["splits"]["test"].values())
+            out.update({f"{fmt}_frames": n, f"{fmt}_seconds": seconds,
+                        f"{fmt}_fps": n / seconds})
+    return out
+
+
 def bench_import(pairs: int = 300) -> dict[str, float]:
     """Frame pairs per second of ``labkit import`` from two PNG folders (744x490 8-bit
     colour, 640x512 16-bit thermal, times in the file names), decoding every frame, on all
@@ -358,7 +384,7 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
-    "import": bench_import}
+    "import": bench_import, "export": bench_export}
 
 
 def main(argv=None) -> int:
@@ -369,7 +395,7 @@ def main(argv=None) -> int:
     names = list(BENCHMARKS) if args.name == "all" else [args.name]
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
-        kwargs = {"data": args.data} if name in ("calibrate", "align_mask") else {}
+        kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "export") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value if isinstance(value, str) else f'{value:.2f}'}")
     return 0

@@ -36,7 +36,7 @@ def mini_copy(mini, tmp_path):
 
 # Fixtures that synthesize the mini capture (or train on it): a test that uses one is in the
 # integration tier, the rest is the fast tier (`pytest -m "not integration"`).
-INTEGRATION_FIXTURES = {"mini", "mini_copy", "trainable"}
+INTEGRATION_FIXTURES = {"mini", "mini_copy", "trainable", "masked"}
 
 
 def pytest_collection_modifyitems(items):

@@ -266,6 +266,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from labkit.export.report import write_report
+
+    print(write_report(args.data, args.out, run=args.run, results=args.results).summary())
+    return 0
+
+
 def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = False,
                   workers: str = "processes") -> None:
     """The flags the dataset commands share."""
@@ -517,6 +524,21 @@ def _add_export(sub) -> None:
     ex.set_defaults(func=cmd_export)
 
 
+def _add_report(sub) -> None:
+    rp = sub.add_parser("report", help="one self-contained HTML page of a capture (and a run)",
+                        description="Gather what the steps wrote (calibration residuals, "
+                        "coverage and epipolar preview, sync and hand-eye, each sequence's "
+                        "pose track, gaps, alignment and masks, the score against truth/ when "
+                        "simulated, and with --run ChiNet's tables and plots) into one HTML "
+                        "page with the images embedded.")
+    rp.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
+    rp.add_argument("--out", type=Path, required=True, help="the page, e.g. report.html")
+    rp.add_argument("--run", type=Path, help="a chinet-train run folder (runs/NAME)")
+    rp.add_argument("--results", type=Path,
+                    help="its chinet-eval output folder (default results/NAME)")
+    rp.set_defaults(func=cmd_report)
+
+
 def _add_score(sub) -> None:
     sc = sub.add_parser("score", help="measure the tools' products against a simulated truth",
                         description="Compare calib.yaml, poses, masks and alignment of a "
@@ -544,6 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_align(sub)
     _add_mask(sub)
     _add_export(sub)
+    _add_report(sub)
     _add_score(sub)
     return ap
 

@@ -15,29 +15,11 @@ from labkit.core.cad import load_cad
 from labkit.core.camera import Camera
 from labkit.core.dataset import PoseTrack, read_calib, read_frames, read_poses, write_poses
 from labkit.core.errors import LabError
-from labkit.core.options import RunOptions
 from labkit.export import ExportOptions, export_dataset
 from tests.conftest import run_cli
+from tests.export.conftest import QUIET
 
-QUIET = RunOptions(seqs=["03"], workers=1, progress=False)
 TOL_M, TOL_RAD = 1e-9, 1e-7
-
-
-@pytest.fixture(scope="module")
-def masked(tmp_path_factory, mini):
-    """The mini dataset with truth calibration and poses, sequence 03 aligned and masked."""
-    from labkit.imaging.align import align_dataset
-    from labkit.imaging.mask import mask_dataset
-
-    ds = tmp_path_factory.mktemp("export") / "CITY"
-    shutil.copytree(mini, ds)
-    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
-    for s in ("00", "01", "02", "03"):
-        for f in ("poses.csv", "poses_lwir.csv"):
-            shutil.copy(ds / "truth" / s / f, ds / s / f)
-    align_dataset(ds, run=QUIET)
-    mask_dataset(ds, run=QUIET)
-    return ds
 
 
 def _assert_same_poses(T_got: np.ndarray, T_want: np.ndarray) -> None:
