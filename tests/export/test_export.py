@@ -42,6 +42,8 @@ def _export(ds, fmt, out, **kw):
 # ----------------------------------------------------------------------------------- BOP
 def test_bop_scene_reads_back_to_our_poses_and_matches_a_pinhole_render(masked, tmp_path):
     rep = _export(masked, "bop", tmp_path / "bop", modality="rgbt")
+    # The generated Jason-1 has open parts: warned, the diameter still from its vertices.
+    assert any("not watertight" in w for w in rep["warnings"])
     tr, T_want = _truth(masked)
     scene = tmp_path / "bop" / "test" / "000003"
     gt = json.loads((scene / "scene_gt.json").read_text())
