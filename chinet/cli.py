@@ -25,6 +25,9 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--modality", default="rgbt", choices=["rgbt", "rgb", "lwir"])
     ap.add_argument("--arch", default="drcnn", choices=["drcnn", "cnn"])
     ap.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
+    ap.add_argument("--seeds", metavar="S,S,...",
+                    help="train one run per seed into OUT/seedS (e.g. 0,1,2); chinet-eval "
+                    "--run OUT then reports each seed and the mean +- std over seeds")
     ap.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     ap.add_argument("--device", help="auto (default: CUDA when present), cpu, cuda[:N]")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -63,22 +66,42 @@ def _train(argv: Sequence[str] | None) -> int:
         raise ChiNetError(f"--train {args.train!r}: name at least one sequence, e.g. 00,01,02")
     if len(set(train)) != len(train):
         raise ChiNetError(f"--train {args.train!r}: a sequence is named twice")
-    trainer = Trainer(args.data, train, cfg, args.out, args.modality, args.arch,
-                      progress=not args.quiet)
+    runs = [(cfg, args.out)] if args.seeds is None else [
+        ({**cfg, "seed": s}, args.out / f"seed{s}") for s in parse_seeds(args.seeds)]
     try:
-        result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
+        for run_cfg, out in runs:
+            trainer = Trainer(args.data, train, run_cfg, out, args.modality, args.arch,
+                              progress=not args.quiet)
+            result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
+            if trainer.rank == 0:
+                print(_summary_line(result))
     finally:
         if distributed:
             dist.destroy_process_group()
-    if trainer.rank > 0:
-        return 0
+    return 0
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0,1,2' -> [0, 1, 2]; a repeated or non-integer seed is refused."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ChiNetError(f"--seeds {text!r}: whole numbers separated by commas, e.g. 0,1,2"
+                          ) from None
+    if not seeds:
+        raise ChiNetError(f"--seeds {text!r}: name at least one seed, e.g. 0,1,2")
+    if len(set(seeds)) != len(seeds):
+        raise ChiNetError(f"--seeds {text!r}: a seed is named twice (each seed is one run)")
+    return seeds
+
+
+def _summary_line(result: dict) -> str:
     last = result["history"][-1] if result["history"] else {}
     held_out = [f"position {last['val_pos_m']:.3f} m"] if "val_pos_m" in last else []
     if "val_att_deg" in last:  # Stage 1 trains no attitude head
         held_out.append(f"attitude {last['val_att_deg']:.2f} deg")
-    print(f"wrote {result['model']}"
-          + (f" (held-out: {', '.join(held_out)})" if held_out else ""))
-    return 0
+    return f"wrote {result['model']}" + (f" (held-out: {', '.join(held_out)})" if held_out
+                                         else "")
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from chinet.cli import parse_seeds
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
@@ -66,14 +67,19 @@ def folder(name: str) -> str:
     return name.replace(",", "").replace(" ", "_")
 
 
+def _run_folder(runs: Path, name: str, seed: int | None) -> Path:
+    return runs / folder(name) if seed is None else runs / folder(name) / f"seed{seed}"
+
+
 def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: Path,
-                  epochs_scale: float, progress: bool) -> Path:
-    """Train (or resume, or skip when finished) one variant; returns its model.pt."""
+                  epochs_scale: float, progress: bool, seed: int | None = None) -> Path:
+    """Train (or resume, or skip when finished) one variant (with ``seed``: the config's
+    seed replaced, in RUNS/VARIANT/seedS); returns its model.pt."""
     from chinet.checkpoint import load_config
     from chinet.stages import stage_list
     from chinet.train import Trainer
 
-    out = runs / folder(v.name)
+    out = _run_folder(runs, v.name, seed)
     model = out / "model.pt"
     if model.is_file():
         return model
@@ -84,9 +90,11 @@ def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: P
                  "stage2.epochs_rnn": max(1, round(base["stage2"]["epochs_rnn"] *
                                                    epochs_scale)),
                  "stage3.epochs": max(1, round(base["stage3"]["epochs"] * epochs_scale))}
+    if seed is not None:
+        overrides["seed"] = seed
     cfg = load_config(config, overrides)
     if v.continues and not (out / "checkpoint.pt").is_file():
-        src = runs / folder(v.continues)
+        src = _run_folder(runs, v.continues, seed)
         out.mkdir(parents=True, exist_ok=True)
         for f in ("checkpoint.pt", "metrics.csv"):
             shutil.copy(src / f, out / f)
@@ -162,6 +170,36 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
             + details)
 
 
+# The comparisons each study's verdict rests on, and the number compared.
+FINDINGS = {"stages": [("S2-E", "S1,S2"), ("S1,S2", "S1,S2,S3")],
+            "recurrence": [("S1,S2", "DRCNN S1,S2")],
+            "modality": [("S1,S2", "RGBT S1,S2")]}
+
+
+def spread_note(study: str, rows: dict[str, dict], spread: dict[str, dict], seeds: int) -> str:
+    """Whether each of the study's gaps exceeds the seeds' spread: only then is it a finding."""
+    key = "spikes" if study == "recurrence" else "esa_mean"
+    parts = []
+    for a, b in FINDINGS[study]:
+        gap = rows[b][key] - rows[a][key]
+        noise = max(spread[a][key], spread[b][key])
+        found = abs(gap) > noise
+        parts.append(f"{a} -> {b}: {key} {rows[a][key]:.4g} ± {spread[a][key]:.2g} -> "
+                     f"{rows[b][key]:.4g} ± {spread[b][key]:.2g}, a gap of {gap:+.3g} "
+                     f"{'beyond' if found else 'within'} the seeds' spread ({noise:.2g}): "
+                     f"{'a finding' if found else 'not a finding'}")
+    return f" Over {seeds} seeds (mean ± std): " + "; ".join(parts) + "."
+
+
+def _over_seeds(runs: list[tuple]) -> tuple[dict, dict]:
+    """Per-seed evaluate() results -> (mean row, std row over seeds, ddof 1)."""
+    keys = set.intersection(*(set(r[2]) for r in runs))
+    mean = {k: float(np.mean([r[2][k] for r in runs])) for k in keys}
+    std = {k: float(np.std([r[2][k] for r in runs], ddof=1)) if len(runs) > 1 else float("nan")
+           for k in keys}
+    return mean, std
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="chinet-ablate", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
@@ -171,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--epochs-scale", type=float, default=1.0,
                     help="multiply every stage's epochs (E = the config's Stage 2 epochs)")
     ap.add_argument("--studies", default="stages,recurrence,modality")
+    ap.add_argument("--seeds", metavar="S,S,...",
+                    help="train every variant once per seed (RUNS/VARIANT/seedS) and give each "
+                    "verdict with the spread over seeds (e.g. 0,1,2)")
     ap.add_argument("--runs", type=Path, default=Path("runs/ablations"))
     ap.add_argument("--out", type=Path, default=Path("results/ablations"))
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -187,14 +228,19 @@ def _main(argv: Sequence[str] | None) -> int:
         raise EvalError(f"--studies: unknown {', '.join(unknown)} (use {', '.join(STUDIES)})")
     train = [s.strip() for s in args.train.split(",") if s.strip()]
     needed = list(dict.fromkeys(n for s in studies for n in STUDIES[s]))
-    results = {}
+    seeds = parse_seeds(args.seeds) if args.seeds else [None]
+    results, spread = {}, {}
     for name in needed:
         v = VARIANTS[name]
-        print(f"[ablate] {name}: train ({v.arch}, {v.modality}, stages {v.stages})",
-              flush=True)
-        model = train_variant(v, args.data, train, args.config, args.runs, args.epochs_scale,
-                              not args.quiet)
-        results[name] = evaluate(model, args.data, args.test)
+        per_seed = []
+        for seed in seeds:
+            print(f"[ablate] {name}: train ({v.arch}, {v.modality}, stages {v.stages}"
+                  + ("" if seed is None else f", seed {seed}") + ")", flush=True)
+            model = train_variant(v, args.data, train, args.config, args.runs,
+                                  args.epochs_scale, not args.quiet, seed)
+            per_seed.append(evaluate(model, args.data, args.test))
+        mean, spread[name] = _over_seeds(per_seed)
+        results[name] = (*per_seed[0][:2], mean)
     verdicts = []
     gt = ground_truth(args.data, args.test, "auto")
     spans = lighting_spans(args.data, args.test, gt.t - gt.t[0])
@@ -204,13 +250,22 @@ def _main(argv: Sequence[str] | None) -> int:
         df = R.table_frame({n: {k: r[k] for k in M.SUMMARY_KEYS} for n, r in rows.items()},
                            mean_row=False)
         df.index.name = "variant"
-        R.write_tables(out, df)
+        std = None
+        if len(seeds) > 1:
+            std = R.table_frame({n: {k: spread[n][k] for k in M.SUMMARY_KEYS}
+                                 for n in STUDIES[study]}, mean_row=False)
+            std.index.name = "variant"
+        R.write_tables(out, df, std)
         R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
                       f"{args.data.name}/{args.test}: {study}", spans)
         text = verdict(study, rows)
-        write_json(out / "verdict.json", {"study": study, "verdict": text, "rows": rows})
-        verdicts.append(f"## {study}\n\n{R.markdown(df)}\n\n{text}\n")
-        print(f"\n## {study}\n{R.markdown(df)}\n{text}")
+        if len(seeds) > 1:
+            text += spread_note(study, rows, spread, len(seeds))
+        write_json(out / "verdict.json", {"study": study, "verdict": text, "rows": rows,
+                                          "std_over_seeds": {n: spread[n] for n in rows},
+                                          "seeds": seeds})
+        verdicts.append(f"## {study}\n\n{R.markdown(df, std)}\n\n{text}\n")
+        print(f"\n## {study}\n{R.markdown(df, std)}\n{text}")
     with atomic_path(args.out / "verdicts.md") as tmp:
         tmp.write_text(f"# Ablations: {args.data.name}, train {args.train}, test "
                        f"{args.test}, config {args.config} x{args.epochs_scale:g}\n\n"

@@ -238,6 +238,42 @@ def bench_export(data: str = "data/CITY") -> dict[str, float]:
     return out
 
 
+def bench_accuracy(data: str = "data/CITY", seeds: str = "0,1,2",
+                   runs: str = "runs/bench_accuracy") -> dict[str, float]:
+    """The demo's training (cpu config, S1-S3, RGBT, DRCNN, on 00-02) once per seed, and
+    CITY/03's mean dt_r (%) and dq (deg) for each seed and as mean +- std over seeds (ddof
+    1).  Runs are kept in ``runs`` (resumed, not retrained, when run again)."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from chinet.cli import train_main
+    from eval.cli import main as eval_main
+
+    rc = train_main(["--data", data, "--train", "00,01,02", "--config", "cpu", "--stages",
+                     "1,2,3", "--modality", "rgbt", "--arch", "drcnn", "--out", runs,
+                     "--seeds", seeds, "--resume", "-q"])
+    if rc:
+        raise SystemExit(rc)
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = Path(data)
+        rc = eval_main(["--seq", f"{ds.name}/03", "--run", runs, "--data-root", str(ds.parent),
+                        "--out", tmp])
+        if rc:
+            raise SystemExit(rc)
+        m = json.loads((Path(tmp) / "metrics.json").read_text())
+    key = f"{Path(data).name}/03"
+    out = {}
+    for s in m[key]["seeds"]:
+        out[f"seed{s}_dtr_mean_pct"] = 100 * m[f"{key} [seed{s}]"]["dtr_mean"]
+        out[f"seed{s}_dq_mean_deg"] = m[f"{key} [seed{s}]"]["dq_mean_deg"]
+    out["dtr_mean_pct_mean"] = 100 * m[key]["dtr_mean_mean_over_seeds"]
+    out["dtr_mean_pct_std"] = 100 * m[key]["dtr_mean_std_over_seeds"]
+    out["dq_mean_deg_mean"] = m[key]["dq_mean_deg_mean_over_seeds"]
+    out["dq_mean_deg_std"] = m[key]["dq_mean_deg_std_over_seeds"]
+    return out
+
+
 def bench_import(pairs: int = 300) -> dict[str, float]:
     """Frame pairs per second of ``labkit import`` from two PNG folders (744x490 8-bit
     colour, 640x512 16-bit thermal, times in the file names), decoding every frame, on all
@@ -384,7 +420,7 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
-    "import": bench_import, "export": bench_export}
+    "import": bench_import, "export": bench_export, "accuracy": bench_accuracy}
 
 
 def main(argv=None) -> int:
@@ -392,10 +428,12 @@ def main(argv=None) -> int:
     ap.add_argument("name", choices=[*BENCHMARKS, "all"])
     ap.add_argument("--data", default="data/CITY", help="dataset for calibrate (and later)")
     args = ap.parse_args(argv)
-    names = list(BENCHMARKS) if args.name == "all" else [args.name]
+    # accuracy trains three full runs (tens of minutes): asked for by name only.
+    names = [n for n in BENCHMARKS if n != "accuracy"] if args.name == "all" else [args.name]
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
-        kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "export") else {}
+        kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "export",
+                                                 "accuracy") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value if isinstance(value, str) else f'{value:.2f}'}")
     return 0

@@ -122,14 +122,32 @@ def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndar
                     np.vstack([np.hstack(tiles[k:k + 2]) for k in range(0, len(tiles), 2)]))
 
 
+def seed_runs(run: Path) -> list[Path]:
+    """The per-seed runs of ``chinet-train --seeds`` (RUN/seedS with a model.pt), seed order;
+    [] when ``run`` is a single run."""
+    if (run / "model.pt").is_file():
+        return []
+    found = [p for p in run.glob("seed*") if p.name[4:].isdigit() and (p / "model.pt").is_file()]
+    return sorted(found, key=lambda p: int(p.name[4:]))
+
+
+def _sources(args) -> tuple[list[tuple[str | None, Path]], bool]:
+    """(label, run or checkpoint or predictions file) to evaluate, and whether they are the
+    seeds of one run."""
+    given = [s for s in (args.run, args.checkpoint, args.predictions) if s is not None]
+    if args.compare:
+        return [(p.name, p) for p in args.compare], False
+    if len(given) != 1:
+        raise EvalError("give exactly one of --run, --checkpoint, --predictions (or --compare)")
+    if args.run is not None and (seeds := seed_runs(args.run)):
+        return [(p.name, p) for p in seeds], True
+    return [(None, given[0])], False
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.verbose)
-    sources = [s for s in (args.run, args.checkpoint, args.predictions) if s is not None]
-    if args.compare:
-        sources = list(args.compare)
-    if len(sources) != 1 and not args.compare:
-        raise EvalError("give exactly one of --run, --checkpoint, --predictions (or --compare)")
+    sources, by_seed = _sources(args)
     root = data_root(args.data_root)
     ds_name, _, pattern = args.seq.rpartition("/")
     if pattern == "*":
@@ -141,11 +159,11 @@ def _main(argv: Sequence[str] | None) -> int:
         seqs = [resolve_sequence(args.seq, root)]
     name = (args.run or args.checkpoint or args.predictions or args.compare[0]).stem
     out = args.out or Path("results") / name
-    rows, curves = {}, {}
+    rows, per_seed = {}, {}
     for dataset, seq in seqs:
         gt = ground_truth(dataset, seq, args.gt)
-        for src in sources:
-            label = src.name if args.compare else None
+        curves = {}
+        for k, (label, src) in enumerate(sources):
             if args.predictions and not args.compare:
                 est, have = _external(src, gt, args.max_diff, seq)
             else:
@@ -157,16 +175,20 @@ def _main(argv: Sequence[str] | None) -> int:
                             PoseTrack(gt.frame, gt.t, est, np.isfinite(est).all((1, 2))))
             ok = gt.valid & have & np.isfinite(est).all((1, 2))
             err = M.frame_errors(est[ok], gt.T_ct[ok])
-            key = f"{dataset.name}/{seq}" + (f" [{label}]" if label else "")
-            rows[key] = M.summarize(err, int((~ok).sum()))
+            key = f"{dataset.name}/{seq}"
+            summary = M.summarize(err, int((~ok).sum()))
+            if by_seed:
+                per_seed.setdefault(key, {})[label] = summary
+            else:
+                rows[key + (f" [{label}]" if label else "")] = summary
             curves[label or name] = (gt.t[ok] - gt.t[0], err)
-            if not label:
+            if label is None or (by_seed and k == 0):
                 _qualitative(out, dataset, seq, gt, est, ok)
         R.plot_errors(out, curves, f"{dataset.name}/{seq}",
                       lighting_spans(dataset, seq, gt.t - gt.t[0]))
-    df = R.table_frame(rows)
-    R.write_tables(out, df)
-    print(R.markdown(df))
+    df, std = R.over_seeds(per_seed) if by_seed else (R.table_frame(rows), None)
+    R.write_tables(out, df, std)
+    print(R.markdown(df, std))
     print(f"wrote {out}/ (table.md/.csv/.tex, metrics.json, error_vs_time.png/.pdf, "
           "frames.png)")
     return 0

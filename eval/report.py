@@ -31,19 +31,56 @@ def table_frame(rows: dict[str, dict], mean_row: bool = True) -> pd.DataFrame:
     return df
 
 
-def markdown(df: pd.DataFrame) -> str:
+# Column -> decimals in Markdown (and LaTeX, where shown).
+_DECIMALS = {"dt_mean_m": 3, "dt_median_m": 3, "dtr_mean": 4, "dtr_median": 4,
+             "dq_mean_deg": 2, "dq_median_deg": 2, "esa_mean": 4}
+SEED_ROW = "mean over seeds"
+
+
+def over_seeds(per_seed: dict[str, dict[str, dict]]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """{sequence: {seed label: summary}} -> (a table with each seed's row, ``SEQ [seedS]``,
+    and a ``SEQ mean over seeds`` row, the mean of the seeds' rows; the standard deviation
+    over seeds of those rows, ddof 1, as a second frame indexed like the mean rows)."""
+    rows, stds = {}, {}
+    for seq, seeds in per_seed.items():
+        df = pd.DataFrame.from_dict(seeds, orient="index")[list(SUMMARY_KEYS)]
+        rows.update({f"{seq} [{label}]": r for label, r in df.to_dict("index").items()})
+        key = f"{seq} {SEED_ROW}"
+        rows[key] = df.mean().to_dict()
+        stds[key] = df.std(ddof=1).to_dict() if len(df) > 1 else {k: np.nan for k in df}
+    table = pd.DataFrame.from_dict(rows, orient="index")[list(SUMMARY_KEYS)]
+    table.index.name = "sequence"
+    std = pd.DataFrame.from_dict(stds, orient="index")[list(SUMMARY_KEYS)]
+    std.index.name = "sequence"
+    return table, std
+
+
+def _cell(r, k: str, std: pd.Series | None, fmt: str = "{:.{d}f}", pm: str = " ± ") -> str:
+    d = _DECIMALS[k]
+    text = fmt.format(r[k], d=d)
+    return text if std is None else f"{text}{pm}{fmt.format(std[k], d=d)}"
+
+
+def markdown(df: pd.DataFrame, std: pd.DataFrame | None = None) -> str:
+    """The table as Markdown; rows that ``std`` holds show mean ± std."""
     lines = [HEADER.format(first=_first_column(df)), "|" + "---|" * 10]
     for seq, r in df.iterrows():
-        lines.append(f"| {seq} | {r.dt_mean_m:.3f} | {r.dt_median_m:.3f} | {r.dtr_mean:.4f} | "
-                     f"{r.dtr_median:.4f} | {r.dq_mean_deg:.2f} | {r.dq_median_deg:.2f} | "
-                     f"{r.esa_mean:.4f} | {int(r.frames)} | {int(r.excluded_frames)} |")
+        sd = std.loc[seq] if std is not None and seq in std.index else None
+        cells = [_cell(r, k, sd) for k in _DECIMALS]
+        lines.append(f"| {seq} | " + " | ".join(cells) +
+                     f" | {int(r.frames)} | {int(r.excluded_frames)} |")
     return "\n".join(lines)
 
 
-def latex(df: pd.DataFrame) -> str:
-    rows = [f"\\texttt{{{seq}}} & {r.dt_mean_m:.2f} & {r.dt_median_m:.2f} & {r.dtr_mean:.4f} & "
-            f"{r.dtr_median:.4f} & {r.dq_mean_deg:.2f} & {r.dq_median_deg:.2f}\\\\"
-            for seq, r in df.iterrows()]
+def latex(df: pd.DataFrame, std: pd.DataFrame | None = None) -> str:
+    """booktabs LaTeX (siunitx S columns); mean ± std rows in braces."""
+    keys = [k for k in _DECIMALS if k != "esa_mean"]
+    rows = []
+    for seq, r in df.iterrows():
+        sd = std.loc[seq] if std is not None and seq in std.index else None
+        cells = [_cell(r, k, None) if sd is None else
+                 "{$" + _cell(r, k, sd, pm=" \\pm ") + "$}" for k in keys]
+        rows.append(f"\\texttt{{{seq}}} & " + " & ".join(cells) + "\\\\")
     return "\n".join([
         "\\begin{tabular}{@{}l S S S S S S}", "\\toprule",
         f"\\multirow{{2}}{{*}}{{\\textbf{{{_first_column(df)}}}}} & "
@@ -54,15 +91,36 @@ def latex(df: pd.DataFrame) -> str:
         *rows, "\\bottomrule", "\\end{tabular}", ""])
 
 
-def write_tables(out: Path, df: pd.DataFrame) -> None:
-    """table.md, table.csv, table.tex and metrics.json (stable keys per sequence id)."""
-    write_text(out / "table.md", markdown(df) + "\n")
+def _metrics(df: pd.DataFrame, std: pd.DataFrame | None) -> dict:
+    """metrics.json: a plain row per id; a row with a spread as ``*_mean_over_seeds`` and
+    ``*_std_over_seeds`` under its sequence (or variant) id, with the seeds' labels."""
+    out = {}
+    for seq, r in df.iterrows():
+        if std is None or seq not in std.index:
+            out[seq] = {k: (int(v) if k in ("frames", "excluded_frames") else float(v))
+                        for k, v in r.items()}
+            continue
+        base = seq[:-len(SEED_ROW) - 1] if seq.endswith(f" {SEED_ROW}") else seq
+        labels = [i[len(base) + 2:-1] for i in df.index if i.startswith(f"{base} [")]
+        entry = {"seeds": [int(x[4:]) if x.startswith("seed") and x[4:].isdigit() else x
+                           for x in labels]} if labels else {}
+        for k in SUMMARY_KEYS:
+            entry[f"{k}_mean_over_seeds"] = float(r[k])
+            entry[f"{k}_std_over_seeds"] = float(std.loc[seq, k])
+        out[base] = entry
+    return out
+
+
+def write_tables(out: Path, df: pd.DataFrame, std: pd.DataFrame | None = None) -> None:
+    """table.md, table.csv, table.tex and metrics.json (stable keys per sequence id; with
+    ``std``, each sequence's entry holds its seeds and ``*_mean_over_seeds``,
+    ``*_std_over_seeds``, and the CSV gains ``*_std`` columns)."""
+    write_text(out / "table.md", markdown(df, std) + "\n")
+    csv = df if std is None else df.join(std.add_suffix("_std"))
     with atomic_path(out / "table.csv") as tmp:
-        df.to_csv(tmp, float_format="%.6g")
-    write_text(out / "table.tex", latex(df))
-    metrics = {seq: {k: (int(v) if k in ("frames", "excluded_frames") else float(v))
-                     for k, v in r.items()} for seq, r in df.iterrows()}
-    write_json(out / "metrics.json", metrics)
+        csv.to_csv(tmp, float_format="%.6g")
+    write_text(out / "table.tex", latex(df, std))
+    write_json(out / "metrics.json", _metrics(df, std))
 
 
 def read_table_csv(path: Path) -> pd.DataFrame:

@@ -327,3 +327,44 @@ def test_training_labels_follow_the_refined_poses(trainable):
         np.testing.assert_allclose(seq.T_ct[:, 0, 3] - plain.T_ct[:, 0, 3], 0.01, atol=1e-6)
     finally:
         refined.unlink()
+
+
+def test_seeds_train_one_run_each_and_eval_reports_their_spread(trainable, tmp_path):
+    import json
+
+    from tests.conftest import run_cli
+
+    run = tmp_path / "runs" / "s"
+    r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "tiny", "--out", str(run),
+                 "--train", "00", "--stages", "2", "--seeds", "0,1", "--set",
+                 "stage2.epochs_cnn=1", "--set", "stage2.epochs_rnn=1", "-q"])
+    assert r.returncode == 0, r.stderr
+    assert (run / "seed0" / "model.pt").is_file() and (run / "seed1" / "model.pt").is_file()
+    assert load_config(run / "seed1" / "config.yaml")["seed"] == 1
+    out = tmp_path / "res"
+    r = run_cli(["eval.cli", "--seq", f"{trainable.name}/03", "--run", str(run), "--data-root",
+                 str(trainable.parent), "--out", str(out)])
+    assert r.returncode == 0, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    key = f"{trainable.name}/03"
+    per_seed = [m[f"{key} [seed{s}]"]["dq_mean_deg"] for s in (0, 1)]
+    assert per_seed[0] != per_seed[1]  # the seed took effect
+    assert m[key]["seeds"] == [0, 1]
+    assert m[key]["dq_mean_deg_mean_over_seeds"] == pytest.approx(np.mean(per_seed))
+    assert m[key]["dq_mean_deg_std_over_seeds"] == pytest.approx(np.std(per_seed, ddof=1))
+    assert "mean over seeds" in (out / "table.md").read_text()
+    assert " ± " in (out / "table.md").read_text() and "\\pm" in (out / "table.tex").read_text()
+    # Each seed's row is what evaluating that seed's checkpoint alone gives.
+    r = run_cli(["eval.cli", "--seq", key, "--checkpoint", str(run / "seed1" / "model.pt"),
+                 "--data-root", str(trainable.parent), "--out", str(tmp_path / "one")])
+    one = json.loads((tmp_path / "one" / "metrics.json").read_text())[key]
+    assert one["dq_mean_deg"] == pytest.approx(per_seed[1], abs=1e-9)
+
+
+def test_a_repeated_seed_is_refused(tmp_path):
+    from tests.conftest import run_cli
+
+    r = run_cli(["chinet.cli", "--data", str(tmp_path), "--config", "tiny", "--out",
+                 str(tmp_path / "run"), "--seeds", "0,1,0"])
+    assert r.returncode == 2 and "named twice" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()

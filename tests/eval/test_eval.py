@@ -155,3 +155,20 @@ def test_ground_truth_refined_is_read_or_clearly_missing(tmp_path):
     write_poses(tmp_path / "03" / "poses_refined.csv",
                 PoseTrack(np.arange(3), np.arange(3) * 0.1, T, np.ones(3, bool)))
     np.testing.assert_allclose(ground_truth(tmp_path, "03", "refined").T_ct, T)
+
+
+def test_ablation_verdict_counts_a_gap_only_beyond_the_seeds_spread():
+    from eval.ablate import _over_seeds, spread_note
+
+    def run(esa):
+        return (None, None, {"esa_mean": esa, "spikes": 0})
+
+    a, sa = _over_seeds([run(1.0), run(1.2), run(1.4)])
+    b, sb = _over_seeds([run(1.1), run(1.3), run(1.5)])
+    assert sa["esa_mean"] == pytest.approx(0.2)  # ddof 1
+    rows, spread = {"S1,S2": a, "RGBT S1,S2": b}, {"S1,S2": sa, "RGBT S1,S2": sb}
+    assert "not a finding" in spread_note("modality", rows, spread, 3)
+    c, sc = _over_seeds([run(0.5), run(0.52), run(0.54)])
+    rows["RGBT S1,S2"], spread["RGBT S1,S2"] = c, sc
+    note = spread_note("modality", rows, spread, 3)
+    assert "a finding" in note and "not a finding" not in note
