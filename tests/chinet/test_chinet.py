@@ -368,3 +368,25 @@ def test_a_repeated_seed_is_refused(tmp_path):
                  str(tmp_path / "run"), "--seeds", "0,1,0"])
     assert r.returncode == 2 and "named twice" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
+
+
+def test_the_paper_config_trains_one_short_epoch_of_each_stage_on_cpu(trainable, tmp_path):
+    """The paper's network (Darknet-19 at full width, 2 x 1000 LSTM units) and stage
+    settings, on a small input and a few samples, so the GPU config cannot rot unseen."""
+    cfg = load_config("paper", {"device": "cpu", "input.width": 64, "input.height": 48,
+                                "stage1.epochs": 1, "stage1.samples": 16, "stage1.batch": 8,
+                                "stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1,
+                                "stage2.batch": 8, "stage2.chunk_lengths": [8, 16],
+                                "stage3.epochs": 1})
+    assert cfg["net"]["width"] == 1.0 and cfg["net"]["hidden"] == 1000
+    result = Trainer(trainable, ["00"], cfg, tmp_path / "paper", progress=False).run(
+        stage_list("1,2,3", "drcnn"))
+    stages = [h["stage"] for h in result["history"]]
+    assert {"s1", "s3"} <= set(stages) and any(s.startswith("s2") for s in stages)
+    assert all(np.isfinite(h["loss"]) for h in result["history"])
+    p = Predictor(tmp_path / "paper" / "model.pt")
+    from chinet.data import load_sequence
+
+    seq = load_sequence(trainable, "03", tuple(p.size))
+    T = p.predict_sequence(seq.rgb[:4], seq.lwir[:4])
+    assert T.shape == (4, 4, 4) and np.isfinite(T).all()
