@@ -361,6 +361,26 @@ def matmul_peak_gflops(n: int = 1024, repeats: int = 20) -> float:
     return 2 * n ** 3 * repeats / (time.perf_counter() - t0) / 1e9
 
 
+def _saved_activation_bytes(model, xb) -> int:
+    """Bytes of the tensors autograd keeps for the backward pass of one training forward
+    (float32, each storage counted once): what a batch costs in memory besides weights."""
+    import torch
+
+    seen: dict[int, int] = {}
+
+    def pack(t):
+        if isinstance(t, torch.Tensor) and t.device.type == "cpu":
+            st = t.untyped_storage()
+            seen[st.data_ptr()] = st.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        o = model(xb, head="cnn")
+        (o["t"].square().mean() + o["r6"].square().mean()).backward()
+    model.zero_grad(set_to_none=True)
+    return sum(seen.values())
+
+
 def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float]:
     """Per config: stateful batch-1 inference ms/frame, training frames/s (Stage 2 CNN step:
     forward, backward, Adam, batch 8), FLOPs per frame (torch's FLOP counter, forward), and
@@ -407,6 +427,9 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
         for _ in range(n_tr):
             step()
         fps = 8 * n_tr / (time.perf_counter() - t0)
+        out[f"{name}_train_activation_mb_per_frame"] = _saved_activation_bytes(
+            model, torch.randn(2, 1, 4, H, W)) / 2 / 2**20
+        out[f"{name}_parameters_m"] = sum(p.numel() for p in model.parameters()) / 1e6
         out[f"{name}_input"] = float(W)
         out[f"{name}_gflop_per_frame"] = flops / 1e9
         out[f"{name}_inference_ms_per_frame"] = ms

@@ -178,8 +178,8 @@ def cmd_import(args: argparse.Namespace) -> int:
                             args.mocap, options=options, run=run)
     else:
         if not (args.rgb and args.lwir):
-            raise LabError("give --rgb DIR and --lwir DIR, or --bag with --rgb-topic and "
-                           "--lwir-topic")
+            raise LabError("give --rgb and --lwir (image folders or video files), or --bag "
+                           "with --rgb-topic and --lwir-topic")
         report = import_lab_folders(args.out, name, args.rgb, args.lwir, args.mocap,
                                     time_unit=args.time_unit, time_pattern=args.time_pattern,
                                     rgb_times=args.rgb_times, lwir_times=args.lwir_times,
@@ -423,16 +423,20 @@ def _add_import(sub) -> None:
     im.add_argument("--out", type=Path, required=True, help="dataset folder, e.g. data/LAB")
     im.add_argument("--seq", help="sequence name, e.g. 00")
     im.add_argument("--calib", action="store_true", help="the calibration capture")
-    im.add_argument("--rgb", type=Path, help="visible image folder")
-    im.add_argument("--lwir", type=Path, help="thermal image folder")
+    im.add_argument("--rgb", type=Path, help="visible image folder, or a video file (.mp4, "
+                    ".mkv, .avi, .mov: frames at its timestamps, or --rgb-times)")
+    im.add_argument("--lwir", type=Path, help="thermal image folder, or a video file (16-bit "
+                    "grey, e.g. FFV1 gray16le, keeps the counts)")
     im.add_argument("--bag", type=Path, help="a ROS1 .bag or ROS2 bag folder (sqlite3, mcap) "
                     "instead of the folders")
     im.add_argument("--rgb-topic", help="the bag's visible image topic (sensor_msgs/Image or "
                     "CompressedImage)")
     im.add_argument("--lwir-topic", help="the bag's thermal image topic")
     im.add_argument("--mocap", type=Path, required=True, help="the take's Motive CSV export")
-    im.add_argument("--rgb-times", help="timestamps CSV of the visible frames (file, t)")
-    im.add_argument("--lwir-times", help="timestamps CSV of the thermal frames (file, t)")
+    im.add_argument("--rgb-times", help="timestamps CSV of the visible frames (file, t; for "
+                    "a video frame, t)")
+    im.add_argument("--lwir-times", help="timestamps CSV of the thermal frames (file, t; "
+                    "for a video frame, t)")
     im.add_argument("--time-unit", default="s", choices=["s", "ms", "us", "ns"],
                     help="unit of the times in the file names (default s)")
     im.add_argument("--time-pattern", help="regex whose first group is the time in a file "

@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from labkit.capture.streams import Frame, bag_stream, folder_stream, thermal_to_layout
+from labkit.capture.streams import Frame, bag_stream, stream_from, thermal_to_layout
 from labkit.core.dataset import THERMAL_UNITS, LabConfig, read_lab, write_frames
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, write_image, write_json, write_text
@@ -205,10 +205,10 @@ def import_lab_folders(dataset: str | Path, name: str, rgb_dir: str | Path,
                        time_pattern: str | None = None, rgb_times: str | None = None,
                        lwir_times: str | None = None, options: ImportOptions | None = None,
                        run: RunOptions | None = None) -> ImportReport:
-    """:func:`import_sequence` from two image folders (times from the file names or a
-    timestamps CSV per stream)."""
-    rgb = folder_stream(rgb_dir, time_unit, time_pattern, rgb_times)
-    lwir = folder_stream(lwir_dir, time_unit, time_pattern, lwir_times)
+    """:func:`import_sequence` from two image folders or video files (times from the file
+    names, the videos' timestamps, or a timestamps CSV per stream)."""
+    rgb = stream_from(rgb_dir, time_unit, time_pattern, rgb_times)
+    lwir = stream_from(lwir_dir, time_unit, time_pattern, lwir_times)
     return import_sequence(dataset, name, rgb, lwir, mocap, options=options, run=run)
 
 

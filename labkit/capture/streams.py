@@ -1,16 +1,18 @@
 """A laboratory's recorded image streams: where their frames are, when each was taken, and
 how a thermal frame becomes the layout's 16-bit single-channel image.
 
-A stream is a list of (time s, source) in time order, where the source is an image file.
-Times come from the file names (the last number in the name, or a ``--time-pattern``
-regex with one group) in a stated unit, or from a timestamps CSV (columns ``file`` and
-``t``, seconds).
+A stream is a list of (time s, source) in time order, where the source is an image file,
+a bag message, or a frame of a video file.  Times come from the file names (the last number
+in the name, or a ``--time-pattern`` regex with one group) in a stated unit, or from a
+timestamps CSV (columns ``file`` and ``t``, seconds; for a video ``frame`` and ``t``, the
+frame's index in presentation order), or for a video from its presentation timestamps.
 """
 
 from __future__ import annotations
 
 import logging
 import re
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,20 +28,125 @@ from labkit.core.timing import time_from_name
 log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm")
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v")
 TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 
 @dataclass(frozen=True)
 class Frame:
     """One recorded frame: t (s, the camera's clock) and its image file, or for a frame
-    from a bag the image itself (path then names the bag, topic and time, for messages)."""
+    from a bag the image itself (path then names the bag, topic and time, for messages), or
+    for a video frame its reader and index (path: VIDEO/frame_NNNNNN)."""
 
     t: float
     path: Path
     image: np.ndarray | None = None
+    video: VideoReader | None = None
+    index: int = 0
 
     def read(self) -> np.ndarray:
+        if self.video is not None:
+            return self.video.frame(self.index)
         return self.image if self.image is not None else read_source_image(self.path)
+
+
+def _av():
+    try:
+        import av
+    except ImportError:
+        raise LabError("reading a video needs PyAV: pip install av (or chinet-lab[video])"
+                       ) from None
+    return av
+
+
+class VideoReader:
+    """Frames of one video file by presentation index, decoded forward once: a request for
+    an index already passed is served from a short cache of recent frames, or reopens the
+    file.  Thread-safe (one decoder, locked).  A 16-bit grey stream decodes to (H, W)
+    uint16, another grey stream to uint8, colour to (H, W, 3) uint8 BGR."""
+
+    CACHE = 32
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._frames = None
+        self._next = 0
+        self._cache: dict[int, np.ndarray] = {}
+
+    def _open(self):
+        av = _av()
+        try:
+            container = av.open(str(self.path))
+            stream = container.streams.video[0]
+        except (av.error.FFmpegError, IndexError) as e:
+            raise LabError(f"{self.path}: not a readable video ({e})") from None
+        pix = stream.codec_context.pix_fmt or ""
+        fmt = ("gray16le" if pix.startswith("gray16") else "gray" if pix.startswith("gray")
+               else "bgr24")
+        self._frames = (f.to_ndarray(format=fmt) for f in container.decode(stream))
+        self._next = 0
+
+    def frame(self, index: int) -> np.ndarray:
+        with self._lock:
+            if index in self._cache:
+                return self._cache[index]
+            if self._frames is None or index < self._next:
+                self._open()
+            while self._next <= index:
+                try:
+                    img = next(self._frames)
+                except StopIteration:
+                    raise LabError(f"{self.path}: ends before frame {index}") from None
+                self._cache[self._next] = img
+                self._cache.pop(self._next - self.CACHE, None)
+                self._next += 1
+            return self._cache[index]
+
+
+def video_stream(path: str | Path, times_csv: str | Path | None = None) -> list[Frame]:
+    """The frames of a video file with their times: its presentation timestamps (seconds
+    from the video's start), or ``times_csv`` (columns frame, t: seconds on the capture's
+    clock, one row per frame in presentation order).  Only the container is read here."""
+    path = Path(path)
+    if not path.is_file():
+        raise LabError(f"{path}: no such video file")
+    av = _av()
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            pts = sorted(p.pts for p in container.demux(stream) if p.pts is not None)
+            base = float(stream.time_base)
+    except (av.error.FFmpegError, IndexError) as e:
+        raise LabError(f"{path}: not a readable video ({e})") from None
+    if not pts:
+        raise LabError(f"{path}: the video holds no frames")
+    t = np.asarray(pts, np.float64) * base
+    if times_csv is not None:
+        df = read_table(Path(times_csv), ["frame", "t"])
+        if len(df) != len(t) or not np.array_equal(df["frame"].to_numpy(), np.arange(len(t))):
+            raise LabError(f"{times_csv}: needs one row per frame of {path.name} (frames "
+                           f"0-{len(t) - 1} in order), has {len(df)} rows")
+        t = pd.to_numeric(df["t"], errors="coerce").to_numpy(np.float64)
+        bad = np.flatnonzero(~np.isfinite(t))
+        if bad.size:
+            raise LabError(f"{times_csv}: row {bad[0] + 2}: t is not a finite number")
+    dup = np.flatnonzero(np.diff(t) <= 0)
+    if dup.size:
+        raise LabError(f"{path}: frames {dup[0]} and {dup[0] + 1} have the same time "
+                       f"({t[dup[0]]:.6f} s); give a timestamps CSV (frame, t)")
+    reader = VideoReader(path)
+    return [Frame(float(ti), path / f"frame_{i:06d}", video=reader, index=i)
+            for i, ti in enumerate(t)]
+
+
+def stream_from(source: str | Path, time_unit: str = "s", pattern: str | None = None,
+                times_csv: str | Path | None = None) -> list[Frame]:
+    """A folder of images (:func:`folder_stream`) or a video file (:func:`video_stream`)."""
+    source = Path(source)
+    if source.suffix.lower() in VIDEO_SUFFIXES and not source.is_dir():
+        return video_stream(source, times_csv)
+    return folder_stream(source, time_unit, pattern, times_csv)
 
 
 def bag_stream(bag: str | Path, topic: str, frames: list[tuple[float, np.ndarray]]

@@ -250,3 +250,53 @@ def test_bags_import_the_same_frames(mini, tmp_path, ros2, capsys):
         for a, b in zip(got[col][:5], want[col][:5], strict=True):
             assert np.array_equal(cv2.imread(str(ds / "02" / a), flags),
                                   cv2.imread(str(mini / "02" / b), flags))
+
+
+def _write_video(path: Path, images: list[np.ndarray], times: list[float], gray16: bool):
+    """A lossless FFV1 Matroska video (bgr0 colour, or gray16le) with millisecond pts."""
+    import fractions
+
+    import av
+
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream("ffv1")
+        stream.width, stream.height = images[0].shape[1], images[0].shape[0]
+        stream.pix_fmt = "gray16le" if gray16 else "bgr0"
+        stream.time_base = stream.codec_context.time_base = fractions.Fraction(1, 1000)
+        for img, t in zip(images, times, strict=True):
+            frame = av.VideoFrame.from_ndarray(img, format="gray16le" if gray16 else "bgr24")
+            frame.pts, frame.time_base = round(t * 1000), stream.time_base
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode(None))
+
+
+def test_videos_import_the_same_frames_at_their_timestamps(mini, tmp_path, capsys):
+    pytest.importorskip("av")
+    frames = read_frames(mini / "02" / "frames.csv")
+    vis = [cv2.imread(str(mini / "02" / f)) for f in frames.rgb_file]
+    ir = [cv2.imread(str(mini / "02" / f), cv2.IMREAD_UNCHANGED) for f in frames.lwir_file]
+    # The videos' own clocks start at 0 (ms pts); the capture clock comes from a CSV for the
+    # visible stream, from the thermal video's pts shifted to the same origin.
+    _write_video(tmp_path / "vis.mkv", vis, list(frames.t_rgb - frames.t_rgb[0]), False)
+    _write_video(tmp_path / "ir.mkv", ir, list(frames.t_lwir), True)
+    times = tmp_path / "vis_times.csv"
+    times.write_text("frame,t\n" + "".join(f"{i},{t:.6f}\n" for i, t in enumerate(frames.t_rgb)))
+    take = tmp_path / "take.csv"
+    shutil.copy(mini / "02" / "mocap.csv", take)
+    ds = tmp_path / "LAB"
+    assert labkit_main(["import", "--out", str(ds), "--seq", "02", "--rgb",
+                        str(tmp_path / "vis.mkv"), "--rgb-times", str(times), "--lwir",
+                        str(tmp_path / "ir.mkv"), "--mocap", str(take)]) == 0
+    got = read_frames(ds / "02" / "frames.csv")
+    np.testing.assert_allclose(got.t_rgb, frames.t_rgb, atol=1e-6)
+    np.testing.assert_allclose(got.t_lwir, frames.t_lwir, atol=5e-4)  # ms pts
+    for k in (0, 7, len(got) - 1):
+        assert np.array_equal(cv2.imread(str(ds / "02" / got.rgb_file[k])), vis[k])
+        assert np.array_equal(cv2.imread(str(ds / "02" / got.lwir_file[k]),
+                                         cv2.IMREAD_UNCHANGED), ir[k])
+    bad = tmp_path / "short.csv"
+    bad.write_text("frame,t\n0,1.0\n")
+    assert labkit_main(["import", "--out", str(tmp_path / "B"), "--seq", "02", "--rgb",
+                        str(tmp_path / "vis.mkv"), "--rgb-times", str(bad), "--lwir",
+                        str(tmp_path / "ir.mkv"), "--mocap", str(take)]) == 2
+    assert "one row per frame of vis.mkv" in capsys.readouterr().err
