@@ -50,8 +50,10 @@ def zoom(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray, s: 
     return rgb, lwir, T
 
 
-def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator):
-    """Brightness/contrast, Gaussian blur, Gaussian noise and pixel dropout."""
+def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator,
+                lwir_scale: float = 2000.0):
+    """Brightness/contrast, Gaussian blur, Gaussian noise (thermal: in units of the input's
+    ``lwir_scale``) and pixel dropout."""
     rgb = rgb.astype(np.float32)
     lwir = lwir.astype(np.float32)
     b = cfg.get("brightness", 0.0)
@@ -65,7 +67,7 @@ def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Gen
     n = cfg.get("noise", 0.0)
     if n > 0:
         rgb += rng.normal(0, n * 255, rgb.shape).astype(np.float32)
-        lwir += rng.normal(0, n * 2000, lwir.shape).astype(np.float32)
+        lwir += rng.normal(0, n * lwir_scale, lwir.shape).astype(np.float32)
     p = cfg.get("dropout_p", 0.0)
     if p > 0:
         drop = rng.random(rgb.shape[:2]) < p
@@ -76,7 +78,7 @@ def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Gen
 
 
 def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator,
-            scale: float | None = None):
+            scale: float | None = None, lwir_scale: float = 2000.0):
     """All augmentations, as configured: 'zoom' z draws a log-uniform scale in
     [1 / (1 + z), 1 + z] unless ``scale`` is given; 'rot_deg' 0 disables the rotation."""
     z = cfg.get("zoom", 0.0)
@@ -86,5 +88,5 @@ def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator,
         rgb, lwir, T_ct = zoom(rgb, lwir, T_ct, K, scale)
     if cfg.get("rot_deg", 0.0) > 0:
         rgb, lwir, T_ct = perturb_rotation(rgb, lwir, T_ct, K, cfg["rot_deg"], rng)
-    rgb, lwir = photometric(rgb, lwir, cfg, rng)
+    rgb, lwir = photometric(rgb, lwir, cfg, rng, lwir_scale)
     return rgb, lwir, T_ct

@@ -73,8 +73,20 @@ def load_checkpoint(path: str | Path) -> dict:
 
 def build_model(ckpt: dict) -> ChiNet:
     model = ChiNet(NetConfig(**ckpt["net"]))
-    model.load_state_dict(ckpt["model"])
+    state = dict(ckpt["model"])
+    # Checkpoints from before the range scale learned positions in metres.
+    state.setdefault("position_scale_m", torch.tensor(1.0))
+    model.load_state_dict(state)
     return model
+
+
+def lwir_norm(ckpt: dict) -> tuple[float, float]:
+    """The thermal (offset, scale) the checkpoint was trained with (older ones: the fixed
+    constants of 14-bit counts)."""
+    from chinet.data import LWIR_OFFSET, LWIR_SCALE
+
+    offset, scale = ckpt.get("lwir_norm", (LWIR_OFFSET, LWIR_SCALE))
+    return float(offset), float(scale)
 
 
 def resolve_device(name: str) -> torch.device:

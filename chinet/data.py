@@ -1,9 +1,11 @@
 """Training data: masked visible + aligned thermal frames of a dataset, resized and cached.
 
 Each sequence is decoded once (threads; OpenCV releases the GIL) into memory at the network's
-input size, so epochs are not bound by PNG decoding.  Normalisation (documented constants):
-RGB / 255; thermal (counts - LWIR_OFFSET) / LWIR_SCALE, about zero-mean, unit-spread for a
-14-bit microbolometer near room temperature (the masked background, 0 counts, becomes -3).
+input size, so epochs are not bound by PNG decoding.  Normalisation: RGB / 255; thermal
+(value - offset) / scale with (offset, scale) from the training frames (:func:`thermal_norm`,
+stored in the checkpoint): the target's median maps to 0 and the masked cold-space
+background (0) to -3, whatever the unit (counts, centikelvin, 8-bit AGC).  Checkpoints from
+before hold no norm and get LWIR_OFFSET, LWIR_SCALE, the fixed constants of 14-bit counts.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ log = logging.getLogger(__name__)
 
 LWIR_OFFSET = 6000.0
 LWIR_SCALE = 2000.0
+BACKGROUND_SIGMAS = 3.0  # where the cold-space background lands below the target's median
 
 
 @dataclass
@@ -125,14 +128,33 @@ def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:
     return h.hexdigest()[:16]
 
 
-def to_tensor(rgb: np.ndarray, lwir: np.ndarray, modality: str) -> torch.Tensor:
-    """(..., H, W, 3) uint8 and (..., H, W) uint16 -> (..., C, H, W) float32 network input."""
+def thermal_norm(seqs: list[Sequence], max_frames: int = 200) -> tuple[float, float]:
+    """(offset, scale) of the thermal input from training sequences: offset the median of
+    the target's pixels (non-zero: the mask sets the background to 0), scale such that the
+    background lands BACKGROUND_SIGMAS below it.  At most ``max_frames`` frames, evenly
+    spread, are read."""
+    frames = [s.lwir[i] for s in seqs for i in np.flatnonzero(s.has_image)]
+    if not frames:
+        return LWIR_OFFSET, LWIR_SCALE
+    pick = np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)
+    values = np.concatenate([frames[i][frames[i] > 0] for i in pick])
+    if values.size == 0:
+        return LWIR_OFFSET, LWIR_SCALE
+    offset = float(np.median(values))
+    return offset, max(offset, 1.0) / BACKGROUND_SIGMAS
+
+
+def to_tensor(rgb: np.ndarray, lwir: np.ndarray, modality: str,
+              lwir_norm: tuple[float, float] = (LWIR_OFFSET, LWIR_SCALE)) -> torch.Tensor:
+    """(..., H, W, 3) uint8 and (..., H, W) uint16 -> (..., C, H, W) float32 network input;
+    lwir_norm: the thermal (offset, scale)."""
     parts = []
     if modality in ("rgbt", "rgb"):
         parts.append(torch.from_numpy(np.ascontiguousarray(rgb)).float().div(255.0)
                      .movedim(-1, -3))
     if modality in ("rgbt", "lwir"):
-        parts.append(((torch.from_numpy(lwir.astype(np.float32)) - LWIR_OFFSET) / LWIR_SCALE)
+        offset, scale = lwir_norm
+        parts.append(((torch.from_numpy(lwir.astype(np.float32)) - offset) / scale)
                      .unsqueeze(-3))
     return torch.cat(parts, dim=-3)
 

@@ -26,20 +26,26 @@ def stage1_loss(logits, labels, t_hat, t, w: UncertaintyWeights):
     return total, {"ce": float(ce.detach()), "pos_rel": float(lt.detach())}
 
 
-def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights):
+def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights, position_scale: float = 1.0):
     """L_S2 = L_r exp(-2 s_r) + L_t exp(-2 s_t) + 2 (s_r + s_t), L_r = ||r6_hat - r6||,
-    L_t = ||t_hat - t|| (m), means over frames."""
+    L_t = ||t_hat - t|| / position_scale (the training set's range scale, so the loss is the
+    same for a 1:4 mock-up at 3 m and a full-size target at 30 m), means over frames.
+    ``pos_m`` reports the error in metres."""
     lr = (r6_hat - r6).norm(dim=-1).mean()
-    lt = (t_hat - t).norm(dim=-1).mean()
+    lt_m = (t_hat - t).norm(dim=-1).mean()
+    lt = lt_m / position_scale
     s_r, s_t = w.s[0], w.s[1]
     total = lr * torch.exp(-2 * s_r) + lt * torch.exp(-2 * s_t) + 2 * (s_r + s_t)
-    return total, {"rot6": float(lr.detach()), "pos_m": float(lt.detach())}
+    return total, {"rot6": float(lr.detach()), "pos_m": float(lt_m.detach())}
 
 
-MIN_DEPTH_M = 0.1  # a predicted keypoint nearer than this is projected as if at 10 cm
+# A predicted keypoint nearer than this fraction of the training set's range scale is
+# projected as if there (0.1 m at the demo's 2.7 m).
+MIN_DEPTH_FRACTION = 0.037
 
 
-def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K_input, huber_px: float = 10.0):
+def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K_input, huber_px: float = 10.0,
+                min_depth: float = 0.1):
     """Keypoint reprojection error (pixels of the network input) between the true and the
     predicted pose, through the Huber function: the paper's plain distance for small
     errors, linear growth for the wild ones a poor start produces.
@@ -53,7 +59,7 @@ def stage3_loss(r6_hat, t_hat, r6, t, keypoints, K_input, huber_px: float = 10.0
     def project(r6_, t_):
         R = geo.sixd_to_matrix_torch(r6_)
         p = torch.einsum("...ij,nj->...ni", R, keypoints) + t_[..., None, :]
-        p = torch.cat([p[..., :2], p[..., 2:].clamp_min(MIN_DEPTH_M)], dim=-1)
+        p = torch.cat([p[..., :2], p[..., 2:].clamp_min(min_depth)], dim=-1)
         return geo.project_points_torch(p, K_input)
 
     err = (project(r6_hat, t_hat) - project(r6, t)).norm(dim=-1)

@@ -196,13 +196,17 @@ class ChiNet(nn.Module):
         if self.rnn is not None:
             self.heads["rnn_t"] = nn.Linear(cfg.hidden, 3)
             self.heads["rnn_r6"] = nn.Linear(cfg.hidden, 6)
+        # Positions are learned in units of the training set's range scale (set by the
+        # trainer, kept in the state dict) and returned in metres: a head that starts near
+        # 1 reaches a 50 m target as easily as a 3 m one.
+        self.register_buffer("position_scale_m", torch.tensor(1.0))
         with torch.no_grad():
-            # Start from the identity rotation and a target 2 m ahead, not from zero.
+            # Start from the identity rotation and a target one range scale ahead.
             for name, head in self.heads.items():
                 if name.endswith("_r6"):
                     head.bias.copy_(torch.tensor([1.0, 0, 0, 0, 1.0, 0]))
                 elif name.endswith("_t"):
-                    head.bias.copy_(torch.tensor([0.0, 0.0, 2.0]))
+                    head.bias.copy_(torch.tensor([0.0, 0.0, 1.0]))
 
     @property
     def default_head(self) -> str:
@@ -217,11 +221,13 @@ class ChiNet(nn.Module):
                 features=None):
         head = head or self.default_head
         f = self.features(images) if features is None else features
+        s = self.position_scale_m
         if head == "cls":
-            return {"t": self.heads["cls_t"](f), "logits": self.heads["cls_logits"](f),
+            return {"t": self.heads["cls_t"](f) * s, "logits": self.heads["cls_logits"](f),
                     "state": None}
         if head == "cnn":
-            return {"t": self.heads["cnn_t"](f), "r6": self.heads["cnn_r6"](f), "state": None}
+            return {"t": self.heads["cnn_t"](f) * s, "r6": self.heads["cnn_r6"](f),
+                    "state": None}
         f, state, kept = self.rnn(f, state, keep_state_at)
-        return {"t": self.heads["rnn_t"](f), "r6": self.heads["rnn_r6"](f), "state": state,
-                "kept": kept}
+        return {"t": self.heads["rnn_t"](f) * s, "r6": self.heads["rnn_r6"](f),
+                "state": state, "kept": kept}

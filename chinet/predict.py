@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from chinet.checkpoint import build_model, load_checkpoint
+from chinet.checkpoint import build_model, load_checkpoint, lwir_norm
 from chinet.data import to_tensor
 from chinet.model import ChiNet
 from labkit.core import geometry as geo
@@ -47,6 +47,7 @@ class Predictor:
         self.model = build_model(self.ckpt).eval()
         self.size = tuple(self.ckpt["input_size"])
         self.modality = self.ckpt["modality"]
+        self.lwir_norm = lwir_norm(self.ckpt)
         self.state = None
 
     def reset(self) -> None:
@@ -58,7 +59,7 @@ class Predictor:
         if rgb.shape[1::-1] != self.size:
             rgb = cv2.resize(rgb, self.size, interpolation=cv2.INTER_AREA)
             lwir = cv2.resize(lwir, self.size, interpolation=cv2.INTER_AREA)
-        return to_tensor(rgb, lwir, self.modality)
+        return to_tensor(rgb, lwir, self.modality, self.lwir_norm)
 
     @torch.no_grad()
     def step(self, rgb: np.ndarray, lwir: np.ndarray) -> np.ndarray:

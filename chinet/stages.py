@@ -42,7 +42,8 @@ class StageSteps:
         s = self.seqs[si]
         T, rgb, lwir = s.T_ct[i], s.rgb[i], s.lwir[i]
         if aug:
-            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng, scale)
+            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng, scale,
+                                   self.lwir_norm[1])
         return rgb, lwir, T
 
     def _frame_batch(self, items, rng, aug: bool, scales=None):
@@ -50,7 +51,7 @@ class StageSteps:
         scales = [None] * len(items) if scales is None else scales
         rgb, lwir, T = zip(*(self._sample(si, i, rng, aug, z) for (si, i), z in
                              zip(items, scales, strict=True)), strict=True)
-        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality)[:, None]
+        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality, self.lwir_norm)[:, None]
         return x.to(self.device, non_blocking=True), np.stack(T)
 
     def _labels(self, T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
@@ -209,7 +210,8 @@ class StageSteps:
         t, r6 = self._labels(T[:, None])
         with self._autocast():
             out = self.forward(x, head="cnn")
-        return L.stage2_loss(out["r6"].float(), r6, out["t"].float(), t, self.weights["s2"])
+        return L.stage2_loss(out["r6"].float(), r6, out["t"].float(), t, self.weights["s2"],
+                             self.position_scale)
 
     def _chunk(self, rng, length: int):
         """A random chunk: (sequence index, start) whose frames are all valid, within the
@@ -281,9 +283,11 @@ class StageSteps:
             t, r6 = self._labels(T.reshape(len(chunks), win, 4, 4))
         r6_hat, t_hat = out["r6"].float(), out["t"].float()
         if stage == "s2_rnn":
-            loss, parts = L.stage2_loss(r6_hat, r6, t_hat, t, self.weights["s2"])
+            loss, parts = L.stage2_loss(r6_hat, r6, t_hat, t, self.weights["s2"],
+                                        self.position_scale)
         else:
-            loss, parts = L.stage3_loss(r6_hat, t_hat, r6, t, self.keypoints, self.K_in)
+            loss, parts = L.stage3_loss(r6_hat, t_hat, r6, t, self.keypoints, self.K_in,
+                                        min_depth=L.MIN_DEPTH_FRACTION * self.position_scale)
         kept = out.get("kept")
         state = None if kept is None else [(h.detach().float(), cc.detach().float())
                                            for h, cc in kept]

@@ -22,7 +22,17 @@ import yaml
 from chinet import ChiNetError
 from chinet import losses as L
 from chinet.checkpoint import load_checkpoint, resolve_device, save_checkpoint
-from chinet.data import Sequence, calibration, fingerprint, input_camera, load_sequence, to_tensor
+from chinet.data import (
+    LWIR_OFFSET,
+    LWIR_SCALE,
+    Sequence,
+    calibration,
+    fingerprint,
+    input_camera,
+    load_sequence,
+    thermal_norm,
+    to_tensor,
+)
 from chinet.model import ChiNet, NetConfig
 from chinet.predict import outputs_to_poses, predict_frames
 from chinet.runlog import RunLog
@@ -75,8 +85,14 @@ class Trainer(StageSteps):
         net = {**cfg["net"], "modality": modality, "arch": arch,
                "n_classes": int(len(self.classes))}
         self.net = net
+        # The training set's own scales: its median range (positions are learned in that
+        # unit) and its thermal level (the input's offset and scale).
+        self.position_scale = float(np.median(np.linalg.norm(all_T[:, :3, 3], axis=1)))
+        self.lwir_norm = thermal_norm(self.seqs) if modality != "rgb" else (
+            LWIR_OFFSET, LWIR_SCALE)
         torch.manual_seed(cfg.get("seed", 0))
         self.model = ChiNet(NetConfig(**net)).to(self.device)
+        self.model.position_scale_m.fill_(self.position_scale)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
         self.weights = {"s1": L.UncertaintyWeights(2).to(self.device),
@@ -116,8 +132,8 @@ class Trainer(StageSteps):
                 o = m(features=cache[si][0][0, idx][None])
                 T_hat = outputs_to_poses(o["t"][0], o["r6"][0])
             else:
-                T_hat = predict_frames(m, to_tensor(s.rgb[idx], s.lwir[idx], self.modality),
-                                       head=head)
+                T_hat = predict_frames(m, to_tensor(s.rgb[idx], s.lwir[idx], self.modality,
+                                                    self.lwir_norm), head=head)
             ok = s.valid[idx]
             T_gt = s.T_ct[idx][ok]
             dt.append(np.linalg.norm(T_hat[ok, :3, 3] - T_gt[:, :3, 3], axis=1))
@@ -152,7 +168,8 @@ class Trainer(StageSteps):
             for epoch in range(e0, epochs):
                 metrics = self._train_epoch(stage, epoch, opt, sched)
                 history.append(metrics)
-                improved, best, bad = self._early_stopping_score(stage, metrics, best, bad)
+                improved, best, bad = self._early_stopping_score(stage, metrics, best, bad,
+                                                                 self.position_scale)
                 if self.rank == 0:
                     state = self._state(stage, epoch, opt, sched, best, bad)
                     save_checkpoint(self.ckpt_path, state)
@@ -220,13 +237,14 @@ class Trainer(StageSteps):
         return metrics
 
     @staticmethod
-    def _early_stopping_score(stage: str, metrics: dict, best: float, bad: int
-                              ) -> tuple[bool, float, int]:
-        """Stage 3 stops early on the held-out score (m + rad, the ESA-style sum): returns
-        (improved, best, epochs without improvement)."""
+    def _early_stopping_score(stage: str, metrics: dict, best: float, bad: int,
+                              position_scale: float = 1.0) -> tuple[bool, float, int]:
+        """Stage 3 stops early on the held-out score (position error in range scales +
+        attitude error in rad, the ESA-style sum): returns (improved, best, epochs without
+        improvement)."""
         if stage != "s3" or "val_pos_m" not in metrics:
             return False, best, bad
-        score = float(metrics["val_pos_m"] + np.radians(metrics["val_att_deg"]))
+        score = float(metrics["val_pos_m"] / position_scale + np.radians(metrics["val_att_deg"]))
         if score < best - 1e-6:
             return True, score, 0
         return False, best, bad + 1
@@ -241,4 +259,5 @@ class Trainer(StageSteps):
             "config": self.cfg, "net": self.net, "fingerprint": self.fingerprint,
             "classes": self.classes.tolist(), "best": best, "bad": bad,
             "input_size": list(self.size), "modality": self.modality,
-            "K_input": self.K_in.tolist()}
+            "K_input": self.K_in.tolist(), "lwir_norm": list(self.lwir_norm),
+            "position_scale_m": self.position_scale}

@@ -390,3 +390,58 @@ def test_the_paper_config_trains_one_short_epoch_of_each_stage_on_cpu(trainable,
     seq = load_sequence(trainable, "03", tuple(p.size))
     T = p.predict_sequence(seq.rgb[:4], seq.lwir[:4])
     assert T.shape == (4, 4, 4) and np.isfinite(T).all()
+
+
+def _scaled_copy(src, dst, factor):
+    """The dataset with every length times ``factor`` (poses, the CAD's keypoints): the
+    images are the same, since a camera cannot tell a 1:4 mock-up at 3 m from a full-size
+    target at 12 m."""
+    import json
+
+    from labkit.core.dataset import PoseTrack, read_poses, write_poses
+
+    shutil.copytree(src, dst)
+    for s in ("00", "01", "02", "03"):
+        for f in ("poses.csv", "poses_lwir.csv"):
+            tr = read_poses(dst / s / f)
+            T = tr.T_ct.copy()
+            T[:, :3, 3] *= factor
+            write_poses(dst / s / f, PoseTrack(tr.frame, tr.t, T, tr.valid))
+    kp = json.loads((dst / "cad" / "keypoints.json").read_text())
+    kp["points"] = {k: [v * factor for v in p] for k, p in kp["points"].items()}
+    (dst / "cad" / "keypoints.json").write_text(json.dumps(kp))
+    return dst
+
+
+def _fit(ds, out):
+    from chinet.data import load_sequence
+    from eval.metrics import frame_errors
+    from labkit.core.dataset import read_poses
+
+    Trainer(ds, ["00"], load_config("tiny"), out, progress=False).run(
+        stage_list("1,2,3", "drcnn"))
+    p = Predictor(out / "model.pt")
+    seq = load_sequence(ds, "03", tuple(p.size))
+    T = p.predict_sequence(seq.rgb, seq.lwir)
+    gt = read_poses(ds / "03" / "poses.csv")
+    ok = gt.valid & seq.has_image
+    err = frame_errors(T[ok], gt.T_ct[ok])
+    return float(err["dtr"].mean()), float(err["dq"].mean()), float(err["dt"].mean())
+
+
+def test_any_scale_trains_to_the_same_range_normalised_errors(trainable, tmp_path):
+    """Positions are learned in units of the training set's median range, and every loss,
+    clamp and stopping rule is range-normalised: the mini capture (targets at 1-4 m) with
+    every length x8 and x64 (up to 250 m; the original is then the x1/64 of the last)
+    trains the tiny config to exactly the original's range-normalised errors.  Powers of
+    two, so that no float rounds differently: poses.csv keeps 9 decimals, which x8 keeps
+    exact and x1/8 would not, and a rounding difference grows through training into a
+    seed-sized spread.  (Before, the position head started 2 m ahead and Stage 2 weighed
+    metres, whatever the scale.)"""
+    base = _fit(trainable, tmp_path / "x1")
+    for factor in (8.0, 64.0):
+        ds = _scaled_copy(trainable, tmp_path / f"x{factor:g}" / trainable.name, factor)
+        dtr, dq, dt = _fit(ds, tmp_path / f"run{factor:g}")
+        assert dtr == pytest.approx(base[0], rel=1e-5), factor
+        assert dq == pytest.approx(base[1], rel=1e-5), factor
+        assert dt == pytest.approx(base[2] * factor, rel=1e-5), factor
