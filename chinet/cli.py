@@ -95,13 +95,29 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+# A run whose range-normalised error on its own training frames stays above this has not
+# fitted them (the 50 m case of issue 20 predicted about 25 m on its training sequence).
+UNDERFIT_DTR = 0.10
+
+
 def _summary_line(result: dict) -> str:
     last = result["history"][-1] if result["history"] else {}
     held_out = [f"position {last['val_pos_m']:.3f} m"] if "val_pos_m" in last else []
     if "val_att_deg" in last:  # Stage 1 trains no attitude head
         held_out.append(f"attitude {last['val_att_deg']:.2f} deg")
-    return f"wrote {result['model']}" + (f" (held-out: {', '.join(held_out)})" if held_out
+    line = f"wrote {result['model']}" + (f" (held-out: {', '.join(held_out)})" if held_out
                                          else "")
+    fits = result.get("fit") or {}
+    if fits:
+        stage, fit = list(fits.items())[-1]
+        line += f"; training frames after {stage}: dt_r {100 * fit['train_dtr']:.1f} %"
+        if "train_att_deg" in fit:
+            line += f", dq {fit['train_att_deg']:.2f} deg"
+        if fit["train_dtr"] > UNDERFIT_DTR:
+            line += (f"\nwarning: the run does not fit its own training frames (dt_r above "
+                     f"{100 * UNDERFIT_DTR:.0f} %): train longer, or check the labels and "
+                     "the config")
+    return line
 
 
 def train_main(argv: Sequence[str] | None = None) -> int:

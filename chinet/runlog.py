@@ -9,7 +9,7 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 METRIC_KEYS = ["stage", "epoch", "lr", "loss", "ce", "pos_rel", "rot6", "pos_m", "reproj_px",
-               "val_pos_m", "val_att_deg", "s_weights", "seconds"]
+               "val_pos_m", "val_att_deg", "s_weights", "seconds", "train_dtr", "train_att_deg"]
 
 
 class RunLog:
@@ -33,6 +33,25 @@ class RunLog:
                 w.writeheader()
             w.writerow(metrics)
         log.info("%s", {k: metrics.get(k) for k in keys if k in metrics})
+
+    def annotate_last(self, stage: str, values: dict) -> None:
+        """Fill ``values`` into the last row of ``stage`` (the stage's fit to its training
+        frames, known once it ends); columns the file lacks are left out."""
+        if not self.path.is_file():
+            return
+        with self.path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+            keys = list(rows[0]) if rows else METRIC_KEYS
+        last = max((i for i, r in enumerate(rows) if r["stage"] == stage), default=None)
+        if last is None:
+            return
+        rows[last].update({k: v for k, v in values.items() if k in keys})
+        from labkit.core.fileio import atomic_path
+
+        with atomic_path(self.path) as tmp, tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, keys)
+            w.writeheader()
+            w.writerows(rows)
 
     def plot(self, stage: str) -> None:
         import matplotlib

@@ -111,23 +111,45 @@ class Trainer(StageSteps):
         if self.rank == 0:  # the config as run, after --set (what a reader needs to repeat it)
             write_text(self.out / "config.yaml", yaml.safe_dump(cfg, sort_keys=False))
         self._cache: list[tuple[torch.Tensor, np.ndarray]] | None = None
+        self.fits: dict[str, dict] = {}
 
     @torch.no_grad()
     def validate(self, stage: str) -> dict:
         """Mean position error (m) and attitude error (deg) on the held-out tails, through
         the heads the stage trains (Stage 1: position only), each tail run statefully from
         its first frame."""
+        dt, dq, _ = self._errors(stage, held_out=True)
+        if not dt:
+            return {}
+        out = {"val_pos_m": float(np.concatenate(dt).mean())}
+        if stage != "s1":
+            out["val_att_deg"] = float(np.concatenate(dq).mean())
+        return out
+
+    @torch.no_grad()
+    def fit(self, stage: str) -> dict:
+        """How well the stage fits its own training frames: mean range-normalised position
+        error and attitude error (deg) over the training part of every sequence."""
+        dt, dq, rng = self._errors(stage, held_out=False)
+        out = {"train_dtr": float((np.concatenate(dt) / np.concatenate(rng)).mean())}
+        if stage != "s1":
+            out["train_att_deg"] = float(np.concatenate(dq).mean())
+        return out
+
+    def _errors(self, stage: str, held_out: bool):
+        """Per sequence: position errors (m), attitude errors (deg) and ranges (m) on the
+        held-out tails or the training heads, run statefully from their first frame."""
         m = self.model
         m.eval()
         head = {"s1": "cls", "s2_cnn": "cnn"}.get(stage, m.default_head)
         cache = self._feature_cache() if self._cnn_frozen(stage) else None
-        dt, dq = [], []
+        dt, dq, rng = [], [], []
         for si, s in enumerate(self.seqs):
-            a = self.split[s.name]
-            if a >= len(s):
+            a, b = (self.split[s.name], len(s)) if held_out else (0, self.split[s.name])
+            if a >= b:
                 continue
             # Frames without an image are not fed (they would reset what the LSTM holds).
-            idx = a + np.flatnonzero(s.has_image[a:])
+            idx = a + np.flatnonzero(s.has_image[a:b])
             if cache is not None:
                 o = m(features=cache[si][0][0, idx][None])
                 T_hat = outputs_to_poses(o["t"][0], o["r6"][0])
@@ -137,14 +159,10 @@ class Trainer(StageSteps):
             ok = s.valid[idx]
             T_gt = s.T_ct[idx][ok]
             dt.append(np.linalg.norm(T_hat[ok, :3, 3] - T_gt[:, :3, 3], axis=1))
+            rng.append(np.linalg.norm(T_gt[:, :3, 3], axis=1))
             R = np.swapaxes(T_hat[ok, :3, :3], 1, 2) @ T_gt[:, :3, :3]
             dq.append(np.degrees(geo.rotation_angle(R)))
-        if not dt:
-            return {}
-        out = {"val_pos_m": float(np.concatenate(dt).mean())}
-        if head != "cls":
-            out["val_att_deg"] = float(np.concatenate(dq).mean())
-        return out
+        return dt, dq, rng
 
     # -- driver ----------------------------------------------------------------------------
     def run(self, stages: list[str], resume: bool = False, stop_after: int | None = None
@@ -182,6 +200,9 @@ class Trainer(StageSteps):
                 if stop_after is not None and done >= stop_after:
                     return {"history": history, "model": None, "stopped": True}
             if self.rank == 0:
+                fit = self.fit(stage)
+                self.fits[stage] = fit
+                self.runlog.annotate_last(stage, fit)
                 self.runlog.plot(stage)
         if self.rank == 0:
             best_path = self.out / "best.pt"
@@ -189,7 +210,7 @@ class Trainer(StageSteps):
             save_checkpoint(self.out / "model.pt", torch.load(final, weights_only=True))
         if self.world > 1:
             dist.barrier()
-        return {"history": history, "model": str(self.out / "model.pt")}
+        return {"history": history, "model": str(self.out / "model.pt"), "fit": self.fits}
 
     # -- run helpers: resume, optimiser, one epoch, early stopping, checkpoint state -----------
     def _resume_point(self, stages: list[str]) -> tuple[int, dict | None]:

@@ -231,6 +231,15 @@ def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):
     assert r.returncode == 0, r.stderr
     run = tmp_path / "run"
     assert (run / "model.pt").is_file() and (run / "loss_s3.png").is_file()
+    # Each stage's fit to its own training frames: in metrics.csv (the stage's last row)
+    # and the summary line; the tiny config does not fit them, and says so.
+    import pandas as pd
+
+    m = pd.read_csv(run / "metrics.csv")
+    last = m.groupby("stage").tail(1).set_index("stage")
+    assert last.train_dtr.notna().all() and last.train_att_deg.drop("s1").notna().all()
+    assert "training frames after s3: dt_r" in r.stdout
+    assert "does not fit its own training frames" in r.stdout
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x80\x04garbage")
     with pytest.raises(ChiNetError, match="bad.pt"):
@@ -445,3 +454,14 @@ def test_any_scale_trains_to_the_same_range_normalised_errors(trainable, tmp_pat
         assert dtr == pytest.approx(base[0], rel=1e-5), factor
         assert dq == pytest.approx(base[1], rel=1e-5), factor
         assert dt == pytest.approx(base[2] * factor, rel=1e-5), factor
+
+
+def test_summary_line_warns_only_when_the_training_frames_are_not_fitted():
+    from chinet.cli import _summary_line
+
+    fitted = {"history": [], "model": "m.pt", "fit": {"s3": {"train_dtr": 0.02,
+                                                             "train_att_deg": 1.5}}}
+    assert "dt_r 2.0 %, dq 1.50 deg" in _summary_line(fitted)
+    assert "warning" not in _summary_line(fitted)
+    fitted["fit"]["s3"]["train_dtr"] = 0.5
+    assert "does not fit its own training frames" in _summary_line(fitted)
