@@ -30,7 +30,8 @@ def _epochs(required: bool = True) -> Key:
 _POS_INT, _RATE = Key("int", 1), Key("float", 0.0, 1.0)
 _LR, _SCALE = Key("float", 1e-12, 10.0), Key("float", 0.0, 1.0, required=False)
 SCHEMA: dict[str, dict[str, Key] | Key] = {
-    "input": {"width": Key("int", 8, 8192), "height": Key("int", 8, 8192)},
+    "input": {"width": Key("int", 8, 8192), "height": Key("int", 8, 8192),
+              "keep_aspect": Key("bool", required=False)},
     "net": {"width": Key("float", 0.01, 8.0), "hidden": _POS_INT, "lstm_layers": _POS_INT,
             "dropout": _RATE, "zoneout_h": _RATE, "zoneout_c": _RATE},
     "stage1": {"epochs": _epochs(), "samples": _POS_INT, "az_step": Key("float", 1.0, 180.0),

@@ -51,6 +51,26 @@ class Sequence:
         return len(self.t)
 
 
+ASPECT_TOLERANCE = 0.02
+
+
+def input_size(cfg: dict, camera: Camera) -> tuple[int, int]:
+    """The network's (width, height): the config's width, and its height unless that would
+    squash the visible camera's aspect ratio by more than 2 % (``input.keep_aspect``, on by
+    default), in which case the height follows the camera (a 640x640 camera with a 186x122
+    config is trained at 186x186, not squashed)."""
+    w, h = int(cfg["input"]["width"]), int(cfg["input"]["height"])
+    if not cfg["input"].get("keep_aspect", True):
+        return w, h
+    h_cam = max(8, round(w * camera.height / camera.width))
+    if abs(h_cam - h) > ASPECT_TOLERANCE * h:
+        log.warning("input %dx%d would squash the %dx%d camera; training at %dx%d (set "
+                    "input.keep_aspect=false to keep the config's size)", w, h, camera.width,
+                    camera.height, w, h_cam)
+        h = h_cam
+    return w, h
+
+
 def input_camera(camera: Camera, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(K at input size (3, 3), scale (2,)): native pixel u -> (u + 0.5) * s - 0.5."""
     s = np.array([size[0] / camera.width, size[1] / camera.height])

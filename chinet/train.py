@@ -29,6 +29,7 @@ from chinet.data import (
     calibration,
     fingerprint,
     input_camera,
+    input_size,
     load_sequence,
     thermal_norm,
     to_tensor,
@@ -52,8 +53,8 @@ class Trainer(StageSteps):
                  modality: str = "rgbt", arch: str = "drcnn", progress: bool = True):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
         self.modality, self.arch, self.progress = modality, arch, progress
-        self.size = (int(cfg["input"]["width"]), int(cfg["input"]["height"]))
         calib = calibration(self.dataset)
+        self.size = input_size(cfg, calib.rgb)
         self.K_in, _ = input_camera(calib.rgb, self.size)
         self.seqs: list[Sequence] = [load_sequence(self.dataset, s, self.size) for s in train]
         self.fingerprint = fingerprint(self.dataset, train, self.size)

@@ -382,7 +382,7 @@ def test_a_repeated_seed_is_refused(tmp_path):
 def test_the_paper_config_trains_one_short_epoch_of_each_stage_on_cpu(trainable, tmp_path):
     """The paper's network (Darknet-19 at full width, 2 x 1000 LSTM units) and stage
     settings, on a small input and a few samples, so the GPU config cannot rot unseen."""
-    cfg = load_config("paper", {"device": "cpu", "input.width": 64, "input.height": 48,
+    cfg = load_config("paper", {"device": "cpu", "input.width": 64, "input.height": 42,
                                 "stage1.epochs": 1, "stage1.samples": 16, "stage1.batch": 8,
                                 "stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1,
                                 "stage2.batch": 8, "stage2.chunk_lengths": [8, 16],
@@ -465,3 +465,21 @@ def test_summary_line_warns_only_when_the_training_frames_are_not_fitted():
     assert "warning" not in _summary_line(fitted)
     fitted["fit"]["s3"]["train_dtr"] = 0.5
     assert "does not fit its own training frames" in _summary_line(fitted)
+
+
+def test_input_size_keeps_the_camera_aspect_and_K_follows():
+    from chinet.data import input_camera, input_size
+    from labkit.core.camera import Camera
+
+    cfg = load_config("cpu")
+    square = Camera(640, 640, np.array([[800.0, 0, 319.5], [0, 800, 319.5], [0, 0, 1]]))
+    assert input_size(cfg, square) == (186, 186)
+    assert input_size({"input": {**cfg["input"], "keep_aspect": False}}, square) == (186, 122)
+    city = Camera(744, 490, np.array([[900.0, 0, 371.5], [0, 900, 244.5], [0, 0, 1]]))
+    assert input_size(cfg, city) == (186, 122)
+    # K at the input size projects a point where the full-size K does, scaled.
+    K, s = input_camera(square, (186, 186))
+    p = np.array([0.1, -0.2, 2.0])
+    full = square.K @ p / p[2]
+    small = K @ p / p[2]
+    np.testing.assert_allclose(small[:2], (full[:2] + 0.5) * s - 0.5)
