@@ -185,8 +185,15 @@ def _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options: IngestOptions):
         return None, None
     tc, w_cam = mc.angular_speed(t_cam, T_cam_board)
     tm, w_m = mc.angular_speed(t_m, T_M_board)
-    coarse, offs, corr = mc.coarse_time_offset(tc, w_cam, tm, w_m, options.max_offset, 0.002)
-    return coarse, (offs, corr)
+    # Clocks may count from different origins (epoch seconds against a take from 0): the
+    # search of +-max_offset is centred on the best lag over the whole overlap when that
+    # lies outside it, and on zero (as always) when it lies inside.
+    centre = mc.global_time_offset(tc, w_cam, tm, w_m)
+    if abs(centre) <= options.max_offset:
+        centre = 0.0
+    coarse, offs, corr = mc.coarse_time_offset(tc, w_cam, tm - centre, w_m,
+                                               options.max_offset, 0.002)
+    return coarse + centre, (offs + centre, corr)
 
 
 class _SyncTracks:

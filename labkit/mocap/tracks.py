@@ -111,6 +111,35 @@ def coarse_time_offset(t_a: np.ndarray, signal_a: np.ndarray, t_b: np.ndarray,
     return float(offsets[np.argmax(corr)]), offsets, corr
 
 
+def global_time_offset(t_a: np.ndarray, signal_a: np.ndarray, t_b: np.ndarray,
+                       signal_b: np.ndarray, step: float = 0.01, min_overlap: float = 0.5
+                       ) -> float:
+    """Offset d (signal_a(t) ~ signal_b(t + d)) over every lag at which the two recordings
+    overlap by at least ``min_overlap`` of the shorter one: FFT cross-correlation
+    (``scipy.signal.correlate``) of the standardised signals on uniform grids, normalised by
+    the number of overlapping samples.  For clocks with different origins (a camera's epoch
+    seconds, a take that starts at 0), where a search of a second around zero cannot
+    reach; :func:`coarse_time_offset` refines it."""
+    from scipy import signal
+
+    def grid(t, s):
+        g = np.arange(t.min(), t.max(), step)
+        v = np.interp(g, t, s)
+        return g, (v - v.mean()) / (v.std() + 1e-12)
+
+    ga, a = grid(t_a, signal_a)
+    gb, b = grid(t_b, signal_b)
+    if min(len(a), len(b)) < 10:
+        raise LabError("the camera and mocap recordings are too short to estimate the time "
+                       "offset (need several seconds of common motion)")
+    corr = signal.correlate(b, a, mode="full", method="fft")
+    count = signal.correlate(np.ones(len(b)), np.ones(len(a)), mode="full", method="fft")
+    lags = signal.correlation_lags(len(b), len(a), mode="full")
+    ok = count >= min_overlap * min(len(a), len(b))
+    score = np.where(ok, corr / np.maximum(count, 1), -np.inf)
+    return float(gb[0] - ga[0] + lags[int(np.argmax(score))] * step)
+
+
 def mean_transform(Ts: np.ndarray, reject_sigmas: float = 3.0, iterations: int = 3
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Robust average of (N, 4, 4) estimates of one transform: chordal mean rotation

@@ -136,3 +136,24 @@ def test_clock_drift_is_simulated_and_fitted(tmp_path):
     for seq in ("02", "03"):  # the moving rig: a clock error is a pose error
         assert (scores[True]["poses"][seq]["trans_err_mm_median"]
                 < scores[False]["poses"][seq]["trans_err_mm_median"])
+
+
+def test_camera_clock_from_another_origin_is_found_without_time_offset(mini_copy):
+    """A camera that stamps epoch-like seconds while the takes count from 0: the coarse
+    search over the whole overlap finds the offset that +-1 s around zero cannot."""
+    from labkit.core.dataset import read_frames, write_frames
+    from labkit.mocap.ingest import IngestOptions, ingest
+
+    _truth_intrinsics(mini_copy)
+    shift = 1234.5
+    for capture in ("calib", "00", "01", "02", "03"):
+        f = read_frames(mini_copy / capture / "frames.csv")
+        f["t_rgb"] += shift
+        f["t_lwir"] += shift
+        write_frames(mini_copy / capture / "frames.csv", f)
+    report = ingest(mini_copy, options=IngestOptions(), run=RunOptions(progress=False))
+    truth = read_calib(mini_copy / "truth" / "calib.yaml")
+    assert report["time_offset_s"] == pytest.approx(truth.time_offset - shift, abs=1e-3)
+    s = score(mini_copy)
+    for seq in ("00", "01", "02", "03"):
+        assert s["poses"][seq]["trans_err_mm_median"] < 5.0

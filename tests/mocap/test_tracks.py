@@ -63,3 +63,14 @@ def test_coarse_offset_and_robust_mean_and_marker_matching():
     measured = np.empty_like(model)
     measured[perm] = model @ geo.axis_angle_to_matrix(np.array([0.3, 0, 1])).T + 2
     np.testing.assert_array_equal(mc.match_markers(model, measured), perm)
+
+
+def test_global_offset_reaches_clocks_with_different_origins():
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 60, 0.02)
+    sig = np.convolve(rng.normal(size=len(t)), np.ones(25) / 25, mode="same")  # aperiodic
+    # The camera counts from 1.7e9 s (epoch), the mocap from 0: t_mocap = t_cam + d.
+    d = -1.7e9 + 12.345
+    t_cam = t[500:2500] - d
+    got = mc.global_time_offset(t_cam, sig[500:2500], t, sig, step=0.01)
+    assert got == pytest.approx(d, abs=0.02)
