@@ -14,6 +14,7 @@ from calib.pipeline import calibrate_dataset, calibrate_generic
 from calib.targets import parse_target, read_board_yaml
 from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib
+from labkit.core.errors import LabError
 from labkit.core.options import RunOptions
 from labkit.sim.score import score
 from tests.conftest import TEST_DATA, run_cli
@@ -230,8 +231,14 @@ def test_dataset_mode_against_truth(mini_copy):
     calib = read_calib(mini_copy / "calib.yaml")
     from calib.export import export
 
-    chain = yaml.safe_load(export(calib, "kalibr", mini_copy / "k")[0][0].read_text())
-    assert chain["cam0"]["intrinsics"][0] == pytest.approx(calib.rgb.K[0, 0])
+    # This thermal lens (k3 extrapolated where the board never went) has no 4-coefficient
+    # fit within 1 px of it everywhere: refused, unless the user allows more.
+    with pytest.raises(LabError, match="Kalibr cannot hold"):
+        export(calib, "kalibr", mini_copy / "k")
+    (path,), notes = export(calib, "kalibr", mini_copy / "k", max_px=10.0)
+    chain = yaml.safe_load(path.read_text())
+    assert any(n.startswith("lwir: refitted") for n in notes)
+    assert chain["cam0"]["intrinsics"][0] == pytest.approx(calib.rgb.K[0, 0], rel=0.01)
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
     info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[0][1].read_text())
     assert info["image_width"] == calib.lwir.width
