@@ -27,6 +27,34 @@ def mini(tmp_path_factory):
                       run=RunOptions(workers=2, progress=False)).dataset
 
 
+def with_truth_products(ds: Path) -> Path:
+    """Put the simulator's exact calibration and poses where calibrate and ingest write
+    theirs (calib.yaml, SS/poses.csv, SS/poses_lwir.csv)."""
+    import shutil
+
+    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
+    for s in ("00", "01", "02", "03"):
+        for f in ("poses.csv", "poses_lwir.csv"):
+            shutil.copy(ds / "truth" / s / f, ds / s / f)
+    return ds
+
+
+def masked_copy(mini: Path, dst: Path, seqs: list[str] | None = None) -> Path:
+    """A copy of the mini dataset with the truth products, aligned and masked (``seqs``:
+    only these sequences)."""
+    import shutil
+
+    from labkit.core.options import RunOptions
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
+
+    ds = with_truth_products(Path(shutil.copytree(mini, dst)))
+    run = RunOptions(seqs=seqs, workers=1, progress=False)
+    align_dataset(ds, run=run)
+    mask_dataset(ds, run=run)
+    return ds
+
+
 @pytest.fixture
 def mini_copy(mini, tmp_path):
     import shutil

@@ -119,11 +119,19 @@ def _json(path: Path) -> dict | None:
         raise LabError(f"{path}: not valid JSON (rerun the step that writes it)") from None
 
 
-def _calibration(page: _Page, ds: Path) -> None:
-    page.section("Calibration")
-    rep = _json(ds / "calib_report.json")
+def _step_section(page: _Page, title: str, report: Path, step: str) -> dict | None:
+    """Open a section from a step's JSON report; None (and the command that makes it on
+    the page) when the step has not run."""
+    page.section(title)
+    rep = _json(report)
     if rep is None:
-        page.lack("calib_report.json", f"`labkit calibrate --data {ds}`")
+        page.lack(report.name, f"`labkit {step} --data {report.parent}`")
+    return rep
+
+
+def _calibration(page: _Page, ds: Path) -> None:
+    rep = _step_section(page, "Calibration", ds / "calib_report.json", "calibrate")
+    if rep is None:
         return
     rows = []
     for cam in ("rgb", "lwir"):
@@ -145,10 +153,8 @@ def _calibration(page: _Page, ds: Path) -> None:
 
 
 def _sync(page: _Page, ds: Path) -> None:
-    page.section("Sync and hand-eye")
-    rep = _json(ds / "ingest_report.json")
+    rep = _step_section(page, "Sync and hand-eye", ds / "ingest_report.json", "ingest")
     if rep is None:
-        page.lack("ingest_report.json", f"`labkit ingest --data {ds}`")
         return
     diff = rep.get("cv2_hand_eye_difference") or {}
     page.table(["quantity", "value"], [

@@ -20,7 +20,6 @@ from chinet.stages import stage_list
 from chinet.train import Trainer
 from chinet.viewsphere import balanced_plan, viewing_directions, viewsphere_cells
 from labkit.core import geometry as geo
-from labkit.core.options import RunOptions
 
 TINY = NetConfig(width=0.125, hidden=16, n_classes=5)
 
@@ -150,18 +149,9 @@ def test_viewsphere_balanced_plan():
 @pytest.fixture(scope="module")
 def trainable(tmp_path_factory, mini):
     """A copy of the mini dataset with truth poses and the masking done on them."""
-    from labkit.imaging.align import align_dataset
-    from labkit.imaging.mask import mask_dataset
+    from tests.conftest import masked_copy
 
-    ds = tmp_path_factory.mktemp("chinet") / "CITY"
-    shutil.copytree(mini, ds)
-    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
-    for s in ("00", "01", "02", "03"):
-        for f in ("poses.csv", "poses_lwir.csv"):
-            shutil.copy(ds / "truth" / s / f, ds / s / f)
-    align_dataset(ds, run=RunOptions(workers=1, progress=False))
-    mask_dataset(ds, run=RunOptions(workers=1, progress=False))
-    return ds
+    return masked_copy(mini, tmp_path_factory.mktemp("chinet") / "CITY")
 
 
 def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):

@@ -18,20 +18,13 @@ from labkit.imaging.align import (
 )
 from labkit.imaging.mask import MaskOptions, mask_dataset
 from labkit.sim.score import score
-from tests.conftest import run_cli
+from tests.conftest import run_cli, with_truth_products
 
 QUIET = RunOptions(progress=False)
 
 
-def _with_truth_products(ds):
-    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
-    for s in ("00", "01", "02", "03"):
-        for f in ("poses.csv", "poses_lwir.csv"):
-            shutil.copy(ds / "truth" / s / f, ds / s / f)
-
-
 def test_align_and_mask_with_truth_poses(mini_copy):
-    _with_truth_products(mini_copy)
+    with_truth_products(mini_copy)
     rep = align_dataset(mini_copy, run=QUIET)
     assert all(r["mode"] == "depth" for r in rep.values())
     mask_dataset(mini_copy, run=QUIET)
@@ -75,7 +68,7 @@ def test_depth_mode_beats_plane_at_close_range(mini):
 def test_bad_input(mini_copy):
     r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit calibrate" in r.stderr  # no calib.yaml yet
-    _with_truth_products(mini_copy)
+    with_truth_products(mini_copy)
     r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "-q"])
     assert r.returncode == 2 and "labkit align" in r.stderr
     (mini_copy / "03" / "poses.csv").unlink()
@@ -119,7 +112,7 @@ def _offset_poses(ds, x, seqs):
 
 def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     seqs = ["00", "01"]  # 3.8 m and 1.1 m
-    _with_truth_products(mini_copy)
+    with_truth_products(mini_copy)
     align_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
     rep = mask_dataset(mini_copy, options=MaskOptions(refine=True),
                        run=RunOptions(seqs=seqs, progress=False))
