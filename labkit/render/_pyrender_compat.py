@@ -20,6 +20,11 @@
   light count instead (loop bounds are constants, absent light types compiled out): the same
   arithmetic and the same bytes, several times faster (docs/benchmarks.md).
 
+* Its renderers' ``__del__`` finalisers call ``delete()`` again from the garbage collector.
+  A Ctrl-C that arrives while one runs is printed as "Exception ignored in ... __del__ ...
+  KeyboardInterrupt" with a traceback, and is lost. :class:`labkit.render.Renderer`
+  deletes its renderer explicitly in ``close()``, so the finalisers are removed.
+
 The patches were written against pyrender 0.1.45; :func:`install` warns once on another
 version, and a patch whose target has changed shape is skipped rather than forced.
 """
@@ -57,6 +62,9 @@ def install():
                     "may differ", version, TESTED_VERSION)
     if hasattr(egl.EGLPlatform, "delete_context"):
         egl.EGLPlatform.delete_context = _egl_delete_context_keep_display
+    for cls in (gl_renderer.Renderer, pyrender.OffscreenRenderer):
+        if "__del__" in vars(cls):
+            del cls.__del__
     storage = getattr(gl_renderer, "glRenderbufferStorageMultisample", None)
     if storage is not None:
         gl_renderer.glRenderbufferStorageMultisample = functools.partial(_single_sample_storage,

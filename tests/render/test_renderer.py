@@ -117,3 +117,15 @@ def test_worker_processes_share_one_shader_folder(tmp_path, monkeypatch):
     folder = Path(folders.pop())
     assert [p.name for p in tmp_path.iterdir()] == [folder.name]
     assert "#if" in (folder / "mesh.frag").read_text()
+
+
+def test_pyrender_finalisers_are_removed_so_ctrl_c_is_never_swallowed():
+    """A SIGINT inside a finaliser run by the garbage collector is printed as a traceback
+    and lost; the Renderer deletes explicitly instead."""
+    from labkit.render._pyrender_compat import install
+
+    pyrender = install()
+    from pyrender import renderer as gl_renderer
+
+    assert not hasattr(pyrender.OffscreenRenderer, "__del__")
+    assert not hasattr(gl_renderer.Renderer, "__del__")
