@@ -125,7 +125,7 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _export(argv: Sequence[str] | None) -> int:
-    from chinet.checkpoint import build_model, load_checkpoint
+    from chinet.checkpoint import build_model, load_checkpoint, lwir_norm
     from chinet.export import TOLERANCE, export_model
 
     ap = argparse.ArgumentParser(
@@ -140,9 +140,10 @@ def _export(argv: Sequence[str] | None) -> int:
     out = args.out or args.checkpoint.with_suffix(".ts" if args.format == "torchscript"
                                                   else ".onnx")
     diff = export_model(build_model(ckpt), tuple(ckpt["input_size"]), out, args.format)
+    offset, scale = lwir_norm(ckpt)
     print(f"wrote {out} ({args.format}; max abs difference to PyTorch {diff:.1e} <= "
           f"{TOLERANCE:g}; input {ckpt['modality']} {ckpt['input_size'][0]}x"
-          f"{ckpt['input_size'][1]})")
+          f"{ckpt['input_size'][1]}, RGB / 255, thermal (value - {offset:g}) / {scale:g})")
     return 0
 
 

@@ -6,8 +6,9 @@ The exported graph is one streaming step, the form a navigation filter calls onc
   (t (B, 3) metres, r6 (B, 6), h', c')``; zeros for h and c at a sequence start.
 * cnn: ``image (B, C, H, W) -> (t (B, 3), r6 (B, 6))``.
 
-Images are the network's normalised input (``chinet.data.to_tensor``) at the training input
-size; r6 is the 6D rotation (first two columns of R_ct), Gram-Schmidt left to the caller.
+Images are the network's normalised input (``chinet.data.to_tensor`` with the checkpoint's
+``lwir_norm``, which ``chinet-export`` prints) at the training input size; r6 is the 6D
+rotation (first two columns of R_ct), Gram-Schmidt left to the caller.
 """
 
 from __future__ import annotations
