@@ -98,7 +98,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                            supersample=args.supersample,
                            calib_supersample=args.calib_supersample,
                            eclipse_from=args.eclipse_from, clock_drift_ppm=args.clock_drift,
-                           board=args.board, overwrite=args.overwrite)
+                           board=args.board, lab_realism=args.lab_realism,
+                           lwir_agc=args.lwir_agc, overwrite=args.overwrite)
     print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
@@ -156,6 +157,14 @@ def cmd_ingest(args: argparse.Namespace) -> int:
                             fit_drift=args.fit_drift, export_tum=args.export == "tum",
                             rig_body=args.rig_body, target_body=args.target_body)
     print(ingest(args.data, options=options, run=_run(args)).summary())
+    return 0
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from labkit.imaging.register import RegisterOptions, register_body_cad
+
+    options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale)
+    print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
 
@@ -340,6 +349,13 @@ def _add_synth(sub) -> None:
     s.add_argument("--board", choices=["chessboard", "acircles"], default="chessboard",
                    help="calibration target: 9x6 chessboard (default) or OpenCV's 4x11 "
                    "asymmetric circle grid")
+    s.add_argument("--lab-realism", choices=["ideal", "typical", "poor"], default="typical",
+                   help="what the lab cannot know exactly (default typical): marker "
+                   "coordinates off by 1.5 mm (poor 4 mm), a mock-up 0.2 %% off its CAD's "
+                   "scale with parts 1 mm off, Motive glitches and ghost markers, thermal "
+                   "NUC drift; ideal: the files are exact. truth/lab.json has the draws")
+    s.add_argument("--lwir-agc", action="store_true",
+                   help="8-bit thermal images after a per-frame automatic gain control")
     s.add_argument("--overwrite", action="store_true",
                    help="replace a dataset folder that holds more than a previous synth's "
                    "output (its calibration, poses, masks are deleted)")
@@ -491,6 +507,21 @@ def _add_align(sub) -> None:
     al.set_defaults(func=cmd_align)
 
 
+def _add_register(sub) -> None:
+    rg = sub.add_parser("register", help="register the mock-up's T_body_cad from the images",
+                        description="After labkit ingest: render the CAD at the ingested poses "
+                        "of frames of every sequence in both cameras, match its outline to the "
+                        "image edges, and solve the one T_body_cad (and the mock-up's scale "
+                        "against the CAD) that fits them all; rewrites calib.yaml, SS/poses.csv, "
+                        "SS/poses_lwir.csv and SS/poses_sigma.csv, writes register_report.json.")
+    _dataset_args(rg, seq=False, cad=True)
+    rg.add_argument("--frames", type=int, default=24,
+                    help="frames per sequence (evenly spaced; default 24)")
+    rg.add_argument("--no-scale", action="store_true",
+                    help="do not fit the mock-up's scale against the CAD")
+    rg.set_defaults(func=cmd_register)
+
+
 def _add_mask(sub) -> None:
     mk = sub.add_parser("mask", help="mask the laboratory background (render the CAD)",
                         description="Render the CAD at SS/poses.csv into the visible camera: "
@@ -567,6 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_mocap(sub)
     _add_import(sub)
     _add_validate(sub)
+    _add_register(sub)
     _add_align(sub)
     _add_mask(sub)
     _add_export(sub)

@@ -15,6 +15,9 @@ Frames and units
     * 6D rotation representation (Zhou et al., CVPR 2019): the first two COLUMNS of R,
       stacked as (R[:, 0], R[:, 1]) -> (6,).  Back to R by Gram-Schmidt.
     * Lens distortion: OpenCV's model, coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
+    * Small pose perturbations (uncertainty): a twist xi = (omega, v), rotation first, rad
+      and m; ``T Exp(xi)`` perturbs T in its own (right-hand) frame, ``Exp(xi) T`` in the
+      left-hand one, and ``adjoint(A)`` moves a twist across: A Exp(xi) = Exp(Ad_A xi) A.
 
 All numpy functions broadcast over leading dimensions.  The ``*_torch`` twins exist only where
 training needs gradients; they import torch lazily so the lab tools do not pay for it.
@@ -26,6 +29,8 @@ import numpy as np
 
 __all__ = [
     "quat_to_matrix",
+    "skew",
+    "adjoint",
     "matrix_to_quat",
     "quat_canonical",
     "quat_normalize",
@@ -235,6 +240,27 @@ def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T[..., :3, 3] = t
     T[..., 3, 3] = 1.0
     return T
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrix: skew(a) @ b = a x b."""
+    v = np.asarray(v, np.float64)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return S
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) -> (..., 6, 6) adjoint for twists (omega, v): T Exp(xi) T^-1 =
+    Exp(adjoint(T) xi)."""
+    T = np.asarray(T, np.float64)
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    A = np.zeros(T.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., 3:, 3:] = R
+    A[..., 3:, :3] = skew(t) @ R
+    return A
 
 
 def invert_transform(T: np.ndarray) -> np.ndarray:

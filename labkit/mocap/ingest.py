@@ -18,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 from scipy.optimize import least_squares
 
 from labkit.core import geometry as geo
@@ -35,6 +36,7 @@ from labkit.core.fileio import atomic_path, dataset_lock, write_json
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.trajectory import write_tum
 from labkit.mocap import tracks as mc
+from labkit.mocap import uncertainty as unc
 from labkit.mocap.motive import MotiveTake, RigidBodyTrack, read_motive_csv
 
 log = logging.getLogger(__name__)
@@ -79,7 +81,15 @@ class SyncResult:
     views: int = 0
     time_drift: float = 0.0
     time_drift_std: float = float("nan")
+    T_bb_board: np.ndarray = field(default_factory=lambda: np.eye(4))
+    covariance: np.ndarray = field(default_factory=lambda: np.zeros((12, 12)))
     extras: dict = field(default_factory=dict)
+
+    def std_mm_deg(self, block: slice) -> tuple[float, float]:
+        """(translation mm, rotation deg): the largest 1-sigma of one transform's unknowns
+        (``HAND_EYE`` for T_rig_cam, ``BOARD`` for T_bb_board)."""
+        sd = np.sqrt(np.clip(np.diag(self.covariance)[block], 0, None))
+        return float(1000 * sd[3:].max()), float(np.degrees(sd[:3].max()))
 
 
 def _marker_array(body: RigidBodyTrack) -> np.ndarray:
@@ -89,12 +99,34 @@ def _marker_array(body: RigidBodyTrack) -> np.ndarray:
     return np.stack([body.markers[k] for k in body.markers], axis=1)  # (N, K, 3)
 
 
+def tracked_body(take: MotiveTake, name: str) -> RigidBodyTrack:
+    """The take's rigid body ``name`` with the samples its solve glitched on made invalid
+    (:func:`tracks.solver_glitches`, from its labelled markers ``name:marker``; a take
+    exported without labelled markers is used as it is)."""
+    body = take.rigid_body(name)
+    labelled = [take.markers.get(f"{body.name}:{m}") for m in body.markers]
+    if not body.markers or any(m is None for m in labelled):
+        return body
+    bad = mc.solver_glitches(_marker_array(body), np.stack(labelled, axis=1))
+    if not bad.any():
+        return body
+    log.info("%s: %s: %d samples where the solve does not fit its own markers (a ghost or "
+             "a swapped label) are treated as gaps", take.path, name, bad.sum())
+    pos, quat = body.position.copy(), body.quat.copy()
+    pos[bad], quat[bad] = np.nan, np.nan
+    return RigidBodyTrack(body.name, pos, quat, body.markers)
+
+
 def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
                   stride: int = 10, mocap: str | Path = "mocap.csv") -> tuple[np.ndarray, float]:
     """T_body_model (4, 4): from a rigid body's exported marker positions and the same
     markers' coordinates in a model frame (board.yaml, cad/markers.json), robustly averaged
     over frames.  Returns it and the fit RMS (m).  Units that disagree show up as a large
     RMS and are refused; ``what`` and ``mocap`` name the two files in the message."""
+    if len(model_markers) < 3:
+        raise LabError(f"{what}: {len(model_markers)} marker(s); tying rigid body "
+                       f"{body.name!r} to the model needs at least 3 markers that are not "
+                       "in a line: list them all with their coordinates")
     pts = _marker_array(body)
     T_M_body = body.T_world_body
     ok = np.flatnonzero(mc.valid_rows(T_M_body) & np.isfinite(pts).all((1, 2)))
@@ -148,34 +180,74 @@ def _board_views(dataset: Path, calib, target, frames, run: RunOptions):
     return rows, views, T_cam_board
 
 
+# Unknowns of the joint solve: T_rig_cam, then the correction of T_bb_board, then the clock.
+HAND_EYE, BOARD, CLOCK = slice(0, 6), slice(6, 12), 12
+# A board rigid body the calibration capture pins down less well than this is refused: the
+# poses of every sequence would inherit the ambiguity through T_rig_cam.
+MAX_BOARD_STD_MM, MAX_BOARD_STD_DEG = 3.0, 0.3
+
+
 def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
-               t_m: np.ndarray, T_M_rig: np.ndarray, T_M_board: np.ndarray,
-               options: IngestOptions) -> SyncResult:
-    """Time offset and T_rig_cam from board views (t_cam (V,), camera-frame board poses,
-    detections) against mocap tracks on the mocap clock (t_m): a coarse offset from the
-    board's angular speed, a first hand-eye from the views' robust mean, then one joint
-    least-squares solve of the board corners' reprojection."""
-    coarse, curve = _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options)
+               t_m: np.ndarray, T_M_rig: np.ndarray, T_M_bb: np.ndarray,
+               T_bb_board: np.ndarray, options: IngestOptions) -> SyncResult:
+    """Time offset, T_rig_cam and T_bb_board from board views (t_cam (V,), camera-frame
+    board poses, detections) against the rig's and the board's rigid-body tracks on the
+    mocap clock (t_m): a coarse offset from the board's angular speed, a first hand-eye from
+    the views' robust mean, then one joint least-squares solve of the board corners'
+    reprojection (a robot-world hand-eye problem: the camera and the board's pattern are
+    both unknown against their rigid bodies).  T_bb_board: the start, from the board's
+    measured markers."""
+    coarse, curve = _coarse_offset(t_cam, T_cam_board, t_m, T_M_bb, options)
     d0 = coarse if options.time_offset is None else options.time_offset
-    tracks = _SyncTracks(t_cam, t_m, T_M_rig, T_M_board, options.max_gap)
-    X0, keep = _initial_hand_eye(tracks, T_cam_board, d0)
+    tracks = _SyncTracks(t_cam, t_m, T_M_rig, T_M_bb, options.max_gap)
+    X0, keep = _initial_hand_eye(tracks, T_cam_board, T_bb_board, d0)
     tracks.t_cam = t_cam[keep]
     T_cam_board = T_cam_board[keep]
     views = [views[i] for i in keep]
-    sol, free = _joint_sync(tracks, views, camera, X0, d0, options)
+    sol, free = _joint_sync(tracks, views, camera, X0, T_bb_board, d0, options)
     X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
+    Y = T_bb_board @ geo.make_transform(geo.axis_angle_to_matrix(sol.x[6:9]), sol.x[9:12])
     d, k = _clock(sol.x, free, d0)
     r = sol.fun.reshape(-1, 2)
-    dof = max(len(sol.fun) - len(sol.x), 1)
-    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * float(sol.fun @ sol.fun) / dof
-    std = {key: float(np.sqrt(cov[6 + i, 6 + i])) for i, key in enumerate(free)}
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
+    cov = _view_clustered_covariance(sol.jac, sol.fun, sizes)
+    std = {key: float(np.sqrt(cov[CLOCK + i, CLOCK + i])) for i, key in enumerate(free)}
     per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i in range(len(views))]
-    return SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
-                      float(np.sqrt((r**2).sum(1).mean())), per_view,
-                      _cv2_hand_eye(T_cam_board, *tracks.at(d, k)), curve, len(views),
-                      time_drift=float(k), time_drift_std=std.get("drift", float("nan")))
+    Tr, Tb, ok = tracks.at(d, k)
+    result = SyncResult(float(d), std.get("offset", float("nan")), coarse, X,
+                        float(np.sqrt((r**2).sum(1).mean())), per_view,
+                        _cv2_hand_eye(T_cam_board, Tr, Tb @ Y, ok), curve, len(views),
+                        time_drift=float(k), time_drift_std=std.get("drift", float("nan")),
+                        T_bb_board=Y, covariance=cov)
+    mm, deg = result.std_mm_deg(BOARD)
+    if not (mm <= MAX_BOARD_STD_MM and deg <= MAX_BOARD_STD_DEG):
+        raise LabError(f"the calibration capture cannot tell the board's pattern from the "
+                       f"camera rig (T_bb_board uncertain by {mm:.1f} mm, {deg:.2f} deg; at "
+                       f"most {MAX_BOARD_STD_MM:g} mm, {MAX_BOARD_STD_DEG:g} deg): capture "
+                       "it again turning the board about at least two different axes "
+                       "(tilt it 20-30 deg left-right and up-down, and rotate it in its "
+                       "plane) in front of the cameras")
+    return result
+
+
+def _view_clustered_covariance(jac, fun: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Covariance of a least-squares solution with each board view's residuals taken as
+    one correlated cluster (a view's corners share its mocap pose and timing error, so
+    they are not independent): H^-1 (sum_v g_v g_v^T) H^-1 V / (V - 1), H = J^T J,
+    g_v = J_v^T r_v.  Unknowns the data do not determine get infinite variance."""
+    J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
+    H = J.T @ J
+    scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    Hn = H / np.outer(scale, scale)
+    w, V = np.linalg.eigh(Hn)
+    if w.min() < 1e-12 * w.max():
+        return np.diag(np.full(len(H), np.inf))
+    H_inv = (V / w) @ V.T / np.outer(scale, scale)
+    G = np.stack([J[2 * a:2 * b].T @ fun[2 * a:2 * b] for a, b in
+                  zip(sizes[:-1], sizes[1:], strict=True)])
+    n = len(G)
+    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
 
 
 def _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options: IngestOptions):
@@ -212,7 +284,8 @@ class _SyncTracks:
         return Tr, Tb, ok_r & ok_b
 
 
-def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, d0: float):
+def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, T_bb_board: np.ndarray,
+                      d0: float):
     """(T_rig_cam from the views' robust mean, indices of the views that agree with it).
     Views whose single-view hand-eye disagrees with the others' (bad detection, fast
     motion) stay out of the joint solve."""
@@ -225,7 +298,7 @@ def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, d0: float):
                        f"{t_m.min():.2f}-{t_m.max():.2f} s, the views need "
                        f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
                        "a wrong --time-offset?")
-    X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @
+    X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @ T_bb_board @
                                    geo.invert_transform(T_cam_board[ok]))
     if np.linalg.norm(X0[:3, 3]) > 2.0:
         raise LabError(f"the camera is {np.linalg.norm(X0[:3, 3]):.2f} m from the "
@@ -236,14 +309,15 @@ def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, d0: float):
 
 def _clock(x: np.ndarray, free: list[str], d0: float) -> tuple[float, float]:
     """(offset, drift) from the solve's unknowns; the fixed ones keep d0 and 0."""
-    d = x[6 + free.index("offset")] if "offset" in free else d0
-    k = x[6 + free.index("drift")] if "drift" in free else 0.0
+    d = x[CLOCK + free.index("offset")] if "offset" in free else d0
+    k = x[CLOCK + free.index("drift")] if "drift" in free else 0.0
     return d, k
 
 
-def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray, d0: float,
-                options: IngestOptions):
-    """scipy least_squares over T_rig_cam (6) and the free clock terms; returns (solution,
+def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray,
+                Y0: np.ndarray, d0: float, options: IngestOptions):
+    """scipy least_squares over T_rig_cam (6), a correction of T_bb_board (6, in the board
+    frame: T_bb_board = Y0 exp(x[6:12])) and the free clock terms; returns (solution,
     names of the free clock terms)."""
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
     P = np.concatenate([v[0] for v in views]).astype(np.float64)
@@ -254,20 +328,21 @@ def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray, d0: fl
 
     def residual(x):
         X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+        Y = Y0 @ geo.make_transform(geo.axis_angle_to_matrix(x[6:9]), x[9:12])
         Tr_, Tb_, ok_ = tracks.at(*_clock(x, free, d0))
         T_cb = np.tile(geo.make_transform(np.eye(3), [0.0, 0.0, 1.0]), (len(views), 1, 1))
-        T_cb[ok_] = geo.invert_transform(Tr_[ok_] @ X) @ Tb_[ok_]
+        T_cb[ok_] = geo.invert_transform(Tr_[ok_] @ X) @ Tb_[ok_] @ Y
         p_cam = np.einsum("nij,nj->ni", T_cb[view_of, :3, :3], P) + T_cb[view_of, :3, 3]
         res = camera.project(p_cam) - uv
         res[~ok_[view_of]] = 0.0  # views that lost their mocap at this offset
         return res.ravel()
 
-    x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3],
+    x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3], np.zeros(6),
                          [d0 if k == "offset" else 0.0 for k in free]])
     # Relative steps: 1e-4 s of offset, 2e-6 (60 us over a 30 s capture) of drift.
     steps = {"offset": 1e-4, "drift": 2e-6}
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
-                        diff_step=np.r_[np.full(6, 1e-6), [steps[k] for k in free]])
+                        diff_step=np.r_[np.full(12, 1e-6), [steps[k] for k in free]])
     return sol, free
 
 
@@ -294,15 +369,12 @@ def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
     return geo.invert_transform(T_M_rig) @ geo.invert_transform(T_cam_M)
 
 
-def _camera_track(take: MotiveTake, t_cam: np.ndarray, sync: SyncResult,
-                  T_body_cad: np.ndarray, options: IngestOptions, what: str, camera: str):
+def _camera_track(t_m: np.ndarray, T_rig: np.ndarray, T_body: np.ndarray, t_cam: np.ndarray,
+                  sync: SyncResult, T_body_cad: np.ndarray, options: IngestOptions, what: str,
+                  camera: str):
     """T_ct (N, 4, 4) of one camera (``camera``: its name in messages) at its timestamps
-    t_cam (N,) s, camera clock, and valid (N,) bool; NaN where invalid."""
-    rig = take.rigid_body(options.rig_body)
-    body = take.rigid_body(options.target_body)
-    t_m = take.time
-    T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
-    T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
+    t_cam (N,) s, camera clock, and valid (N,) bool; NaN where invalid.  t_m, T_rig,
+    T_body: the take's times and smoothed rig and body tracks."""
     X = sync.T_rig_cam
     tq = (1 + sync.time_drift) * t_cam + sync.time_offset
     if tq.max() < t_m.min() or tq.min() > t_m.max():
@@ -340,9 +412,21 @@ class IngestReport(StepReport):
             d = r["cv2_hand_eye_difference"]
             lines.append(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
                          f"{d['rot_deg']:.3f} deg")
+        mm, deg = r["T_bb_board_std_mm_deg"]
+        lines.append(f"board pattern against its rigid body (T_bb_board) solved to +- "
+                     f"{mm:.2f} mm, {deg:.3f} deg")
         for s, v in r["sequences"].items():
             lines.append(f"{s}: {v['frames']} frames, {v['invalid_frames']} invalid -> "
                          f"{self.dataset / s / 'poses.csv'}")
+            b = v.get("error_budget")
+            if b:
+                parts = ", ".join(f"{k} {x:.2f}" for k, x in b["sources_mm"].items())
+                lines.append(f"    ground truth at {b['range_m']:.2f} m: +- {b['total_mm']:.2f} "
+                             f"mm, {b['total_deg']:.3f} deg (1 sigma; mm by source: {parts}; "
+                             f"{b['dominant']} dominates)")
+        if r.get("T_body_cad_source") == "markers":
+            lines.append("T_body_cad is the marker fit: run labkit register to register it "
+                         "from the images")
         return "\n".join(lines)
 
 
@@ -361,20 +445,21 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
         sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
         seqs = run.sequences(dataset)
         takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
-        T_body_cad = _solve_body_cad(dataset, takes, options)
-        tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, T_body_cad, options)
+        body_cad = _solve_body_cad(dataset, takes, options)
+        tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, body_cad, options)
                   for s in seqs}
-        report = _report(sync, board_fit, T_body_cad, tracks)
+        report = _report(sync, board_fit, body_cad, tracks)
         # Everything is solved: write.
         calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
-        calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, T_body_cad
+        calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, body_cad[0]
         write_calib(dataset / "calib.yaml", calib)
-        for s, (trk, trk_l) in tracks.items():
-            write_poses(dataset / s / "poses.csv", trk)
-            write_poses(dataset / s / "poses_lwir.csv", trk_l)
+        for s, trk in tracks.items():
+            write_poses(dataset / s / "poses.csv", trk.rgb)
+            write_poses(dataset / s / "poses_lwir.csv", trk.lwir)
+            unc.write_sigma(dataset / s / "poses_sigma.csv", trk.sigma)
             if options.export_tum:
-                write_tum(dataset / s / "poses.tum", trk)
-                write_tum(dataset / s / "poses_lwir.tum", trk_l)
+                write_tum(dataset / s / "poses.tum", trk.rgb)
+                write_tum(dataset / s / "poses_lwir.tum", trk.lwir)
         write_json(dataset / "ingest_report.json", report)
         _plots(dataset / "reports" / "ingest", sync, tracks)
         return IngestReport(report, dataset)
@@ -393,55 +478,109 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
                        "positions in the board frame) to tie it to the mocap")
     frames = read_frames(cap / "frames.csv")
     take = read_motive_csv(cap / "mocap.csv")
-    rig, board = take.rigid_body(options.rig_body), take.rigid_body(board_body)
+    rig, board = tracked_body(take, options.rig_body), tracked_body(take, board_body)
     T_bb_board, board_fit = body_to_model(board, np.stack(list(board_markers.values())),
                                           str(cap / "board.yaml"), mocap=cap / "mocap.csv")
     T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
-    T_M_board = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s) @ T_bb_board
+    T_M_bb = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s)
     rows, views, T_cam_board = _board_views(dataset, calib, target, frames, run)
     t_cam = frames.t_rgb.to_numpy()[rows]
     try:
         sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
-                          T_M_rig, T_M_board, options)
+                          T_M_rig, T_M_bb, T_bb_board, options)
     except LabError as e:
         raise LabError(f"{cap / 'mocap.csv'}: {e}") from None
     return sync, board_fit
 
 
-def _solve_body_cad(dataset: Path, takes: dict, options: IngestOptions) -> np.ndarray:
+def _solve_body_cad(dataset: Path, takes: dict, options: IngestOptions
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """T_body_cad (4, 4): the mock-up's markers in the CAD frame (cad/markers.json) fitted
-    to its rigid body in every sequence, robustly averaged."""
+    to its rigid body in every sequence, robustly averaged; and its covariance (6, 6),
+    CAD frame, from the fits' residuals (the markers' measurement error shows there)."""
     cad_path = Path(CadSpec().resolve(dataset).path)
     cad = load_cad(cad_path) if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:
         raise LabError(f"{cad_path.parent}: need {cad_path.name} and markers.json (the "
                        "mock-up's marker positions in the CAD frame) for T_body_cad")
-    estimates = [body_to_model(take.rigid_body(options.target_body), cad.markers,
-                               str(cad_path.parent / "markers.json"), mocap=take.path)[0]
-                 for take in takes.values()]
-    T_body_cad, _ = mc.mean_transform(np.stack(estimates))
-    return T_body_cad
+    fits = [body_to_model(tracked_body(take, options.target_body), cad.markers,
+                          str(cad_path.parent / "markers.json"), mocap=take.path)
+            for take in takes.values()]
+    T_body_cad, _ = mc.mean_transform(np.stack([T for T, _ in fits]))
+    rms = float(np.median([r for _, r in fits]))
+    return T_body_cad, unc.marker_fit_covariance(cad.markers, rms)
+
+
+@dataclass
+class SequenceTracks:
+    """One sequence's products: the visible and thermal pose tracks at each camera's
+    exposures, and the visible poses' uncertainty (poses_sigma.csv's table)."""
+
+    rgb: PoseTrack
+    lwir: PoseTrack
+    sigma: pd.DataFrame
 
 
 def _sequence_tracks(dataset: Path, s: str, take: MotiveTake, calib, sync: SyncResult,
-                     T_body_cad: np.ndarray, options: IngestOptions
-                     ) -> tuple[PoseTrack, PoseTrack]:
-    """The visible and thermal pose tracks of one sequence, at each camera's exposures."""
+                     body_cad: tuple[np.ndarray, np.ndarray], options: IngestOptions
+                     ) -> SequenceTracks:
     fr = read_frames(dataset / s / "frames.csv")
     what = str(dataset / s / "mocap.csv")
-    T_rgb, ok_rgb = _camera_track(take, fr.t_rgb.to_numpy(), sync, T_body_cad, options, what,
-                                  "visible")
-    T_lw, ok_lw = _camera_track(take, fr.t_lwir.to_numpy(), sync, T_body_cad, options, what,
-                                "thermal")
+    T_body_cad, cov_body_cad = body_cad
+    rig = tracked_body(take, options.rig_body)
+    body = tracked_body(take, options.target_body)
+    t_m = take.time
+    T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
+    T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
+    T_rgb, ok_rgb = _camera_track(t_m, T_rig, T_body, fr.t_rgb.to_numpy(), sync, T_body_cad,
+                                  options, what, "visible")
+    T_lw, ok_lw = _camera_track(t_m, T_rig, T_body, fr.t_lwir.to_numpy(), sync, T_body_cad,
+                                options, what, "thermal")
     T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
     if not ok_rgb.any():
         raise LabError(f"{what}: no frame of sequence {s} has motion capture of both "
                        f"{options.rig_body} and {options.target_body}")
-    return (PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb),
-            PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw))
+    rgb = PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb)
+    T = np.where(ok_rgb[:, None, None], T_rgb, np.eye(4))
+    offset_std = sync.time_offset_std if np.isfinite(sync.time_offset_std) else 0.0
+    etas = {"handeye": unc.handeye_eta(T, unc.param_to_right_twist(
+                sync.T_rig_cam, sync.covariance[HAND_EYE, HAND_EYE])),
+            "body_cad": unc.body_cad_eta(T, cov_body_cad),
+            "sync": unc.sync_eta(rgb.t, T, ok_rgb, offset_std),
+            "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad,
+                                   unc.track_noise(t_m, rig.T_world_body, T_rig, options.smooth_s),
+                                   unc.track_noise(t_m, body.T_world_body, T_body,
+                                                   options.smooth_s))}
+    return SequenceTracks(rgb, PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw),
+                          unc.sigma_table(rgb.frame, T, ok_rgb, etas))
 
 
-def _report(sync: SyncResult, board_fit: float, T_body_cad: np.ndarray, tracks: dict) -> dict:
+def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray) -> dict:
+    """One sequence's ground-truth error budget: at its median range (m), each source's
+    and the total 1-sigma of the position (mm, RMS over the axes) and of the attitude (deg),
+    medians over the valid frames, and the source that dominates the position."""
+    ok = valid & np.isfinite(sigma["sigma_x_mm"].to_numpy())
+    if not ok.any():
+        return {}
+
+    def rms(prefix):
+        return float(np.median(np.sqrt(np.mean([sigma[f"{prefix}_{a}_mm"].to_numpy()[ok] ** 2
+                                                for a in unc.AXES], axis=0))))
+
+    out = {"range_m": float(np.median(np.linalg.norm(T_ct[ok, :3, 3], axis=1))),
+           "total_mm": rms("sigma"),
+           "total_deg": float(np.median(sigma["sigma_att_deg"].to_numpy()[ok])),
+           "sources_mm": {src: rms(src) for src in unc.SOURCES},
+           "sources_deg": {src: float(np.median(sigma[f"{src}_att_deg"].to_numpy()[ok]))
+                           for src in unc.SOURCES}}
+    out["dominant"] = max(out["sources_mm"], key=out["sources_mm"].get)
+    return out
+
+
+def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:
+    T_body_cad = body_cad[0]
+    board_mm, board_deg = sync.std_mm_deg(BOARD)
+    hand_mm, hand_deg = sync.std_mm_deg(HAND_EYE)
     report = {"time_offset_s": sync.time_offset, "time_offset_std_s": sync.time_offset_std,
               "time_drift_ppm": 1e6 * sync.time_drift,
               "time_drift_std_ppm": 1e6 * sync.time_drift_std,
@@ -450,16 +589,23 @@ def _report(sync: SyncResult, board_fit: float, T_body_cad: np.ndarray, tracks: 
               "T_rig_cam": sync.T_rig_cam.tolist(),
               "T_rig_cam_cv2_calibrateRobotWorldHandEye":
                   None if sync.T_rig_cam_cv2 is None else sync.T_rig_cam_cv2.tolist(),
-              "T_body_cad": T_body_cad.tolist(), "sequences": {}}
+              "T_rig_cam_std_mm_deg": [hand_mm, hand_deg],
+              "T_bb_board": sync.T_bb_board.tolist(),
+              "T_bb_board_std_mm_deg": [board_mm, board_deg],
+              "T_body_cad": T_body_cad.tolist(), "T_body_cad_source": "markers",
+              "T_body_cad_covariance": body_cad[1].tolist(),
+              "sequences": {}}
     if sync.T_rig_cam_cv2 is not None:
         dt = np.linalg.norm(sync.T_rig_cam_cv2[:3, 3] - sync.T_rig_cam[:3, 3])
         dr = geo.rotation_angle(sync.T_rig_cam_cv2[:3, :3].T @ sync.T_rig_cam[:3, :3])
         report["cv2_hand_eye_difference"] = {"trans_mm": float(1000 * dt),
                                              "rot_deg": float(np.degrees(dr))}
-    for s, (trk, trk_l) in tracks.items():
-        report["sequences"][s] = {"frames": int(len(trk)),
-                                  "invalid_frames": int((~trk.valid).sum()),
-                                  "invalid_frames_lwir": int((~trk_l.valid).sum())}
+    for s, trk in tracks.items():
+        report["sequences"][s] = {"frames": int(len(trk.rgb)),
+                                  "invalid_frames": int((~trk.rgb.valid).sum()),
+                                  "invalid_frames_lwir": int((~trk.lwir.valid).sum()),
+                                  "error_budget": error_budget(trk.sigma, trk.rgb.T_ct,
+                                                               trk.rgb.valid)}
     return report
 
 
@@ -489,7 +635,7 @@ def _plots(folder: Path, sync: SyncResult, tracks: dict) -> None:
     ax.set_ylabel("reprojection RMS (px)")
     ax.set_title("hand-eye + time offset residuals per view")
     save(fig, "handeye_residuals.png")
-    for s, (trk, _) in tracks.items():
+    for s, trk in ((s, v.rgb) for s, v in tracks.items()):
         fig, axes = plt.subplots(2, 1, figsize=(8, 4.5), sharex=True)
         t = trk.t - trk.t[0]
         rng = np.linalg.norm(trk.T_ct[:, :3, 3], axis=1)

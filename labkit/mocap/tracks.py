@@ -186,3 +186,24 @@ def match_markers(model: np.ndarray, measured: np.ndarray) -> np.ndarray:
         if cost < best_cost:
             best, best_cost = np.array(perm), cost
     return best
+
+
+def solver_glitches(expected: np.ndarray, measured: np.ndarray, floor_m: float = 0.002,
+                    sigmas: float = 8.0) -> np.ndarray:
+    """(N,) bool: samples where a rigid body's solve does not fit its own labelled markers.
+
+    expected: (N, K, 3) m, the solved marker positions (Motive's "Rigid Body Marker"
+    columns); measured: (N, K, 3) m, the labelled markers (NaN where unseen).  When the
+    solver takes a ghost reflection or a swapped label for a marker the pose jumps by
+    millimetres and that marker sits far from where the pose puts it.  A sample is a glitch
+    when its worst marker is off by more than ``sigmas`` robust deviations above the
+    median, and by more than ``floor_m`` (the jitter itself is a few tenths of a mm)."""
+    err = np.linalg.norm(expected - measured, axis=-1)
+    worst = np.where(np.isfinite(err).any(1), np.nanmax(np.where(np.isfinite(err), err, -1.0),
+                                                        axis=1), np.nan)
+    seen = np.isfinite(worst)
+    if not seen.any():
+        return np.zeros(len(err), bool)
+    med = np.median(worst[seen])
+    mad = 1.4826 * np.median(np.abs(worst[seen] - med))
+    return seen & (worst > max(med + sigmas * mad, floor_m))

@@ -121,6 +121,15 @@ def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float
     return np.clip(np.round(counts), 0, 2**14 - 1).astype(np.uint16)
 
 
+def agc_8bit(counts: np.ndarray, low_pct: float = 1.0, high_pct: float = 99.0) -> np.ndarray:
+    """(H, W) uint8 from raw counts by a per-frame linear automatic gain control: the
+    ``low_pct``-``high_pct`` percentile span stretched over 0-255, as a thermal camera's
+    8-bit video output does (the mapping changes from frame to frame with the scene)."""
+    lo, hi = np.percentile(counts, [low_pct, high_pct])
+    scaled = (counts.astype(np.float32) - lo) * np.float32(255.0 / max(hi - lo, 1.0))
+    return np.clip(np.round(scaled), 0, 255).astype(np.uint8)
+
+
 def visible_image(colour: np.ndarray, sunlight: bool, rng: np.random.Generator,
                   blur_sigma_px: float = 0.6) -> np.ndarray:
     """(H, W, 3) uint8 RGB sensor image from a rendered colour image: exposure (bright

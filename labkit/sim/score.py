@@ -6,6 +6,7 @@ a missing product gives None (JSON null), never an error.  Lengths mm, angles de
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -67,12 +68,31 @@ def align_errors(dataset: Path, seq: str, truth) -> dict:
     return {"err_px_median": float(np.median(e)), "err_px_p95": float(np.percentile(e, 95))}
 
 
+def normalised_error_spread(est, true, sigma) -> tuple[float, float] | tuple[None, None]:
+    """(position, attitude) RMS of the errors divided by their stated 1-sigma, over the
+    camera axes and the frames both valid and with a sigma: about 1 when the uncertainty
+    is honest, below 1 when it is pessimistic, above when it is optimistic.  est, true:
+    PoseTrack; sigma: the poses_sigma.csv table (mm, deg)."""
+    sig_p = sigma[["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]].to_numpy() / 1000
+    sig_a = np.radians(sigma["sigma_att_deg"].to_numpy())
+    ok = est.valid & np.isfinite(sig_p).all(1) & (sig_p > 0).all(1) & (sig_a > 0)
+    if not ok.any():
+        return None, None
+    e_p = (est.T_ct[ok, :3, 3] - true.T_ct[ok, :3, 3]) / sig_p[ok]
+    e_a = geo.matrix_to_axis_angle(est.T_ct[ok, :3, :3] @ np.swapaxes(true.T_ct[ok, :3, :3],
+                                                                       1, 2)) / sig_a[ok, None]
+    return float(np.sqrt(np.mean(e_p**2))), float(np.sqrt(np.mean(e_a**2)))
+
+
 def _pose_errors(est_path: Path, true_path: Path) -> dict:
     """Translation (mm) and rotation (deg) error statistics of a poses.csv against the
-    truth's, over its valid rows; None values when the file does not exist."""
+    truth's, over its valid rows, and the normalised error spreads when the stated
+    uncertainty (poses_sigma.csv beside it) is there; None values when the file does not
+    exist."""
     row = dict.fromkeys(("trans_err_mm_mean", "trans_err_mm_median", "trans_err_mm_max",
                          "rot_err_deg_mean", "rot_err_deg_median", "rot_err_deg_max",
-                         "invalid_frames"))
+                         "invalid_frames", "normalised_error_spread_pos",
+                         "normalised_error_spread_att"))
     if not est_path.is_file():
         return row
     est_p, true_p = read_poses(est_path), read_poses(true_path)
@@ -85,6 +105,12 @@ def _pose_errors(est_path: Path, true_path: Path) -> dict:
                    trans_err_mm_max=float(dt.max()), rot_err_deg_mean=float(dr.mean()),
                    rot_err_deg_median=float(np.median(dr)), rot_err_deg_max=float(dr.max()))
     row["invalid_frames"] = int((~ok).sum())
+    sigma_path = est_path.with_name(est_path.stem + "_sigma.csv")
+    if sigma_path.is_file():
+        from labkit.mocap.uncertainty import read_sigma
+
+        pos, att = normalised_error_spread(est_p, true_p, read_sigma(sigma_path))
+        row.update(normalised_error_spread_pos=pos, normalised_error_spread_att=att)
     return row
 
 
@@ -100,7 +126,8 @@ def score(dataset: str | Path) -> ScoreReport:
     out: dict = {"calib": {m: dict.fromkeys(cam_keys) for m in ("rgb", "lwir")},
                  "sync": {"time_offset_err_ms": None, "time_drift_err_ppm": None},
                  "handeye": dict.fromkeys(("rig_cam_trans_err_mm", "rig_cam_rot_err_deg",
-                                           "body_cad_trans_err_mm", "body_cad_rot_err_deg")),
+                                           "body_cad_trans_err_mm", "body_cad_rot_err_deg",
+                                           "bb_board_trans_err_mm", "bb_board_rot_err_deg")),
                  "poses": {}, "masks": {}, "align": {}}
     out["calib"]["stereo"] = {"rot_err_deg": None, "trans_err_mm": None}
     if (dataset / "calib.yaml").is_file():
@@ -120,6 +147,14 @@ def score(dataset: str | Path) -> ScoreReport:
                 dt, dr = transform_errors(getattr(est, attr), getattr(truth, attr))
                 out["handeye"][f"{key}_trans_err_mm"] = float(dt)
                 out["handeye"][f"{key}_rot_err_deg"] = float(dr)
+    lab_truth, ingest_report = truth_dir / "lab.json", dataset / "ingest_report.json"
+    if lab_truth.is_file() and ingest_report.is_file():
+        est_bb = json.loads(ingest_report.read_text()).get("T_bb_board")
+        if est_bb is not None:
+            dt, dr = transform_errors(np.array(est_bb),
+                                      np.array(json.loads(lab_truth.read_text())["T_bb_board"]))
+            out["handeye"]["bb_board_trans_err_mm"] = float(dt)
+            out["handeye"]["bb_board_rot_err_deg"] = float(dr)
     truth_seqs = sorted(p.name for p in truth_dir.iterdir()
                         if p.name != "calib" and (p / "poses.csv").is_file())
     for seq in truth_seqs:

@@ -21,7 +21,7 @@ from labkit.core import geometry as geo
 from labkit.core.cad import CadModel, load_cad, shipped_cad_dir
 from labkit.core.dataset import PoseTrack, RigCalibration, write_calib, write_frames, write_poses
 from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_dir, read_image, write_image
+from labkit.core.fileio import atomic_dir, read_image, write_image, write_json
 from labkit.core.options import RunOptions, StepReport
 from labkit.core.parallel import run_frames
 from labkit.mocap.motive import RigidBodyTrack, write_motive_csv
@@ -30,6 +30,7 @@ from labkit.sim.appearance import (
     THERMAL,
     VISIBLE_MATERIALS,
     ThermalSensor,
+    agc_8bit,
     area_downsample,
     lighting_schedule,
     thermal_image,
@@ -37,6 +38,14 @@ from labkit.sim.appearance import (
 )
 from labkit.sim.motion import T_M_cad, T_M_cam_approach, board_motion
 from labkit.sim.presets import PRESETS, Preset, sequence_plan
+from labkit.sim.realism import (
+    PhysicalLab,
+    draw_physical_lab,
+    ghost_markers,
+    glitch_samples,
+    nuc_fpn_gain,
+    realism_level,
+)
 from labkit.sim.rig import Rig, body_frame, draw_rig, exposure_times
 from labkit.sim.room import BoardSpec, room_parts
 
@@ -44,7 +53,6 @@ log = logging.getLogger(__name__)
 
 ROOM_ID_OFFSET = 10
 BOARD_ID_OFFSET = 20
-MARKER_NOISE_M = 0.0002
 DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
 # Calibration images are rendered at twice the sensor resolution and integrated over each
 # pixel by default: without that, edges snap to the pixel grid and detected target corners
@@ -80,7 +88,7 @@ _STATE: dict = {}
 def _init_worker(config: dict) -> None:
     from labkit.render import Renderer
 
-    cad = load_cad("jason1.obj")
+    cad = config["mockup"]
     room = CadModel(Path("room"), room_parts())
     board = CadModel(Path("board"), config["board"].mesh_parts())
     renderers = {}
@@ -150,8 +158,11 @@ def _render_frame(task: FrameTask) -> str:
     res_l = r_lwir.render(poses, parts=True, depth=False)
     parts = res_l.parts.astype(np.int64)
     parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
-    lwir = thermal_image(parts, _STATE["props"], cfg["sensor"], cfg["fpn"], task.t, rng,
-                             ss)
+    gain = nuc_fpn_gain(task.t, cfg["realism"])
+    fpn = cfg["fpn"] if gain == 1.0 else (cfg["fpn"][0] * gain, cfg["fpn"][1] * gain)
+    lwir = thermal_image(parts, _STATE["props"], cfg["sensor"], fpn, task.t, rng, ss)
+    if cfg["lwir_agc"]:
+        lwir = agc_8bit(lwir)
     write_image(out / "lwir" / name, lwir, atomic=False)
     if task.T_rgb_target is not None:
         poses = {"room": task.T_rgb_room, "target": task.T_rgb_target}
@@ -170,13 +181,22 @@ def _render_frame(task: FrameTask) -> str:
 # ---------------------------------------------------------------------------------------------
 def _rigid_body_from_markers(name: str, markers_body: np.ndarray, marker_names: list[str],
                              T_M_body: np.ndarray, occluded: np.ndarray,
-                             rng: np.random.Generator) -> tuple[RigidBodyTrack, dict]:
+                             rng: np.random.Generator, jitter_m: float,
+                             glitch: np.ndarray | None = None,
+                             grng: np.random.Generator | None = None
+                             ) -> tuple[RigidBodyTrack, dict]:
     """Noisy markers -> rigid-body pose by a rigid fit, as Motive solves it.  Returns the
-    track (NaN while occluded) and the labelled markers (measured, NaN while occluded)."""
+    track (NaN while occluded) and the labelled markers (measured, NaN while occluded).
+    On ``glitch`` samples (n,) bool one marker is a ghost 10-25 mm from it (drawn from
+    ``grng``), in the fit and in its labelled column."""
     n = len(T_M_body)
     true_world = geo.transform_points(T_M_body, np.broadcast_to(markers_body,
                                                                 (n, *markers_body.shape)))
-    measured = true_world + rng.normal(0, MARKER_NOISE_M, true_world.shape)
+    measured = true_world + rng.normal(0, jitter_m, true_world.shape)
+    if glitch is not None and glitch.any():
+        k = grng.integers(len(markers_body))
+        d = grng.normal(size=3)
+        measured[glitch, k] += d / np.linalg.norm(d) * grng.uniform(0.010, 0.025)
     pos = np.full((n, 3), np.nan)
     quat = np.full((n, 4), np.nan)
     expected = np.full_like(measured, np.nan)
@@ -219,7 +239,11 @@ class SynthOptions:
     eclipse), written to truth/SS/lighting.csv.  clock_drift_ppm: the mocap clock runs this
     many parts per million fast (t_mocap = (1 + drift) t_cam + offset; crystal clocks drift
     by tens of ppm).  board: 'chessboard' (9x6, 6 cm) or 'acircles' (OpenCV's 4x11
-    asymmetric circle grid, 5 cm spacing).  overwrite: replace a dataset folder that holds
+    asymmetric circle grid, 5 cm spacing).  lab_realism: 'ideal', 'typical' or 'poor'
+    (:mod:`labkit.sim.realism`: marker coordinates, mock-up against its CAD, Motive
+    glitches and ghosts, thermal NUC drift; truth/lab.json has what was drawn).  lwir_agc:
+    write the thermal images as 8 bits after a per-frame automatic gain control, as
+    cameras without radiometric output do.  overwrite: replace a dataset folder that holds
     more than a previous synth's output (calibrations, poses, masks, a lab's own files).
     """
 
@@ -231,6 +255,8 @@ class SynthOptions:
     eclipse_from: float = 0.5
     clock_drift_ppm: float = 0.0
     board: str = "chessboard"
+    lab_realism: str = "typical"
+    lwir_agc: bool = False
     overwrite: bool = False
 
     def resolved_preset(self) -> Preset:
@@ -244,6 +270,7 @@ class SynthOptions:
         if abs(self.clock_drift_ppm) > 1000:
             raise LabError(f"--clock-drift is in ppm (parts per million) and at most 1000, "
                            f"got {self.clock_drift_ppm}")
+        realism_level(self.lab_realism)
         if not 0.0 <= self.eclipse_from <= 1.0:
             raise LabError(f"--eclipse-from must be between 0 and 1, got {self.eclipse_from}")
         for flag, factor in (("--supersample", self.supersample),
@@ -268,6 +295,7 @@ class CapturePlan:
     bodies: list[RigidBodyTrack]
     labelled: dict[str, np.ndarray]
     start_time: str
+    T_bb_board: np.ndarray | None = None
 
 
 @dataclass
@@ -278,6 +306,7 @@ class SynthPlan:
     preset: Preset
     rig: Rig
     board: BoardSpec
+    lab: PhysicalLab
     captures: list[CapturePlan]
 
 
@@ -350,16 +379,18 @@ def plan_synthesis(options: SynthOptions) -> SynthPlan:
                                                      up=(0.0, 1.0, 0.0)))
     rig_markers_M = geo.transform_points(T_M_cam_calib, rig.rig_markers_cam)
     rig.T_rig_cam = geo.invert_transform(body_frame(rig_markers_M)) @ T_M_cam_calib
-    cad = load_cad("jason1.obj")
+    lab = draw_physical_lab(realism_level(options.lab_realism), load_cad("jason1.obj"),
+                            board.markers(), options.seed)
     spin_create = rng.uniform(0, 2 * np.pi)
     T_M_cad_create = T_M_cad(np.array([0.0]), spin_create)[0]
+    # Motive creates the rigid body from the markers where they really are.
     rig.T_body_cad = geo.invert_transform(body_frame(
-        geo.transform_points(T_M_cad_create, cad.markers))) @ T_M_cad_create
+        geo.transform_points(T_M_cad_create, lab.cad_markers))) @ T_M_cad_create
     sequences = sequence_plan(P)
-    captures = [_plan_capture(options, P, rig, board, cad, T_M_cam_calib, cap_i, cap,
+    captures = [_plan_capture(options, P, rig, board, lab, T_M_cam_calib, cap_i, cap,
                               sequences.get(cap))
                 for cap_i, cap in enumerate(["calib", *sequences])]
-    return SynthPlan(options, P, rig, board, captures)
+    return SynthPlan(options, P, rig, board, lab, captures)
 
 
 def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
@@ -385,7 +416,7 @@ def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
 
 
 def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
-                  cad: CadModel, T_M_cam_calib: np.ndarray, cap_i: int, cap: str,
+                  lab: PhysicalLab, T_M_cam_calib: np.ndarray, cap_i: int, cap: str,
                   sequence) -> CapturePlan:
     """One capture's exposures, true poses, frames to render and motion capture."""
     crng = np.random.default_rng([options.seed, 1000 + cap_i])
@@ -412,42 +443,56 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                        T_lwir_target=None if is_calib else obj_lwir[i],
                        T_rgb_board=obj_rgb[i] if is_calib else None,
                        T_lwir_board=obj_lwir[i] if is_calib else None) for i in range(n)]
-    tau, bodies, labelled = _plan_mocap(options.seed, P, rig, board, cad, cap_i, cap, t_rgb,
-                                        spin0, cam_at, board_at)
+    tau, bodies, labelled, T_bb_board = _plan_mocap(options.seed, P, rig, lab, cap_i, cap,
+                                                    t_rgb, spin0, cam_at, board_at)
     ones = np.ones(n, bool)
     return CapturePlan(cap, frames, PoseTrack(np.arange(n), t_rgb, obj_rgb, ones),
                        PoseTrack(np.arange(n), t_lwir, obj_lwir, ones), sunlit, tasks, tau,
-                       bodies, labelled, f"2026-03-{12 + cap_i:02d} 02.15.40.000 PM")
+                       bodies, labelled, f"2026-03-{12 + cap_i:02d} 02.15.40.000 PM",
+                       T_bb_board)
 
 
-def _plan_mocap(seed: int, P: Preset, rig: Rig, board: BoardSpec, cad: CadModel, cap_i: int,
-                cap: str, t_rgb: np.ndarray, spin0: float, cam_at, board_at):
+def _plan_mocap(seed: int, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int, cap: str,
+                t_rgb: np.ndarray, spin0: float, cam_at, board_at):
     """The capture's Motive take on its own clock, tau = (1 + drift) t + offset, covering
-    the frames: (tau (M,) s, rigid bodies, labelled markers)."""
+    the frames: (tau (M,) s, rigid bodies, labelled markers and ghosts, T_bb_board (4, 4)
+    of the calibration board's rigid body or None)."""
     tau = np.arange(0.0, (1 + rig.time_drift) * t_rgb[-1] + rig.time_offset + 1.0,
                     1.0 / P.mocap_hz)
     t_true = (tau - rig.time_offset) / (1 + rig.time_drift)
     mrng = np.random.default_rng([seed, 2000 + cap_i])
+    # Glitches and ghosts from their own generators: 'ideal' draws nothing from them.
+    grng = np.random.default_rng([seed, 4100 + cap_i])
+    level = lab.level
+    n = len(tau)
+
+    def body(name, markers, names, T_M_body, long_gap):
+        occluded = _occlusions(n, P.mocap_hz, mrng, long_gap=long_gap)
+        glitch = glitch_samples(n, P.mocap_hz, level.glitches_per_min, grng)
+        return _rigid_body_from_markers(name, markers, names, T_M_body, occluded, mrng,
+                                        level.marker_jitter_m, glitch, grng)
+
     rig_names = [f"Marker{i + 1}" for i in range(len(rig.rig_markers_cam))]
-    rig_track, labelled = _rigid_body_from_markers(
+    rig_track, labelled = body(
         "CameraRig", geo.transform_points(rig.T_rig_cam, rig.rig_markers_cam), rig_names,
-        cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam),
-        _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+        cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam), False)
+    T_bb_board = None
     if cap == "calib":
         T_M_board = board_at(t_true)
-        bb = geo.invert_transform(body_frame(
-            geo.transform_points(T_M_board[0], board.markers())))
-        bb = bb @ T_M_board[0]  # T_bodyframe_board
-        track, lab = _rigid_body_from_markers(
-            "CalibBoard", geo.transform_points(bb, board.markers()),
-            [f"Marker{i + 1}" for i in range(4)], T_M_board @ geo.invert_transform(bb),
-            _occlusions(len(tau), P.mocap_hz, mrng, long_gap=False), mrng)
+        T_bb_board = geo.invert_transform(body_frame(
+            geo.transform_points(T_M_board[0], lab.board_markers))) @ T_M_board[0]
+        track, target = body(
+            "CalibBoard", geo.transform_points(T_bb_board, lab.board_markers),
+            [f"Marker{i + 1}" for i in range(4)], T_M_board @ geo.invert_transform(T_bb_board),
+            False)
     else:
         T_M_body = T_M_cad(t_true, spin0) @ geo.invert_transform(rig.T_body_cad)
-        track, lab = _rigid_body_from_markers(
-            "Jason1", geo.transform_points(rig.T_body_cad, cad.markers), cad.marker_names,
-            T_M_body, _occlusions(len(tau), P.mocap_hz, mrng, long_gap=True), mrng)
-    return tau, [rig_track, track], {**labelled, **lab}
+        track, target = body(
+            "Jason1", geo.transform_points(rig.T_body_cad, lab.cad_markers),
+            lab.mockup.marker_names, T_M_body, True)
+    real = np.stack([v for v in {**labelled, **target}.values()], axis=1)
+    ghosts = ghost_markers(real, P.mocap_hz, level.ghosts_per_min, grng)
+    return tau, [rig_track, track], {**labelled, **target, **ghosts}, T_bb_board
 
 
 def _write_tables(root: Path, plan: SynthPlan) -> None:
@@ -478,6 +523,11 @@ def _write_tables(root: Path, plan: SynthPlan) -> None:
     (root / "calib" / "board.yaml").write_text(board_yaml(board.target(), "CalibBoard",
                                                           markers))
     T_lwir_rgb = rig.T_lwir_rgb
+    calib_plan = next(c for c in plan.captures if c.name == "calib")
+    write_json(root / "truth" / "lab.json",
+               {**plan.lab.truth(plan.lab.mockup.marker_names),
+                "T_bb_board": calib_plan.T_bb_board.tolist(),
+                "T_body_cad": rig.T_body_cad.tolist()})
     write_calib(root / "truth" / "calib.yaml",
                 RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
                                time_offset=rig.time_offset, time_drift=rig.time_drift,
@@ -494,7 +544,8 @@ def _render(root: Path, plan: SynthPlan, run: RunOptions) -> None:
         else options.supersample
     config = {"seed": options.seed, "root": str(root), "rgb": rig.rgb, "lwir": rig.lwir,
               "supersample": {"calib": options.calib_supersample, "sequences": supersample},
-              "board": plan.board, "sensor": sensor,
+              "board": plan.board, "sensor": sensor, "mockup": plan.lab.mockup,
+              "realism": plan.lab.level, "lwir_agc": options.lwir_agc,
               "capture_ids": {c.name: i for i, c in enumerate(plan.captures)},
               "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),
                       frng.normal(0, sensor.fpn_row, rig.lwir.height))}

@@ -109,8 +109,8 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     # The paper's three comparisons on the same mini split (tiny config): every study
     # writes its table, plot and verdict; S1,S2,S3 continues from S1,S2.
     r = run_cli(["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,01,02",
-                 "--test", "03", "--runs", str(tmp_path / "abl_runs"), "--out",
-                 str(tmp_path / "abl"), "-q"])
+                 "--test", "03", "--epochs-scale", "0.5", "--runs", str(tmp_path / "abl_runs"),
+                 "--out", str(tmp_path / "abl"), "-q"])
     assert r.returncode == 0, r.stderr
     for study in ("stages", "recurrence", "modality"):
         for f in ("table.md", "metrics.json", "error_vs_time.png", "verdict.json"):

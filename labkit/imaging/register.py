@@ -1,0 +1,429 @@
+"""``labkit register``: the mock-up's T_body_cad registered from the images of every sequence.
+
+Motive's rigid body sits wherever its markers put it; the markers were glued on by hand and
+measured to a few millimetres, so the marker fit of ``labkit ingest`` leaves T_body_cad off
+by about a millimetre and a few tenths of a degree, the largest error of the ground truth.
+It is one constant transform for every frame of every sequence, so the images can pin it
+down: the CAD is rendered at the ingested pose of many frames in both cameras, its occluding
+contours are matched to the image edges (:mod:`labkit.imaging.refine`'s moving-edges
+search), and one correction of T_body_cad, shared by all frames, minimises the robust
+point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
+Each camera has its own edge bias (edges sit a fraction of a pixel inside the outline), and
+the mock-up's scale against its CAD is fitted too and reported (a printed or machined
+mock-up is rarely its CAD's size).  Frames whose edges disagree with the rest (a bad
+exposure, an occlusion) are dropped after the first solve.
+
+The correction ``E = (omega, v)`` acts in the CAD frame, T_body_cad' = T_body_cad E, so every
+pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncertainty
+(poses_sigma.csv) are rewritten with it, calib.yaml gets the new T_body_cad.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from labkit.core import geometry as geo
+from labkit.core.dataset import (
+    PoseTrack,
+    read_calib,
+    read_frames,
+    read_poses,
+    write_calib,
+    write_poses,
+)
+from labkit.core.errors import LabError
+from labkit.core.fileio import dataset_lock, read_image, write_json
+from labkit.core.options import CadSpec, RunOptions, StepReport
+from labkit.core.parallel import run_frames
+from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
+from labkit.mocap.uncertainty import rewrite_sigma_body_cad
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RegisterOptions:
+    """frames: frames used per sequence (evenly spaced, valid in both cameras).
+    search_px: half-length of the edge search of each round (visible pixels; the thermal
+    one scales with its focal length); the first is wide enough for the marker fit's
+    error.  max_points: outline samples per camera and frame.  min_width_px: samples of
+    parts thinner than this behind them are left out (:func:`silhouette_samples`).
+    edge_px: soft-L1 scale of the edge residuals.  fit_scale: fit the mock-up's scale
+    against the CAD.  systematic_mm, systematic_deg, systematic_scale: 1-sigma of what
+    pooling frames does not average out: image edges sit off the true outline by amounts
+    that follow the model's shading and its parts (and a mock-up's parts are not where its
+    CAD has them).  The image estimate, with this floor added to its covariance, is fused
+    with the marker fit's (ingest's T_body_cad and its covariance), so each direction takes
+    the better of the two.  max_shift_mm, max_turn_deg: a correction larger than this is
+    not a registration but a wrong model (or wrong units) and is refused.  max_edge_px:
+    after registration the CAD's outline must lie this close to the image edges
+    (median)."""
+
+    frames: int = 24
+    search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
+    max_points: int = 200
+    min_width_px: float = 4.0
+    edge_px: float = 0.5
+    fit_scale: bool = True
+    systematic_mm: float = 1.0
+    systematic_deg: float = 0.1
+    systematic_scale: float = 0.001
+    max_shift_mm: float = 25.0
+    max_turn_deg: float = 3.0
+    max_edge_px: float = 1.5
+
+
+class RegisterReport(StepReport):
+    """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
+    mock-up's scale against the CAD, the edge distances before and after, the frames used
+    and dropped."""
+
+    def summary(self) -> str:
+        r = self.content
+        lines = [f"T_body_cad registered from {r['frames_used']} frames of "
+                 f"{len(r['sequences'])} sequences ({r['frames_dropped']} dropped) and fused "
+                 f"with the marker fit: moved {r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg "
+                 f"from it; now +- {r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma; "
+                 f"the images alone +- {r['image_sigma_mm']:.2f} mm, "
+                 f"{r['image_sigma_deg']:.3f} deg)",
+                 f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
+        if r["scale"] is not None:
+            lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
+                         f"+- {100 * r['scale_std']:.3f} %")
+        if r.get("scale_note"):
+            lines.append(r["scale_note"])
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Workers: render each sampled frame's CAD in both cameras and match its contours to edges
+# ---------------------------------------------------------------------------------------------
+_W: dict = {}
+
+
+def _init(cfg: dict) -> None:
+    from labkit.render import Renderer
+
+    cad = cfg["cad"].load()
+    renderers = [Renderer(cfg["cameras"][0]), Renderer(cfg["cameras"][1])]
+    for r in renderers:
+        r.add_object("target", cad)
+    _W.update(cfg=cfg, renderers=renderers, grads={})
+
+
+def _close() -> None:
+    for r in _W.pop("renderers"):
+        r.close()
+
+
+def _gradient(path: str, camera) -> np.ndarray:
+    grads = _W["grads"]
+    if path not in grads:
+        flags = cv2.IMREAD_COLOR if camera is _W["cfg"]["cameras"][0] else cv2.IMREAD_UNCHANGED
+        img = read_image(path, flags)
+        if img.shape[:2] != (camera.height, camera.width):
+            raise LabError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, calib.yaml "
+                           f"says {camera.width}x{camera.height}")
+        grads[path] = edge_gradients(img)
+    return grads[path]
+
+
+def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
+                       width_px: float, jump: float = 0.03) -> np.ndarray:
+    """(N,) bool: contour samples on the outline against the background whose near surface
+    reaches at least ``width_px`` behind them (against the normal) at about their depth.
+    The edge of a part a few pixels thin (an array seen edge-on, an antenna) is pulled
+    inward by the optics' blur, which merges it with its other side, and an edge between
+    two parts of the model depends on their shading: either would bias a registration that
+    pools thousands of samples."""
+    d0 = depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    ok = np.ones(len(uv), bool)
+    h, w = depth.shape
+
+    def depth_at(k):
+        q = np.rint(uv + k * normals).astype(int)
+        inside = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
+        d = np.full(len(uv), np.nan)
+        d[inside] = depth[q[inside, 1], q[inside, 0]]
+        return d
+
+    for k in np.arange(1.0, width_px + 1e-9):
+        d = depth_at(-k)
+        ok &= (d > 0) & (np.abs(d - d0) <= jump * d0)
+    for k in (1.0, 2.0, 3.0):
+        ok &= depth_at(k) == 0
+    return ok
+
+
+def _match_frame(task: dict) -> list:
+    """Per camera (points (N, 3) m CAD frame, normals (N, 2), edges (N, 2) px)."""
+    cfg = _W["cfg"]
+    out = []
+    for c, (camera, path) in enumerate(zip(cfg["cameras"], task["images"], strict=True)):
+        T = task["T_cam_cad"][c] @ task["E"]
+        depth = _W["renderers"][c].render({"target": T}).depth
+        pts, uv, n = contour_samples(depth, camera, T, 4 * cfg["max_points"])
+        keep = silhouette_samples(depth, uv, n, cfg["min_width_px"])
+        pts, uv, n = pts[keep], uv[keep], n[keep]
+        if len(uv) > cfg["max_points"]:
+            pick = np.linspace(0, len(uv) - 1, cfg["max_points"]).round().astype(int)
+            pts, uv, n = pts[pick], uv[pick], n[pick]
+        scale = camera.K[0, 0] / cfg["cameras"][0].K[0, 0]
+        edges, ok = match_edges(_gradient(path, camera), uv, n, task["search"] * scale)
+        # The rendered outline goes through the same edge search: the sample sits on a
+        # pixel centre inside the outline, the outline between pixels, by an amount that
+        # changes with the outline's direction.  Measuring the image edge against the
+        # rendered one, not against the sample, leaves no such bias.
+        rendered, ok_r = match_edges(edge_gradients((depth > 0).astype(np.float32)), uv, n,
+                                     2.0)
+        edges = edges - (rendered - uv)
+        ok &= ok_r
+        out.append((pts[ok], n[ok], edges[ok]))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The solve
+# ---------------------------------------------------------------------------------------------
+def correction(x: np.ndarray) -> np.ndarray:
+    """(4, 4) E from x = (omega (3) rad, v (3) m[, ...]), CAD frame."""
+    return geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+
+
+def _residuals(x: np.ndarray, frames: list, cameras, n_cam: int, fit_scale: bool
+               ) -> list[np.ndarray]:
+    """Per frame, the signed point-to-edge distances (px) under unknowns x: the correction
+    (6), the scale minus one (if fitted), one edge bias per camera."""
+    E = correction(x)
+    s = 1.0 + (x[6] if fit_scale else 0.0)
+    bias = x[-n_cam:]
+    out = []
+    for f in frames:
+        r = []
+        for c, (pts, n, edges) in enumerate(f["evidence"]):
+            if not len(pts):
+                continue
+            T = f["T_cam_cad"][c] @ E
+            uv = cameras[c].project(geo.transform_points(T, s * pts))
+            r.append(np.einsum("ij,ij->i", uv - edges, n) - bias[c])
+        out.append(np.concatenate(r) if r else np.zeros(0))
+    return out
+
+
+def _solve(frames: list, cameras, x0: np.ndarray, cfg: RegisterOptions):
+    n_cam = len(cameras)
+
+    def fun(x):
+        return soft_l1(np.concatenate(_residuals(x, frames, cameras, n_cam, cfg.fit_scale))
+                       / cfg.edge_px)
+
+    scale = np.r_[np.full(3, np.radians(0.2)), np.full(3, 0.002),
+                  [0.002] if cfg.fit_scale else [], np.full(n_cam, 0.5)]
+    return least_squares(fun, x0, x_scale=scale, method="trf")
+
+
+def _frame_clustered_covariance(sol, sizes: list[int]) -> np.ndarray:
+    """Covariance of the unknowns with each frame's residuals as one correlated cluster
+    (a frame's contour points share its mocap error): H^-1 (sum_f g_f g_f^T) H^-1 F/(F-1)."""
+    J, r = np.asarray(sol.jac), sol.fun
+    H = J.T @ J
+    edges = np.cumsum([0, *sizes])
+    G = np.stack([J[a:b].T @ r[a:b] for a, b in zip(edges[:-1], edges[1:], strict=True)])
+    H_inv = np.linalg.pinv(H)
+    n = len(G)
+    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
+
+
+def _median_distance(res: list[np.ndarray]) -> float:
+    r = np.concatenate(res) if res else np.zeros(0)
+    return float(np.median(np.abs(r))) if r.size else float("inf")
+
+
+def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = None,
+                      cad: CadSpec | None = None, run: RunOptions | None = None
+                      ) -> RegisterReport:
+    """Register T_body_cad from the images (module docstring) and rewrite calib.yaml, every
+    sequence's poses.csv, poses_lwir.csv and poses_sigma.csv, and register_report.json."""
+    cfg, run = options or RegisterOptions(), run or RunOptions()
+    dataset = Path(dataset)
+    cad = (cad or CadSpec()).resolve(dataset)
+    with dataset_lock(dataset, "register"):
+        calib = read_calib(dataset / "calib.yaml")
+        ingest_path = dataset / "ingest_report.json"
+        if calib.T_body_cad is None or not ingest_path.is_file():
+            raise LabError(f"{dataset}: no T_body_cad from the markers (calib.yaml, "
+                           "ingest_report.json): run labkit ingest first")
+        ingested = json.loads(ingest_path.read_text())
+        Y_markers = np.array(ingested["T_body_cad"])
+        cov_markers = np.array(ingested["T_body_cad_covariance"])
+        # Always from the marker fit: running register again gives the same answer.
+        to_markers = geo.invert_transform(calib.T_body_cad) @ Y_markers
+        seqs = run.sequences(dataset)
+        tracks = {s: _read_tracks(dataset, s, to_markers) for s in seqs}
+        frames = _sample_frames(dataset, tracks, cfg.frames)
+        if len(frames) < 6:
+            raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
+                           "(6 needed to register T_body_cad)")
+        cameras = (calib.rgb, calib.lwir)
+        sol, frames, dropped, before, after, res = _register(frames, cameras, cad, cfg, run,
+                                                             dataset)
+        x = sol.x
+        cov = _frame_clustered_covariance(sol, [len(r) for r in res])
+        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.systematic_deg) ** 2),
+                                     np.full(3, (cfg.systematic_mm / 1000) ** 2)])
+        if cfg.fit_scale:
+            cov[6, 6] += (cfg.systematic_scale) ** 2
+        x_fused, cov_fused = fuse(x[:6], cov[:6, :6], cov_markers)
+        E = correction(x_fused)
+        report = _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs, cfg)
+        T_body_cad = Y_markers @ E
+        # Everything is solved: write.
+        calib.T_body_cad = T_body_cad
+        write_calib(dataset / "calib.yaml", calib)
+        for s, (rgb, lwir) in tracks.items():
+            for track, name in ((rgb, "poses.csv"), (lwir, "poses_lwir.csv")):
+                T = track.T_ct.copy()
+                T[track.valid] = T[track.valid] @ E
+                write_poses(dataset / s / name, PoseTrack(track.frame, track.t, T, track.valid))
+            rewrite_sigma_body_cad(dataset / s, cov_fused)
+        write_json(dataset / "register_report.json", report)
+        return RegisterReport(report, dataset)
+
+
+def fuse(x_img: np.ndarray, cov_img: np.ndarray, cov_prior: np.ndarray
+         ) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent estimates of one correction, the images' x_img (6,) with cov_img
+    and the prior's zero with cov_prior (6, 6): the minimum-variance combination and its
+    covariance."""
+    info = np.linalg.inv(cov_img) + np.linalg.inv(cov_prior)
+    cov = np.linalg.inv(info)
+    return cov @ np.linalg.solve(cov_img, x_img), cov
+
+
+def _register(frames: list, cameras, cad, cfg: RegisterOptions, run: RunOptions,
+              dataset: Path):
+    """The rounds of matching and solving; returns (solution, frames kept, frames dropped,
+    median edge distance px before and after, the kept frames' residuals)."""
+    n_cam = len(cameras)
+    x = np.zeros(6 + int(cfg.fit_scale) + n_cam)
+    work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
+            "min_width_px": cfg.min_width_px}
+    before, dropped = None, 0
+    for k, search in enumerate(cfg.search_px):
+        _match(frames, x, search, work, run, f"register (round {k + 1})")
+        if before is None:
+            before = _median_distance(_residuals(x, frames, cameras, n_cam, cfg.fit_scale))
+        sol = _solve(frames, cameras, x, cfg)
+        if k == 0:
+            frames, dropped = _drop_outliers(frames, sol.x, cameras, cfg)
+            sol = _solve(frames, cameras, sol.x, cfg)
+        x = sol.x
+        _check_converging(x, dataset, cad, cfg)
+    res = _residuals(x, frames, cameras, n_cam, cfg.fit_scale)
+    after = _median_distance(res)
+    if not after <= cfg.max_edge_px:
+        raise LabError(f"{cad.path}: after registration the CAD's outline is still "
+                       f"{after:.1f} px from the image edges (median; at most "
+                       f"{cfg.max_edge_px:g}): is it the mock-up's model, in the right "
+                       "units (--cad-units)?")
+    return sol, frames, dropped, before, after, res
+
+
+def _read_tracks(dataset: Path, s: str, to_markers: np.ndarray) -> tuple[PoseTrack, PoseTrack]:
+    """A sequence's visible and thermal poses as the marker fit of T_body_cad gave them
+    (T_ct to_markers)."""
+    out = []
+    for name in ("poses.csv", "poses_lwir.csv"):
+        path = dataset / s / name
+        if not path.is_file():
+            raise LabError(f"{path}: missing: run labkit ingest first")
+        track = read_poses(path)
+        T = track.T_ct.copy()
+        T[track.valid] = T[track.valid] @ to_markers
+        out.append(PoseTrack(track.frame, track.t, T, track.valid))
+    return out[0], out[1]
+
+
+def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]:
+    out = []
+    for s, (rgb, lwir) in tracks.items():
+        fr = read_frames(dataset / s / "frames.csv")
+        ok = np.flatnonzero(rgb.valid & lwir.valid)
+        pick = ok[np.unique(np.linspace(0, len(ok) - 1, min(per_sequence, len(ok)))
+                            .round().astype(int))] if len(ok) else ok
+        for r in pick:
+            out.append({"seq": s, "frame": int(fr.frame[r]),
+                        "images": (str(dataset / s / fr.rgb_file[r]),
+                                   str(dataset / s / fr.lwir_file[r])),
+                        "T_cam_cad": (rgb.T_ct[r], lwir.T_ct[r])})
+    return out
+
+
+def _match(frames: list, x: np.ndarray, search: float, work: dict, run: RunOptions,
+           desc: str) -> None:
+    E = correction(x)
+    tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "search": search}
+             for f in frames]
+    for f, ev in zip(frames, run_frames(_init, _match_frame, tasks, work, run.workers, desc,
+                                        progress=run.progress, close=_close), strict=True):
+        f["evidence"] = ev
+
+
+def _drop_outliers(frames: list, x: np.ndarray, cameras, cfg: RegisterOptions
+                   ) -> tuple[list, int]:
+    """Frames whose median edge distance is far above the others' (a bad exposure, an
+    occlusion, a frame the mocap got wrong) stay out of the solve."""
+    res = _residuals(x, frames, cameras, len(cameras), cfg.fit_scale)
+    med = np.array([np.median(np.abs(r)) if len(r) >= 12 else np.inf for r in res])
+    finite = med[np.isfinite(med)]
+    if not finite.size:
+        return frames, 0
+    centre = np.median(finite)
+    mad = 1.4826 * np.median(np.abs(finite - centre))
+    keep = med <= centre + 4 * max(mad, 0.05)
+    return [f for f, k in zip(frames, keep, strict=True) if k], int((~keep).sum())
+
+
+def _check_converging(x: np.ndarray, dataset: Path, cad, cfg: RegisterOptions) -> None:
+    shift, turn = 1000 * np.linalg.norm(x[3:6]), np.degrees(np.linalg.norm(x[:3]))
+    if shift > cfg.max_shift_mm or turn > cfg.max_turn_deg:
+        raise LabError(f"{cad.path}: registering it to the images of {dataset} does not "
+                       f"converge (it would move the model {shift:.0f} mm, {turn:.1f} deg "
+                       f"from the marker fit; at most {cfg.max_shift_mm:g} mm, "
+                       f"{cfg.max_turn_deg:g} deg): wrong model, wrong units (--cad-units), "
+                       "or markers.json in another frame than the CAD")
+
+
+def _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs,
+            cfg: RegisterOptions) -> dict:
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    sd_f = np.sqrt(np.clip(np.diag(cov_fused), 0, None))
+    scale = 1.0 + x[6] if cfg.fit_scale else None
+    scale_std = float(sd[6]) if cfg.fit_scale else None
+    note = None
+    if cfg.fit_scale and abs(x[6]) > 3 * scale_std:
+        note = (f"the mock-up and its CAD disagree in scale by {100 * x[6]:+.3f} % (more "
+                f"than 3 sigma, {100 * scale_std:.3f} %): check the CAD's units or the "
+                "mock-up's build scale")
+    return {"shift_mm": float(1000 * np.linalg.norm(x_fused[3:6])),
+            "turn_deg": float(np.degrees(np.linalg.norm(x_fused[:3]))),
+            "correction": {"omega_rad": x_fused[:3].tolist(), "v_m": x_fused[3:6].tolist()},
+            "image_correction": {"omega_rad": x[:3].tolist(), "v_m": x[3:6].tolist()},
+            "image_sigma_mm": float(1000 * sd[3:6].max()),
+            "image_sigma_deg": float(np.degrees(sd[:3].max())),
+            "sigma_mm": float(1000 * sd_f[3:6].max()),
+            "sigma_deg": float(np.degrees(sd_f[:3].max())),
+            "covariance_T_body_cad": cov_fused.tolist(),
+            "scale": None if scale is None else float(scale), "scale_std": scale_std,
+            "scale_note": note, "edge_bias_px": x[-2:].tolist(),
+            "edge_px_before": before, "edge_px_after": after,
+            "frames_used": len(frames), "frames_dropped": dropped, "sequences": list(seqs),
+            "options": asdict(cfg)}
+
