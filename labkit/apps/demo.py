@@ -1,8 +1,8 @@
 """``make demo``: the main job, end to end, on the built-in simulated laboratory.
 
-synth (city sequences, half resolution, 5 Hz) -> calibrate -> ingest -> align -> mask ->
-chinet-train (cpu config, stages 1-3, RGBT, DRCNN, on 00,01,02) -> chinet-eval CITY/03 ->
-labkit score.  A step whose outputs exist and are newer than its inputs is skipped, so an
+synth (city sequences, half resolution, 5 Hz) -> calibrate -> ingest -> register -> align ->
+mask -> chinet-train (cpu config, stages 1-3, RGBT, DRCNN, on 00,01,02) -> chinet-eval
+CITY/03 -> labkit score.  A step whose outputs exist and are newer than its inputs is skipped, so an
 interrupted demo resumes where it stopped.
 """
 
@@ -58,7 +58,9 @@ def main(argv=None) -> int:
          labkit("calibrate", "--data", str(ds), "-q"))
     step("ingest", [s / "poses.csv" for s in seqs], [ds / "calib" / "frames.csv"],
          labkit("ingest", "--data", str(ds), "-q"))
-    step("align", [s / "lwir_aligned" for s in seqs], [s / "poses.csv" for s in seqs],
+    step("register", [ds / "register_report.json"], [s / "poses.csv" for s in seqs],
+         labkit("register", "--data", str(ds), "-q"))
+    step("align", [s / "lwir_aligned" for s in seqs], [ds / "register_report.json"],
          labkit("align", "--data", str(ds), "-q"))
     step("mask", [s / "masked" for s in seqs], [s / "lwir_aligned" for s in seqs],
          labkit("mask", "--data", str(ds), "-q"))

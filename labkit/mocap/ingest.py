@@ -308,8 +308,10 @@ def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, T_bb_board: 
 
 
 def _clock(x: np.ndarray, free: list[str], d0: float) -> tuple[float, float]:
-    """(offset, drift) from the solve's unknowns; the fixed ones keep d0 and 0."""
-    d = x[CLOCK + free.index("offset")] if "offset" in free else d0
+    """(offset, drift) from the solve's unknowns (the offset as a change of d0, so that a
+    clock counting from the epoch gets the same finite-difference step as one from zero);
+    the fixed ones keep d0 and 0."""
+    d = d0 + x[CLOCK + free.index("offset")] if "offset" in free else d0
     k = x[CLOCK + free.index("drift")] if "drift" in free else 0.0
     return d, k
 
@@ -338,8 +340,9 @@ def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray,
         return res.ravel()
 
     x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3], np.zeros(6),
-                         [d0 if k == "offset" else 0.0 for k in free]])
-    # Relative steps: 1e-4 s of offset, 2e-6 (60 us over a 30 s capture) of drift.
+                         np.zeros(len(free))])
+    # Steps (scipy scales them by max(1, |x|), and both start at 0): 0.1 ms of offset,
+    # 2e-6 (60 us over a 30 s capture) of drift.
     steps = {"offset": 1e-4, "drift": 2e-6}
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
                         diff_step=np.r_[np.full(12, 1e-6), [steps[k] for k in free]])

@@ -43,8 +43,9 @@ def camera_errors(T_ct: np.ndarray, eta_cov: np.ndarray) -> tuple[np.ndarray, np
     (N, 4, 4)."""
     P = np.concatenate([-geo.skew(T_ct[:, :3, 3]), np.broadcast_to(np.eye(3),
                                                                    (len(T_ct), 3, 3))], 2)
-    pos = np.einsum("nij,njk,nik->ni", P, eta_cov, P)
-    att = np.trace(eta_cov[:, :3, :3], axis1=1, axis2=2) / 3.0
+    # Clipped: rounding can leave a zero variance a hair below zero.
+    pos = np.clip(np.einsum("nij,njk,nik->ni", P, eta_cov, P), 0.0, None)
+    att = np.clip(np.trace(eta_cov[:, :3, :3], axis1=1, axis2=2) / 3.0, 0.0, None)
     return pos, att
 
 
@@ -69,10 +70,11 @@ def sync_eta(t: np.ndarray, T_ct: np.ndarray, valid: np.ndarray, sigma_s: float)
     Tv, tv = T_ct[idx], t[idx]
     nxt, prv = np.r_[1:len(idx), len(idx) - 1], np.r_[0, 0:len(idx) - 1]
     dt = (tv[nxt] - tv[prv])[:, None]
-    # Exp(eta) = T(t + dt) T(t - dt)^-1 over the step: the camera-frame twist.
-    D = Tv[nxt] @ geo.invert_transform(Tv[prv])
-    omega = geo.matrix_to_axis_angle(D[:, :3, :3]) / dt
-    v = D[:, :3, 3] / dt
+    # The camera-frame twist: omega from R(t + dt) R(t - dt)^T, and v such that the
+    # origin's velocity omega x t + v is the track's own.
+    D = Tv[nxt, :3, :3] @ np.swapaxes(Tv[prv, :3, :3], 1, 2)
+    omega = geo.matrix_to_axis_angle(D) / dt
+    v = (Tv[nxt, :3, 3] - Tv[prv, :3, 3]) / dt - np.cross(omega, Tv[:, :3, 3])
     twist = np.concatenate([omega, v], 1)
     out[idx] = sigma_s**2 * np.einsum("ni,nj->nij", twist, twist)
     return out

@@ -32,7 +32,8 @@ def test_align_and_mask_with_truth_poses(mini_copy):
     for seq in ("00", "01", "02", "03"):
         assert s["align"][seq]["err_px_median"] <= 0.5
         assert s["align"][seq]["err_px_p95"] <= 1.5
-        assert s["masks"][seq]["iou_mean"] >= 0.995
+        # The CAD is not the mock-up ('typical' realism: 0.2 % in scale, parts 1 mm off).
+        assert s["masks"][seq]["iou_mean"] >= 0.98
     img = cv2.imread(str(mini_copy / "03" / "masked" / "lwir" / "000000.png"),
                      cv2.IMREAD_UNCHANGED)
     mask = cv2.imread(str(mini_copy / "03" / "mask" / "000000.png"), 0) > 0

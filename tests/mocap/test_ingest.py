@@ -28,15 +28,29 @@ def test_ingest_against_truth(mini_copy):
     report = ingest(mini_copy, options=IngestOptions(export_tum=True),
                     run=RunOptions(progress=False))
     s = score(mini_copy)
-    assert s["sync"]["time_offset_err_ms"] < 1.0
+    # The mini capture has 'typical' lab realism: the board's and the mock-up's markers are
+    # off by 1.5 mm against board.yaml and markers.json, and Motive glitches now and then.
+    assert s["sync"]["time_offset_err_ms"] < 1.5
     assert report["time_offset_std_s"] < 0.001
     assert s["handeye"]["rig_cam_trans_err_mm"] < 2.0
     assert s["handeye"]["rig_cam_rot_err_deg"] < 0.1
-    assert s["handeye"]["body_cad_trans_err_mm"] < 1.0
-    assert s["handeye"]["body_cad_rot_err_deg"] < 0.05
+    # T_bb_board is solved, not taken from the markers: the goals hold.
+    assert s["handeye"]["bb_board_trans_err_mm"] < 1.0
+    assert s["handeye"]["bb_board_rot_err_deg"] < 0.05
+    # T_body_cad from the markers alone: as good as their measurement, and honest about it.
+    cov = np.array(report["T_body_cad_covariance"])
+    sd_mm, sd_deg = 1000 * np.sqrt(np.diag(cov)[3:]).max(), np.degrees(np.sqrt(np.diag(cov)[:3])
+                                                                      .max())
+    assert s["handeye"]["body_cad_trans_err_mm"] < 3 * np.sqrt(3) * sd_mm
+    assert s["handeye"]["body_cad_rot_err_deg"] < 3 * np.sqrt(3) * sd_deg
     for seq in ("00", "01", "02", "03"):
         assert s["poses"][seq]["trans_err_mm_median"] < 5.0
-        assert s["poses"][seq]["rot_err_deg_median"] < 0.1
+        assert s["poses"][seq]["rot_err_deg_median"] < 0.6
+        assert 0.5 < s["poses"][seq]["normalised_error_spread_pos"] < 2.0
+        assert 0.5 < s["poses"][seq]["normalised_error_spread_att"] < 2.0
+        budget = report["sequences"][seq]["error_budget"]
+        assert budget["dominant"] in ("handeye", "body_cad", "mocap")
+        assert (mini_copy / seq / "poses_sigma.csv").is_file()
     assert report["cv2_hand_eye_difference"]["trans_mm"] < 20
     # Every frame whose mocap time falls in a long Jason1 gap is invalid.
     from labkit.core.dataset import read_frames
@@ -130,7 +144,10 @@ def test_clock_drift_is_simulated_and_fitted(tmp_path):
     assert scores[False]["sync"]["time_offset_err_ms"] > 1.0
     assert scores[True]["sync"]["time_offset_err_ms"] < 1.0
     assert scores[True]["sync"]["time_drift_err_ppm"] < 100
-    assert report["time_drift_std_ppm"] < 50
+    # The std treats each board view's corners as one correlated cluster (they share its
+    # mocap pose and timing), so it is wider than an independent-corner one would say.
+    assert report["time_drift_std_ppm"] < 100
+    assert scores[True]["sync"]["time_drift_err_ppm"] < 3 * report["time_drift_std_ppm"]
     assert read_calib(ds / "calib.yaml").time_drift == pytest.approx(
         report["time_drift_ppm"] * 1e-6)
     for seq in ("02", "03"):  # the moving rig: a clock error is a pose error
@@ -157,3 +174,15 @@ def test_camera_clock_from_another_origin_is_found_without_time_offset(mini_copy
     s = score(mini_copy)
     for seq in ("00", "01", "02", "03"):
         assert s["poses"][seq]["trans_err_mm_median"] < 5.0
+
+
+def test_fewer_than_three_markers_is_one_clear_refusal():
+    from labkit.core.errors import LabError
+    from labkit.mocap.ingest import body_to_model
+    from labkit.mocap.motive import RigidBodyTrack
+
+    n = 10
+    body = RigidBodyTrack("Jason1", np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1)),
+                          {"M1": np.zeros((n, 3)), "M2": np.ones((n, 3))})
+    with pytest.raises(LabError, match=r"markers.json: 2 marker\(s\).*at least 3 markers"):
+        body_to_model(body, np.array([[0.0, 0, 0], [1.0, 1, 1]]), "cad/markers.json")

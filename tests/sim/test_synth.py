@@ -1,6 +1,7 @@
 """The simulated laboratory (mini preset) against its own truth and independent checks."""
 
 import hashlib
+import json
 
 import cv2
 import numpy as np
@@ -76,10 +77,19 @@ def test_motive_export_parses_back_to_the_true_poses(mini, seq):
 
 
 def test_truth_masks_match_renders_of_truth_poses(mini, jason1):
+    """The truth masks are the physical mock-up's (drawn again from the seed: 'typical'
+    realism makes it 0.2 % off its CAD's scale, parts a millimetre off)."""
+    from labkit.sim.realism import REALISM, draw_physical_lab
+    from labkit.sim.room import BoardSpec
+
     truth = read_calib(mini / "truth" / "calib.yaml")
     poses = read_poses(mini / "truth" / "03" / "poses.csv")
+    lab = draw_physical_lab(REALISM["typical"], jason1, BoardSpec.default("chessboard")
+                            .markers(), seed=3)
+    assert lab.mockup_scale == json.loads((mini / "truth" / "lab.json").read_text())[
+        "mockup_scale"]
     with Renderer(truth.rgb) as r:
-        r.add_object("target", jason1)
+        r.add_object("target", lab.mockup)
         for i in (0, len(poses) // 2, len(poses) - 1):
             rendered = r.render({"target": poses.T_ct[i]}).mask
             mask = cv2.imread(str(mini / "truth" / "03" / "mask" / f"{i:06d}.png"), 0) > 0
