@@ -42,8 +42,9 @@ from labkit.core.errors import LabError
 from labkit.core.fileio import dataset_lock, read_image, write_json
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
+from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
-from labkit.mocap.uncertainty import rewrite_sigma_body_cad
+from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +84,7 @@ class RegisterOptions:
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
-    and dropped."""
+    and dropped, and each sequence's new ground-truth error budget."""
 
     def summary(self) -> str:
         r = self.content
@@ -99,6 +100,9 @@ class RegisterReport(StepReport):
                          f"+- {100 * r['scale_std']:.3f} %")
         if r.get("scale_note"):
             lines.append(r["scale_note"])
+        for s, budget in r["error_budget"].items():
+            if budget:
+                lines += [f"{s}:", *budget_lines(budget)]
         return "\n".join(lines)
 
 
@@ -288,11 +292,14 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         calib.T_body_cad = T_body_cad
         write_calib(dataset / "calib.yaml", calib)
         for s, (rgb, lwir) in tracks.items():
-            for track, name in ((rgb, "poses.csv"), (lwir, "poses_lwir.csv")):
+            for track, name in ((rgb, "poses"), (lwir, "poses_lwir")):
                 T = track.T_ct.copy()
                 T[track.valid] = T[track.valid] @ E
-                write_poses(dataset / s / name, PoseTrack(track.frame, track.t, T, track.valid))
-            rewrite_sigma_body_cad(dataset / s, cov_fused)
+                moved = PoseTrack(track.frame, track.t, T, track.valid)
+                write_poses(dataset / s / f"{name}.csv", moved)
+                if (dataset / s / f"{name}.tum").is_file():  # ingest --export tum
+                    write_tum(dataset / s / f"{name}.tum", moved)
+            report["error_budget"][s] = rewrite_sigma_body_cad(dataset / s, cov_fused)
         write_json(dataset / "register_report.json", report)
         return RegisterReport(report, dataset)
 
@@ -425,5 +432,6 @@ def _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs,
             "scale_note": note, "edge_bias_px": x[-2:].tolist(),
             "edge_px_before": before, "edge_px_after": after,
             "frames_used": len(frames), "frames_dropped": dropped, "sequences": list(seqs),
+            "error_budget": {},
             "options": asdict(cfg)}
 

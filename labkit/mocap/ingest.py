@@ -421,12 +421,7 @@ class IngestReport(StepReport):
         for s, v in r["sequences"].items():
             lines.append(f"{s}: {v['frames']} frames, {v['invalid_frames']} invalid -> "
                          f"{self.dataset / s / 'poses.csv'}")
-            b = v.get("error_budget")
-            if b:
-                parts = ", ".join(f"{k} {x:.2f}" for k, x in b["sources_mm"].items())
-                lines.append(f"    ground truth at {b['range_m']:.2f} m: +- {b['total_mm']:.2f} "
-                             f"mm, {b['total_deg']:.3f} deg (1 sigma; mm by source: {parts}; "
-                             f"{b['dominant']} dominates)")
+            lines += unc.budget_lines(v.get("error_budget"))
         if r.get("T_body_cad_source") == "markers":
             lines.append("T_body_cad is the marker fit: run labkit register to register it "
                          "from the images")
@@ -558,28 +553,6 @@ def _sequence_tracks(dataset: Path, s: str, take: MotiveTake, calib, sync: SyncR
                           unc.sigma_table(rgb.frame, T, ok_rgb, etas))
 
 
-def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray) -> dict:
-    """One sequence's ground-truth error budget: at its median range (m), each source's
-    and the total 1-sigma of the position (mm, RMS over the axes) and of the attitude (deg),
-    medians over the valid frames, and the source that dominates the position."""
-    ok = valid & np.isfinite(sigma["sigma_x_mm"].to_numpy())
-    if not ok.any():
-        return {}
-
-    def rms(prefix):
-        return float(np.median(np.sqrt(np.mean([sigma[f"{prefix}_{a}_mm"].to_numpy()[ok] ** 2
-                                                for a in unc.AXES], axis=0))))
-
-    out = {"range_m": float(np.median(np.linalg.norm(T_ct[ok, :3, 3], axis=1))),
-           "total_mm": rms("sigma"),
-           "total_deg": float(np.median(sigma["sigma_att_deg"].to_numpy()[ok])),
-           "sources_mm": {src: rms(src) for src in unc.SOURCES},
-           "sources_deg": {src: float(np.median(sigma[f"{src}_att_deg"].to_numpy()[ok]))
-                           for src in unc.SOURCES}}
-    out["dominant"] = max(out["sources_mm"], key=out["sources_mm"].get)
-    return out
-
-
 def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:
     T_body_cad = body_cad[0]
     board_mm, board_deg = sync.std_mm_deg(BOARD)
@@ -607,8 +580,8 @@ def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -
         report["sequences"][s] = {"frames": int(len(trk.rgb)),
                                   "invalid_frames": int((~trk.rgb.valid).sum()),
                                   "invalid_frames_lwir": int((~trk.lwir.valid).sum()),
-                                  "error_budget": error_budget(trk.sigma, trk.rgb.T_ct,
-                                                               trk.rgb.valid)}
+                                  "error_budget": unc.error_budget(trk.sigma, trk.rgb.T_ct,
+                                                                   trk.rgb.valid)}
     return report
 
 

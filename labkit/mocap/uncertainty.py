@@ -138,6 +138,54 @@ def _fill(cols: dict, pos_total, att_total, per_source) -> None:
         cols[f"{s}_att_deg"] = np.degrees(np.sqrt(att))
 
 
+def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray) -> dict:
+    """One sequence's ground-truth error budget: at its median range (m), each source's
+    and the total 1-sigma of the position (mm, RMS over the axes) and of the attitude (deg),
+    medians over the valid frames, and the source that dominates the position."""
+    ok = valid & np.isfinite(sigma["sigma_x_mm"].to_numpy())
+    if not ok.any():
+        return {}
+
+    def rms(prefix):
+        return float(np.median(np.sqrt(np.mean([sigma[f"{prefix}_{a}_mm"].to_numpy()[ok] ** 2
+                                                for a in AXES], axis=0))))
+
+    out = {"range_m": float(np.median(np.linalg.norm(T_ct[ok, :3, 3], axis=1))),
+           "total_mm": rms("sigma"),
+           "total_deg": float(np.median(sigma["sigma_att_deg"].to_numpy()[ok])),
+           "sources_mm": {src: rms(src) for src in SOURCES},
+           "sources_deg": {src: float(np.median(sigma[f"{src}_att_deg"].to_numpy()[ok]))
+                           for src in SOURCES}}
+    out["dominant"] = max(out["sources_mm"], key=out["sources_mm"].get)
+    return out
+
+
+# What to do about the source that dominates a ground truth above GOAL_MM or GOAL_DEG.
+GOAL_MM, GOAL_DEG = 1.5, 0.1
+ADVICE = {"handeye": "a longer calibration capture with the board closer and more tilted "
+                     "narrows T_rig_cam",
+          "body_cad": "run labkit register (T_body_cad from the images), or measure the "
+                      "mock-up's markers better",
+          "sync": "hardware-trigger the cameras or give --time-offset",
+          "mocap": "more markers, further apart, on the rig and the mock-up"}
+
+
+def budget_lines(budget: dict | None) -> list[str]:
+    """A sequence's error budget as report lines: the total, each source, and advice when
+    the total misses GOAL_MM / GOAL_DEG."""
+    if not budget:
+        return []
+    parts = ", ".join(f"{k} {x:.2f}" for k, x in budget["sources_mm"].items())
+    lines = [f"    ground truth at {budget['range_m']:.2f} m: +- {budget['total_mm']:.2f} mm, "
+             f"{budget['total_deg']:.3f} deg (1 sigma; mm by source: {parts}; "
+             f"{budget['dominant']} dominates)"]
+    if budget["total_mm"] > GOAL_MM or budget["total_deg"] > GOAL_DEG:
+        worst = budget["dominant"] if budget["total_mm"] > GOAL_MM else \
+            max(budget["sources_deg"], key=budget["sources_deg"].get)
+        lines.append(f"    not resolved to {GOAL_MM:g} mm, {GOAL_DEG:g} deg: {ADVICE[worst]}")
+    return lines
+
+
 def write_sigma(path: str | Path, table: pd.DataFrame) -> None:
     with atomic_path(path) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6g")
@@ -148,13 +196,13 @@ def read_sigma(path: str | Path) -> pd.DataFrame:
     return read_table(Path(path), SIGMA_COLUMNS)
 
 
-def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray) -> None:
+def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray) -> dict | None:
     """Replace the ``body_cad`` source of SS/poses_sigma.csv by the covariance (6, 6) of a
-    new T_body_cad (CAD frame) and recompute the totals; a sequence without the file is
-    left as it is."""
+    new T_body_cad (CAD frame) and recompute the totals; returns the sequence's new
+    :func:`error_budget` (None for a sequence without the file, left as it is)."""
     path = seq_dir / "poses_sigma.csv"
     if not path.is_file():
-        return
+        return None
     table = read_sigma(path)
     track = read_poses(seq_dir / "poses.csv")
     if len(track) != len(table) or (track.frame != table.frame.to_numpy()).any():
@@ -176,6 +224,7 @@ def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray) -> None:
     out = pd.DataFrame(cols)[SIGMA_COLUMNS]
     out.loc[~track.valid, SIGMA_COLUMNS[1:]] = np.nan
     write_sigma(path, out)
+    return error_budget(out, track.T_ct, track.valid)
 
 
 def marker_fit_covariance(model_markers: np.ndarray, fit_rms_m: float) -> np.ndarray:
