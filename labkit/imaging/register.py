@@ -57,12 +57,14 @@ class RegisterOptions:
     error.  max_points: outline samples per camera and frame.  min_width_px: samples of
     parts thinner than this behind them are left out (:func:`silhouette_samples`).
     edge_px: soft-L1 scale of the edge residuals.  fit_scale: fit the mock-up's scale
-    against the CAD.  systematic_mm, systematic_deg, systematic_scale: 1-sigma of what
-    pooling frames does not average out: image edges sit off the true outline by amounts
-    that follow the model's shading and its parts (and a mock-up's parts are not where its
-    CAD has them).  The image estimate, with this floor added to its covariance, is fused
-    with the marker fit's (ingest's T_body_cad and its covariance), so each direction takes
-    the better of the two.  max_shift_mm, max_turn_deg: a correction larger than this is
+    against the CAD.  systematic_mm, systematic_deg, systematic_scale: per-axis 1-sigma of
+    what pooling frames and sequences does not average out: image edges sit off the true
+    outline by amounts that follow the model's shading and its parts (and a mock-up's parts
+    are not where its CAD has them), the same way in every sequence.  The images' estimate
+    has the frames' clustered covariance, the sequences' scatter
+    (:func:`_between_sequences`) and this floor; it is fused with the marker fit's
+    (ingest's T_body_cad and its covariance), so each direction takes the better of the
+    two.  max_shift_mm, max_turn_deg: a correction larger than this is
     not a registration but a wrong model (or wrong units) and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
     (median)."""
@@ -73,9 +75,9 @@ class RegisterOptions:
     min_width_px: float = 4.0
     edge_px: float = 0.5
     fit_scale: bool = True
-    systematic_mm: float = 1.0
-    systematic_deg: float = 0.1
-    systematic_scale: float = 0.001
+    systematic_mm: float = 0.3
+    systematic_deg: float = 0.03
+    systematic_scale: float = 0.0005
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
@@ -233,6 +235,21 @@ def _solve(frames: list, cameras, x0: np.ndarray, cfg: RegisterOptions):
     return least_squares(fun, x0, x_scale=scale, method="trf")
 
 
+def _between_sequences(frames: list, cameras, x: np.ndarray, cfg: RegisterOptions
+                       ) -> tuple[np.ndarray, dict]:
+    """Covariance of the pooled estimate from how the sequences' own estimates scatter:
+    what the edges get wrong changes with the view (range, the side the target shows, the
+    lighting), and each sequence sees the target its own way, so their spread measures
+    what the frames' residuals alone do not (the squared standard error of their mean).
+    Returns it and each sequence's correction (omega rad, v m, ...)."""
+    seqs = sorted({f["seq"] for f in frames})
+    xs = {s: _solve([f for f in frames if f["seq"] == s], cameras, x, cfg).x for s in seqs}
+    if len(xs) < 2:
+        return np.zeros((len(x), len(x))), {s: v.tolist() for s, v in xs.items()}
+    X = np.stack(list(xs.values()))
+    return np.cov(X.T, ddof=1) / len(X), {s: v.tolist() for s, v in xs.items()}
+
+
 def _frame_clustered_covariance(sol, sizes: list[int]) -> np.ndarray:
     """Covariance of the unknowns with each frame's residuals as one correlated cluster
     (a frame's contour points share its mocap error): H^-1 (sum_f g_f g_f^T) H^-1 F/(F-1)."""
@@ -280,6 +297,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
                                                              dataset)
         x = sol.x
         cov = _frame_clustered_covariance(sol, [len(r) for r in res])
+        between, per_sequence = _between_sequences(frames, cameras, x, cfg)
+        cov += between
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.systematic_deg) ** 2),
                                      np.full(3, (cfg.systematic_mm / 1000) ** 2)])
         if cfg.fit_scale:
@@ -287,6 +306,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         x_fused, cov_fused = fuse(x[:6], cov[:6, :6], cov_markers)
         E = correction(x_fused)
         report = _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs, cfg)
+        report["per_sequence_correction"] = per_sequence
         T_body_cad = Y_markers @ E
         # Everything is solved: write.
         calib.T_body_cad = T_body_cad
