@@ -76,7 +76,7 @@ class RegisterOptions:
     edge_px: float = 0.5
     fit_scale: bool = True
     systematic_mm: float = 0.3
-    systematic_deg: float = 0.03
+    systematic_deg: float = 0.06
     systematic_scale: float = 0.0005
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0

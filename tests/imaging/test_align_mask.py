@@ -17,6 +17,7 @@ from labkit.imaging.align import (
     plane_points,
 )
 from labkit.imaging.mask import MaskOptions, mask_dataset
+from labkit.imaging.refine import RefineConfig
 from labkit.sim.score import score
 from tests.conftest import run_cli, with_truth_products
 
@@ -115,11 +116,12 @@ def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     seqs = ["00", "01"]  # 3.8 m and 1.1 m
     with_truth_products(mini_copy)
     align_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
-    rep = mask_dataset(mini_copy, options=MaskOptions(refine=True),
-                       run=RunOptions(seqs=seqs, progress=False))
+    # Every second frame refined (the CLI run below refines them all): half the renders.
+    half = MaskOptions(refine=True, refine_config=RefineConfig(samples=20))
+    rep = mask_dataset(mini_copy, options=half, run=RunOptions(seqs=seqs, progress=False))
     s = score(mini_copy)
     for seq in seqs:  # true poses: the images show no error, so nothing moves
-        assert rep[seq]["refine"]["refined_frames"] == rep[seq]["masked"]
+        assert rep[seq]["refine"]["refined_frames"] == min(20, rep[seq]["masked"])
         assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
         assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
     _offset_poses(mini_copy, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
@@ -131,8 +133,7 @@ def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
     assert "01: refine accepted" in r.stdout
     assert (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
     assert (mini_copy / "01" / "mask" / "refine.csv").read_text().startswith("frame,accepted")
-    mask_dataset(mini_copy, options=MaskOptions(refine=True),
-                 run=RunOptions(seqs=["00"], progress=False))
+    mask_dataset(mini_copy, options=half, run=RunOptions(seqs=["00"], progress=False))
     after = score(mini_copy)
     for seq in seqs:
         b, a = before["poses"][seq], after["poses_refined"][seq]

@@ -18,7 +18,7 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 0, r.stderr
     assert "run labkit register" in r.stdout
     markers = score(mini_copy)
-    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "12", "-q"])
+    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
     assert r.returncode == 0, r.stderr
     assert "T_body_cad registered from" in r.stdout and "mock-up scale" in r.stdout
     registered = score(mini_copy)

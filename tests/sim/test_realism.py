@@ -61,3 +61,20 @@ def test_glitches_come_at_their_rate():
     starts = [np.flatnonzero(np.diff(np.r_[0, glitch_samples(120 * 600, 120.0, 2.0, rng)
                                            .astype(int)]) == 1).size for _ in range(20)]
     assert np.mean(starts) == pytest.approx(20.0, rel=0.15)  # 2 per minute over 10 min
+
+
+def test_agc_stretches_each_frame_and_nuc_resets_the_pattern():
+    from labkit.sim.appearance import agc_8bit
+    from labkit.sim.realism import nuc_fpn_gain
+
+    counts = np.random.default_rng(2).normal(6000, 300, (64, 80)).astype(np.uint16)
+    lo, hi = np.percentile(counts, [1, 99])
+    out = agc_8bit(counts)
+    assert out.dtype == np.uint8 and out.min() == 0 and out.max() == 255
+    inside = (counts > lo + 5) & (counts < hi - 5)
+    np.testing.assert_allclose(out[inside], (counts[inside] - lo) * 255 / (hi - lo), atol=0.51)
+    typical = REALISM["typical"]
+    assert nuc_fpn_gain(0.0, typical) == 1.0
+    assert nuc_fpn_gain(30.0, typical) == pytest.approx(1.5)
+    assert nuc_fpn_gain(61.0, typical) == pytest.approx(1 + 1 / 60)  # reset at the NUC
+    assert nuc_fpn_gain(30.0, REALISM["ideal"]) == 1.0
