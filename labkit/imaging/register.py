@@ -62,10 +62,9 @@ class RegisterOptions:
     outline by amounts that follow the model's shading and its parts (and a mock-up's parts
     are not where its CAD has them), the same way in every sequence.  The images' estimate
     has the frames' clustered covariance, the sequences' scatter
-    (:func:`_between_sequences`) and this floor; it is fused with the marker fit's
-    (ingest's T_body_cad and its covariance), so each direction takes the better of the
-    two.  max_shift_mm, max_turn_deg: a correction larger than this is
-    not a registration but a wrong model (or wrong units) and is refused.  max_edge_px:
+    (:func:`_between_sequences`) and this floor.  max_shift_mm, max_turn_deg: a
+    correction larger than this is not a registration but a wrong model (or wrong units)
+    and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
     (median)."""
 
@@ -75,7 +74,7 @@ class RegisterOptions:
     min_width_px: float = 4.0
     edge_px: float = 0.5
     fit_scale: bool = True
-    systematic_mm: float = 0.3
+    systematic_mm: float = 0.35
     systematic_deg: float = 0.06
     systematic_scale: float = 0.0005
     max_shift_mm: float = 25.0
@@ -91,11 +90,9 @@ class RegisterReport(StepReport):
     def summary(self) -> str:
         r = self.content
         lines = [f"T_body_cad registered from {r['frames_used']} frames of "
-                 f"{len(r['sequences'])} sequences ({r['frames_dropped']} dropped) and fused "
-                 f"with the marker fit: moved {r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg "
-                 f"from it; now +- {r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma; "
-                 f"the images alone +- {r['image_sigma_mm']:.2f} mm, "
-                 f"{r['image_sigma_deg']:.3f} deg)",
+                 f"{len(r['sequences'])} sequences ({r['frames_dropped']} dropped): moved "
+                 f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
+                 f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
         if r["scale"] is not None:
             lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
@@ -283,7 +280,6 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
                            "ingest_report.json): run labkit ingest first")
         ingested = json.loads(ingest_path.read_text())
         Y_markers = np.array(ingested["T_body_cad"])
-        cov_markers = np.array(ingested["T_body_cad_covariance"])
         # Always from the marker fit: running register again gives the same answer.
         to_markers = geo.invert_transform(calib.T_body_cad) @ Y_markers
         seqs = run.sequences(dataset)
@@ -303,9 +299,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
                                      np.full(3, (cfg.systematic_mm / 1000) ** 2)])
         if cfg.fit_scale:
             cov[6, 6] += (cfg.systematic_scale) ** 2
-        x_fused, cov_fused = fuse(x[:6], cov[:6, :6], cov_markers)
-        E = correction(x_fused)
-        report = _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs, cfg)
+        E = correction(x)
+        report = _report(x, cov, before, after, frames, dropped, seqs, cfg)
         report["per_sequence_correction"] = per_sequence
         T_body_cad = Y_markers @ E
         # Everything is solved: write.
@@ -319,19 +314,9 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
                 write_poses(dataset / s / f"{name}.csv", moved)
                 if (dataset / s / f"{name}.tum").is_file():  # ingest --export tum
                     write_tum(dataset / s / f"{name}.tum", moved)
-            report["error_budget"][s] = rewrite_sigma_body_cad(dataset / s, cov_fused)
+            report["error_budget"][s] = rewrite_sigma_body_cad(dataset / s, cov[:6, :6])
         write_json(dataset / "register_report.json", report)
         return RegisterReport(report, dataset)
-
-
-def fuse(x_img: np.ndarray, cov_img: np.ndarray, cov_prior: np.ndarray
-         ) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent estimates of one correction, the images' x_img (6,) with cov_img
-    and the prior's zero with cov_prior (6, 6): the minimum-variance combination and its
-    covariance."""
-    info = np.linalg.inv(cov_img) + np.linalg.inv(cov_prior)
-    cov = np.linalg.inv(info)
-    return cov @ np.linalg.solve(cov_img, x_img), cov
 
 
 def _register(frames: list, cameras, cad, cfg: RegisterOptions, run: RunOptions,
@@ -428,10 +413,8 @@ def _check_converging(x: np.ndarray, dataset: Path, cad, cfg: RegisterOptions) -
                        "or markers.json in another frame than the CAD")
 
 
-def _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs,
-            cfg: RegisterOptions) -> dict:
+def _report(x, cov, before, after, frames, dropped, seqs, cfg: RegisterOptions) -> dict:
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-    sd_f = np.sqrt(np.clip(np.diag(cov_fused), 0, None))
     scale = 1.0 + x[6] if cfg.fit_scale else None
     scale_std = float(sd[6]) if cfg.fit_scale else None
     note = None
@@ -439,15 +422,12 @@ def _report(x, cov, x_fused, cov_fused, before, after, frames, dropped, seqs,
         note = (f"the mock-up and its CAD disagree in scale by {100 * x[6]:+.3f} % (more "
                 f"than 3 sigma, {100 * scale_std:.3f} %): check the CAD's units or the "
                 "mock-up's build scale")
-    return {"shift_mm": float(1000 * np.linalg.norm(x_fused[3:6])),
-            "turn_deg": float(np.degrees(np.linalg.norm(x_fused[:3]))),
-            "correction": {"omega_rad": x_fused[:3].tolist(), "v_m": x_fused[3:6].tolist()},
-            "image_correction": {"omega_rad": x[:3].tolist(), "v_m": x[3:6].tolist()},
-            "image_sigma_mm": float(1000 * sd[3:6].max()),
-            "image_sigma_deg": float(np.degrees(sd[:3].max())),
-            "sigma_mm": float(1000 * sd_f[3:6].max()),
-            "sigma_deg": float(np.degrees(sd_f[:3].max())),
-            "covariance_T_body_cad": cov_fused.tolist(),
+    return {"shift_mm": float(1000 * np.linalg.norm(x[3:6])),
+            "turn_deg": float(np.degrees(np.linalg.norm(x[:3]))),
+            "correction": {"omega_rad": x[:3].tolist(), "v_m": x[3:6].tolist()},
+            "sigma_mm": float(1000 * sd[3:6].max()),
+            "sigma_deg": float(np.degrees(sd[:3].max())),
+            "covariance_T_body_cad": cov[:6, :6].tolist(),
             "scale": None if scale is None else float(scale), "scale_std": scale_std,
             "scale_note": note, "edge_bias_px": x[-2:].tolist(),
             "edge_px_before": before, "edge_px_after": after,
