@@ -21,7 +21,6 @@ pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncer
 from __future__ import annotations
 
 import json
-import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -44,9 +43,7 @@ from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
 from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
-from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
-
-log = logging.getLogger(__name__)
+from labkit.mocap.uncertainty import budget_lines, clustered_covariance, rewrite_sigma_body_cad
 
 
 @dataclass(frozen=True)
@@ -247,18 +244,6 @@ def _between_sequences(frames: list, cameras, x: np.ndarray, cfg: RegisterOption
     return np.cov(X.T, ddof=1) / len(X), {s: v.tolist() for s, v in xs.items()}
 
 
-def _frame_clustered_covariance(sol, sizes: list[int]) -> np.ndarray:
-    """Covariance of the unknowns with each frame's residuals as one correlated cluster
-    (a frame's contour points share its mocap error): H^-1 (sum_f g_f g_f^T) H^-1 F/(F-1)."""
-    J, r = np.asarray(sol.jac), sol.fun
-    H = J.T @ J
-    edges = np.cumsum([0, *sizes])
-    G = np.stack([J[a:b].T @ r[a:b] for a, b in zip(edges[:-1], edges[1:], strict=True)])
-    H_inv = np.linalg.pinv(H)
-    n = len(G)
-    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
-
-
 def _median_distance(res: list[np.ndarray]) -> float:
     r = np.concatenate(res) if res else np.zeros(0)
     return float(np.median(np.abs(r))) if r.size else float("inf")
@@ -292,7 +277,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         sol, frames, dropped, before, after, res = _register(frames, cameras, cad, cfg, run,
                                                              dataset)
         x = sol.x
-        cov = _frame_clustered_covariance(sol, [len(r) for r in res])
+        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]))
         between, per_sequence = _between_sequences(frames, cameras, x, cfg)
         cov += between
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.systematic_deg) ** 2),

@@ -210,7 +210,7 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     d, k = _clock(sol.x, free, d0)
     r = sol.fun.reshape(-1, 2)
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
-    cov = _view_clustered_covariance(sol.jac, sol.fun, sizes)
+    cov = unc.clustered_covariance(sol.jac, sol.fun, 2 * sizes)  # a view: its corners' u, v
     std = {key: float(np.sqrt(cov[CLOCK + i, CLOCK + i])) for i, key in enumerate(free)}
     per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i in range(len(views))]
@@ -229,25 +229,6 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
                        "(tilt it 20-30 deg left-right and up-down, and rotate it in its "
                        "plane) in front of the cameras")
     return result
-
-
-def _view_clustered_covariance(jac, fun: np.ndarray, sizes: np.ndarray) -> np.ndarray:
-    """Covariance of a least-squares solution with each board view's residuals taken as
-    one correlated cluster (a view's corners share its mocap pose and timing error, so
-    they are not independent): H^-1 (sum_v g_v g_v^T) H^-1 V / (V - 1), H = J^T J,
-    g_v = J_v^T r_v.  Unknowns the data do not determine get infinite variance."""
-    J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
-    H = J.T @ J
-    scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
-    Hn = H / np.outer(scale, scale)
-    w, V = np.linalg.eigh(Hn)
-    if w.min() < 1e-12 * w.max():
-        return np.diag(np.full(len(H), np.inf))
-    H_inv = (V / w) @ V.T / np.outer(scale, scale)
-    G = np.stack([J[2 * a:2 * b].T @ fun[2 * a:2 * b] for a, b in
-                  zip(sizes[:-1], sizes[1:], strict=True)])
-    n = len(G)
-    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
 
 
 def _coarse_offset(t_cam, T_cam_board, t_m, T_M_board, options: IngestOptions):
@@ -443,9 +424,11 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
         sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
         seqs = run.sequences(dataset)
         takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
-        body_cad = _solve_body_cad(dataset, takes, options)
-        tracks = {s: _sequence_tracks(dataset, s, takes[s], calib, sync, body_cad, options)
-                  for s in seqs}
+        bodies = {s: (tracked_body(t, options.rig_body), tracked_body(t, options.target_body))
+                  for s, t in takes.items()}
+        body_cad = _solve_body_cad(dataset, takes, bodies, options)
+        tracks = {s: _sequence_tracks(dataset, s, takes[s].time, *bodies[s], calib, sync,
+                                      body_cad, options) for s in seqs}
         report = _report(sync, board_fit, body_cad, tracks)
         # Everything is solved: write.
         calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
@@ -491,19 +474,19 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
     return sync, board_fit
 
 
-def _solve_body_cad(dataset: Path, takes: dict, options: IngestOptions
+def _solve_body_cad(dataset: Path, takes: dict, bodies: dict, options: IngestOptions
                     ) -> tuple[np.ndarray, np.ndarray]:
     """T_body_cad (4, 4): the mock-up's markers in the CAD frame (cad/markers.json) fitted
-    to its rigid body in every sequence, robustly averaged; and its covariance (6, 6),
-    CAD frame, from the fits' residuals (the markers' measurement error shows there)."""
+    to its rigid body in every sequence (bodies: sequence -> (rig, mock-up) tracks),
+    robustly averaged; and its covariance (6, 6), CAD frame, from the fits' residuals (the
+    markers' measurement error shows there)."""
     cad_path = Path(CadSpec().resolve(dataset).path)
     cad = load_cad(cad_path) if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:
         raise LabError(f"{cad_path.parent}: need {cad_path.name} and markers.json (the "
                        "mock-up's marker positions in the CAD frame) for T_body_cad")
-    fits = [body_to_model(tracked_body(take, options.target_body), cad.markers,
-                          str(cad_path.parent / "markers.json"), mocap=take.path)
-            for take in takes.values()]
+    fits = [body_to_model(bodies[s][1], cad.markers, str(cad_path.parent / "markers.json"),
+                          mocap=take.path) for s, take in takes.items()]
     T_body_cad, _ = mc.mean_transform(np.stack([T for T, _ in fits]))
     rms = float(np.median([r for _, r in fits]))
     return T_body_cad, unc.marker_fit_covariance(cad.markers, rms)
@@ -519,15 +502,14 @@ class SequenceTracks:
     sigma: pd.DataFrame
 
 
-def _sequence_tracks(dataset: Path, s: str, take: MotiveTake, calib, sync: SyncResult,
+def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack,
+                     body: RigidBodyTrack, calib, sync: SyncResult,
                      body_cad: tuple[np.ndarray, np.ndarray], options: IngestOptions
                      ) -> SequenceTracks:
+    """t_m: the take's times; rig, body: its rigid bodies (:func:`tracked_body`)."""
     fr = read_frames(dataset / s / "frames.csv")
     what = str(dataset / s / "mocap.csv")
     T_body_cad, cov_body_cad = body_cad
-    rig = tracked_body(take, options.rig_body)
-    body = tracked_body(take, options.target_body)
-    t_m = take.time
     T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
     T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
     T_rgb, ok_rgb = _camera_track(t_m, T_rig, T_body, fr.t_rgb.to_numpy(), sync, T_body_cad,

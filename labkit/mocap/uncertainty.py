@@ -227,6 +227,24 @@ def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray) -> dict | None:
     return error_budget(out, track.T_ct, track.valid)
 
 
+def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Covariance of a least-squares solution whose residuals come in correlated clusters
+    (rows bounds[i]:bounds[i + 1]: a board view's corners, a frame's outline samples, which
+    share one mocap pose and timing error): the sandwich H^-1 (sum_c g_c g_c^T) H^-1
+    C / (C - 1), H = J^T J, g_c = J_c^T r_c.  Unknowns the data do not determine get
+    infinite variance."""
+    J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
+    H = J.T @ J
+    scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+    w, V = np.linalg.eigh(H / np.outer(scale, scale))
+    if w.min() < 1e-12 * w.max():
+        return np.diag(np.full(len(H), np.inf))
+    H_inv = (V / w) @ V.T / np.outer(scale, scale)
+    G = np.stack([J[a:b].T @ fun[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)])
+    n = len(G)
+    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
+
+
 def marker_fit_covariance(model_markers: np.ndarray, fit_rms_m: float) -> np.ndarray:
     """(6, 6) covariance of T_body_model Exp(xi) (model frame) from a rigid fit of K model
     markers (K, 3) m with RMS residual ``fit_rms_m``: the markers' per-axis error is
