@@ -32,6 +32,12 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", help="auto (default: CUDA when present), cpu, cuda[:N]")
     ap.add_argument("--set", action="append", metavar="KEY=VALUE",
                     help="override a config entry, e.g. --set stage1.epochs=3 (repeatable)")
+    ap.add_argument("--workers", type=int, default=0, metavar="N",
+                    help="DataLoader processes making the augmented batches (default 0: the "
+                    "training process; the batches are the same with any N)")
+    ap.add_argument("--frame-store", default="auto", metavar="DIR",
+                    help="where the decoded, resized frames are kept and memory-mapped "
+                    "(default DATA/.framestore); none: decode them into memory")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -39,6 +45,7 @@ def build_train_parser() -> argparse.ArgumentParser:
 
 def _train(argv: Sequence[str] | None) -> int:
     from chinet.checkpoint import load_config
+    from chinet.data import DataOptions
     from chinet.stages import stage_list
     from chinet.train import Trainer
 
@@ -66,12 +73,13 @@ def _train(argv: Sequence[str] | None) -> int:
         raise ChiNetError(f"--train {args.train!r}: name at least one sequence, e.g. 00,01,02")
     if len(set(train)) != len(train):
         raise ChiNetError(f"--train {args.train!r}: a sequence is named twice")
+    data = DataOptions(args.workers, None if args.frame_store == "none" else args.frame_store)
     runs = [(cfg, args.out)] if args.seeds is None else [
         ({**cfg, "seed": s}, args.out / f"seed{s}") for s in parse_seeds(args.seeds)]
     try:
         for run_cfg, out in runs:
             trainer = Trainer(args.data, train, run_cfg, out, args.modality, args.arch,
-                              progress=not args.quiet)
+                              progress=not args.quiet, data=data)
             result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
             if trainer.rank == 0:
                 print(_summary_line(result))

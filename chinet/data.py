@@ -1,7 +1,8 @@
 """Training data: masked visible + aligned thermal frames of a dataset, resized and cached.
 
-Each sequence is decoded once (threads; OpenCV releases the GIL) into memory at the network's
-input size, so epochs are not bound by PNG decoding.  Normalisation: RGB / 255; thermal
+Each sequence is decoded once (threads; OpenCV releases the GIL) at the network's input size,
+into the frame store (:mod:`chinet.framestore`, memory-mapped by every later run, rank and
+worker) or into memory, so epochs are not bound by PNG decoding.  Normalisation: RGB / 255; thermal
 (value - offset) / scale with (offset, scale) from the training frames (:func:`thermal_norm`,
 stored in the checkpoint): the target's median maps to 0 and the masked cold-space
 background (0) to -3, whatever the unit (counts, centikelvin, 8-bit AGC).  Checkpoints from
@@ -12,18 +13,17 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from concurrent.futures import ThreadPoolExecutor
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from chinet import ChiNetError
+from chinet.framestore import frames_in_memory, stored_frames
 from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib, read_frames, read_poses, thermal_name
-from labkit.core.fileio import read_image
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,42 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.t)
+
+
+@dataclass(frozen=True)
+class DataOptions:
+    """How the training frames are read (none of it changes what is trained).  workers:
+    DataLoader processes that make the augmented batches (0: the training process itself);
+    store: the frame-store folder, "auto" (DATASET/.framestore; decoded into memory, with a
+    warning, when the dataset cannot be written) or None (decoded into memory)."""
+
+    workers: int = 0
+    store: Path | str | None = "auto"
+
+    def __post_init__(self):
+        if self.workers < 0:
+            raise ChiNetError(f"--workers {self.workers}: give 0 or more processes")
+        if self.workers and self.store is None:
+            raise ChiNetError("--workers map the frame store: with --frame-store none, use "
+                              "--workers 0")
+
+    def store_for(self, dataset: Path) -> Path | None:
+        if self.store is None:
+            return None
+        path = dataset / ".framestore" if self.store == "auto" else Path(self.store)
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+            writable = os.access(path, os.W_OK)
+        except OSError:
+            writable = False
+        if writable:
+            return path
+        if self.store == "auto":
+            log.warning("%s: cannot write a frame store there; decoding the frames into "
+                        "memory (give --frame-store DIR on a writable disk)", path)
+            return None
+        raise ChiNetError(f"{path}: cannot write the frame store there (give --frame-store "
+                          "a writable folder, or none)")
 
 
 ASPECT_TOLERANCE = 0.02
@@ -82,17 +118,12 @@ def input_camera(camera: Camera, size: tuple[int, int]) -> tuple[np.ndarray, np.
     return K, s
 
 
-def _load_frame(args):
-    rgb_path, lwir_path, size = args
-    rgb = cv2.cvtColor(read_image(rgb_path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    lwir = read_image(lwir_path, cv2.IMREAD_UNCHANGED)
-    return (cv2.resize(rgb, size, interpolation=cv2.INTER_AREA),
-            cv2.resize(lwir, size, interpolation=cv2.INTER_AREA))
-
-
 def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int = 2,
-                  poses: str = "auto") -> Sequence:
-    """Masked frames and poses of dataset/name.  poses: 'refined' (SS/poses_refined.csv,
+                  poses: str = "auto", store: Path | None = None,
+                  build: bool = True) -> Sequence:
+    """Masked frames and poses of dataset/name.  store: a frame-store folder
+    (:mod:`chinet.framestore`; the images are then read-only memmaps, built there unless
+    build=False), or None to decode them into memory.  poses: 'refined' (SS/poses_refined.csv,
     from ``labkit mask --refine``), 'ingest' (SS/poses.csv), 'truth' (truth/SS/poses.csv)
     or 'auto': refined if present (the masks were cut at those poses, so the labels match
     the images), else ingest, else truth with a warning."""
@@ -124,16 +155,12 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
     valid = track.valid.copy()
     have = np.array([(masked / "rgb" / n).is_file() for n in names])
     valid &= have
-    jobs = [(masked / "rgb" / n, masked / "lwir" / thermal_name(n), size)
-            for n, h in zip(names, have, strict=True) if h]
-    with ThreadPoolExecutor(workers) as pool:
-        loaded = list(pool.map(_load_frame, jobs))
-    W, H = size
-    rgb = np.zeros((len(names), H, W, 3), np.uint8)
-    lwir = np.zeros((len(names), H, W), np.uint16)
-    idx = np.flatnonzero(have)
-    for i, (a, b) in zip(idx, loaded, strict=True):
-        rgb[i], lwir[i] = a, b
+    pairs = [(masked / "rgb" / n, masked / "lwir" / thermal_name(n)) if h else None
+             for n, h in zip(names, have, strict=True)]
+    if store is None:
+        rgb, lwir = frames_in_memory(pairs, size, workers)
+    else:
+        rgb, lwir = stored_frames(store, name, seq / "frames.csv", pairs, size, workers, build)
     return Sequence(name, rgb, lwir, track.T_ct, track.t, valid, have)
 
 

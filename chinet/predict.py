@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +21,19 @@ def outputs_to_poses(t: torch.Tensor, r6: torch.Tensor) -> np.ndarray:
 
 
 @torch.no_grad()
-def predict_frames(model: ChiNet, x: torch.Tensor, chunk: int = 64,
+def predict_frames(model: ChiNet, x: torch.Tensor | Iterable[torch.Tensor], chunk: int = 64,
                    head: str | None = None) -> np.ndarray:
-    """Run a sequence (T, C, H, W) statefully from a reset state; returns (T, 4, 4) T_ct.
-    head: the model's heads to read ('cls' gives positions with identity rotations)."""
+    """Run a sequence statefully from a reset state; returns (T, 4, 4) T_ct.  x: the
+    sequence (T, C, H, W), or its consecutive pieces (t_k, C, H, W) one after another (a
+    long sequence need not be in memory at once).  head: the model's heads to read ('cls'
+    gives positions with identity rotations)."""
     model.eval()
     device = next(model.parameters()).device
+    pieces = (x[a:a + chunk] for a in range(0, len(x), chunk)) \
+        if isinstance(x, torch.Tensor) else x
     state, out = None, []
-    for a in range(0, len(x), chunk):
-        o = model(x[None, a:a + chunk].to(device), state=state, head=head)
+    for piece in pieces:
+        o = model(piece[None].to(device), state=state, head=head)
         state = o["state"]
         r6 = o.get("r6")
         if r6 is None:

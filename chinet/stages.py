@@ -25,8 +25,7 @@ from tqdm import tqdm
 
 from chinet import ChiNetError
 from chinet import losses as L
-from chinet.augment import augment
-from chinet.data import to_tensor
+from chinet.loader import Item, plan
 from labkit.core import geometry as geo
 
 STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
@@ -35,24 +34,20 @@ STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
 class StageSteps:
     """The per-stage steps of a :class:`chinet.train.Trainer` (which sets the attributes
     they read: cfg, seqs, frames, split, s1_idx, s1_labels, model, forward, weights,
-    device, amp, K_in, keypoints, modality, rank, world, progress, ckpt_path)."""
+    device, amp, K_in, keypoints, modality, rank, world, progress, ckpt_path, and the rank's
+    shard: parts, my_frames, my_s1; frame_data and make_batches, a
+    :class:`chinet.loader.Batches`)."""
 
     # -- batches ---------------------------------------------------------------------------
-    def _sample(self, si: int, i: int, rng, aug: bool, scale: float | None = None):
-        s = self.seqs[si]
-        T, rgb, lwir = s.T_ct[i], s.rgb[i], s.lwir[i]
-        if aug:
-            rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.cfg["augment"], rng, scale,
-                                   self.lwir_norm[1])
-        return rgb, lwir, T
+    def _frame_batch(self, items: list[Item]):
+        """Images (B, 1, C, H, W) on the device and labels T_ct (B, 4, 4), made here."""
+        x, T = self.frame_data.batch(items)
+        return x.to(self.device, non_blocking=True), T
 
-    def _frame_batch(self, items, rng, aug: bool, scales=None):
-        """Images (B, 1, C, H, W) and labels T_ct (B, 4, 4) of (sequence, frame) items."""
-        scales = [None] * len(items) if scales is None else scales
-        rgb, lwir, T = zip(*(self._sample(si, i, rng, aug, z) for (si, i), z in
-                             zip(items, scales, strict=True)), strict=True)
-        x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality, self.lwir_norm)[:, None]
-        return x.to(self.device, non_blocking=True), np.stack(T)
+    def _batches(self, planned: list[list[Item]]):
+        """The planned batches in order, made by the DataLoader's workers, on the device."""
+        for x, T in self.make_batches(planned):
+            yield x.to(self.device, non_blocking=True), T
 
     def _labels(self, T: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(..., 4, 4) T_ct -> positions (..., 3) and 6D rotations (..., 6), float32."""
@@ -83,29 +78,45 @@ class StageSteps:
         if self._cache is not None:
             return self._cache
         copies = 1 + int(self.cfg["stage2"].get("feature_copies", 4))
-        rng = np.random.default_rng([self.cfg.get("seed", 0), 7919])
-        self.model.cnn.eval()
-        cache = []
+        seed = self.cfg.get("seed", 0)
+        rng = np.random.default_rng([seed, 7919])
         z = float(self.cfg["augment"].get("zoom", 0.0))
+        planned, where = [], []
         for si, s in enumerate(self.seqs):
-            feats, labels = [], []
+            # Every rank draws the same zoom profiles; each computes its own frames (its
+            # training part, and its share of the held-out tail for the clean copy).
+            train_part, tail_part = self.parts[si]
             for c in range(copies):
-                f_c, T_c = [], []
                 period = rng.uniform(50, 300)
                 log_s = np.log1p(z) * rng.uniform(0.3, 1.0) * np.sin(
                     2 * np.pi * np.arange(len(s)) / period + rng.uniform(0, 2 * np.pi))
-                for a in range(0, len(s), 64):
-                    idx = range(a, min(a + 64, len(s)))
-                    x, T = self._frame_batch([(si, i) for i in idx], rng, aug=c > 0,
-                                             scales=[float(np.exp(log_s[i])) for i in idx])
-                    with self._autocast():
-                        f_c.append(self.model.cnn(x[:, 0]).float())
-                    T_c.append(T)
-                feats.append(torch.cat(f_c))
-                labels.append(np.concatenate(T_c))
-            cache.append((torch.stack(feats), np.stack(labels)))
-        self._cache = cache
-        return cache
+                idx = list(range(*train_part)) + (list(range(*tail_part)) if c == 0 else [])
+                for a in range(0, len(idx), 64):
+                    block = idx[a:a + 64]
+                    planned.append(plan([(si, i) for i in block], None, aug=c > 0,
+                                        scales=[float(np.exp(log_s[i])) for i in block],
+                                        seeds=[(seed, 7919, si, c, i) for i in block]))
+                    where.append((si, c, block))
+        self.model.cnn.eval()
+        feats = [None] * len(self.seqs)
+        labels = [np.zeros((copies, len(s), 4, 4)) for s in self.seqs]
+        for (si, c, block), (x, T) in zip(where, self._batches(planned), strict=True):
+            with self._autocast():
+                f = self.model.cnn(x[:, 0]).float()
+            if feats[si] is None:
+                feats[si] = torch.zeros((copies, len(self.seqs[si]), f.shape[1]),
+                                        device=f.device)
+            feats[si][c, block] = f
+            labels[si][c, block] = T
+        for si, s in enumerate(self.seqs):
+            if feats[si] is None:  # nothing of this sequence in the rank's part
+                feats[si] = torch.zeros((copies, len(s), self.model.cnn.out_dim),
+                                        device=self.device)
+            labels[si][0] = s.T_ct  # the clean copy's labels are the poses themselves
+            if self.world > 1:  # the clean copy of every frame, for validation on any rank
+                dist.all_reduce(feats[si][0])
+        self._cache = [(f, T) for f, T in zip(feats, labels, strict=True)]
+        return self._cache
 
     # -- stage runners ---------------------------------------------------------------------
     def _scheduler(self, opt, kind: str, steps: int, stage_cfg: dict):
@@ -159,54 +170,68 @@ class StageSteps:
         steps = math.ceil(self._steps_per_epoch(stage) / self.world)
         bar = tqdm(range(steps), desc=f"{stage} epoch {epoch + 1}", leave=False,
                    disable=not self.progress or self.rank > 0)
-        for _ in bar:
+        if stage in ("s1", "s2_cnn"):
+            # The whole epoch is planned first: the workers make its batches ahead.
+            planned = [self._plan_frame_step(stage, rng) for _ in range(steps)]
+            made = self._batches([items for items, _ in planned])
+        for k in bar:
             opt.zero_grad()
             if stage in ("s1", "s2_cnn"):
-                loss, parts = self._frame_step(stage, rng)
+                loss, parts = self._frame_loss(stage, next(made), planned[k][1])
                 if torch.isfinite(loss.detach()):
                     loss.backward()
             else:  # back-propagates window by window itself
                 loss, parts = self._sequence_step(stage, rng, frozen_cnn)
             loss = loss.detach()
-            if not torch.isfinite(loss):
-                raise ChiNetError(f"loss became {float(loss)} in {stage}, epoch {epoch + 1}; "
-                                  f"the last good checkpoint is {self.ckpt_path} (lower the "
-                                  "learning rate)")
-            if self.world > 1:  # the task weights live outside the DDP module
-                for w in self.weights.values():
-                    if w.s.grad is not None:
-                        dist.all_reduce(w.s.grad)
-                        w.s.grad /= self.world
-            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]],
-                                           10.0)
-            opt.step()
-            if isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
-                sched.step()
+            self._apply_step(stage, epoch, loss, opt, sched)
             n += 1
-            for k, v in {"loss": float(loss), **parts}.items():
-                totals[k] = totals.get(k, 0.0) + v
+            for key, v in {"loss": float(loss), **parts}.items():
+                totals[key] = totals.get(key, 0.0) + v
             bar.set_postfix(loss=f"{float(loss):.3f}")
         if not isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
             sched.step()
         return {k: v / max(n, 1) for k, v in totals.items()}
 
-    def _frame_step(self, stage: str, rng):
+    def _apply_step(self, stage: str, epoch: int, loss: torch.Tensor, opt, sched) -> None:
+        """Refuse a non-finite loss; average the task weights' gradients over the ranks;
+        clip, step the optimiser (and a cyclic schedule)."""
+        if not torch.isfinite(loss):
+            raise ChiNetError(f"loss became {float(loss)} in {stage}, epoch {epoch + 1}; "
+                              f"the last good checkpoint is {self.ckpt_path} (lower the "
+                              "learning rate)")
+        if self.world > 1:  # the task weights live outside the DDP module
+            for w in self.weights.values():
+                if w.s.grad is not None:
+                    dist.all_reduce(w.s.grad)
+                    w.s.grad /= self.world
+        torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]],
+                                       10.0)
+        opt.step()
+        if isinstance(sched, torch.optim.lr_scheduler.CyclicLR):
+            sched.step()
+
+    def _plan_frame_step(self, stage: str, rng) -> tuple[list[Item], np.ndarray | None]:
+        """One frame step's items, from the rank's own frames, and (Stage 1) their
+        viewsphere class labels."""
         if stage == "s1":
-            b = self.cfg["stage1"]["batch"]
-            pick = rng.integers(0, len(self.s1_idx), b)
-            # s1_idx indexes the training frames in the order of self.frames.
-            items = [self.frames[j] for j in self.s1_idx[pick]]
-            x, T = self._frame_batch(items, rng, aug=True)
+            # my_s1 indexes the balanced plan s1_idx (positions in self.frames) at this
+            # rank's frames.
+            pick = self.my_s1[rng.integers(0, len(self.my_s1), self.cfg["stage1"]["batch"])]
+            frames = [self.frames[j] for j in self.s1_idx[pick]]
+            return plan(frames, rng, aug=True), self.s1_labels[pick]
+        b = self.cfg["stage2"]["batch"]
+        frames = [self.my_frames[j] for j in rng.integers(0, len(self.my_frames), b)]
+        return plan(frames, rng, aug=True), None
+
+    def _frame_loss(self, stage: str, batch, s1_labels):
+        x, T = batch
+        if stage == "s1":
             t, _ = self._labels(T[:, None])
-            labels = torch.tensor(self.s1_labels[pick], dtype=torch.long,
-                                  device=self.device)[:, None]
+            labels = torch.tensor(s1_labels, dtype=torch.long, device=self.device)[:, None]
             with self._autocast():
                 out = self.forward(x, head="cls")
             return L.stage1_loss(out["logits"].float(), labels, out["t"].float(), t,
                                  self.weights["s1"])
-        b = self.cfg["stage2"]["batch"]
-        items = [self.frames[j] for j in rng.integers(0, len(self.frames), b)]
-        x, T = self._frame_batch(items, rng, aug=True)
         t, r6 = self._labels(T[:, None])
         with self._autocast():
             out = self.forward(x, head="cnn")
@@ -214,15 +239,15 @@ class StageSteps:
                              self.position_scale)
 
     def _chunk(self, rng, length: int):
-        """A random chunk: (sequence index, start) whose frames are all valid, within the
-        training part."""
+        """A random chunk: (sequence index, start, length) whose frames are all valid, within
+        the rank's part of the training frames."""
         for _ in range(100):
             si = int(rng.integers(0, len(self.seqs)))
+            a, b = self.parts[si][0]
             s = self.seqs[si]
-            end = self.split[s.name]
-            if end <= length:
-                length = max(2, end)
-            start = int(rng.integers(0, max(1, end - length + 1)))
+            if b - a <= length:
+                length = max(2, b - a)
+            start = a + int(rng.integers(0, max(1, b - a - length + 1)))
             if s.valid[start:start + length].all():
                 return si, start, length
         return si, start, length
@@ -275,8 +300,8 @@ class StageSteps:
                                    state=state, keep_state_at=stride)
             t, r6 = self._labels(np.stack(T))
         else:
-            items = [(si, st + w0 + j) for si, st, _ in chunks for j in range(win)]
-            x, T = self._frame_batch(items, rng, aug=True)
+            frames = [(si, st + w0 + j) for si, st, _ in chunks for j in range(win)]
+            x, T = self._frame_batch(plan(frames, rng, aug=True))
             with self._autocast():
                 out = self.forward(x.view(len(chunks), win, *x.shape[2:]), state=state,
                                    keep_state_at=stride)

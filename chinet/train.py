@@ -25,6 +25,7 @@ from chinet.checkpoint import load_checkpoint, resolve_device, save_checkpoint
 from chinet.data import (
     LWIR_OFFSET,
     LWIR_SCALE,
+    DataOptions,
     Sequence,
     calibration,
     fingerprint,
@@ -34,6 +35,7 @@ from chinet.data import (
     thermal_norm,
     to_tensor,
 )
+from chinet.loader import AugmentedFrames, Batches, shard
 from chinet.model import ChiNet, NetConfig
 from chinet.predict import outputs_to_poses, predict_frames
 from chinet.runlog import RunLog
@@ -50,18 +52,21 @@ class Trainer(StageSteps):
     """Runs the stages for one run folder.  Pure training logic; files: the run folder."""
 
     def __init__(self, dataset: Path, train: list[str], cfg: dict, out: Path,
-                 modality: str = "rgbt", arch: str = "drcnn", progress: bool = True):
+                 modality: str = "rgbt", arch: str = "drcnn", progress: bool = True,
+                 data: DataOptions | None = None):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
         self.modality, self.arch, self.progress = modality, arch, progress
-        calib = calibration(self.dataset)
-        self.size = input_size(cfg, calib.rgb)
-        self.K_in, _ = input_camera(calib.rgb, self.size)
-        self.seqs: list[Sequence] = [load_sequence(self.dataset, s, self.size) for s in train]
-        self.fingerprint = fingerprint(self.dataset, train, self.size)
-        cad = CadSpec().resolve_or_shipped(self.dataset).load()
+        data = data or DataOptions()
+        self.workers = data.workers
         # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
         self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
                                  if dist.is_available() and dist.is_initialized() else (0, 1))
+        calib = calibration(self.dataset)
+        self.size = input_size(cfg, calib.rgb)
+        self.K_in, _ = input_camera(calib.rgb, self.size)
+        self.seqs: list[Sequence] = self._load(data.store_for(self.dataset))
+        self.fingerprint = fingerprint(self.dataset, train, self.size)
+        cad = CadSpec().resolve_or_shipped(self.dataset).load()
         self.device = resolve_device(cfg.get("device", "auto"))
         if self.world > 1 and self.device.type == "cuda":
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -81,6 +86,7 @@ class Trainer(StageSteps):
             all_T, int(s1["samples"]), s1["az_step"], s1["el_step"], int(s1["depth_bins"]), rng)
         self.frames = [(si, i) for si, s in enumerate(self.seqs)
                        for i in range(self.split[s.name]) if s.valid[i]]
+        self._shard()
         self.val_frames = [(si, i) for si, s in enumerate(self.seqs)
                            for i in range(self.split[s.name], len(s)) if s.valid[i]]
         net = {**cfg["net"], "modality": modality, "arch": arch,
@@ -91,6 +97,9 @@ class Trainer(StageSteps):
         self.position_scale = float(np.median(np.linalg.norm(all_T[:, :3, 3], axis=1)))
         self.lwir_norm = thermal_norm(self.seqs) if modality != "rgb" else (
             LWIR_OFFSET, LWIR_SCALE)
+        self.frame_data = AugmentedFrames(self.seqs, self.K_in, cfg["augment"], modality,
+                                          self.lwir_norm)
+        self.make_batches = Batches(self.frame_data, self.workers)
         torch.manual_seed(cfg.get("seed", 0))
         self.model = ChiNet(NetConfig(**net)).to(self.device)
         self.model.position_scale_m.fill_(self.position_scale)
@@ -114,11 +123,53 @@ class Trainer(StageSteps):
         self._cache: list[tuple[torch.Tensor, np.ndarray]] | None = None
         self.fits: dict[str, dict] = {}
 
-    @torch.no_grad()
+    def _load(self, store: Path | None) -> list[Sequence]:
+        """The training sequences; with a frame store, rank 0 builds what is missing while
+        the other ranks wait, then they map it."""
+        def load(build: bool) -> list[Sequence]:
+            return [load_sequence(self.dataset, s, self.size, store=store, build=build)
+                    for s in self.train]
+
+        if self.world == 1 or store is None:
+            return load(True)
+        if self.rank == 0:
+            seqs = load(True)
+            dist.barrier()
+            return seqs
+        dist.barrier()
+        return load(False)
+
+    def _shard(self) -> None:
+        """This rank's part of every sequence: (training part, share of the held-out tail),
+        its training frames (my_frames) and its entries of the Stage 1 plan (my_s1)."""
+        self.parts = []
+        for s in self.seqs:
+            n_train = self.split[s.name]
+            a, b = shard(n_train, self.world, self.rank)
+            c, d = shard(len(s) - n_train, self.world, self.rank)
+            self.parts.append(((a, b), (n_train + c, n_train + d)))
+        mine = np.array([self.parts[si][0][0] <= i < self.parts[si][0][1]
+                         for si, i in self.frames], bool)
+        self.my_frames = [f for f, m in zip(self.frames, mine, strict=True) if m]
+        self.my_s1 = np.flatnonzero(mine[self.s1_idx])
+        if len(self.my_frames) < 2 or len(self.my_s1) == 0:
+            raise ChiNetError(f"rank {self.rank} of {self.world} has {len(self.my_frames)} "
+                              "training frames: too few frames for this many processes")
+
     def validate(self, stage: str) -> dict:
         """Mean position error (m) and attitude error (deg) on the held-out tails, through
         the heads the stage trains (Stage 1: position only), each tail run statefully from
-        its first frame."""
+        its first frame.  Under torchrun rank 0 computes it and every rank gets its result
+        (early stopping must decide the same everywhere)."""
+        out = self._held_out_errors(stage) if self.rank == 0 else None
+        if self.world > 1:
+            box = [out]
+            dist.broadcast_object_list(box, src=0)
+            out = box[0]
+        return out
+
+    @torch.no_grad()
+    def _held_out_errors(self, stage: str) -> dict:
         dt, dq, _ = self._errors(stage, held_out=True)
         if not dt:
             return {}
@@ -154,9 +205,10 @@ class Trainer(StageSteps):
             if cache is not None:
                 o = m(features=cache[si][0][0, idx][None])
                 T_hat = outputs_to_poses(o["t"][0], o["r6"][0])
-            else:
-                T_hat = predict_frames(m, to_tensor(s.rgb[idx], s.lwir[idx], self.modality,
-                                                    self.lwir_norm), head=head)
+            else:  # read from the store a piece at a time
+                T_hat = predict_frames(m, (to_tensor(s.rgb[idx[k:k + 64]], s.lwir[idx[k:k + 64]],
+                                                     self.modality, self.lwir_norm)
+                                           for k in range(0, len(idx), 64)), head=head)
             ok = s.valid[idx]
             T_gt = s.T_ct[idx][ok]
             dt.append(np.linalg.norm(T_hat[ok, :3, 3] - T_gt[:, :3, 3], axis=1))
@@ -171,6 +223,12 @@ class Trainer(StageSteps):
         """Train the stages in order.  resume: continue from the run's checkpoint.
         stop_after: end after this many epochs in this call (a time box; a later ``resume``
         carries on where it stopped)."""
+        try:
+            return self._run(stages, resume, stop_after)
+        finally:
+            self.make_batches.close()
+
+    def _run(self, stages: list[str], resume: bool, stop_after: int | None) -> dict:
         start_stage, ckpt = self._resume_point(stages) if resume else (0, None)
         history, done = [], 0
         for si_, stage in enumerate(stages):

@@ -440,10 +440,84 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
     return out
 
 
+# Run by each torchrun rank of the frame-store measurement: train, then report its memory.
+_RANK_DRIVER = """
+import json, os, resource, sys
+from chinet.cli import train_main
+rc = train_main(sys.argv[2:])
+status = dict(line.split(":", 1) for line in open("/proc/self/status") if ":" in line)
+kb = {k: int(status[k].split()[0]) for k in ("VmHWM", "RssAnon", "RssFile")}
+with open(os.path.join(sys.argv[1], "rank%s.json" % os.environ["RANK"]), "w") as f:
+    json.dump({"rc": rc, **kb}, f)
+"""
+
+
+def _ddp_memory(data: str, store: str, tmp: str) -> dict[str, float]:
+    """Peak RSS and resident anonymous / file-backed memory at the end (MB, the larger of
+    the 2 gloo ranks) of a short Stage 2 run (one epoch of each half) on 00-02."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    driver = Path(tmp) / "rank_driver.py"
+    driver.write_text(_RANK_DRIVER)
+    out = Path(tmp) / f"ddp_{store}"
+    out.mkdir()
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
+           "2", str(driver), str(out), "--data", data, "--train", "00,01,02", "--config",
+           "cpu", "--stages", "2", "--set", "stage2.epochs_cnn=1", "--set",
+           "stage2.epochs_rnn=1", "--set", "stage2.feature_copies=1", "--device", "cpu",
+           "--frame-store", store, "--out", str(out / "run"), "-q"]
+    subprocess.run(cmd, check=True, capture_output=True,
+                   env=dict(os.environ, OMP_NUM_THREADS="1"))
+    ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
+    return {f"{k}_mb": max(r[k] for r in ranks) / 1024 for k in ("VmHWM", "RssAnon", "RssFile")}
+
+
+def _stage2_cnn_rate(data: str, workers: int, tmp: str) -> float:
+    """Frames per second of one Stage 2 CNN epoch (cpu config, RGBT) on sequence 00."""
+    from pathlib import Path
+
+    from chinet.checkpoint import load_config
+    from chinet.data import DataOptions
+    from chinet.train import Trainer
+
+    cfg = load_config("cpu", {"device": "cpu"})
+    t = Trainer(Path(data), ["00"], cfg, Path(tmp) / f"rate{workers}", progress=False,
+                data=DataOptions(workers))
+    try:
+        opt, sched = t._optimiser("s2_cnn", 1)
+        t._epoch("s2_cnn", 0, opt, sched)  # warm-up: the workers start, pages are mapped
+        t0 = time.perf_counter()
+        t._epoch("s2_cnn", 1, opt, sched)
+        seconds = time.perf_counter() - t0
+    finally:
+        t.make_batches.close()
+    return t._steps_per_epoch("s2_cnn") * cfg["stage2"]["batch"] / seconds
+
+
+def bench_frame_store(data: str) -> dict[str, float]:
+    """The frame store on an ingested, masked dataset: memory per rank of 2 gloo ranks
+    training on 00-02 with the frames decoded into memory (as before the store) and mapped
+    from the store, and Stage 2 CNN frames/s with 0 and 2 DataLoader workers."""
+    import tempfile
+
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for store in ("none", "auto"):
+            for k, v in _ddp_memory(data, store, tmp).items():
+                out[f"ddp2_{'memory' if store == 'none' else 'store'}_{k}"] = v
+        for workers in (0, 2):
+            out[f"s2_cnn_frames_per_s_workers{workers}"] = _stage2_cnn_rate(data, workers, tmp)
+    return out
+
+
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
-    "import": bench_import, "export": bench_export, "accuracy": bench_accuracy}
+    "import": bench_import, "export": bench_export, "accuracy": bench_accuracy,
+    "framestore": bench_frame_store}
 
 
 def main(argv=None) -> int:
@@ -456,7 +530,7 @@ def main(argv=None) -> int:
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
         kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "export",
-                                                 "accuracy") else {}
+                                                 "accuracy", "framestore") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value if isinstance(value, str) else f'{value:.2f}'}")
     return 0

@@ -173,6 +173,29 @@ def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
     np.testing.assert_allclose(T1, T, atol=1e-5)
 
 
+def test_frame_store_and_workers_leave_the_training_bit_exact(trainable, tmp_path):
+    """Frames decoded into memory and made in the training process, or mapped from the
+    frame store and made by 2 DataLoader workers: the same weights, bit for bit."""
+    import torch
+
+    from chinet.data import DataOptions
+
+    cfg = load_config("tiny", {"stage1.epochs": 1, "stage2.epochs_cnn": 1,
+                               "stage2.epochs_rnn": 1})
+    stages = stage_list("1,2", "drcnn")
+    runs = {}
+    for name, data in (("memory", DataOptions(0, None)),
+                       ("store", DataOptions(2, tmp_path / "store"))):
+        t = Trainer(trainable, ["00", "02"], cfg, tmp_path / f"run_{name}", progress=False,
+                    data=data)
+        assert isinstance(t.seqs[0].rgb, np.memmap) == (name == "store")
+        t.run(stages)
+        runs[name] = torch.load(tmp_path / f"run_{name}" / "model.pt", weights_only=True)["model"]
+    assert len(list((tmp_path / "store").iterdir())) == 2  # one entry per sequence
+    a, b = runs["memory"], runs["store"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_resume_after_an_interrupt_anywhere_is_bit_exact(trainable, tmp_path, monkeypatch):
     """Ctrl-C at a random step of every stage, then --resume, each time from a fresh
     process state: the final weights equal an uninterrupted run's bit for bit (the
@@ -186,7 +209,7 @@ def test_resume_after_an_interrupt_anywhere_is_bit_exact(trainable, tmp_path, mo
     Trainer(trainable, ["00", "02"], cfg, tmp_path / "full", progress=False).run(stages)
     rng = np.random.default_rng(7)
     calls = {"stage": None, "n": 0, "at": None}
-    originals = {m: getattr(StageSteps, m) for m in ("_frame_step", "_sequence_step")}
+    originals = {m: getattr(StageSteps, m) for m in ("_frame_loss", "_sequence_step")}
 
     def counting(method):
         def step(self, stage, *args):
