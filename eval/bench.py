@@ -440,21 +440,44 @@ def bench_chinet(configs: tuple[str, ...] = ("cpu", "paper")) -> dict[str, float
     return out
 
 
-# Run by each torchrun rank of the frame-store measurement: train, then report its memory.
+# Run by each torchrun rank of the frame-store measurements, then reports its memory.
+# "train": a short Stage 2 run of the cpu config; "read": the paper config's data path only
+# (744x490 input: the Trainer's set-up, then one pass over the rank's own training frames).
 _RANK_DRIVER = """
-import json, os, resource, sys
-from chinet.cli import train_main
-rc = train_main(sys.argv[2:])
+import json, os, sys
+from pathlib import Path
+out, mode, data, store = Path(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+if mode == "train":
+    from chinet.cli import train_main
+    train_main(["--data", data, "--train", "00,01,02", "--config", "cpu", "--stages", "2",
+                "--set", "stage2.epochs_cnn=1", "--set", "stage2.epochs_rnn=1", "--set",
+                "stage2.feature_copies=1", "--device", "cpu", "--frame-store", store,
+                "--out", str(out / "run"), "-q"])
+else:
+    import torch.distributed as dist
+    from chinet.checkpoint import load_config
+    from chinet.data import DataOptions
+    from chinet.loader import plan
+    from chinet.train import Trainer
+    dist.init_process_group("gloo")
+    t = Trainer(Path(data), ["00", "01", "02"], load_config("paper", {"device": "cpu"}),
+                out / "run", progress=False,
+                data=DataOptions(0, None if store == "none" else store))
+    f = t.my_frames
+    batches = [plan(f[k:k + 32], None, False, seeds=[(0,)] * len(f[k:k + 32]))
+               for k in range(0, len(f), 32)]
+    for _ in t.make_batches(batches):
+        pass
+    dist.barrier()
 status = dict(line.split(":", 1) for line in open("/proc/self/status") if ":" in line)
 kb = {k: int(status[k].split()[0]) for k in ("VmHWM", "RssAnon", "RssFile")}
-with open(os.path.join(sys.argv[1], "rank%s.json" % os.environ["RANK"]), "w") as f:
-    json.dump({"rc": rc, **kb}, f)
+(out / ("rank%s.json" % os.environ["RANK"])).write_text(json.dumps(kb))
 """
 
 
-def _ddp_memory(data: str, store: str, tmp: str) -> dict[str, float]:
-    """Peak RSS and resident anonymous / file-backed memory at the end (MB, the larger of
-    the 2 gloo ranks) of a short Stage 2 run (one epoch of each half) on 00-02."""
+def _ddp_memory(data: str, mode: str, store: str, tmp: str) -> dict[str, float]:
+    """Peak RSS, and resident anonymous and file-backed memory at the end (MB, the larger of
+    the 2 gloo ranks) of a ``_RANK_DRIVER`` run on 00-02."""
     import json
     import subprocess
     import sys
@@ -462,15 +485,11 @@ def _ddp_memory(data: str, store: str, tmp: str) -> dict[str, float]:
 
     driver = Path(tmp) / "rank_driver.py"
     driver.write_text(_RANK_DRIVER)
-    out = Path(tmp) / f"ddp_{store}"
+    out = Path(tmp) / f"ddp_{mode}_{store}"
     out.mkdir()
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node",
-           "2", str(driver), str(out), "--data", data, "--train", "00,01,02", "--config",
-           "cpu", "--stages", "2", "--set", "stage2.epochs_cnn=1", "--set",
-           "stage2.epochs_rnn=1", "--set", "stage2.feature_copies=1", "--device", "cpu",
-           "--frame-store", store, "--out", str(out / "run"), "-q"]
-    subprocess.run(cmd, check=True, capture_output=True,
-                   env=dict(os.environ, OMP_NUM_THREADS="1"))
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                    "--nproc_per_node", "2", str(driver), str(out), mode, data, store],
+                   check=True, capture_output=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     ranks = [json.loads((out / f"rank{r}.json").read_text()) for r in (0, 1)]
     return {f"{k}_mb": max(r[k] for r in ranks) / 1024 for k in ("VmHWM", "RssAnon", "RssFile")}
 
@@ -498,16 +517,29 @@ def _stage2_cnn_rate(data: str, workers: int, tmp: str) -> float:
 
 
 def bench_frame_store(data: str) -> dict[str, float]:
-    """The frame store on an ingested, masked dataset: memory per rank of 2 gloo ranks
-    training on 00-02 with the frames decoded into memory (as before the store) and mapped
-    from the store, and Stage 2 CNN frames/s with 0 and 2 DataLoader workers."""
+    """The frame store on an ingested, masked dataset: memory per rank of 2 gloo ranks on
+    00-02 with the frames decoded into memory (as before the store) and mapped from the
+    store, training (cpu config) and reading (paper input size); Stage 2 CNN frames/s with
+    0 and 2 DataLoader workers."""
     import tempfile
+    from pathlib import Path
 
+    from chinet.checkpoint import load_config
+    from chinet.data import DataOptions, calibration, input_size, load_sequence
+
+    ds = Path(data)
     out: dict[str, float] = {}
+    for config in ("cpu", "paper"):  # built (or checked) before, so no rank builds it
+        size = input_size(load_config(config), calibration(ds).rgb)
+        t0 = time.perf_counter()
+        for seq in ("00", "01", "02"):
+            load_sequence(ds, seq, size, store=DataOptions().store_for(ds))
+        out[f"store_{config}_input_open_or_build_s"] = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as tmp:
-        for store in ("none", "auto"):
-            for k, v in _ddp_memory(data, store, tmp).items():
-                out[f"ddp2_{'memory' if store == 'none' else 'store'}_{k}"] = v
+        for mode in ("train", "read"):
+            for store in ("none", "auto"):
+                for k, v in _ddp_memory(data, mode, store, tmp).items():
+                    out[f"ddp2_{mode}_{'memory' if store == 'none' else 'store'}_{k}"] = v
         for workers in (0, 2):
             out[f"s2_cnn_frames_per_s_workers{workers}"] = _stage2_cnn_rate(data, workers, tmp)
     return out
