@@ -1,10 +1,13 @@
 """Image streams from ROS bags (ROS1 ``.bag``, ROS2 sqlite3 and mcap folders), read with the
 ``rosbags`` library: ``sensor_msgs/Image`` (mono8, mono16, 16UC1, 8UC1, bgr8, rgb8, bgra8,
-rgba8, bayer_*8) and ``sensor_msgs/CompressedImage``, timed by their header stamps."""
+rgba8, bayer_*8) and ``sensor_msgs/CompressedImage``, timed by their header stamps.  Frames
+are read when they are written, not held: a bag larger than memory imports."""
 
 from __future__ import annotations
 
 import sys
+import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import cv2
@@ -17,41 +20,105 @@ _BAYER = {"bayer_rggb8": cv2.COLOR_BayerRG2BGR, "bayer_bggr8": cv2.COLOR_BayerBG
 _TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
 
-def read_bag_topics(bag: str | Path, topics: list[str]
-                    ) -> dict[str, list[tuple[float, np.ndarray]]]:
-    """topic -> [(header stamp s, image)] in time order, for each of ``topics``.  Images are
-    as OpenCV holds them: BGR for colour, single-channel uint8 or uint16 otherwise."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+def _stamp_ns(msg) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
-    bag = Path(bag)
-    if not bag.exists():
-        raise LabError(f"{bag}: no such bag (a ROS1 .bag file or a ROS2 bag folder)")
-    out: dict[str, list] = {t: [] for t in topics}
-    try:
-        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS1_NOETIC)) as reader:
-            have = {c.topic: c.msgtype for c in reader.connections}
-            for t in topics:
-                if t not in have:
-                    listed = ", ".join(f"{k} ({v})" for k, v in sorted(have.items())) or "none"
-                    raise LabError(f"{bag}: no topic {t} (topics: {listed})")
-                if have[t] not in _TYPES:
-                    raise LabError(f"{bag}: topic {t} is {have[t]}, not an image "
-                                   "(sensor_msgs/Image or CompressedImage)")
-            conns = [c for c in reader.connections if c.topic in out]
-            for conn, _stamp, raw in reader.messages(connections=conns):
-                msg = reader.deserialize(raw, conn.msgtype)
-                t = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-                out[conn.topic].append((t, _to_image(bag, conn.topic, msg)))
-    except LabError:
-        raise
-    except Exception as e:  # rosbags raises its own types for unreadable bags
-        raise LabError(f"{bag}: not a readable ROS bag ({type(e).__name__}: {e})") from None
-    for t, frames in out.items():
-        frames.sort(key=lambda f: f[0])
-        if not frames:
-            raise LabError(f"{bag}: topic {t} has no messages")
-    return out
+
+class BagReader:
+    """The image messages of some topics of one bag, without holding them: :meth:`stamps`
+    reads the bag once for the header stamps; :meth:`image` then serves (topic, stamp) by
+    reading the bag forward, keeping the last CACHE images of each topic (a frame paired
+    twice, or asked for slightly out of order, is served from there).  An image older than
+    that makes it read the bag again from its start.  Thread-safe (one reader, locked).
+    Images are as OpenCV holds them: BGR for colour, single-channel uint8 or uint16
+    otherwise."""
+
+    CACHE = 32
+
+    def __init__(self, bag: str | Path, topics: list[str]):
+        self.bag, self.topics = Path(bag), list(topics)
+        self._lock = threading.Lock()
+        self._reader = self._messages = None
+        self._cache: dict[str, OrderedDict[int, np.ndarray]] = {}
+
+    def _open(self):
+        """(AnyReader, its connections of our topics), the topics checked."""
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        if not self.bag.exists():
+            raise LabError(f"{self.bag}: no such bag (a ROS1 .bag file or a ROS2 bag folder)")
+        reader = AnyReader([self.bag], default_typestore=get_typestore(Stores.ROS1_NOETIC))
+        reader.open()
+        have = {c.topic: c.msgtype for c in reader.connections}
+        for t in self.topics:
+            if t not in have:
+                reader.close()
+                listed = ", ".join(f"{k} ({v})" for k, v in sorted(have.items())) or "none"
+                raise LabError(f"{self.bag}: no topic {t} (topics: {listed})")
+            if have[t] not in _TYPES:
+                reader.close()
+                raise LabError(f"{self.bag}: topic {t} is {have[t]}, not an image "
+                               "(sensor_msgs/Image or CompressedImage)")
+        return reader, [c for c in reader.connections if c.topic in self.topics]
+
+    def _guarded(self, fn):
+        try:
+            return fn()
+        except LabError:
+            raise
+        except Exception as e:  # rosbags raises its own types for unreadable bags
+            raise LabError(f"{self.bag}: not a readable ROS bag ({type(e).__name__}: {e})"
+                           ) from None
+
+    def stamps(self) -> dict[str, list[int]]:
+        """topic -> header stamps (ns) of its messages, sorted."""
+        def read():
+            reader, conns = self._open()
+            out: dict[str, list[int]] = {t: [] for t in self.topics}
+            try:
+                for conn, _t, raw in reader.messages(connections=conns):
+                    out[conn.topic].append(_stamp_ns(reader.deserialize(raw, conn.msgtype)))
+            finally:
+                reader.close()
+            return out
+
+        out = self._guarded(read)
+        for t, stamps in out.items():
+            if not stamps:
+                raise LabError(f"{self.bag}: topic {t} has no messages")
+            stamps.sort()
+        return out
+
+    def image(self, topic: str, stamp_ns: int) -> np.ndarray:
+        with self._lock:
+            return self._guarded(lambda: self._find(topic, stamp_ns))
+
+    def _find(self, topic: str, stamp_ns: int) -> np.ndarray:
+        for attempt in range(2):
+            cached = self._cache.get(topic, {}).get(stamp_ns)
+            if cached is not None:
+                return cached
+            if self._messages is None or attempt == 1:
+                self.close()
+                self._reader, conns = self._open()
+                self._messages = self._reader.messages(connections=conns)
+                self._cache = {t: OrderedDict() for t in self.topics}
+            for conn, _t, raw in self._messages:
+                msg = self._reader.deserialize(raw, conn.msgtype)
+                key = _stamp_ns(msg)
+                cache = self._cache[conn.topic]
+                cache[key] = _to_image(self.bag, conn.topic, msg)
+                if len(cache) > self.CACHE:
+                    cache.popitem(last=False)
+                if conn.topic == topic and key == stamp_ns:
+                    return cache[key]
+        raise LabError(f"{self.bag}: topic {topic}: no message stamped {stamp_ns * 1e-9:.6f} s")
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+        self._reader = self._messages = None
 
 
 def _to_image(bag: Path, topic: str, msg) -> np.ndarray:

@@ -113,9 +113,8 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
 
 
 def _source(stream: list[Frame]) -> str:
-    """The folder, or the bag and topic, a stream comes from."""
-    first = stream[0]
-    return str(first.path.parent) if first.image is None else str(first.path).rsplit("@", 1)[0]
+    """The folder or video, or the bag and topic, a stream comes from."""
+    return getattr(stream[0].source, "origin", None) or str(stream[0].path.parent)
 
 
 def _check_lab(dataset: Path, lab: LabConfig, cad) -> LabConfig:
@@ -164,13 +163,13 @@ def _write_pair(folder: Path, k: int, rgb: Frame, lwir: Frame, unit: str) -> Non
         raise LabError(f"{rgb.path}: the visible frame is {image.dtype}; 8-bit images "
                        "expected")
     name = f"{k:06d}.png"
-    if rgb.image is None and rgb.path.suffix.lower() == ".png":
+    if rgb.source is None and rgb.path.suffix.lower() == ".png":
         shutil.copyfile(rgb.path, folder / "rgb" / name)
     else:
         write_image(folder / "rgb" / name, image, atomic=False)
     raw = lwir.read()
     thermal = thermal_to_layout(raw, lwir.path, unit)
-    if thermal is raw and lwir.image is None and lwir.path.suffix.lower() == ".png":
+    if thermal is raw and lwir.source is None and lwir.path.suffix.lower() == ".png":
         shutil.copyfile(lwir.path, folder / "lwir" / name)
     else:
         write_image(folder / "lwir" / name, thermal, atomic=False)
@@ -217,11 +216,15 @@ def import_bag(dataset: str | Path, name: str, bag: str | Path, rgb_topic: str,
                run: RunOptions | None = None) -> ImportReport:
     """:func:`import_sequence` from two image topics of a ROS1 or ROS2 bag (header
     stamps)."""
-    from labkit.capture.bags import read_bag_topics
+    from labkit.capture.bags import BagReader
 
     if rgb_topic == lwir_topic:
         raise LabError(f"--rgb-topic and --lwir-topic are both {rgb_topic}")
-    topics = read_bag_topics(bag, [rgb_topic, lwir_topic])
-    return import_sequence(dataset, name, bag_stream(bag, rgb_topic, topics[rgb_topic]),
-                           bag_stream(bag, lwir_topic, topics[lwir_topic]), mocap,
-                           options=options, run=run)
+    reader = BagReader(bag, [rgb_topic, lwir_topic])
+    stamps = reader.stamps()
+    try:
+        return import_sequence(dataset, name, bag_stream(reader, rgb_topic, stamps[rgb_topic]),
+                               bag_stream(reader, lwir_topic, stamps[lwir_topic]), mocap,
+                               options=options, run=run)
+    finally:
+        reader.close()

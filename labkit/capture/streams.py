@@ -2,10 +2,11 @@
 how a thermal frame becomes the layout's 16-bit single-channel image.
 
 A stream is a list of (time s, source) in time order, where the source is an image file,
-a bag message, or a frame of a video file.  Times come from the file names (the last number
-in the name, or a ``--time-pattern`` regex with one group) in a stated unit, or from a
-timestamps CSV (columns ``file`` and ``t``, seconds; for a video ``frame`` and ``t``, the
-frame's index in presentation order), or for a video from its presentation timestamps.
+a bag message (read when it is needed), or a frame of a video file.  Times come from the
+file names (the last number in the name, or a ``--time-pattern`` regex with one group) in a
+stated unit, or from a timestamps CSV (columns ``file`` and ``t``, seconds; for a video
+``frame`` and ``t``, the frame's index in presentation order), or for a video from its
+presentation timestamps.
 """
 
 from __future__ import annotations
@@ -34,20 +35,19 @@ TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 @dataclass(frozen=True)
 class Frame:
-    """One recorded frame: t (s, the camera's clock) and its image file, or for a frame
-    from a bag the image itself (path then names the bag, topic and time, for messages), or
-    for a video frame its reader and index (path: VIDEO/frame_NNNNNN)."""
+    """One recorded frame: t (s, the camera's clock) and its image file, or for a frame of a
+    video or a bag its source (a reader with ``frame(index)``) and index (path then names the
+    video's frame, VIDEO/frame_NNNNNN, or the bag, topic and time, for messages)."""
 
     t: float
     path: Path
-    image: np.ndarray | None = None
-    video: VideoReader | None = None
+    source: VideoReader | object | None = None
     index: int = 0
 
     def read(self) -> np.ndarray:
-        if self.video is not None:
-            return self.video.frame(self.index)
-        return self.image if self.image is not None else read_source_image(self.path)
+        if self.source is not None:
+            return self.source.frame(self.index)
+        return read_source_image(self.path)
 
 
 def _av():
@@ -136,7 +136,7 @@ def video_stream(path: str | Path, times_csv: str | Path | None = None) -> list[
         raise LabError(f"{path}: frames {dup[0]} and {dup[0] + 1} have the same time "
                        f"({t[dup[0]]:.6f} s); give a timestamps CSV (frame, t)")
     reader = VideoReader(path)
-    return [Frame(float(ti), path / f"frame_{i:06d}", video=reader, index=i)
+    return [Frame(float(ti), path / f"frame_{i:06d}", source=reader, index=i)
             for i, ti in enumerate(t)]
 
 
@@ -149,14 +149,32 @@ def stream_from(source: str | Path, time_unit: str = "s", pattern: str | None = 
     return folder_stream(source, time_unit, pattern, times_csv)
 
 
-def bag_stream(bag: str | Path, topic: str, frames: list[tuple[float, np.ndarray]]
-               ) -> list[Frame]:
-    """A bag topic's (stamp, image) messages as a stream."""
-    dup = np.flatnonzero(np.diff([t for t, _ in frames]) <= 0)
+def bag_stream(reader, topic: str, stamps_ns: list[int]) -> list[Frame]:
+    """A bag topic's messages (their sorted header stamps, ns) as a stream read through
+    ``reader`` (a :class:`labkit.capture.bags.BagReader`)."""
+    dup = np.flatnonzero(np.diff(stamps_ns) <= 0)
     if dup.size:
-        raise LabError(f"{bag}: topic {topic}: messages {dup[0] + 1} and {dup[0] + 2} have "
-                       f"the same header stamp ({frames[dup[0]][0]:.6f} s)")
-    return [Frame(t, Path(f"{bag}#{topic}@{t:.6f}"), img) for t, img in frames]
+        raise LabError(f"{reader.bag}: topic {topic}: messages {dup[0] + 1} and {dup[0] + 2} "
+                       f"have the same header stamp ({stamps_ns[dup[0]] * 1e-9:.6f} s)")
+    source = _BagTopic(reader, topic, stamps_ns)
+    return [Frame(s * 1e-9, Path(f"{reader.bag}#{topic}@{s * 1e-9:.6f}"), source=source,
+                  index=i) for i, s in enumerate(stamps_ns)]
+
+
+@dataclass(frozen=True)
+class _BagTopic:
+    """One topic of a bag as a frame source: frame(index) -> its index-th message's image."""
+
+    reader: object
+    topic: str
+    stamps_ns: list[int]
+
+    @property
+    def origin(self) -> str:
+        return f"{self.reader.bag}#{self.topic}"
+
+    def frame(self, index: int) -> np.ndarray:
+        return self.reader.image(self.topic, self.stamps_ns[index])
 
 
 def folder_stream(folder: str | Path, time_unit: str = "s", pattern: str | None = None,
