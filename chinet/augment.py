@@ -26,40 +26,46 @@ def rotation_homography(K: np.ndarray, R_p: np.ndarray) -> np.ndarray:
 
 
 def perturb_rotation(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray,
-                     max_deg: float, rng: np.random.Generator):
-    """Warp both images by a random camera rotation (<= max_deg) and rotate the label."""
+                     max_deg: float, rng: np.random.Generator, lwir_background: float = 0.0):
+    """Warp both images by a random camera rotation (<= max_deg) and rotate the label; what
+    comes in at the borders is background (black, and ``lwir_background`` in the thermal)."""
     axis = rng.normal(size=3)
     R_p = geo.axis_angle_to_matrix(axis / np.linalg.norm(axis) *
                                    np.radians(rng.uniform(0, max_deg)))
     H = rotation_homography(K, R_p)
     size = (rgb.shape[1], rgb.shape[0])
     rgb = cv2.warpPerspective(rgb, H, size, flags=cv2.INTER_LINEAR)
-    lwir = cv2.warpPerspective(lwir, H, size, flags=cv2.INTER_LINEAR)
+    lwir = cv2.warpPerspective(lwir, H, size, flags=cv2.INTER_LINEAR,
+                               borderValue=float(lwir_background))
     return rgb, lwir, geo.make_transform(R_p, np.zeros(3)) @ T_ct
 
 
-def zoom(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray, s: float):
-    """Scale both images by s about the target origin's image; label t -> t / s."""
+def zoom(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray, s: float,
+         lwir_background: float = 0.0):
+    """Scale both images by s about the target origin's image; label t -> t / s.  Borders
+    as in :func:`perturb_rotation`."""
     u0 = K @ (T_ct[:3, 3] / T_ct[2, 3])
     M = np.array([[s, 0, (1 - s) * u0[0]], [0, s, (1 - s) * u0[1]]])
     size = (rgb.shape[1], rgb.shape[0])
     rgb = cv2.warpAffine(rgb, M, size, flags=cv2.INTER_LINEAR)
-    lwir = cv2.warpAffine(lwir, M, size, flags=cv2.INTER_LINEAR)
+    lwir = cv2.warpAffine(lwir, M, size, flags=cv2.INTER_LINEAR,
+                          borderValue=float(lwir_background))
     T = T_ct.copy()
     T[:3, 3] /= s
     return rgb, lwir, T
 
 
 def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator,
-                lwir_scale: float = 2000.0):
+                lwir_scale: float = 2000.0, lwir_background: float = 0.0):
     """Brightness/contrast, Gaussian blur, Gaussian noise (thermal: in units of the input's
-    ``lwir_scale``) and pixel dropout."""
+    ``lwir_scale``) and pixel dropout (to background).  The thermal contrast scales about
+    ``lwir_background``, so the masked background keeps its level."""
     rgb = rgb.astype(np.float32)
     lwir = lwir.astype(np.float32)
     b = cfg.get("brightness", 0.0)
     c = cfg.get("contrast", 0.0)
     rgb = (rgb - 128) * rng.uniform(1 - c, 1 + c) + 128 + rng.uniform(-b, b) * 255
-    lwir = lwir * rng.uniform(1 - c / 4, 1 + c / 4)
+    lwir = (lwir - lwir_background) * rng.uniform(1 - c / 4, 1 + c / 4) + lwir_background
     if rng.random() < cfg.get("blur_p", 0.0):
         s = rng.uniform(0.3, 1.2)
         rgb = cv2.GaussianBlur(rgb, (0, 0), s)
@@ -72,21 +78,24 @@ def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Gen
     if p > 0:
         drop = rng.random(rgb.shape[:2]) < p
         rgb[drop] = 0
-        lwir[drop] = 0
+        lwir[drop] = lwir_background
     return (np.clip(rgb, 0, 255).astype(np.uint8),
             np.clip(lwir, 0, 65535).astype(np.uint16))
 
 
 def augment(rgb, lwir, T_ct, K, cfg: dict, rng: np.random.Generator,
-            scale: float | None = None, lwir_scale: float = 2000.0):
+            scale: float | None = None, lwir_scale: float = 2000.0,
+            lwir_background: float = 0.0):
     """All augmentations, as configured: 'zoom' z draws a log-uniform scale in
-    [1 / (1 + z), 1 + z] unless ``scale`` is given; 'rot_deg' 0 disables the rotation."""
+    [1 / (1 + z), 1 + z] unless ``scale`` is given; 'rot_deg' 0 disables the rotation.
+    lwir_background: the masked thermal background's value (kept by every step)."""
     z = cfg.get("zoom", 0.0)
     if scale is None and z > 0:
         scale = float(np.exp(rng.uniform(-np.log1p(z), np.log1p(z))))
     if scale is not None and scale != 1.0:
-        rgb, lwir, T_ct = zoom(rgb, lwir, T_ct, K, scale)
+        rgb, lwir, T_ct = zoom(rgb, lwir, T_ct, K, scale, lwir_background)
     if cfg.get("rot_deg", 0.0) > 0:
-        rgb, lwir, T_ct = perturb_rotation(rgb, lwir, T_ct, K, cfg["rot_deg"], rng)
-    rgb, lwir = photometric(rgb, lwir, cfg, rng, lwir_scale)
+        rgb, lwir, T_ct = perturb_rotation(rgb, lwir, T_ct, K, cfg["rot_deg"], rng,
+                                           lwir_background)
+    rgb, lwir = photometric(rgb, lwir, cfg, rng, lwir_scale, lwir_background)
     return rgb, lwir, T_ct

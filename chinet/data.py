@@ -1,17 +1,19 @@
 """Training data: masked visible + aligned thermal frames of a dataset, resized and cached.
 
-Each sequence is decoded once (threads; OpenCV releases the GIL) at the network's input size,
-into the frame store (:mod:`chinet.framestore`, memory-mapped by every later run, rank and
-worker) or into memory, so epochs are not bound by PNG decoding.  Normalisation: RGB / 255; thermal
-(value - offset) / scale with (offset, scale) from the training frames (:func:`thermal_norm`,
-stored in the checkpoint): the target's median maps to 0 and the masked cold-space
-background (0) to -3, whatever the unit (counts, centikelvin, 8-bit AGC).  Checkpoints from
-before hold no norm and get LWIR_OFFSET, LWIR_SCALE, the fixed constants of 14-bit counts.
+Each sequence is decoded once (threads; OpenCV releases the GIL) at the network's input
+size, into the frame store (:mod:`chinet.framestore`, memory-mapped by every later run, rank
+and worker) or into memory, so epochs are not bound by PNG decoding.  Normalisation: RGB /
+255; thermal (value - offset) / scale with (offset, scale) from the training frames
+(:func:`thermal_norm`, stored in the checkpoint): the target's median maps to 0 and the
+masked cold-space background (SS/masked/background.json) to -3, whatever the unit (counts,
+centikelvin, 8-bit AGC).  Checkpoints from before hold no norm and get LWIR_OFFSET,
+LWIR_SCALE, the fixed constants of 14-bit counts.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -37,7 +39,9 @@ class Sequence:
     """One sequence at input size.  rgb (N, H, W, 3) uint8 (RGB order); lwir (N, H, W)
     uint16; T_ct (N, 4, 4) visible camera from target; t (N,) s; valid (N,) bool (a valid
     pose and an image); has_image (N,) bool: a masked frame exists (``labkit mask`` skips
-    frames whose pose is invalid; their arrays are zeros and must not be fed to the LSTM)."""
+    frames whose pose is invalid; their arrays are zeros and must not be fed to the LSTM);
+    lwir_background: the masked thermal background's value (SS/masked/background.json; 0
+    for masks from before it was recorded)."""
 
     name: str
     rgb: np.ndarray
@@ -46,6 +50,7 @@ class Sequence:
     t: np.ndarray
     valid: np.ndarray
     has_image: np.ndarray
+    lwir_background: float = 0.0
 
     def __len__(self) -> int:
         return len(self.t)
@@ -161,7 +166,9 @@ def load_sequence(dataset: Path, name: str, size: tuple[int, int], workers: int 
         rgb, lwir = frames_in_memory(pairs, size, workers)
     else:
         rgb, lwir = stored_frames(store, name, seq / "frames.csv", pairs, size, workers, build)
-    return Sequence(name, rgb, lwir, track.T_ct, track.t, valid, have)
+    background = masked / "background.json"
+    cold = float(json.loads(background.read_text())["lwir"]) if background.is_file() else 0.0
+    return Sequence(name, rgb, lwir, track.T_ct, track.t, valid, have, cold)
 
 
 def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:
@@ -177,18 +184,19 @@ def fingerprint(dataset: Path, names: list[str], size: tuple[int, int]) -> str:
 
 def thermal_norm(seqs: list[Sequence], max_frames: int = 200) -> tuple[float, float]:
     """(offset, scale) of the thermal input from training sequences: offset the median of
-    the target's pixels (non-zero: the mask sets the background to 0), scale such that the
-    background lands BACKGROUND_SIGMAS below it.  At most ``max_frames`` frames, evenly
-    spread, are read."""
-    frames = [s.lwir[i] for s in seqs for i in np.flatnonzero(s.has_image)]
+    the target's pixels (those above the masked background), scale such that the background
+    lands BACKGROUND_SIGMAS below it.  At most ``max_frames`` frames, evenly spread, are
+    read."""
+    frames = [(s.lwir[i], s.lwir_background) for s in seqs for i in np.flatnonzero(s.has_image)]
     if not frames:
         return LWIR_OFFSET, LWIR_SCALE
     pick = np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)
-    values = np.concatenate([frames[i][frames[i] > 0] for i in pick])
+    values = np.concatenate([frames[i][0][frames[i][0] > frames[i][1]] for i in pick])
     if values.size == 0:
         return LWIR_OFFSET, LWIR_SCALE
     offset = float(np.median(values))
-    return offset, max(offset, 1.0) / BACKGROUND_SIGMAS
+    background = min(s.lwir_background for s in seqs)
+    return offset, max(offset - background, 1.0) / BACKGROUND_SIGMAS
 
 
 def to_tensor(rgb: np.ndarray, lwir: np.ndarray, modality: str,

@@ -12,7 +12,7 @@ consecutive frames stay inside a part.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -68,7 +68,7 @@ class AugmentedFrames(Dataset):
         if item.aug:
             rgb, lwir, T = augment(rgb, lwir, T, self.K_in, self.augment_cfg,
                                    np.random.default_rng(list(item.seed)), item.scale,
-                                   self.lwir_norm[1])
+                                   self.lwir_norm[1], s.lwir_background)
         return np.asarray(rgb), np.asarray(lwir), T
 
     def __len__(self) -> int:
@@ -97,14 +97,14 @@ def _mapped_by_name(s: Sequence) -> Sequence:
     def name(a):
         return ("npy", a.filename) if isinstance(a, np.memmap) and a.filename else a
 
-    return Sequence(s.name, name(s.rgb), name(s.lwir), s.T_ct, s.t, s.valid, s.has_image)
+    return replace(s, rgb=name(s.rgb), lwir=name(s.lwir))
 
 
 def _remapped(s: Sequence) -> Sequence:
     def array(a):
         return np.load(a[1], mmap_mode="r") if isinstance(a, tuple) else a
 
-    return Sequence(s.name, array(s.rgb), array(s.lwir), s.T_ct, s.t, s.valid, s.has_image)
+    return replace(s, rgb=array(s.rgb), lwir=array(s.lwir))
 
 
 def _worker_init(_worker_id: int) -> None:

@@ -242,7 +242,17 @@ def cmd_mask(args: argparse.Namespace) -> int:
 
     if args.dilate < 0:
         raise LabError(f"--dilate {args.dilate}: give 0 or more pixels")
-    options = MaskOptions(dilate=args.dilate, refine=args.refine, cad=_cad(args))
+    cold = None
+    if args.cold_level != "auto":
+        try:
+            cold = int(args.cold_level)
+        except ValueError:
+            cold = -1
+        if not 0 <= cold <= 65535:
+            raise LabError(f"--cold-level {args.cold_level}: give auto or a 16-bit value "
+                           "(0-65535, the dataset's thermal unit)")
+    options = MaskOptions(dilate=args.dilate, refine=args.refine, cad=_cad(args),
+                          cold_level=cold)
     print(mask_dataset(args.data, options=options, run=_run(args)).summary())
     return 0
 
@@ -529,6 +539,9 @@ def _add_mask(sub) -> None:
                         "set to deep space), SS/mask/skipped.csv, reports/mask/SS.png.")
     _dataset_args(mk, cad=True)
     mk.add_argument("--dilate", type=int, default=0, help="grow the mask by N pixels")
+    mk.add_argument("--cold-level", default="auto", metavar="auto|N",
+                    help="the thermal background's value (default auto: the coldest the "
+                    "capture's thermal camera recorded; SS/masked/background.json says which)")
     mk.add_argument("--refine", action="store_true",
                     help="first refine the mocap poses against the images of both cameras "
                     "(SS/poses_refined.csv, SS/poses_refined_lwir.csv) and mask with them")

@@ -4,7 +4,9 @@ The CAD model is rendered at each frame's ground-truth pose (SS/poses.csv, or wi
 the poses refined against the images, SS/poses_refined.csv) into the visible camera with its
 exact distortion.  The mask is applied to the visible image and to the
 aligned thermal image (SS/lwir_aligned/, from ``labkit align``); the background becomes deep
-space: black in the visible, ``COLD_SPACE_COUNTS`` in the thermal.  These are ChiNet's inputs.
+space: black in the visible and, in the thermal, the coldest level the capture's thermal
+camera recorded (:func:`cold_space_level`, in the dataset's thermal unit; recorded in
+SS/masked/background.json).  These are ChiNet's inputs.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from labkit.core.dataset import (
     read_calib,
     read_frames,
     read_poses,
+    sequences,
     thermal_name,
     write_poses,
 )
@@ -31,7 +34,27 @@ from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
 
-COLD_SPACE_COUNTS = 0  # 16-bit thermal value of the masked background (colder than anything)
+COLD_FRAMES = 8  # aligned thermal frames per sequence that the cold-space level is read from
+COLD_PERCENTILE = 0.1  # of a frame's pixels: below it, dead pixels and hot-pixel noise
+
+
+def cold_space_level(dataset: str | Path) -> int:
+    """The masked thermal background: the coldest reading of the capture's thermal camera,
+    the lowest over COLD_FRAMES aligned frames of every sequence of the dataset (all of them,
+    so masking a subset gives the same level) of each frame's COLD_PERCENTILE percentile of
+    non-zero pixels (0 is where the thermal camera does not cover the visible view).  Deep
+    space is colder than anything in the lab, and this keeps it in the camera's own range
+    and unit instead of at 0 counts (or 0 K in centikelvin).  0 when nothing is aligned."""
+    dataset = Path(dataset)
+    levels = []
+    for s in sequences(dataset):
+        files = sorted((dataset / s / "lwir_aligned").glob("*.png"))
+        for i in np.linspace(0, len(files) - 1, min(COLD_FRAMES, len(files))).round():
+            img = read_image(files[int(i)])
+            warm = img[img > 0]
+            if warm.size:
+                levels.append(np.percentile(warm, COLD_PERCENTILE))
+    return int(np.floor(min(levels))) if levels else 0
 
 _W: dict = {}
 
@@ -67,7 +90,7 @@ def _mask_frame(task: dict) -> dict:
     write_image(out / "rgb" / task["name"], np.where(mask[..., None], rgb, 0).astype(np.uint8),
                 atomic=False)
     write_image(out / "lwir" / thermal_name(task["name"]),
-                np.where(mask, lwir, COLD_SPACE_COUNTS).astype(np.uint16), atomic=False)
+                np.where(mask, lwir, cfg["cold"]).astype(np.uint16), atomic=False)
     return {"frame": task["frame"], "pixels": int(mask.sum()),
             "preview": (rgb, mask, lwir) if task["preview"] else None}
 
@@ -81,13 +104,15 @@ def _csv_text(header, rows) -> str:
 
 
 def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.ndarray:
-    """Raw visible | mask overlay | masked visible | masked thermal, side by side."""
+    """Raw visible | mask overlay | masked visible | masked thermal (the target's pixels
+    stretched; the background black), side by side."""
     overlay = rgb.copy()
     overlay[mask] = (0.5 * overlay[mask] + [0, 110, 0]).astype(np.uint8)
     edges = cv2.Canny(mask.astype(np.uint8) * 255, 50, 150) > 0
     overlay[edges] = (0, 255, 0)
     masked = np.where(mask[..., None], rgb, 0).astype(np.uint8)
-    th = to_uint8(np.where(mask, lwir, COLD_SPACE_COUNTS).astype(np.float32), 1, 99.9)
+    th = to_uint8(np.where(mask, lwir, lwir[mask].min() if mask.any() else 0)
+                  .astype(np.float32), 1, 99.9)
     th = cv2.applyColorMap(th, cv2.COLORMAP_INFERNO)
     th[~mask] = 0
     return np.hstack([rgb, overlay, masked, th])
@@ -97,23 +122,27 @@ def contact_sheet(rgb: np.ndarray, mask: np.ndarray, lwir: np.ndarray) -> np.nda
 class MaskOptions:
     """dilate: grow the mask by this many pixels; refine: first refine the mocap poses
     against the images (:mod:`labkit.imaging.refine`) and mask with those; refine_config: a
-    :class:`labkit.imaging.refine.RefineConfig` (None: its defaults); cad: the model."""
+    :class:`labkit.imaging.refine.RefineConfig` (None: its defaults); cad: the model;
+    cold_level: the masked thermal background in the dataset's thermal unit (None: from the
+    data, :func:`cold_space_level`)."""
 
     dilate: int = 0
     refine: bool = False
     refine_config: object | None = None
     cad: CadSpec = CadSpec()
+    cold_level: int | None = None
 
 
 class MaskReport(StepReport):
-    """Per sequence: masked, skipped (invalid pose), empty_masks, and with refine the
-    refinement summary."""
+    """Per sequence: masked, skipped (invalid pose), empty_masks, cold_space_level (the
+    thermal background), and with refine the refinement summary."""
 
     def summary(self) -> str:
         lines = []
         for s, r in self.content.items():
             lines.append(f"{s}: {r['masked']} frames masked, {r['skipped']} skipped (invalid "
-                         f"pose) -> {self.dataset / s / 'masked'}")
+                         f"pose), thermal background {r['cold_space_level']} -> "
+                         f"{self.dataset / s / 'masked'}")
             if "refine" in r:
                 f = r["refine"]
                 lines.append(
@@ -138,14 +167,15 @@ def mask_dataset(dataset: str | Path, *, options: MaskOptions | None = None,
         calib = read_calib(dataset / "calib.yaml")
         cad = options.cad.resolve(dataset)
         cad.load()  # fail here, once, if the model does not load
+        cold = cold_space_level(dataset) if options.cold_level is None else options.cold_level
         report = run.each_sequence(
-            dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run))
+            dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run, cold))
         write_json(dataset / "mask_report.json", report)
         return MaskReport(report, dataset)
 
 
 def _mask_one(dataset: Path, s: str, calib, options: MaskOptions, cad: CadSpec,
-              run: RunOptions) -> dict:
+              run: RunOptions, cold: int) -> dict:
     """One sequence: refine (on request), mask, write; returns its report."""
     seq = dataset / s
     frames, poses, poses_lwir = _read_sequence(seq)
@@ -158,8 +188,9 @@ def _mask_one(dataset: Path, s: str, calib, options: MaskOptions, cad: CadSpec,
         refined = refine_track(seq, frames, poses, poses_lwir, calib, cad=cad,
                                config=options.refine_config, run=run)
         poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
-    results = _mask_sequence(seq, frames, poses, refined, calib, options, cad, run)
-    return _write_sequence(dataset, s, poses, poses_lwir, refined, results)
+    results = _mask_sequence(seq, frames, poses, refined, calib, options, cad, run, cold)
+    rep = _write_sequence(dataset, s, poses, poses_lwir, refined, results)
+    return {**rep, "cold_space_level": cold}
 
 
 def _read_sequence(seq: Path):
@@ -178,7 +209,7 @@ def _read_sequence(seq: Path):
 
 
 def _mask_sequence(seq: Path, frames, poses, refined, calib, options: MaskOptions,
-                   cad: CadSpec, run: RunOptions) -> list[dict]:
+                   cad: CadSpec, run: RunOptions, cold: int) -> list[dict]:
     """Every valid frame masked into fresh SS/masked/ and SS/mask/ folders."""
     valid = np.flatnonzero(poses.valid)
     with atomic_dir(seq / "masked") as masked, atomic_dir(seq / "mask") as mask_dir:
@@ -190,7 +221,8 @@ def _mask_sequence(seq: Path, frames, poses, refined, calib, options: MaskOption
                   "T": poses.T_ct[i], "out": str(masked), "mask_out": str(mask_dir),
                   "preview": k == len(valid) // 2}
                  for k, i in enumerate(valid)]
-        cfg = {"rgb": calib.rgb, "cad": cad, "dilate": options.dilate}
+        write_json(masked / "background.json", {"rgb": 0, "lwir": cold})
+        cfg = {"rgb": calib.rgb, "cad": cad, "dilate": options.dilate, "cold": cold}
         results = run_frames(_init, _mask_frame, tasks, cfg, run.workers, f"mask {seq.name}",
                              progress=run.progress, close=_close)
         if tasks and not any(r["pixels"] for r in results):

@@ -136,6 +136,25 @@ def test_zoom_augmentation_moves_the_target_along_its_line_of_sight():
     assert abs((rgb[..., 0] > 128).sum() / (img[..., 0] > 128).sum() - s * s) < 0.3
 
 
+def test_augmentation_keeps_the_thermal_background_at_its_level():
+    """Borders brought in by zoom and rotation, dropped pixels and the contrast change all
+    leave the masked background at its recorded level (here 5000, not 0)."""
+    from chinet.augment import augment
+
+    K = np.array([[100.0, 0, 31.5], [0, 100, 23.5], [0, 0, 1]])
+    T = geo.make_transform(np.eye(3), [0.0, 0.0, 2.0])
+    lwir = np.full((48, 64), 5000, np.uint16)
+    lwir[20:28, 28:36] = 7000  # the target
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    cfg = {"contrast": 0.4, "dropout_p": 0.05, "rot_deg": 5.0}
+    for seed in range(5):
+        _, out, _ = augment(rgb, lwir, T, K, cfg, np.random.default_rng(seed), scale=0.6,
+                            lwir_background=5000)
+        # Nothing colder than the background (a 0 border or dropout would be), and the
+        # background itself stays exactly at its level; the target survives.
+        assert out.min() == 5000 and (out == 5000).sum() > 40 * 50 and out.max() > 6500
+
+
 def test_viewsphere_balanced_plan():
     rng = np.random.default_rng(4)
     ang = rng.uniform(0, 2 * np.pi, 400)

@@ -1,5 +1,6 @@
 """labkit align and labkit mask against the simulator's truth."""
 
+import json
 import shutil
 
 import cv2
@@ -28,7 +29,7 @@ def test_align_and_mask_with_truth_poses(mini_copy):
     with_truth_products(mini_copy)
     rep = align_dataset(mini_copy, run=QUIET)
     assert all(r["mode"] == "depth" for r in rep.values())
-    mask_dataset(mini_copy, run=QUIET)
+    report = mask_dataset(mini_copy, run=QUIET)
     s = score(mini_copy)
     for seq in ("00", "01", "02", "03"):
         assert s["align"][seq]["err_px_median"] <= 0.5
@@ -38,7 +39,15 @@ def test_align_and_mask_with_truth_poses(mini_copy):
     img = cv2.imread(str(mini_copy / "03" / "masked" / "lwir" / "000000.png"),
                      cv2.IMREAD_UNCHANGED)
     mask = cv2.imread(str(mini_copy / "03" / "mask" / "000000.png"), 0) > 0
-    assert img.dtype == np.uint16 and (img[~mask] == 0).all() and img[mask].min() > 1000
+    # The background is the coldest the thermal camera saw: at most 0.1 % of the aligned
+    # pixels it covered (non-zero) are colder, and the target is warmer.
+    level = json.loads((mini_copy / "03" / "masked" / "background.json").read_text())["lwir"]
+    assert level == report["00"]["cold_space_level"] == report["03"]["cold_space_level"]
+    aligned = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+               for f in sorted((mini_copy / "03" / "lwir_aligned").glob("*.png"))[::7]]
+    covered = np.concatenate([a[a > 0] for a in aligned])
+    assert level > 1000 and np.mean(covered < level) <= 0.001
+    assert img.dtype == np.uint16 and (img[~mask] == level).all() and img[mask].min() > level
     assert (mini_copy / "reports" / "mask" / "03.png").is_file()
     assert (mini_copy / "reports" / "align" / "03.png").is_file()
     assert (mini_copy / "03" / "mask" / "skipped.csv").read_text().startswith("frame,reason")
