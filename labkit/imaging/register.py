@@ -300,6 +300,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
                 if (dataset / s / f"{name}.tum").is_file():  # ingest --export tum
                     write_tum(dataset / s / f"{name}.tum", moved)
             report["error_budget"][s] = rewrite_sigma_body_cad(dataset / s, cov[:6, :6])
+            rewrite_sigma_body_cad(dataset / s, cov[:6, :6], "poses_lwir")
         write_json(dataset / "register_report.json", report)
         return RegisterReport(report, dataset)
 

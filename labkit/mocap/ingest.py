@@ -438,6 +438,7 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
             write_poses(dataset / s / "poses.csv", trk.rgb)
             write_poses(dataset / s / "poses_lwir.csv", trk.lwir)
             unc.write_sigma(dataset / s / "poses_sigma.csv", trk.sigma)
+            unc.write_sigma(dataset / s / "poses_lwir_sigma.csv", trk.sigma_lwir)
             if options.export_tum:
                 write_tum(dataset / s / "poses.tum", trk.rgb)
                 write_tum(dataset / s / "poses_lwir.tum", trk.lwir)
@@ -495,11 +496,13 @@ def _solve_body_cad(dataset: Path, takes: dict, bodies: dict, options: IngestOpt
 @dataclass
 class SequenceTracks:
     """One sequence's products: the visible and thermal pose tracks at each camera's
-    exposures, and the visible poses' uncertainty (poses_sigma.csv's table)."""
+    exposures, and their uncertainty (poses_sigma.csv's and poses_lwir_sigma.csv's
+    tables)."""
 
     rgb: PoseTrack
     lwir: PoseTrack
     sigma: pd.DataFrame
+    sigma_lwir: pd.DataFrame
 
 
 def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack,
@@ -509,30 +512,48 @@ def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack
     """t_m: the take's times; rig, body: its rigid bodies (:func:`tracked_body`)."""
     fr = read_frames(dataset / s / "frames.csv")
     what = str(dataset / s / "mocap.csv")
-    T_body_cad, cov_body_cad = body_cad
+    T_body_cad = body_cad[0]
     T_rig = mc.smooth_poses(t_m, rig.T_world_body, options.smooth_s)
     T_body = mc.smooth_poses(t_m, body.T_world_body, options.smooth_s)
     T_rgb, ok_rgb = _camera_track(t_m, T_rig, T_body, fr.t_rgb.to_numpy(), sync, T_body_cad,
                                   options, what, "visible")
     T_lw, ok_lw = _camera_track(t_m, T_rig, T_body, fr.t_lwir.to_numpy(), sync, T_body_cad,
                                 options, what, "thermal")
-    T_lw[ok_lw] = calib.T_lwir_rgb @ T_lw[ok_lw]
     if not ok_rgb.any():
         raise LabError(f"{what}: no frame of sequence {s} has motion capture of both "
                        f"{options.rig_body} and {options.target_body}")
+    noise = (unc.track_noise(t_m, rig.T_world_body, T_rig, options.smooth_s),
+             unc.track_noise(t_m, body.T_world_body, T_body, options.smooth_s))
     rgb = PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb)
-    T = np.where(ok_rgb[:, None, None], T_rgb, np.eye(4))
+    # The thermal track is the visible camera's at the thermal exposures, moved by the
+    # stereo extrinsics; so are its error sources (the extrinsics' own error is not known).
+    lwir_in_rgb = PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw)
+    L = calib.T_lwir_rgb
+    lwir = PoseTrack(lwir_in_rgb.frame, lwir_in_rgb.t,
+                     np.where(ok_lw[:, None, None], L @ T_lw, T_lw), ok_lw)
+    etas_lwir = {k: unc.moved(v, L)
+                 for k, v in _error_sources(lwir_in_rgb, sync, body_cad, noise).items()}
+    return SequenceTracks(rgb, lwir, _sigma(rgb, _error_sources(rgb, sync, body_cad, noise)),
+                          _sigma(lwir, etas_lwir))
+
+
+def _error_sources(track: PoseTrack, sync: SyncResult, body_cad: tuple[np.ndarray, np.ndarray],
+                   noise: tuple[np.ndarray, np.ndarray]) -> dict[str, np.ndarray]:
+    """Each source's camera-frame twist covariance (N, 6, 6) along a visible-camera track
+    (:mod:`labkit.mocap.uncertainty`); noise: the rig's and the body's track noise."""
+    T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
     offset_std = sync.time_offset_std if np.isfinite(sync.time_offset_std) else 0.0
-    etas = {"handeye": unc.handeye_eta(T, unc.param_to_right_twist(
+    T_body_cad, cov_body_cad = body_cad
+    return {"handeye": unc.handeye_eta(T, unc.param_to_right_twist(
                 sync.T_rig_cam, sync.covariance[HAND_EYE, HAND_EYE])),
             "body_cad": unc.body_cad_eta(T, cov_body_cad),
-            "sync": unc.sync_eta(rgb.t, T, ok_rgb, offset_std),
-            "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad,
-                                   unc.track_noise(t_m, rig.T_world_body, T_rig, options.smooth_s),
-                                   unc.track_noise(t_m, body.T_world_body, T_body,
-                                                   options.smooth_s))}
-    return SequenceTracks(rgb, PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw),
-                          unc.sigma_table(rgb.frame, T, ok_rgb, etas))
+            "sync": unc.sync_eta(track.t, T, track.valid, offset_std),
+            "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad, *noise)}
+
+
+def _sigma(track: PoseTrack, etas: dict[str, np.ndarray]) -> pd.DataFrame:
+    T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
+    return unc.sigma_table(track.frame, T, track.valid, etas)
 
 
 def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:

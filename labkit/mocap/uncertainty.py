@@ -12,9 +12,11 @@ adjoint (:func:`geometry.adjoint`), so that T_ct' = Exp(eta) T_ct with eta = (om
   (eta = Ad(T_ct Y^-1) xi), after the smoothing of the tracks.
 
 The sources are independent to first order, so the covariances add.  The target origin's
-position error is omega x t + v, its attitude error omega.  ``SS/poses_sigma.csv`` keeps each
-source's per-axis variance (camera frame) so that a later step (``labkit register``) can
-replace one of them; ``sigma_*`` are the totals.
+position error is omega x t + v, its attitude error omega.  ``SS/poses_sigma.csv`` (and
+``SS/poses_lwir_sigma.csv``, the thermal camera's: the same sources at the thermal
+exposures, moved by the stereo extrinsics, :func:`moved`) keeps each source's per-axis
+variance (camera frame) so that a later step (``labkit register``) can replace one of them;
+``sigma_*`` are the totals.
 """
 
 from __future__ import annotations
@@ -109,6 +111,14 @@ def mocap_eta(T_ct: np.ndarray, X: np.ndarray, Y: np.ndarray, rig_var: np.ndarra
         A_body @ np.diag(body_var) @ np.swapaxes(A_body, 1, 2)
 
 
+def moved(eta_cov: np.ndarray, T_ba: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) camera-frame twist covariances of frame a, expressed in frame b, where
+    T_ba (4, 4) takes points from a to b (T' = Exp(eta) T_a gives T_ba T' =
+    Exp(Ad(T_ba) eta) T_ba T_a)."""
+    A = geo.adjoint(T_ba)
+    return A @ eta_cov @ A.T
+
+
 def sigma_table(frame: np.ndarray, T_ct: np.ndarray, valid: np.ndarray,
                 etas: dict[str, np.ndarray]) -> pd.DataFrame:
     """The poses_sigma.csv table (SIGMA_COLUMNS) from each source's camera-frame twist
@@ -196,17 +206,19 @@ def read_sigma(path: str | Path) -> pd.DataFrame:
     return read_table(Path(path), SIGMA_COLUMNS)
 
 
-def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray) -> dict | None:
-    """Replace the ``body_cad`` source of SS/poses_sigma.csv by the covariance (6, 6) of a
-    new T_body_cad (CAD frame) and recompute the totals; returns the sequence's new
-    :func:`error_budget` (None for a sequence without the file, left as it is)."""
-    path = seq_dir / "poses_sigma.csv"
+def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray, stem: str = "poses"
+                           ) -> dict | None:
+    """Replace the ``body_cad`` source of SS/STEM_sigma.csv (poses: the visible camera's,
+    poses_lwir: the thermal camera's) by the covariance (6, 6) of a new T_body_cad (CAD
+    frame) and recompute the totals; returns the sequence's new :func:`error_budget` (None
+    for a sequence without the file, left as it is)."""
+    path = seq_dir / f"{stem}_sigma.csv"
     if not path.is_file():
         return None
     table = read_sigma(path)
-    track = read_poses(seq_dir / "poses.csv")
+    track = read_poses(seq_dir / f"{stem}.csv")
     if len(track) != len(table) or (track.frame != table.frame.to_numpy()).any():
-        raise LabError(f"{path}: its frames are not those of poses.csv: run labkit ingest "
+        raise LabError(f"{path}: its frames are not those of {stem}.csv: run labkit ingest "
                        "again")
     T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
     pos, att = camera_errors(T, body_cad_eta(T, cov_xi))

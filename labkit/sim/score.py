@@ -128,7 +128,7 @@ def score(dataset: str | Path) -> ScoreReport:
                  "handeye": dict.fromkeys(("rig_cam_trans_err_mm", "rig_cam_rot_err_deg",
                                            "body_cad_trans_err_mm", "body_cad_rot_err_deg",
                                            "bb_board_trans_err_mm", "bb_board_rot_err_deg")),
-                 "poses": {}, "masks": {}, "align": {}}
+                 "poses": {}, "poses_lwir": {}, "masks": {}, "align": {}}
     out["calib"]["stereo"] = {"rot_err_deg": None, "trans_err_mm": None}
     if (dataset / "calib.yaml").is_file():
         est = read_calib(dataset / "calib.yaml")
@@ -160,6 +160,8 @@ def score(dataset: str | Path) -> ScoreReport:
     for seq in truth_seqs:
         out["poses"][seq] = _pose_errors(dataset / seq / "poses.csv",
                                          truth_dir / seq / "poses.csv")
+        out["poses_lwir"][seq] = _pose_errors(dataset / seq / "poses_lwir.csv",
+                                              truth_dir / seq / "poses_lwir.csv")
         if (dataset / seq / "poses_refined.csv").is_file():
             out.setdefault("poses_refined", {})[seq] = _pose_errors(
                 dataset / seq / "poses_refined.csv", truth_dir / seq / "poses.csv")
@@ -176,7 +178,7 @@ def score(dataset: str | Path) -> ScoreReport:
 
 class ScoreReport(StepReport):
     """The scores, nested by product: calib (rgb, lwir, stereo), sync, handeye, poses (and
-    poses_refined), masks, align.  ``summary()`` is the Markdown table ``labkit score``
+    poses_refined), poses_lwir, masks, align.  ``summary()`` is the Markdown table ``labkit score``
     prints."""
 
     def summary(self) -> str:

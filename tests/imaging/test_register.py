@@ -33,7 +33,8 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
         assert registered["poses"][seq]["rot_err_deg_median"] < \
             markers["poses"][seq]["rot_err_deg_median"]
         # Honest or pessimistic: on 8 frames a sequence the sequences' scatter is wide.
-        assert 0.3 < registered["poses"][seq]["normalised_error_spread_att"] < 2.0
+        for poses in ("poses", "poses_lwir"):  # the thermal camera's sigma is rewritten too
+            assert 0.3 < registered[poses][seq]["normalised_error_spread_att"] < 2.0
     # A model that is not the mock-up's is refused in one line, and nothing is rewritten.
     before = (mini_copy / "calib.yaml").read_bytes()
     box = tmp_path / "box.obj"

@@ -48,6 +48,10 @@ def test_ingest_against_truth(mini_copy):
         assert s["poses"][seq]["rot_err_deg_median"] < 0.6
         assert 0.5 < s["poses"][seq]["normalised_error_spread_pos"] < 2.0
         assert 0.5 < s["poses"][seq]["normalised_error_spread_att"] < 2.0
+        # The thermal camera's poses and their stated uncertainty (poses_lwir_sigma.csv).
+        assert s["poses_lwir"][seq]["trans_err_mm_median"] < 5.0
+        assert 0.5 < s["poses_lwir"][seq]["normalised_error_spread_pos"] < 2.0
+        assert 0.5 < s["poses_lwir"][seq]["normalised_error_spread_att"] < 2.0
         budget = report["sequences"][seq]["error_budget"]
         assert budget["dominant"] in ("handeye", "body_cad", "mocap")
         assert (mini_copy / seq / "poses_sigma.csv").is_file()

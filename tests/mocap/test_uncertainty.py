@@ -51,6 +51,25 @@ def test_body_cad_and_hand_eye_sigma_match_monte_carlo():
         assert np.sqrt(np.mean(rot**2)) == pytest.approx(np.sqrt(att_var[0]), rel=0.03)
 
 
+def test_a_cameras_sigma_moves_to_the_other_camera_like_monte_carlo():
+    """Poses perturbed in the visible camera's frame and moved to the thermal camera
+    (T_lwir_rgb Exp(eta) T_ct): their scatter there is what the moved covariance says."""
+    rng = np.random.default_rng(3)
+    T_ct, L_ext = _pose(rng)[None], geo.make_transform(
+        Rotation.from_euler("xyz", [1.0, -2.0, 0.5], degrees=True).as_matrix(),
+        [-0.05, 0.002, 0.001])
+    L = rng.normal(size=(6, 6)) * np.r_[[np.radians(0.2)] * 3, [0.001] * 3][:, None]
+    cov = L @ L.T / 6
+    eta = rng.multivariate_normal(np.zeros(6), cov, 20000)
+    P = np.stack([L_ext @ _exp(e) @ T_ct[0] for e in eta])
+    T_lwir = L_ext @ T_ct[0]
+    pos_var, att_var = unc.camera_errors(T_lwir[None], unc.moved(cov[None], L_ext))
+    np.testing.assert_allclose(np.std(P[:, :3, 3] - T_lwir[:3, 3], axis=0),
+                               np.sqrt(pos_var[0]), rtol=0.03)
+    rot = geo.matrix_to_axis_angle(P[:, :3, :3] @ T_lwir[:3, :3].T)
+    assert np.sqrt(np.mean(rot**2)) == pytest.approx(np.sqrt(att_var[0]), rel=0.03)
+
+
 def test_sync_sigma_is_the_motion_during_the_offset_error():
     """A target turning at 6 deg/s about the camera's y axis 3 m away, a 2 ms offset sigma:
     the position sigma along x is speed x sigma."""
