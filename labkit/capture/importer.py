@@ -20,7 +20,13 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from labkit.capture.streams import Frame, bag_stream, stream_from, thermal_to_layout
+from labkit.capture.streams import (
+    Frame,
+    bag_stream,
+    check_thermal_source,
+    stream_from,
+    thermal_to_layout,
+)
 from labkit.core.dataset import THERMAL_UNITS, LabConfig, read_lab, write_frames
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, write_image, write_json, write_text
@@ -79,6 +85,8 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
                        f"visible frame(s) have a thermal frame within "
                        f"{1000 * pairing.max_dt:.1f} ms: are the streams from the same "
                        "recording, on the same clock? (or raise --max-pair-dt)")
+    if lwir[0].source is None:
+        check_thermal_source(lwir[0].path, lab.thermal_unit)
     if lab.thermal_unit == "agc8":
         log.warning("%s: 8-bit automatic-gain thermal frames: radiometry is lost (the gain "
                     "changes from frame to frame); stored as 16-bit PNG of their 0-255 values",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import re
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -238,9 +239,49 @@ def _times_from_csv(path: Path, folder: Path) -> list[Frame]:
 # ---------------------------------------------------------------------------------------------
 # Thermal frames
 # ---------------------------------------------------------------------------------------------
+FLIR_APP1 = b"\xff\xe1"  # a FLIR radiometric JPEG keeps its thermal data in APP1 segments
+FLIR_MAGIC = b"FLIR\x00"
+
+
+def is_flir_radiometric(path: Path) -> bool:
+    """A JPEG with FLIR's APP1 segments (the FFF records that hold the raw thermal data)."""
+    if Path(path).suffix.lower() not in (".jpg", ".jpeg"):
+        return False
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    k = head.find(FLIR_APP1)
+    while k >= 0:
+        if head[k + 4:k + 9] == FLIR_MAGIC:
+            return True
+        k = head.find(FLIR_APP1, k + 2)
+    return False
+
+
+def read_flir_centikelvin(path: Path) -> np.ndarray:
+    """(H, W) uint16 temperature in centikelvin of a FLIR radiometric JPEG: flyr's
+    conversion of the raw counts with the file's own Planck constants, emissivity,
+    distance and atmosphere."""
+    try:
+        import flyr
+    except ImportError:
+        raise LabError(f"{path}: reading FLIR radiometric JPEGs needs flyr: pip install "
+                       "flyr (or chinet-lab[flir])") from None
+    try:
+        kelvin = np.asarray(flyr.unpack(str(path)).kelvin, np.float64)
+    except (ValueError, KeyError, OSError, struct.error) as e:
+        raise LabError(f"{path}: not a readable FLIR radiometric JPEG ({e})") from None
+    if not np.isfinite(kelvin).all() or kelvin.min() < 0 or kelvin.max() > 655.35:
+        raise LabError(f"{path}: its temperatures ({np.nanmin(kelvin):.1f}-"
+                       f"{np.nanmax(kelvin):.1f} K) do not fit 16-bit centikelvin")
+    return np.round(kelvin * 100.0).astype(np.uint16)
+
+
 def read_source_image(path: Path) -> np.ndarray:
     """Any image the streams hold; TIFF through tifffile (16-bit and float TIFFs that
-    OpenCV reads poorly), the rest through OpenCV."""
+    OpenCV reads poorly), FLIR radiometric JPEGs through flyr (as centikelvin), the rest
+    through OpenCV."""
+    if is_flir_radiometric(path):
+        return read_flir_centikelvin(path)
     if path.suffix.lower() in (".tif", ".tiff"):
         import tifffile
 
@@ -251,13 +292,23 @@ def read_source_image(path: Path) -> np.ndarray:
     return read_image(path)
 
 
+def check_thermal_source(path: Path, unit: str) -> None:
+    """Refuse a thermal stream whose files cannot be stored in ``unit``: FLIR radiometric
+    JPEGs are imported as centikelvin, so the dataset's unit must say so."""
+    if unit != "centikelvin" and is_flir_radiometric(path):
+        raise LabError(f"{path}: a FLIR radiometric JPEG is imported as temperature in "
+                       "centikelvin (flyr, with the file's own Planck constants): give "
+                       "--thermal-unit centikelvin")
+
+
 def thermal_to_layout(image: np.ndarray, path: Path, unit: str) -> np.ndarray:
     """A source thermal frame as the layout's (H, W) uint16 image, in ``unit``.
 
     agc8: 8-bit frames (colour ones reduced to grey) stored as their 0-255 values; counts,
-    centikelvin, celsius: 16-bit single-channel frames as they are (celsius is stored x100).
-    A frame that contradicts the unit (16-bit values under agc8, 8-bit frames under a
-    radiometric unit) is refused."""
+    centikelvin, celsius: 16-bit single-channel frames as they are (celsius is stored x100;
+    a FLIR radiometric JPEG arrives as centikelvin, :func:`read_source_image`).  A frame
+    that contradicts the unit (16-bit values under agc8, 8-bit frames under a radiometric
+    unit) is refused."""
     if image.ndim == 3:
         if unit != "agc8":
             raise LabError(f"{path}: a {image.shape[2]}-channel thermal frame cannot be "
