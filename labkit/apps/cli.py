@@ -155,7 +155,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
     options = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
                             fit_drift=args.fit_drift, export_tum=args.export == "tum",
-                            rig_body=args.rig_body, target_body=args.target_body)
+                            rig_body=args.rig_body, target_body=args.target_body,
+                            take_clock=args.take_clock)
     print(ingest(args.data, options=options, run=_run(args)).summary())
     return 0
 
@@ -421,6 +422,10 @@ def _add_ingest(sub) -> None:
                     "(needs a calibration capture of tens of seconds)")
     ig.add_argument("--max-gap", type=float, default=0.1,
                     help="longest mocap gap interpolated across (s, default 0.1)")
+    ig.add_argument("--take-clock", choices=["shared", "start"], default="shared",
+                    help="shared (default): every take's times are on one mocap clock; "
+                    "start: each take's times start at 0, and its header's Capture Start "
+                    "Frame (or Time) places it against the calibration take")
     ig.add_argument("--export", choices=["tum"], help="also write TUM files (for evo)")
     ig.add_argument("--rig-body", help="Motive rigid body of the camera rig (default: lab.yaml's, "
                     "else CameraRig)")

@@ -37,7 +37,13 @@ from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.trajectory import write_tum
 from labkit.mocap import tracks as mc
 from labkit.mocap import uncertainty as unc
-from labkit.mocap.motive import MotiveTake, RigidBodyTrack, read_motive_csv
+from labkit.mocap.motive import (
+    MotiveTake,
+    RigidBodyTrack,
+    read_motive_csv,
+    read_motive_header,
+    take_start_s,
+)
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +62,10 @@ class IngestOptions:
     linear clock drift, t_mocap = (1 + drift) t_cam + offset (otherwise drift = 0);
     export_tum: also write SS/poses.tum and SS/poses_lwir.tum; rig_body, target_body: the
     Motive rigid bodies of the camera rig and the mock-up (None: the dataset's lab.yaml, else
-    CameraRig and Jason1)."""
+    CameraRig and Jason1); take_clock: 'shared' (every take's times on one mocap clock, the
+    calibration capture's) or 'start' (each take's times start at its own 0: they are moved
+    onto the calibration take's clock by the difference of the takes' starts,
+    :func:`labkit.mocap.motive.take_start_s`)."""
 
     max_gap: float = 0.1
     smooth_s: float = 0.25
@@ -66,6 +75,7 @@ class IngestOptions:
     export_tum: bool = False
     rig_body: str | None = None
     target_body: str | None = None
+    take_clock: str = "shared"
 
 
 @dataclass
@@ -424,12 +434,15 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
         sync, board_fit = _solve_calibration_capture(dataset, calib, options, run)
         seqs = run.sequences(dataset)
         takes = {s: read_motive_csv(dataset / s / "mocap.csv") for s in seqs}
+        shifts = _take_shifts(dataset, takes, options.take_clock)
         bodies = {s: (tracked_body(t, options.rig_body), tracked_body(t, options.target_body))
                   for s, t in takes.items()}
         body_cad = _solve_body_cad(dataset, takes, bodies, options)
-        tracks = {s: _sequence_tracks(dataset, s, takes[s].time, *bodies[s], calib, sync,
-                                      body_cad, options) for s in seqs}
+        tracks = {s: _sequence_tracks(dataset, s, takes[s].time + shifts[s], *bodies[s], calib,
+                                      sync, body_cad, options) for s in seqs}
         report = _report(sync, board_fit, body_cad, tracks)
+        report["take_clock"] = options.take_clock
+        report["take_shift_s"] = shifts
         # Everything is solved: write.
         calib.time_offset, calib.time_drift = sync.time_offset, sync.time_drift
         calib.T_rig_cam, calib.T_body_cad = sync.T_rig_cam, body_cad[0]
@@ -445,6 +458,29 @@ def ingest(dataset: str | Path, *, options: IngestOptions | None = None,
         write_json(dataset / "ingest_report.json", report)
         _plots(dataset / "reports" / "ingest", sync, tracks)
         return IngestReport(report, dataset)
+
+
+def _take_shifts(dataset: Path, takes: dict, take_clock: str) -> dict[str, float]:
+    """Per sequence, what to add to its take's times to put them on the calibration take's
+    clock: 0 for a shared clock; the take's start minus the calibration take's when each
+    take starts at its own 0 (both starts from the same source: Motive's frame counter, or
+    else the wall clock)."""
+    if take_clock == "shared":
+        return dict.fromkeys(takes, 0.0)
+    if take_clock != "start":
+        raise LabError(f"take clock {take_clock!r}: shared or start")
+    calib_csv = dataset / "calib" / "mocap.csv"
+    ref_header = read_motive_header(calib_csv)
+    out = {}
+    for s, take in takes.items():
+        ref, how = take_start_s(ref_header, calib_csv)
+        start, how_s = take_start_s(take.header, take.path)
+        if how_s != how:  # one has the frame counter, the other not: compare wall clocks
+            ref, _ = take_start_s({**ref_header, "Capture Start Frame": "0"}, calib_csv)
+            start, _ = take_start_s({**take.header, "Capture Start Frame": "0"},
+                                       take.path)
+        out[s] = float(start - ref)
+    return out
 
 
 def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,

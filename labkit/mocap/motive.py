@@ -18,8 +18,10 @@ The reader returns metres and (w, x, y, z), in Motive's world frame.
 from __future__ import annotations
 
 import csv
+import datetime
 import io
 import logging
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -112,6 +114,52 @@ class MotiveTake:
             raise LabError(f"{where}rigid body {name!r} is not in the export (rigid bodies: "
                            f"{have}); name the lab's rigid body, or export it from Motive")
         return self.rigid_bodies[name]
+
+
+# Motive writes Capture Start Time as a local 12-hour wall clock with milliseconds, and the
+# AM/PM marker in the operating system's language ("PM", "下午", ...).
+_START_TIME = re.compile(r"(\d{4})-(\d{2})-(\d{2})\s+(\d{1,2})\.(\d{2})\.(\d{2})"
+                         r"(?:\.(\d{1,6}))?\s*(\S*)")
+_PM = {"pm", "p.m.", "下午", "午後", "오후", "nachm.", "ip."}
+_AM = {"am", "a.m.", "上午", "午前", "오전", "vorm.", "ap.", ""}
+
+
+def read_motive_header(path: str | Path) -> dict[str, str]:
+    """The first line's key/value pairs of a Motive CSV export (Take Name, Capture Start
+    Time, ...), without reading its data."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(1 << 20)  # the header rows, however many markers
+    except OSError as e:
+        raise LabError(f"{path}: cannot read ({e})") from None
+    return _read_header(path, data).fields
+
+
+def take_start_s(header: dict[str, str], where: str | Path) -> tuple[float, str]:
+    """(When a take started, s; how it is known) from its header: ``Capture Start Frame``
+    / ``Capture Frame Rate`` (Motive's own frame clock: exact between takes of one Motive
+    session) when the frame is given and not 0, else ``Capture Start Time`` (the PC's wall
+    clock to 1 ms, as seconds since 2000-01-01).  Only differences between takes mean
+    anything.  where: the file, for messages."""
+    h = header
+    frame, rate = h.get("Capture Start Frame", ""), h.get("Capture Frame Rate", "")
+    try:
+        if float(frame) > 0 and float(rate) > 0:
+            return float(frame) / float(rate), "Capture Start Frame"
+    except ValueError:
+        pass
+    m = _START_TIME.fullmatch(h.get("Capture Start Time", "").strip())
+    if m is None or m.group(8).lower() not in _PM | _AM:
+        raise LabError(f"{where}: no Capture Start Frame, and Capture Start Time "
+                       f"{h.get('Capture Start Time', '')!r} is not Motive's 'YYYY-MM-DD "
+                       "hh.mm.ss.fff AM/PM': the take's start is not known (give "
+                       "--time-offset, or export the take with its header)")
+    y, mo, d, hh, mi, ss = (int(m.group(k)) for k in range(1, 7))
+    if m.group(8):  # a 12-hour clock
+        hh = hh % 12 + (12 if m.group(8).lower() in _PM else 0)
+    day = (datetime.date(y, mo, d) - datetime.date(2000, 1, 1)).days * 86400.0
+    return day + hh * 3600 + mi * 60 + ss + float(f"0.{m.group(7) or 0}"), "Capture Start Time"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from labkit.core.dataset import RigCalibration, read_calib, read_poses, write_calib
+from labkit.core.errors import LabError
 from labkit.core.options import RunOptions
 from labkit.mocap.motive import read_motive_csv
 from labkit.sim.score import score
@@ -73,6 +74,44 @@ def test_ingest_against_truth(mini_copy):
         assert (mini_copy / seq / "poses_lwir.csv").is_file()
         assert (mini_copy / seq / "poses.tum").is_file()
     assert (mini_copy / "reports" / "ingest" / "offset_search.png").is_file()
+
+
+def test_takes_that_restart_at_zero_are_placed_by_their_start_times(mini_copy):
+    """A continuous camera clock and Motive takes that each start at 0: each sequence's
+    camera times run on by DELTA s, and its take's Capture Start Time says it began DELTA s
+    after the calibration take.  With --take-clock start the poses are the truth's; with
+    one shared clock the frames fall outside the take, and ingest says so."""
+    import datetime
+
+    from labkit.core.dataset import read_frames, write_frames
+    from labkit.mocap.ingest import IngestOptions, ingest
+
+    _truth_intrinsics(mini_copy)
+    calib_start = read_motive_csv(mini_copy / "calib" / "mocap.csv").header[
+        "Capture Start Time"]
+    t0 = datetime.datetime.strptime(calib_start, "%Y-%m-%d %I.%M.%S.%f %p")
+    delta = {"00": 400.25, "01": 1130.5, "02": 2003.125, "03": 2900.0}
+    for seq, d in delta.items():
+        frames = read_frames(mini_copy / seq / "frames.csv")
+        frames["t_rgb"] += d
+        frames["t_lwir"] += d
+        write_frames(mini_copy / seq / "frames.csv", frames)
+        take = mini_copy / seq / "mocap.csv"
+        at = t0 + datetime.timedelta(seconds=d)
+        head, rest = take.read_text().split("\n", 1)
+        cells = head.split(",")
+        cells[cells.index("Capture Start Time") + 1] = at.strftime(
+            "%Y-%m-%d %I.%M.%S.") + f"{at.microsecond // 1000:03d} " + at.strftime("%p")
+        take.write_text(",".join(cells) + "\n" + rest)
+    with pytest.raises(LabError, match="the mocap covers"):
+        ingest(mini_copy, run=RunOptions(progress=False, seqs=["00"]))
+    report = ingest(mini_copy, options=IngestOptions(take_clock="start"),
+                    run=RunOptions(progress=False))
+    assert report["take_shift_s"] == pytest.approx(delta, abs=1e-3)
+    s = score(mini_copy)
+    for seq in delta:
+        assert s["poses"][seq]["trans_err_mm_median"] < 5.0
+        assert s["poses"][seq]["rot_err_deg_median"] < 0.6
 
 
 def test_ingest_bad_input(mini_copy, tmp_path):

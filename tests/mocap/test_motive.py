@@ -1,6 +1,7 @@
 """The Motive CSV reader and writer: a real export, fuzzed exports, both parsers, Euler
 exports, `labkit mocap info`."""
 
+import datetime
 from unittest import mock
 
 import numpy as np
@@ -200,3 +201,19 @@ def test_a_local_export_is_refused_and_an_unknown_version_warns(tmp_path, caplog
     future.write_text("\n".join([lines[0].replace(",1.23,", ",9.1,"), *lines[1:]]) + "\n")
     assert len(read_motive_csv(future).time) == 4
     assert any("Format Version 9.1" in r.getMessage() for r in caplog.records)
+
+
+def test_a_takes_start_from_its_frame_counter_or_its_wall_clock():
+    """The real export's header: Capture Start Frame 87471 at 120 Hz, and its wall clock
+    '2023-03-29 06.23.40.520 下午' (PM in Chinese) read as 18:23:40.520."""
+    path = REAL
+    header = motive.read_motive_header(path)
+    assert motive.take_start_s(header, path) == (87471 / 120, "Capture Start Frame")
+    wall, how = motive.take_start_s({**header, "Capture Start Frame": "0"}, path)
+    day = (datetime.date(2023, 3, 29) - datetime.date(2000, 1, 1)).days * 86400.0
+    assert how == "Capture Start Time" and wall - day == pytest.approx(18 * 3600 + 23 * 60
+                                                                        + 40.52, abs=1e-6)
+    am, _ = motive.take_start_s({"Capture Start Time": "2023-03-29 12.00.00.000 AM"}, path)
+    assert am == day
+    with pytest.raises(LabError, match="start is not known"):
+        motive.take_start_s({"Capture Start Time": "yesterday"}, path)
