@@ -306,7 +306,9 @@ def test_export_matches_the_streaming_predictor(trainable, tmp_path, fmt):
     assert export_main(["--checkpoint", str(ckpt), "--format", fmt, "--out", str(out)]) == 0
     p = Predictor(ckpt)
     seq = load_sequence(trainable, "03", tuple(p.size))
-    x = to_tensor(seq.rgb[:5], seq.lwir[:5], "rgbt")
+    # The exported model takes the network input: the thermal normalised with the
+    # checkpoint's own offset and scale (chinet-export prints them).
+    x = to_tensor(seq.rgb[:5], seq.lwir[:5], "rgbt", p.lwir_norm)
     hidden, layers = p.model.rnn.hidden, len(p.model.rnn.cells)
     h = c = np.zeros((layers, 1, hidden), np.float32)
     if fmt == "torchscript":
