@@ -4,8 +4,7 @@ One entry per sequence and input size, in ``STORE/SEQ-WxH-KEY/``:
 
 * ``rgb.npy``  (N, H, W, 3) uint8, RGB order, the visible camera's masked frames;
 * ``lwir.npy`` (N, H, W) uint16, the aligned thermal frames, in the dataset's thermal unit;
-* ``index.json``: the key, the shape, which frames have an image, and CRC-32 checks of a few
-  frames of each array.
+* ``index.json``: the key, the shape, and CRC-32 checks of a few frames of each array.
 
 KEY hashes what the arrays are made of: frames.csv, each masked image's name, byte size and
 modification time, and the input size; rerunning ``labkit mask`` gives a new key, and the
@@ -92,7 +91,6 @@ def _build(folder: Path, key: str, pairs, size, workers: int) -> None:
         lwir.flush()
         write_json(tmp / "index.json", {
             "key": key, "frames": n, "size": [W, H],
-            "has_image": [p is not None for p in pairs],
             "crc32": {"rgb": _crcs(rgb), "lwir": _crcs(lwir)}})
         del rgb, lwir
 

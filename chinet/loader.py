@@ -71,9 +71,6 @@ class AugmentedFrames(Dataset):
                                    self.lwir_norm[1], s.lwir_background)
         return np.asarray(rgb), np.asarray(lwir), T
 
-    def __len__(self) -> int:
-        return sum(len(s) for s in self.seqs)
-
     def collate(self, samples):
         rgb, lwir, T = zip(*samples, strict=True)
         x = to_tensor(np.stack(rgb), np.stack(lwir), self.modality, self.lwir_norm)[:, None]

@@ -471,15 +471,16 @@ def _take_shifts(dataset: Path, takes: dict, take_clock: str) -> dict[str, float
         raise LabError(f"take clock {take_clock!r}: shared or start")
     calib_csv = dataset / "calib" / "mocap.csv"
     ref_header = read_motive_header(calib_csv)
+    ref, how = take_start_s(ref_header, calib_csv)
     out = {}
     for s, take in takes.items():
-        ref, how = take_start_s(ref_header, calib_csv)
         start, how_s = take_start_s(take.header, take.path)
-        if how_s != how:  # one has the frame counter, the other not: compare wall clocks
-            ref, _ = take_start_s({**ref_header, "Capture Start Frame": "0"}, calib_csv)
-            start, _ = take_start_s({**take.header, "Capture Start Frame": "0"},
-                                       take.path)
-        out[s] = float(start - ref)
+        if how_s == how:
+            out[s] = float(start - ref)
+        else:  # one has the frame counter, the other not: compare the wall clocks
+            wall = [take_start_s({**h, "Capture Start Frame": "0"}, where)[0]
+                    for h, where in ((take.header, take.path), (ref_header, calib_csv))]
+            out[s] = float(wall[0] - wall[1])
     return out
 
 
@@ -569,8 +570,11 @@ def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack
                      np.where(ok_lw[:, None, None], L @ T_lw, T_lw), ok_lw)
     etas_lwir = {k: unc.moved(v, L)
                  for k, v in _error_sources(lwir_in_rgb, sync, body_cad, noise).items()}
-    return SequenceTracks(rgb, lwir, _sigma(rgb, _error_sources(rgb, sync, body_cad, noise)),
-                          _sigma(lwir, etas_lwir))
+    return SequenceTracks(
+        rgb, lwir,
+        unc.sigma_table(rgb.frame, rgb.T_ct, rgb.valid,
+                        _error_sources(rgb, sync, body_cad, noise)),
+        unc.sigma_table(lwir.frame, lwir.T_ct, lwir.valid, etas_lwir))
 
 
 def _error_sources(track: PoseTrack, sync: SyncResult, body_cad: tuple[np.ndarray, np.ndarray],
@@ -585,11 +589,6 @@ def _error_sources(track: PoseTrack, sync: SyncResult, body_cad: tuple[np.ndarra
             "body_cad": unc.body_cad_eta(T, cov_body_cad),
             "sync": unc.sync_eta(track.t, T, track.valid, offset_std),
             "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad, *noise)}
-
-
-def _sigma(track: PoseTrack, etas: dict[str, np.ndarray]) -> pd.DataFrame:
-    T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
-    return unc.sigma_table(track.frame, T, track.valid, etas)
 
 
 def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:
