@@ -57,7 +57,6 @@ class Trainer(StageSteps):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
         self.modality, self.arch, self.progress = modality, arch, progress
         data = data or DataOptions()
-        self.workers = data.workers
         # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
         self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
                                  if dist.is_available() and dist.is_initialized() else (0, 1))
@@ -99,7 +98,7 @@ class Trainer(StageSteps):
             LWIR_OFFSET, LWIR_SCALE)
         self.frame_data = AugmentedFrames(self.seqs, self.K_in, cfg["augment"], modality,
                                           self.lwir_norm)
-        self.make_batches = Batches(self.frame_data, self.workers)
+        self.make_batches = Batches(self.frame_data, data.workers)
         torch.manual_seed(cfg.get("seed", 0))
         self.model = ChiNet(NetConfig(**net)).to(self.device)
         self.model.position_scale_m.fill_(self.position_scale)
