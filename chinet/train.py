@@ -71,7 +71,7 @@ class Trainer(StageSteps):
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         # bfloat16 autocast on CUDA (no loss scaling needed); full precision on the CPU.
         self.amp = self.device.type == "cuda" and bool(cfg.get("amp", True))
-        self.keypoints = torch.tensor(cad.keypoints, dtype=torch.float32, device=self.device)
+        self.keypoints = torch.tensor(cad.landmarks, dtype=torch.float32, device=self.device)
         # Held-out tail of every training sequence (early stopping, validation metrics).
         vf = float(cfg.get("val_fraction", 0.15))
         self.split = {s.name: int(len(s) * (1 - vf)) for s in self.seqs}

@@ -88,7 +88,7 @@ def _unique_keys(path: Path, key: np.ndarray, T: np.ndarray, what: str):
 
 def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,
                  ok: np.ndarray) -> None:
-    """A few frames with the CAD keypoints and their links at the estimate (red) and the
+    """A few frames with the CAD landmarks and their convex hull at the estimate (red) and the
     ground truth (green), over the input image."""
     from labkit.core.dataset import read_calib, read_frames
     from labkit.core.options import CadSpec
@@ -106,7 +106,7 @@ def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndar
         img = cv2.imread(str(img_path if img_path.is_file() else dataset / seq /
                              frames.rgb_file[i]))
         for T, colour in ((gt.T_ct[i], (0, 200, 0)), (est[i], (0, 0, 255))):
-            uv = cam.project(geo.transform_points(T, cad.keypoints))
+            uv = cam.project(geo.transform_points(T, cad.landmarks))
             for u, v in uv[np.isfinite(uv).all(1)]:
                 cv2.circle(img, (int(round(u)), int(round(v))), 3, colour, -1, cv2.LINE_AA)
             hull = uv[np.isfinite(uv).all(1)].astype(np.float32)

@@ -99,7 +99,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
                            calib_supersample=args.calib_supersample,
                            eclipse_from=args.eclipse_from, clock_drift_ppm=args.clock_drift,
                            board=args.board, lab_realism=args.lab_realism,
-                           lwir_agc=args.lwir_agc, overwrite=args.overwrite)
+                           lwir_agc=args.lwir_agc, overwrite=args.overwrite,
+                           cad=args.cad, cad_units=args.cad_units, rig_body=args.rig_body,
+                           target_body=args.target_body, board_body=args.board_body)
     print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
@@ -176,7 +178,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     if args.calib == bool(args.seq):
         raise LabError("give --seq NAME for a sequence, or --calib for the calibration capture")
     lab = LabConfig(args.rig_body, args.target_body, args.board_body, args.thermal_unit,
-                    args.thermal_bits)
+                    args.thermal_bits, cad_units=args.cad_units)
     options = ImportOptions(max_pair_dt=args.max_pair_dt, lab=lab, target=args.target,
                             board_markers=args.board_markers, cad=args.cad)
     name, run = "calib" if args.calib else args.seq, RunOptions(workers=args.workers,
@@ -367,6 +369,17 @@ def _add_synth(sub) -> None:
                    "NUC drift; ideal: the files are exact. truth/lab.json has the draws")
     s.add_argument("--lwir-agc", action="store_true",
                    help="8-bit thermal images after a per-frame automatic gain control")
+    s.add_argument("--cad", help="the mock-up's OBJ, with markers.json (at least 3 mocap "
+                   "markers, CAD frame) and optionally keypoints.json beside it; it stands on "
+                   "the turntable on its lowest point, +z up (default: the shipped Jason-1)")
+    s.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                   help="unit of the OBJ coordinates (default: m)")
+    s.add_argument("--rig-body", default="CameraRig",
+                   help="Motive rigid body of the camera rig (default CameraRig)")
+    s.add_argument("--target-body", default="Jason1",
+                   help="Motive rigid body of the mock-up (default Jason1)")
+    s.add_argument("--board-body", default="CalibBoard",
+                   help="Motive rigid body of the calibration board (default CalibBoard)")
     s.add_argument("--overwrite", action="store_true",
                    help="replace a dataset folder that holds more than a previous synth's "
                    "output (its calibration, poses, masks are deleted)")
@@ -491,6 +504,8 @@ def _add_import(sub) -> None:
                     "frame, {name: [x, y, z]} m (with --calib)")
     im.add_argument("--cad", help="the target's OBJ (with its keypoints.json and markers.json "
                     "beside it), copied into DATASET/cad/ and recorded in lab.yaml")
+    im.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                    help="unit of the OBJ coordinates, recorded in lab.yaml (default: m)")
     im.add_argument("--workers", type=int, help="threads (default 2)")
     im.set_defaults(func=cmd_import)
 

@@ -27,6 +27,7 @@ from labkit.capture.streams import (
     stream_from,
     thermal_to_layout,
 )
+from labkit.core.cad import copy_cad
 from labkit.core.dataset import THERMAL_UNITS, LabConfig, read_lab, write_frames
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, write_image, write_json, write_text
@@ -115,7 +116,7 @@ def import_sequence(dataset: str | Path, name: str, rgb: list[Frame], lwir: list
                   "thermal_unit": options.lab.thermal_unit}
         write_json(tmp / "import_report.json", report)
     if options.cad is not None:
-        _copy_cad(Path(options.cad), dataset / "cad")
+        copy_cad(Path(options.cad), dataset / "cad")
     write_text(dataset / "lab.yaml", lab.to_yaml())
     return ImportReport(report, dataset)
 
@@ -137,26 +138,12 @@ def _check_lab(dataset: Path, lab: LabConfig, cad) -> LabConfig:
     if (dataset / "lab.yaml").is_file():
         have = read_lab(dataset)
         if cad is None:
-            lab = replace(lab, cad=have.cad)
-        if replace(have, cad=lab.cad) != lab:
+            lab = replace(lab, cad=have.cad, cad_units=have.cad_units)
+        if replace(have, cad=lab.cad, cad_units=lab.cad_units) != lab:
             raise LabError(f"{dataset / 'lab.yaml'}: this dataset was imported with {have}; "
                            f"this import says {lab}: a dataset keeps one lab's names and "
                            "thermal unit")
     return lab
-
-
-def _copy_cad(obj: Path, folder: Path) -> None:
-    """The OBJ, the MTL files it names and its keypoints.json / markers.json."""
-    folder.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(obj, folder / obj.name)
-    for line in obj.read_bytes().decode("latin-1").splitlines():
-        if line.startswith("mtllib"):
-            mtl = obj.parent / line.split(None, 1)[1].strip()
-            if mtl.is_file():
-                shutil.copyfile(mtl, folder / mtl.name)
-    for extra in ("keypoints.json", "markers.json"):
-        if (obj.parent / extra).is_file():
-            shutil.copyfile(obj.parent / extra, folder / extra)
 
 
 def _rate(t: np.ndarray) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import shutil
 import warnings
 from dataclasses import dataclass, field
 from importlib import resources
@@ -64,6 +65,17 @@ class CadModel:
         b = np.array([m.bounds for m in self.parts.values()])
         return np.stack([b[:, 0].min(0), b[:, 1].max(0)])
 
+    @property
+    def landmarks(self) -> np.ndarray:
+        """(K, 3) float64 points that stand for the model in reprojection losses and
+        overlays, CAD frame, m: its keypoints, or for a model without keypoints.json the 8
+        corners of its bounding box (the BOP toolkit's choice for such models)."""
+        if len(self.keypoints):
+            return self.keypoints
+        lo, hi = self.bounds
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                         for z in (lo[2], hi[2])])
+
 
 def shipped_cad_dir() -> Path:
     """Folder of the models that ship with labkit (jason1.obj and its json files)."""
@@ -80,6 +92,22 @@ def resolve_cad_path(spec: str | Path) -> Path:
     if p.exists():
         raise LabError(f"{p}: is not a file; --cad takes an OBJ file or one of {SHIPPED}")
     raise LabError(f"{p}: no such CAD file (shipped models: {', '.join(SHIPPED)})")
+
+
+def copy_cad(obj: Path, folder: Path) -> Path:
+    """Copy a model into a dataset's ``folder``: the OBJ, the MTL files it names and its
+    keypoints.json / markers.json; returns the copied OBJ."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(obj, folder / obj.name)
+    for line in obj.read_bytes().decode("latin-1").splitlines():
+        if line.startswith("mtllib"):
+            mtl = obj.parent / line.split(None, 1)[1].strip()
+            if mtl.is_file():
+                shutil.copyfile(mtl, folder / mtl.name)
+    for extra in ("keypoints.json", "markers.json"):
+        if (obj.parent / extra).is_file():
+            shutil.copyfile(obj.parent / extra, folder / extra)
+    return folder / obj.name
 
 
 def _read_points(path: Path, key: str, scale: float) -> tuple[list[str], np.ndarray]:

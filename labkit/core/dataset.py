@@ -425,7 +425,8 @@ class LabConfig:
     thermal_unit: what a thermal pixel value is ('counts' raw sensor counts, 'centikelvin',
     'celsius' (x100, 16-bit), 'agc8' 8-bit automatic-gain frames with no radiometry);
     thermal_bits: the significant bits of the stored 16-bit values.  cad: the target's
-    model, relative to the dataset (keypoints.json and markers.json beside it)."""
+    model, relative to the dataset (keypoints.json and markers.json beside it); cad_units:
+    the unit of its OBJ coordinates (m, cm or mm)."""
 
     rig_body: str = "CameraRig"
     target_body: str = "Jason1"
@@ -433,13 +434,15 @@ class LabConfig:
     thermal_unit: str = "counts"
     thermal_bits: int = 14
     cad: str = "cad/jason1.obj"
+    cad_units: str = "m"
 
     def to_yaml(self) -> str:
         return yaml.safe_dump({"rig_body": self.rig_body, "target_body": self.target_body,
                                "board_body": self.board_body,
                                "thermal": {"unit": self.thermal_unit,
                                            "bits": self.thermal_bits},
-                               "cad": self.cad}, sort_keys=False)
+                               "cad": self.cad, "cad_units": self.cad_units},
+                              sort_keys=False)
 
 
 def read_lab(dataset: str | Path) -> LabConfig:
@@ -454,13 +457,16 @@ def read_lab(dataset: str | Path) -> LabConfig:
                         str(doc.get("target_body", "Jason1")),
                         str(doc.get("board_body", "CalibBoard")),
                         str(thermal.get("unit", "counts")), int(thermal.get("bits", 14)),
-                        str(doc.get("cad", "cad/jason1.obj")))
+                        str(doc.get("cad", "cad/jason1.obj")),
+                        str(doc.get("cad_units", "m")))
     except (yaml.YAMLError, AttributeError, TypeError, ValueError) as e:
         raise LabError(f"{path}: expected rig_body, target_body, board_body and thermal: "
                        f"{{unit, bits}} ({type(e).__name__})") from None
     if lab.thermal_unit not in THERMAL_UNITS:
         raise LabError(f"{path}: thermal unit {lab.thermal_unit!r} is not one of "
                        f"{', '.join(THERMAL_UNITS)}")
+    if lab.cad_units not in ("m", "cm", "mm"):
+        raise LabError(f"{path}: cad_units must be m, cm or mm, got {lab.cad_units!r}")
     if not 8 <= lab.thermal_bits <= 16:
         raise LabError(f"{path}: thermal bits must be 8 to 16, got {lab.thermal_bits}")
     return lab

@@ -48,7 +48,8 @@ class RunOptions:
 class CadSpec:
     """The target's CAD model: an OBJ path (keypoints.json and markers.json beside it are
     read too) or a shipped model's name, and the unit of its coordinates (m, cm, mm).
-    path None: the dataset's own model (lab.yaml's ``cad``, else ``cad/jason1.obj``)."""
+    path None: the dataset's own model (lab.yaml's ``cad`` in its ``cad_units``, else
+    ``cad/jason1.obj`` in metres)."""
 
     path: str | Path | None = None
     units: str = "m"
@@ -59,7 +60,8 @@ class CadSpec:
             return self
         from labkit.core.dataset import read_lab
 
-        return CadSpec(Path(dataset) / read_lab(dataset).cad, self.units)
+        lab = read_lab(dataset)
+        return CadSpec(Path(dataset) / lab.cad, lab.cad_units)
 
     def resolve_or_shipped(self, dataset: str | Path) -> CadSpec:
         """As :meth:`resolve`, falling back to the shipped Jason-1 when the dataset has no

@@ -22,7 +22,6 @@ import pandas as pd
 from scipy.optimize import least_squares
 
 from labkit.core import geometry as geo
-from labkit.core.cad import load_cad
 from labkit.core.dataset import (
     PoseTrack,
     read_calib,
@@ -518,8 +517,9 @@ def _solve_body_cad(dataset: Path, takes: dict, bodies: dict, options: IngestOpt
     to its rigid body in every sequence (bodies: sequence -> (rig, mock-up) tracks),
     robustly averaged; and its covariance (6, 6), CAD frame, from the fits' residuals (the
     markers' measurement error shows there)."""
-    cad_path = Path(CadSpec().resolve(dataset).path)
-    cad = load_cad(cad_path) if cad_path.is_file() else None
+    spec = CadSpec().resolve(dataset)
+    cad_path = Path(spec.path)
+    cad = spec.load() if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:
         raise LabError(f"{cad_path.parent}: need {cad_path.name} and markers.json (the "
                        "mock-up's marker positions in the CAD frame) for T_body_cad")

@@ -43,6 +43,16 @@ THERMAL = {
     "tripods": (297.0, 0.90), "lights": (312.0, 0.90),
     "dark": (318.0, 0.95), "light": (318.0, 0.15),
 }
+# A material the simulator does not know (a lab's own CAD) is a painted, high-emissivity
+# surface; its temperature steps with the part's id so that neighbouring parts stay apart
+# in the thermal image, as a heated mock-up's do.
+UNKNOWN_EMISSIVITY = 0.85
+
+
+def thermal_properties(material: str, part_id: int) -> tuple[float, float]:
+    """(temperature K, emissivity) of a part: THERMAL's for the simulator's materials, else
+    300-316 K by ``part_id`` at UNKNOWN_EMISSIVITY."""
+    return THERMAL.get(material, (300.0 + 4.0 * (part_id % 5), UNKNOWN_EMISSIVITY))
 
 
 def planck_band_radiance(T: np.ndarray, lo_um: float = 8.0, hi_um: float = 14.0) -> np.ndarray:

@@ -22,11 +22,19 @@ TARGET_AIM = np.array([0.0, 1.3, 0.0])       # where the rig points, M frame
 R_M_CAD0 = geo.axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0]))  # cad z -> M y
 
 
-def T_M_cad(t: np.ndarray, spin0: float) -> np.ndarray:
-    """(N, 4, 4) mock-up pose on the turntable at times t (s, true time), spin about +Y."""
+def turntable_base(cad_bounds: np.ndarray) -> np.ndarray:
+    """(3,) M frame, m: where a model's CAD origin sits on the turntable axis.  The mock-up
+    stands on the turntable (at TARGET_BASE) on its lowest point, CAD +z up; Jason-1's
+    origin is its bus base, so it sits at TARGET_BASE.  cad_bounds (2, 3), CAD frame, m."""
+    return TARGET_BASE + np.array([0.0, -float(cad_bounds[0, 2]), 0.0])
+
+
+def T_M_cad(t: np.ndarray, spin0: float, base: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) mock-up pose on the turntable at times t (s, true time), spin about +Y, its
+    CAD origin at ``base`` (M frame, :func:`turntable_base`)."""
     ang = spin0 + SPIN_RATE * np.asarray(t, np.float64)
     R = geo.axis_angle_to_matrix(np.stack([np.zeros_like(ang), ang, np.zeros_like(ang)], -1))
-    return geo.make_transform(R @ R_M_CAD0, TARGET_BASE)
+    return geo.make_transform(R @ R_M_CAD0, base)
 
 
 def T_M_cam_approach(t: np.ndarray, d0: float, d1: float, duration: float,

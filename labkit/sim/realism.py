@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 
 from labkit.core.cad import CadModel
+from labkit.sim.motion import turntable_base
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,7 @@ class PhysicalLab:
     ``mockup_scale`` about its origin, parts displaced by ``part_offsets_m``.
     cad_markers: (K, 3) m, CAD frame: where the mock-up's markers really are.
     board_markers: (4, 3) m, board frame: where the board's markers really are.
+    cad_base: (3,) m, M frame: where the CAD origin sits on the turntable axis.
     """
 
     level: LabRealism
@@ -78,6 +80,7 @@ class PhysicalLab:
     part_offsets_m: dict[str, list[float]]
     cad_markers: np.ndarray
     board_markers: np.ndarray
+    cad_base: np.ndarray
 
     def truth(self, marker_names: list[str]) -> dict:
         """The truth/lab.json content (the T_* transforms are added by the writer)."""
@@ -113,7 +116,8 @@ def draw_physical_lab(level: LabRealism, cad: CadModel, board_markers: np.ndarra
     board = board_markers + rng.normal(0, level.marker_sigma_m, board_markers.shape)
     mockup = CadModel(cad.path, parts, dict(cad.colours), list(cad.keypoint_names),
                       cad.keypoints * scale, list(cad.marker_names), cad_markers)
-    return PhysicalLab(level, mockup, float(scale), offsets, cad_markers, board)
+    return PhysicalLab(level, mockup, float(scale), offsets, cad_markers, board,
+                       turntable_base(cad.bounds))
 
 
 def glitch_samples(n: int, rate_hz: float, per_min: float, rng: np.random.Generator

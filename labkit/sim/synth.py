@@ -18,22 +18,29 @@ import numpy as np
 import pandas as pd
 
 from labkit.core import geometry as geo
-from labkit.core.cad import CadModel, load_cad, shipped_cad_dir
-from labkit.core.dataset import PoseTrack, RigCalibration, write_calib, write_frames, write_poses
+from labkit.core.cad import CadModel, copy_cad, load_cad, resolve_cad_path, shipped_cad_dir
+from labkit.core.dataset import (
+    LabConfig,
+    PoseTrack,
+    RigCalibration,
+    write_calib,
+    write_frames,
+    write_poses,
+)
 from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_dir, read_image, write_image, write_json
-from labkit.core.options import RunOptions, StepReport
+from labkit.core.fileio import atomic_dir, read_image, write_image, write_json, write_text
+from labkit.core.options import DEFAULT_CAD, RunOptions, StepReport
 from labkit.core.parallel import run_frames
 from labkit.mocap.motive import RigidBodyTrack, write_motive_csv
 from labkit.render.scene import Light
 from labkit.sim.appearance import (
-    THERMAL,
     VISIBLE_MATERIALS,
     ThermalSensor,
     agc_8bit,
     area_downsample,
     lighting_schedule,
     thermal_image,
+    thermal_properties,
     visible_image,
 )
 from labkit.sim.motion import T_M_cad, T_M_cam_approach, board_motion
@@ -105,7 +112,7 @@ def _init_worker(config: dict) -> None:
     props = {}
     for model, off in ((cad, 0), (room, ROOM_ID_OFFSET), (board, BOARD_ID_OFFSET)):
         for p in model.part_names:
-            props[model.part_id(p) + off] = THERMAL[p]
+            props[model.part_id(p) + off] = thermal_properties(p, model.part_id(p))
     _STATE.update(config=config, renderers=renderers, props=props, n_target=len(cad.parts))
 
 
@@ -245,6 +252,11 @@ class SynthOptions:
     write the thermal images as 8 bits after a per-frame automatic gain control, as
     cameras without radiometric output do.  overwrite: replace a dataset folder that holds
     more than a previous synth's output (calibrations, poses, masks, a lab's own files).
+    cad, cad_units: the mock-up's model, an OBJ with markers.json (and optionally
+    keypoints.json) beside it, or None for the shipped Jason-1; it stands on the turntable
+    on its lowest point, CAD +z up (:func:`labkit.sim.motion.turntable_base`).  rig_body,
+    target_body, board_body: the Motive rigid-body names of the takes.  The model and the
+    names are recorded in lab.yaml, as ``labkit import`` does for a lab's own capture.
     """
 
     preset: str | Preset = "city"
@@ -258,6 +270,18 @@ class SynthOptions:
     lab_realism: str = "typical"
     lwir_agc: bool = False
     overwrite: bool = False
+    cad: str | Path | None = None
+    cad_units: str = "m"
+    rig_body: str = "CameraRig"
+    target_body: str = "Jason1"
+    board_body: str = "CalibBoard"
+
+    def lab_config(self) -> LabConfig:
+        """The lab.yaml the capture is written with."""
+        model = resolve_cad_path(self.cad or DEFAULT_CAD)
+        return LabConfig(self.rig_body, self.target_body, self.board_body,
+                         "agc8" if self.lwir_agc else "counts", 8 if self.lwir_agc else 14,
+                         f"cad/{model.name}", self.cad_units)
 
     def resolved_preset(self) -> Preset:
         if isinstance(self.preset, Preset):
@@ -273,6 +297,10 @@ class SynthOptions:
         realism_level(self.lab_realism)
         if not 0.0 <= self.eclipse_from <= 1.0:
             raise LabError(f"--eclipse-from must be between 0 and 1, got {self.eclipse_from}")
+        names = [self.rig_body, self.target_body, self.board_body]
+        if len(set(names)) < 3 or not all(n.strip() for n in names):
+            raise LabError(f"--rig-body, --target-body and --board-body must be three "
+                           f"different names, got {', '.join(map(repr, names))}")
         for flag, factor in (("--supersample", self.supersample),
                              ("--calib-supersample", self.calib_supersample)):
             if factor is not None and factor not in (1, 2, 3, 4):
@@ -350,7 +378,8 @@ def _refuse_processed(dataset: Path, capture_names: list[str]) -> None:
 
     def synth_wrote(rel: Path) -> bool:
         top, parts = rel.parts[0], rel.parts
-        if top in ("cad", "truth") or rel == Path("reports", "synth_preview.png"):
+        if top in ("cad", "truth") or rel in (Path("reports", "synth_preview.png"),
+                                               Path("lab.yaml")):
             return True
         if top not in captures or len(parts) < 2:
             return False
@@ -379,10 +408,10 @@ def plan_synthesis(options: SynthOptions) -> SynthPlan:
                                                      up=(0.0, 1.0, 0.0)))
     rig_markers_M = geo.transform_points(T_M_cam_calib, rig.rig_markers_cam)
     rig.T_rig_cam = geo.invert_transform(body_frame(rig_markers_M)) @ T_M_cam_calib
-    lab = draw_physical_lab(realism_level(options.lab_realism), load_cad("jason1.obj"),
+    lab = draw_physical_lab(realism_level(options.lab_realism), _mockup_cad(options),
                             board.markers(), options.seed)
     spin_create = rng.uniform(0, 2 * np.pi)
-    T_M_cad_create = T_M_cad(np.array([0.0]), spin_create)[0]
+    T_M_cad_create = T_M_cad(np.array([0.0]), spin_create, lab.cad_base)[0]
     # Motive creates the rigid body from the markers where they really are.
     rig.T_body_cad = geo.invert_transform(body_frame(
         geo.transform_points(T_M_cad_create, lab.cad_markers))) @ T_M_cad_create
@@ -391,6 +420,16 @@ def plan_synthesis(options: SynthOptions) -> SynthPlan:
                               sequences.get(cap))
                 for cap_i, cap in enumerate(["calib", *sequences])]
     return SynthPlan(options, P, rig, board, lab, captures)
+
+
+def _mockup_cad(options: SynthOptions) -> CadModel:
+    """The nominal model of the mock-up; a lab's own model needs its markers."""
+    cad = load_cad(options.cad or DEFAULT_CAD, options.cad_units)
+    if len(cad.markers) < 3:
+        raise LabError(f"{cad.path.parent / 'markers.json'}: synth needs at least 3 of the "
+                       f"mock-up's mocap markers in the CAD frame ({len(cad.markers)} found; "
+                       "{'markers': {name: [x, y, z]}} beside the OBJ)")
+    return cad
 
 
 def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
@@ -431,8 +470,8 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
     if is_calib:
         obj_rgb, obj_lwir = T_rgb_M @ board_at(t_rgb), T_lwir_M @ board_at(t_lwir)
     else:
-        obj_rgb = T_rgb_M @ T_M_cad(t_rgb, spin0)
-        obj_lwir = T_lwir_M @ T_M_cad(t_lwir, spin0)
+        obj_rgb = T_rgb_M @ T_M_cad(t_rgb, spin0, lab.cad_base)
+        obj_lwir = T_lwir_M @ T_M_cad(t_lwir, spin0, lab.cad_base)
     frames = pd.DataFrame({"frame": np.arange(n), "t_rgb": t_rgb, "t_lwir": t_lwir,
                            "rgb_file": [f"rgb/{i:06d}.png" for i in range(n)],
                            "lwir_file": [f"lwir/{i:06d}.png" for i in range(n)]})
@@ -443,7 +482,7 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                        T_lwir_target=None if is_calib else obj_lwir[i],
                        T_rgb_board=obj_rgb[i] if is_calib else None,
                        T_lwir_board=obj_lwir[i] if is_calib else None) for i in range(n)]
-    tau, bodies, labelled, T_bb_board = _plan_mocap(options.seed, P, rig, lab, cap_i, cap,
+    tau, bodies, labelled, T_bb_board = _plan_mocap(options, P, rig, lab, cap_i, cap,
                                                     t_rgb, spin0, cam_at, board_at)
     ones = np.ones(n, bool)
     return CapturePlan(cap, frames, PoseTrack(np.arange(n), t_rgb, obj_rgb, ones),
@@ -452,17 +491,17 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                        T_bb_board)
 
 
-def _plan_mocap(seed: int, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int, cap: str,
-                t_rgb: np.ndarray, spin0: float, cam_at, board_at):
+def _plan_mocap(options: SynthOptions, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int,
+                cap: str, t_rgb: np.ndarray, spin0: float, cam_at, board_at):
     """The capture's Motive take on its own clock, tau = (1 + drift) t + offset, covering
     the frames: (tau (M,) s, rigid bodies, labelled markers and ghosts, T_bb_board (4, 4)
     of the calibration board's rigid body or None)."""
     tau = np.arange(0.0, (1 + rig.time_drift) * t_rgb[-1] + rig.time_offset + 1.0,
                     1.0 / P.mocap_hz)
     t_true = (tau - rig.time_offset) / (1 + rig.time_drift)
-    mrng = np.random.default_rng([seed, 2000 + cap_i])
+    mrng = np.random.default_rng([options.seed, 2000 + cap_i])
     # Glitches and ghosts from their own generators: 'ideal' draws nothing from them.
-    grng = np.random.default_rng([seed, 4100 + cap_i])
+    grng = np.random.default_rng([options.seed, 4100 + cap_i])
     level = lab.level
     n = len(tau)
 
@@ -474,7 +513,7 @@ def _plan_mocap(seed: int, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int, ca
 
     rig_names = [f"Marker{i + 1}" for i in range(len(rig.rig_markers_cam))]
     rig_track, labelled = body(
-        "CameraRig", geo.transform_points(rig.T_rig_cam, rig.rig_markers_cam), rig_names,
+        options.rig_body, geo.transform_points(rig.T_rig_cam, rig.rig_markers_cam), rig_names,
         cam_at(t_true) @ geo.invert_transform(rig.T_rig_cam), False)
     T_bb_board = None
     if cap == "calib":
@@ -482,13 +521,13 @@ def _plan_mocap(seed: int, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int, ca
         T_bb_board = geo.invert_transform(body_frame(
             geo.transform_points(T_M_board[0], lab.board_markers))) @ T_M_board[0]
         track, target = body(
-            "CalibBoard", geo.transform_points(T_bb_board, lab.board_markers),
+            options.board_body, geo.transform_points(T_bb_board, lab.board_markers),
             [f"Marker{i + 1}" for i in range(4)], T_M_board @ geo.invert_transform(T_bb_board),
             False)
     else:
-        T_M_body = T_M_cad(t_true, spin0) @ geo.invert_transform(rig.T_body_cad)
+        T_M_body = T_M_cad(t_true, spin0, lab.cad_base) @ geo.invert_transform(rig.T_body_cad)
         track, target = body(
-            "Jason1", geo.transform_points(rig.T_body_cad, lab.cad_markers),
+            options.target_body, geo.transform_points(rig.T_body_cad, lab.cad_markers),
             lab.mockup.marker_names, T_M_body, True)
     real = np.stack([v for v in {**labelled, **target}.values()], axis=1)
     ghosts = ghost_markers(real, P.mocap_hz, level.ghosts_per_min, grng)
@@ -498,7 +537,12 @@ def _plan_mocap(seed: int, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int, ca
 def _write_tables(root: Path, plan: SynthPlan) -> None:
     """Everything but the images: cad/, per capture frames.csv, mocap.csv and truth/, the
     calibration board's board.yaml and the true calib.yaml."""
-    shutil.copytree(shipped_cad_dir(), root / "cad")
+    options = plan.options
+    if options.cad is None:
+        shutil.copytree(shipped_cad_dir(), root / "cad")
+    else:
+        copy_cad(resolve_cad_path(options.cad), root / "cad")
+    write_text(root / "lab.yaml", options.lab_config().to_yaml())
     for c in plan.captures:
         for mod in ("rgb", "lwir"):
             (root / c.name / mod).mkdir(parents=True)
@@ -520,7 +564,7 @@ def _write_tables(root: Path, plan: SynthPlan) -> None:
 
     markers = {f"Marker{i + 1}": [round(float(v), 6) for v in m]
                for i, m in enumerate(board.markers())}
-    (root / "calib" / "board.yaml").write_text(board_yaml(board.target(), "CalibBoard",
+    (root / "calib" / "board.yaml").write_text(board_yaml(board.target(), options.board_body,
                                                           markers))
     T_lwir_rgb = rig.T_lwir_rgb
     calib_plan = next(c for c in plan.captures if c.name == "calib")

@@ -1,0 +1,124 @@
+"""A lab's own mock-up in the simulator: another CAD (in millimetres, materials the simulator
+does not know, no keypoints.json), other rigid-body names, through ingest, align and mask."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from labkit.core import geometry as geo
+from labkit.core.cad import load_cad
+from labkit.core.dataset import read_calib, read_lab
+from labkit.core.errors import LabError
+from labkit.core.options import RunOptions
+from labkit.mocap.motive import read_motive_csv
+from labkit.sim.synth import SynthOptions, synthesize
+from tests.conftest import run_cli
+
+# A 3U-like bus with two deployed wings and a boom, in mm, standing on its base (z = 0).
+PARTS_MM = {
+    "bus_foil": [((300, 300, 400), (0, 0, 200))],
+    "wing": [((450, 220, 12), (-375, 0, 260)), ((450, 220, 12), (375, 0, 260))],
+    "boom": [((30, 30, 200), (80, -60, 500))],
+}
+COLOURS = {"bus_foil": (0.8, 0.7, 0.3), "wing": (0.1, 0.1, 0.3), "boom": (0.8, 0.8, 0.8)}
+MARKERS_MM = {"A": [150, 80, 350], "B": [-150, -40, 120], "C": [60, 150, 30],
+              "D": [-90, -150, 300], "E": [95, -75, 600]}
+
+
+def write_model(folder, markers=MARKERS_MM):
+    """sat.obj + sat.mtl (one material group per part) and markers.json, all in mm."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lines, offset = ["mtllib sat.mtl"], 1
+    for material, boxes in PARTS_MM.items():
+        lines.append(f"usemtl {material}")
+        for extents, centre in boxes:
+            box = trimesh.creation.box(extents, trimesh.transformations.translation_matrix(
+                centre))
+            lines += [f"v {x:.3f} {y:.3f} {z:.3f}" for x, y, z in box.vertices]
+            lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in box.faces]
+            offset += len(box.vertices)
+    (folder / "sat.obj").write_text("\n".join(lines) + "\n")
+    (folder / "sat.mtl").write_text("".join(
+        f"newmtl {m}\nKd {r} {g} {b}\n\n" for m, (r, g, b) in COLOURS.items()))
+    if markers is not None:
+        (folder / "markers.json").write_text(json.dumps({"markers": markers}))
+    return folder / "sat.obj"
+
+
+def test_the_model_loads_in_metres_with_bounding_box_landmarks(tmp_path):
+    cad = load_cad(write_model(tmp_path / "model"), units="mm")
+    assert set(cad.part_names) == set(PARTS_MM)
+    np.testing.assert_allclose(cad.bounds, [[-0.6, -0.15, 0.0], [0.6, 0.15, 0.6]], atol=1e-9)
+    np.testing.assert_allclose(cad.markers[0], [0.15, 0.08, 0.35])
+    # No keypoints.json: the 8 corners of the bounding box stand for the model.
+    assert len(cad.keypoints) == 0
+    corners = cad.landmarks
+    assert corners.shape == (8, 3)
+    np.testing.assert_allclose(np.sort(np.unique(corners[:, 0])), [-0.6, 0.6])
+    np.testing.assert_allclose(np.sort(np.unique(corners[:, 2])), [0.0, 0.6])
+
+
+def test_synth_refuses_a_model_without_markers(tmp_path):
+    obj = write_model(tmp_path / "model", markers=None)
+    r = run_cli(["labkit", "synth", "--out", str(tmp_path / "data"), "--preset", "mini",
+                 "--cad", str(obj), "--cad-units", "mm", "-q"])
+    assert r.returncode == 2
+    assert "markers.json" in r.stderr and "at least 3" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "data").exists()
+    with pytest.raises(LabError, match="three different names"):
+        SynthOptions(rig_body="Rig", target_body="Rig").check()
+
+
+def test_own_cad_and_names_from_synth_to_masks(tmp_path):
+    from labkit import sim
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
+    from labkit.mocap.ingest import IngestOptions, ingest
+    from labkit.sim.score import score
+    from tests.mocap.test_ingest import _truth_intrinsics
+
+    obj = write_model(tmp_path / "model")
+    preset = sim.Preset("own-cad", 0.5, 10.0, 0.05, 8.0, max_seconds=2.0)
+    ds = synthesize(tmp_path / "data", SynthOptions(
+        preset=preset, seed=11, cad=obj, cad_units="mm", rig_body="VisIrRig",
+        target_body="CubeSat", board_body="Wand"), run=RunOptions(workers=2,
+                                                                 progress=False)).dataset
+    lab = read_lab(ds)
+    assert (lab.rig_body, lab.target_body, lab.board_body) == ("VisIrRig", "CubeSat", "Wand")
+    assert (lab.cad, lab.cad_units) == ("cad/sat.obj", "mm")
+    assert {p.name for p in (ds / "cad").iterdir()} == {"sat.obj", "sat.mtl", "markers.json"}
+    assert set(read_motive_csv(ds / "00" / "mocap.csv").rigid_bodies) == {"VisIrRig",
+                                                                         "CubeSat"}
+    assert yaml.safe_load((ds / "calib" / "board.yaml").read_text())["rigid_body"] == "Wand"
+    # The model stands on the turntable on its base: its z = 0 face is at the turntable's
+    # top, 1.0 m up Motive's Y axis, while the wings spin about the vertical.
+    truth = read_calib(ds / "truth" / "calib.yaml")
+    body = read_motive_csv(ds / "00" / "mocap.csv").rigid_body("CubeSat")
+    T_M_cad = body.T_world_body[body.valid] @ truth.T_body_cad
+    base = geo.transform_points(T_M_cad[0], np.array([[x, y, 0.0] for x in (-0.15, 0.15)
+                                                      for y in (-0.15, 0.15)]))
+    np.testing.assert_allclose(base[:, 1], 1.0, atol=0.003)
+    wing_tip = geo.transform_points(T_M_cad, np.array([[0.6, 0.0, 0.26]]))[:, 0]
+    assert np.ptp(wing_tip[:, 1]) < 0.003 and np.ptp(wing_tip[:, 0]) > 0.05
+
+    _truth_intrinsics(ds)  # the calibration does not see the target: its own tests cover it
+    ingest(ds, options=IngestOptions(), run=RunOptions(progress=False))
+    s = score(ds)
+    # Same bounds as the Jason-1 mini capture's take-clock test: the markers of this model
+    # are measured to 1.5 mm ('typical' realism) like Jason-1's.
+    for seq in ("00", "01", "02", "03"):
+        assert s["poses"][seq]["trans_err_mm_median"] < 5.0, seq
+        assert s["poses"][seq]["rot_err_deg_median"] < 0.6, seq
+    assert s["handeye"]["body_cad_trans_err_mm"] < 5.0
+    assert s["handeye"]["body_cad_rot_err_deg"] < 0.5
+
+    run = RunOptions(seqs=["01"], workers=1, progress=False)
+    align_dataset(ds, run=run)
+    mask_dataset(ds, run=run)
+    masks = score(ds)["masks"]["01"]
+    # Rendered from the nominal mm model at the ingested poses, against the physical
+    # mock-up's truth masks (0.2 % scale, parts 1 mm off).
+    assert masks["iou_mean"] > 0.95
