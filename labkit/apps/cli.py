@@ -101,7 +101,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                            board=args.board, lab_realism=args.lab_realism,
                            lwir_agc=args.lwir_agc, overwrite=args.overwrite,
                            cad=args.cad, cad_units=args.cad_units, rig_body=args.rig_body,
-                           target_body=args.target_body, board_body=args.board_body)
+                           target_body=args.target_body, board_body=args.board_body,
+                           exposure_ms=args.exposure_ms, lwir_tau_ms=args.lwir_tau_ms)
     print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
@@ -369,6 +370,13 @@ def _add_synth(sub) -> None:
                    "NUC drift; ideal: the files are exact. truth/lab.json has the draws")
     s.add_argument("--lwir-agc", action="store_true",
                    help="8-bit thermal images after a per-frame automatic gain control")
+    s.add_argument("--exposure-ms", type=float, default=0.0, metavar="MS",
+                   help="visible exposure time: the image integrates the moving scene over "
+                   "it (motion blur; default 0, instantaneous)")
+    s.add_argument("--lwir-tau-ms", type=float, default=0.0, metavar="MS",
+                   help="the microbolometer's thermal time constant: its exponential "
+                   "response blurs and delays the thermal image (default 0; 8-12 ms is "
+                   "typical of uncooled LWIR cameras)")
     s.add_argument("--cad", help="the mock-up's OBJ, with markers.json (at least 3 mocap "
                    "markers, CAD frame) and optionally keypoints.json beside it; it stands on "
                    "the turntable on its lowest point, +z up (default: the shipped Jason-1)")

@@ -83,3 +83,28 @@ def exposure_times(n: int, rate: float, rig: Rig, rng: np.random.Generator,
     t_lwir = k + rig.lwir_lag + rng.normal(0, rig.jitter, n)
     return t_rgb, t_lwir
 
+
+
+BLUR_SAMPLES = 4  # instants a blurred exposure is rendered at
+
+
+def shutter_samples(exposure_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(offsets (K,) s from the exposure's time stamp, weights (K,) summing to 1) of a
+    visible exposure integrating the light evenly from -exposure/2 to +exposure/2 (the
+    stamp is the exposure's middle); empty for 0 (an instantaneous exposure)."""
+    if exposure_s <= 0:
+        return np.zeros(0), np.zeros(0)
+    k = (np.arange(BLUR_SAMPLES) + 0.5) / BLUR_SAMPLES
+    return (k - 0.5) * exposure_s, np.full(BLUR_SAMPLES, 1.0 / BLUR_SAMPLES)
+
+
+def bolometer_samples(tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same for a microbolometer of thermal time constant tau: its reading is the
+    scene's radiance over the past, weighted by exp(-s / tau) (s seconds before the stamp),
+    sampled over 0-3 tau (95 % of the weight); the image lags its stamp by about 0.8 tau.
+    Empty for 0."""
+    if tau_s <= 0:
+        return np.zeros(0), np.zeros(0)
+    s = (np.arange(BLUR_SAMPLES) + 0.5) * 3.0 * tau_s / BLUR_SAMPLES
+    w = np.exp(-s / tau_s)
+    return -s, w / w.sum()

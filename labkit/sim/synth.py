@@ -53,7 +53,14 @@ from labkit.sim.realism import (
     nuc_fpn_gain,
     realism_level,
 )
-from labkit.sim.rig import Rig, body_frame, draw_rig, exposure_times
+from labkit.sim.rig import (
+    Rig,
+    body_frame,
+    bolometer_samples,
+    draw_rig,
+    exposure_times,
+    shutter_samples,
+)
 from labkit.sim.room import BoardSpec, room_parts
 
 log = logging.getLogger(__name__)
@@ -72,7 +79,9 @@ CALIB_SUPERSAMPLE = 2
 
 @dataclass
 class FrameTask:
-    """Everything a worker needs to render one frame pair (poses in the camera frames)."""
+    """Everything a worker needs to render one frame pair (poses in the camera frames, at
+    the frame's time stamps).  rgb_blur, lwir_blur: for a blurred exposure, (weight, poses)
+    of each instant the image integrates (None: the stamp's instant alone)."""
 
     capture: str
     index: int
@@ -84,6 +93,8 @@ class FrameTask:
     T_lwir_target: np.ndarray | None
     T_rgb_board: np.ndarray | None
     T_lwir_board: np.ndarray | None
+    rgb_blur: list[tuple[float, dict[str, np.ndarray]]] | None = None
+    lwir_blur: list[tuple[float, dict[str, np.ndarray]]] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,9 +163,10 @@ def _render_frame(task: FrameTask) -> str:
         poses["target"] = task.T_rgb_target
     if task.T_rgb_board is not None:
         poses["board"] = task.T_rgb_board
-    r_rgb.set_lights(_lights(task, task.T_rgb_room))
-    res = r_rgb.render(poses, colour=True)
-    colour = area_downsample(res.colour.astype(np.float32), ss)
+    r_rgb.set_lights(_lights(task, task.T_rgb_room))  # lights move < 1 mm in an exposure
+    colour = sum(np.float32(w) * area_downsample(r_rgb.render(p, colour=True).colour
+                                                 .astype(np.float32), ss)
+                 for w, p in task.rgb_blur or [(1.0, poses)])
     rgb = visible_image(colour, task.sunlight, rng)
     write_image(out / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), atomic=False)
     poses = {"room": task.T_lwir_room}
@@ -162,12 +174,15 @@ def _render_frame(task: FrameTask) -> str:
         poses["target"] = task.T_lwir_target
     if task.T_lwir_board is not None:
         poses["board"] = task.T_lwir_board
-    res_l = r_lwir.render(poses, parts=True, depth=False)
-    parts = res_l.parts.astype(np.int64)
+    samples = task.lwir_blur or [(1.0, poses)]
+    parts = np.stack([r_lwir.render(p, parts=True, depth=False).parts for _, p in samples]
+                     ).astype(np.int64)
     parts[parts == 0] = ROOM_ID_OFFSET + 2  # beyond the far plane: walls
+    weights = np.array([w for w, _ in samples])
     gain = nuc_fpn_gain(task.t, cfg["realism"])
     fpn = cfg["fpn"] if gain == 1.0 else (cfg["fpn"][0] * gain, cfg["fpn"][1] * gain)
-    lwir = thermal_image(parts, _STATE["props"], cfg["sensor"], fpn, task.t, rng, ss)
+    lwir = thermal_image(parts if len(parts) > 1 else parts[0], _STATE["props"],
+                         cfg["sensor"], fpn, task.t, rng, ss, weights)
     if cfg["lwir_agc"]:
         lwir = agc_8bit(lwir)
     write_image(out / "lwir" / name, lwir, atomic=False)
@@ -257,6 +272,10 @@ class SynthOptions:
     on its lowest point, CAD +z up (:func:`labkit.sim.motion.turntable_base`).  rig_body,
     target_body, board_body: the Motive rigid-body names of the takes.  The model and the
     names are recorded in lab.yaml, as ``labkit import`` does for a lab's own capture.
+    exposure_ms: the visible exposure time, over which the image integrates the moving
+    scene (0: instantaneous, no motion blur).  lwir_tau_ms: the microbolometer's thermal
+    time constant, whose exponential response over the past blurs and delays the thermal
+    image (0: none).  The truth poses stay at the time stamps.
     """
 
     preset: str | Preset = "city"
@@ -275,6 +294,8 @@ class SynthOptions:
     rig_body: str = "CameraRig"
     target_body: str = "Jason1"
     board_body: str = "CalibBoard"
+    exposure_ms: float = 0.0
+    lwir_tau_ms: float = 0.0
 
     def lab_config(self) -> LabConfig:
         """The lab.yaml the capture is written with."""
@@ -297,6 +318,11 @@ class SynthOptions:
         realism_level(self.lab_realism)
         if not 0.0 <= self.eclipse_from <= 1.0:
             raise LabError(f"--eclipse-from must be between 0 and 1, got {self.eclipse_from}")
+        period_ms = 1000.0 / self.resolved_preset().rate_hz
+        for flag, ms in (("--exposure-ms", self.exposure_ms), ("--lwir-tau-ms", self.lwir_tau_ms)):
+            if not 0.0 <= ms <= period_ms / 2:
+                raise LabError(f"{flag} must be 0 to half the frame period ({period_ms / 2:g} "
+                               f"ms), got {ms:g}")
         names = [self.rig_body, self.target_body, self.board_body]
         if len(set(names)) < 3 or not all(n.strip() for n in names):
             raise LabError(f"--rig-body, --target-body and --board-body must be three "
@@ -465,13 +491,27 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
     t_rgb, t_lwir = exposure_times(n, P.rate_hz, rig, crng, t0=1.0)
     spin0 = crng.uniform(0, 2 * np.pi)
     cam_at, board_at = _capture_motion(cap, sequence, crng, rig, board, T_M_cam_calib)
-    T_rgb_M = geo.invert_transform(cam_at(t_rgb))
-    T_lwir_M = rig.T_lwir_rgb @ geo.invert_transform(cam_at(t_lwir))
-    if is_calib:
-        obj_rgb, obj_lwir = T_rgb_M @ board_at(t_rgb), T_lwir_M @ board_at(t_lwir)
-    else:
-        obj_rgb = T_rgb_M @ T_M_cad(t_rgb, spin0, lab.cad_base)
-        obj_lwir = T_lwir_M @ T_M_cad(t_lwir, spin0, lab.cad_base)
+    obj = "board" if is_calib else "target"
+
+    def seen_at(t, T_cam_rgb):
+        """(T_cam_room, T_cam_object), (N, 4, 4) each, of a camera at times t."""
+        T_cam_M = T_cam_rgb @ geo.invert_transform(cam_at(t))
+        return T_cam_M, T_cam_M @ (board_at(t) if is_calib else
+                                   T_M_cad(t, spin0, lab.cad_base))
+
+    def blur(t, T_cam_rgb, samples):
+        """Per frame, (weight, poses) of each instant of the exposure (None: no blur)."""
+        offsets, weights = samples
+        if not len(offsets):
+            return [None] * n
+        seen = [seen_at(t + dt, T_cam_rgb) for dt in offsets]
+        return [[(float(w), {"room": room[i], obj: o[i]}) for w, (room, o) in
+                 zip(weights, seen, strict=True)] for i in range(n)]
+
+    T_rgb_M, obj_rgb = seen_at(t_rgb, np.eye(4))
+    T_lwir_M, obj_lwir = seen_at(t_lwir, rig.T_lwir_rgb)
+    rgb_blur = blur(t_rgb, np.eye(4), shutter_samples(options.exposure_ms / 1000))
+    lwir_blur = blur(t_lwir, rig.T_lwir_rgb, bolometer_samples(options.lwir_tau_ms / 1000))
     frames = pd.DataFrame({"frame": np.arange(n), "t_rgb": t_rgb, "t_lwir": t_lwir,
                            "rgb_file": [f"rgb/{i:06d}.png" for i in range(n)],
                            "lwir_file": [f"lwir/{i:06d}.png" for i in range(n)]})
@@ -481,7 +521,8 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                        T_rgb_target=None if is_calib else obj_rgb[i],
                        T_lwir_target=None if is_calib else obj_lwir[i],
                        T_rgb_board=obj_rgb[i] if is_calib else None,
-                       T_lwir_board=obj_lwir[i] if is_calib else None) for i in range(n)]
+                       T_lwir_board=obj_lwir[i] if is_calib else None,
+                       rgb_blur=rgb_blur[i], lwir_blur=lwir_blur[i]) for i in range(n)]
     tau, bodies, labelled, T_bb_board = _plan_mocap(options, P, rig, lab, cap_i, cap,
                                                     t_rgb, spin0, cam_at, board_at)
     ones = np.ones(n, bool)

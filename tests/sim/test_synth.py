@@ -10,6 +10,7 @@ import pytest
 from labkit.core import geometry as geo
 from labkit.core.cad import load_cad
 from labkit.core.dataset import read_calib, read_frames, read_poses, sequences, validate_sequence
+from labkit.core.errors import LabError
 from labkit.core.options import RunOptions
 from labkit.mocap.motive import read_motive_csv
 from labkit.render import Renderer
@@ -180,3 +181,41 @@ def test_lighting_schedule_is_in_the_images_and_the_truth(mini):
     assert spans[1][0] == pytest.approx(t[int(sunlit.sum())])
     assert spans_from_flags(np.arange(4.0), np.array([0, 0, 1, 1], bool)) == [
         (0.0, 2.0, "eclipse"), (2.0, 3.0, "sunlight")]
+
+
+def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
+    """A 50 ms exposure and a 15 ms bolometer time constant on the spinning mock-up at 1.1 m
+    (01: static rig): the room stays exactly as it was; the target is smeared along its
+    motion, horizontal in the image (the turntable spins about the vertical), so its
+    horizontal gradients drop more than its vertical ones.  At 6 deg/s the smear is small:
+    0.3 deg in 50 ms, about 2 px at the solar-array tips and a fraction of one on the bus."""
+    from labkit import sim
+
+    preset = sim.Preset("blur", 0.5, 10.0, 0.05, 2.0, max_seconds=1.0)
+    run = RunOptions(workers=2, progress=False)
+    sharp = synthesize(tmp_path / "a", SynthOptions(preset=preset, seed=2), run=run).dataset
+    blurred = synthesize(tmp_path / "b", SynthOptions(preset=preset, seed=2, exposure_ms=50,
+                                                       lwir_tau_ms=15), run=run).dataset
+    assert _digest(sharp / "truth") == _digest(blurred / "truth")
+    loss = {1: [], 0: []}  # relative loss of gradient energy near the target, per axis
+    for i in range(0, 10, 3):
+        name = f"{i:06d}.png"
+        a = cv2.imread(str(sharp / "01" / "rgb" / name), 0).astype(np.float32)
+        b = cv2.imread(str(blurred / "01" / "rgb" / name), 0).astype(np.float32)
+        target = cv2.imread(str(sharp / "truth" / "01" / "mask" / name), 0) > 0
+        near = cv2.dilate(target.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        assert (a == b)[~near].all()  # the static room is untouched, noise included
+        assert np.percentile(np.abs(a - b)[target], 99) >= 5
+        for axis in (1, 0):
+            sel = near[:, :-1] if axis == 1 else near[:-1]
+            loss[axis].append(1 - np.abs(np.diff(b, axis=axis))[sel].mean()
+                              / np.abs(np.diff(a, axis=axis))[sel].mean())
+        la, lb = (cv2.imread(str(d / "01" / "lwir" / name), cv2.IMREAD_UNCHANGED).astype(float)
+                  for d in (sharp, blurred))
+        assert np.median(np.abs(la - lb)) == 0 and np.abs(la - lb).max() > 50
+    assert np.mean(loss[1]) > 0.005 and np.mean(loss[1]) > 2 * np.mean(loss[0])
+
+
+def test_exposure_longer_than_half_a_frame_is_refused():
+    with pytest.raises(LabError, match="--exposure-ms must be 0 to half the frame period"):
+        SynthOptions(preset="mini", exposure_ms=80).check()
