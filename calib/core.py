@@ -16,6 +16,7 @@ from scipy.optimize import least_squares
 from calib import CalibError
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
+from labkit.core.covariance import clustered_covariance, moved, param_to_right_twist
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +42,9 @@ class MonoCalibration:
 @dataclass
 class StereoCalibration:
     """T_lwir_rgb as R (3, 3), t (3,): p_cam1 = R p_cam0 + t.  rms (px) over both cameras;
-    per_view_rms: id -> px; method: how it was solved."""
+    per_view_rms: id -> px; method: how it was solved.  cov: (6, 6) covariance of eta
+    with T' = Exp(eta) T (camera 1's frame; rad, m), each view's residuals a correlated
+    cluster; None where the solver gives none."""
 
     R: np.ndarray
     t: np.ndarray
@@ -49,6 +52,7 @@ class StereoCalibration:
     per_view_rms: dict
     views: list
     method: str
+    cov: np.ndarray | None = None
 
 
 def _flags(rational: bool) -> int:
@@ -389,13 +393,16 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     T, K, dist = unpack(sol.x)
     r = sol.fun.reshape(-1, 2)
     sizes = np.cumsum([0] + [len(views1[k][0]) for k in keys])
+    # A view's corners share camera 0's error of its board pose: one cluster per view.
+    cov_params = clustered_covariance(sol.jac, sol.fun, 2 * sizes)[:6, :6]
+    cov = moved(param_to_right_twist(T, cov_params), T)
     per_view = {k: float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i, k in enumerate(keys)}
     method = ("motion-compensated least squares (camera-0 board poses interpolated to "
               "camera-1 exposure times" + (", camera-1 intrinsics refined)" if
                                            refine_intrinsics else ")"))
     return (StereoCalibration(T[:3, :3], T[:3, 3], float(np.sqrt((r**2).sum(1).mean())),
-                              per_view, keys, method),
+                              per_view, keys, method, cov),
             Camera(cam1.width, cam1.height, K, dist))
 
 

@@ -328,6 +328,11 @@ class CalibrationReport(StepReport):
             if "baseline_m" in st:
                 lines.append(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS "
                              f"{st['rms_px']:.3f} px ({st['method']})")
+                if "std_rot_deg" in st:
+                    lines.append("stereo: +- " + ", ".join(f"{v:.4f}" for v in
+                                                           st["std_rot_deg"]) + " deg, +- "
+                                 + ", ".join(f"{v:.3f}" for v in st["std_trans_mm"])
+                                 + " mm (1 sigma, thermal camera axes)")
             else:  # generic mode: in the target's units
                 lines.append(f"stereo: |T| {st['baseline']:.4f}, RMS {st['rms_px']:.3f} px")
         lines.append(f"wrote {self.out}")
@@ -438,9 +443,14 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
     else:
         log.warning("too few consecutive visible detections to compensate the board motion "
                     "between the two exposures; using the uncompensated stereo solution")
+    stereo_cov = stereo.cov if stereo.cov is not None and np.isfinite(stereo.cov).all() \
+        else None
     calib = RigCalibration(mono_rgb.camera, lwir_cam, stereo.R, stereo.t,
                            extras={"rgb_rms_px": mono_rgb.rms, "lwir_rms_px": mono_lwir.rms,
-                                   "stereo_rms_px": stereo.rms})
+                                   "stereo_rms_px": stereo.rms}, stereo_cov=stereo_cov)
+    sigma = {} if stereo_cov is None else {
+        "std_rot_deg": np.degrees(np.sqrt(np.diag(stereo_cov)[:3])).tolist(),
+        "std_trans_mm": (1000 * np.sqrt(np.diag(stereo_cov)[3:])).tolist()}
     report = {
         "target": vars(target),
         "rgb": _mono_report(mono_rgb, chosen_rgb, det_rgb, rgb_paths, size_rgb),
@@ -448,6 +458,7 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
         "stereo": {"R_lwir_rgb": stereo.R.tolist(), "t_lwir_rgb": stereo.t.tolist(),
                    "baseline_m": float(np.linalg.norm(stereo.t)), "rms_px": stereo.rms,
                    "method": stereo.method, "views": [str(v) for v in stereo.views],
+                   **sigma,
                    "lwir_target_polarity": "inverted" if lwir_inverted else "same",
                    "lwir_K_mono": mono_lwir.camera.K.tolist(),
                    "lwir_dist_mono": mono_lwir.camera.dist.tolist(),

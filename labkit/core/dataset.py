@@ -207,7 +207,9 @@ class RigCalibration:
     """The visible-thermal rig, as stored in calib.yaml.
 
     rgb, lwir: the two cameras.  R_lwir_rgb (3, 3), t_lwir_rgb (3,) m: stereo extrinsics,
-    p_lwir = R_lwir_rgb @ p_rgb + t_lwir_rgb (OpenCV stereoCalibrate with rgb as camera 1).
+    p_lwir = R_lwir_rgb @ p_rgb + t_lwir_rgb (OpenCV stereoCalibrate with rgb as camera 1);
+    stereo_cov (6, 6) or None: their covariance, of eta with T_lwir_rgb' = Exp(eta)
+    T_lwir_rgb (thermal camera frame; rad, m).
     Filled by ``labkit ingest`` (None until then):
     time_offset (s), time_drift (dimensionless): the mocap clock against the camera clock of
     each capture, t_mocap = (1 + time_drift) t_cam + time_offset; T_rig_cam (4, 4): takes
@@ -226,6 +228,7 @@ class RigCalibration:
     T_body_cad: np.ndarray | None = None
     lwir_lag: float | None = None
     extras: dict[str, float] = field(default_factory=dict)
+    stereo_cov: np.ndarray | None = None
 
     @property
     def T_lwir_rgb(self) -> np.ndarray:
@@ -258,6 +261,8 @@ def write_calib(path: str | Path, calib: RigCalibration,
         fs.write(f"R_{names[1]}_{names[0]}", np.asarray(calib.R_lwir_rgb, np.float64))
         fs.write(f"t_{names[1]}_{names[0]}",
                  np.asarray(calib.t_lwir_rgb, np.float64).reshape(3, 1))
+        if calib.stereo_cov is not None:
+            fs.write(f"cov_{names[1]}_{names[0]}", np.asarray(calib.stereo_cov, np.float64))
         fs.endWriteStruct()
         mocap = {k: getattr(calib, k) for k in ("time_offset", "time_drift", "T_rig_cam",
                                                 "T_body_cad", "lwir_lag")}
@@ -292,6 +297,8 @@ def read_calib(path: str | Path) -> RigCalibration:
                                            _read_matrix(path, stereo, "stereo", "R_lwir_rgb",
                                                         (3, 3)))
         calib.t_lwir_rgb = _read_matrix(path, stereo, "stereo", "t_lwir_rgb", (3,))
+        calib.stereo_cov = _read_matrix(path, stereo, "stereo", "cov_lwir_rgb", (6, 6),
+                                        required=False)
     mocap = _section(path, doc, "mocap")
     for key in ("time_offset", "time_drift", "lwir_lag"):
         if key in mocap:

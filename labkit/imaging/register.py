@@ -29,6 +29,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from labkit.core import geometry as geo
+from labkit.core.covariance import clustered_covariance
 from labkit.core.dataset import (
     PoseTrack,
     read_calib,
@@ -43,7 +44,7 @@ from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import run_frames
 from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
-from labkit.mocap.uncertainty import budget_lines, clustered_covariance, rewrite_sigma_body_cad
+from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 
 
 @dataclass(frozen=True)

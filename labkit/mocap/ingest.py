@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
+from labkit.core import covariance
 from labkit.core import geometry as geo
 from labkit.core.dataset import (
     PoseTrack,
@@ -219,7 +220,7 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     d, k = _clock(sol.x, free, d0)
     r = sol.fun.reshape(-1, 2)
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
-    cov = unc.clustered_covariance(sol.jac, sol.fun, 2 * sizes)  # a view: its corners' u, v
+    cov = covariance.clustered_covariance(sol.jac, sol.fun, 2 * sizes)  # a view: its corners' u, v
     std = {key: float(np.sqrt(cov[CLOCK + i, CLOCK + i])) for i, key in enumerate(free)}
     per_view = [float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i in range(len(views))]
@@ -563,13 +564,15 @@ def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack
              unc.track_noise(t_m, body.T_world_body, T_body, options.smooth_s))
     rgb = PoseTrack(fr.frame.to_numpy(), fr.t_rgb.to_numpy(), T_rgb, ok_rgb)
     # The thermal track is the visible camera's at the thermal exposures, moved by the
-    # stereo extrinsics; so are its error sources (the extrinsics' own error is not known).
+    # stereo extrinsics; so are its error sources, and the extrinsics add their own.
     lwir_in_rgb = PoseTrack(fr.frame.to_numpy(), fr.t_lwir.to_numpy(), T_lw, ok_lw)
     L = calib.T_lwir_rgb
     lwir = PoseTrack(lwir_in_rgb.frame, lwir_in_rgb.t,
                      np.where(ok_lw[:, None, None], L @ T_lw, T_lw), ok_lw)
-    etas_lwir = {k: unc.moved(v, L)
+    etas_lwir = {k: covariance.moved(v, L)
                  for k, v in _error_sources(lwir_in_rgb, sync, body_cad, noise).items()}
+    if calib.stereo_cov is not None:
+        etas_lwir["stereo"] = np.broadcast_to(calib.stereo_cov, (len(fr), 6, 6)).copy()
     return SequenceTracks(
         rgb, lwir,
         unc.sigma_table(rgb.frame, rgb.T_ct, rgb.valid,
@@ -584,11 +587,12 @@ def _error_sources(track: PoseTrack, sync: SyncResult, body_cad: tuple[np.ndarra
     T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
     offset_std = sync.time_offset_std if np.isfinite(sync.time_offset_std) else 0.0
     T_body_cad, cov_body_cad = body_cad
-    return {"handeye": unc.handeye_eta(T, unc.param_to_right_twist(
+    return {"handeye": unc.handeye_eta(T, covariance.param_to_right_twist(
                 sync.T_rig_cam, sync.covariance[HAND_EYE, HAND_EYE])),
             "body_cad": unc.body_cad_eta(T, cov_body_cad),
             "sync": unc.sync_eta(track.t, T, track.valid, offset_std),
-            "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad, *noise)}
+            "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad, *noise),
+            "stereo": np.zeros((len(T), 6, 6))}
 
 
 def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:

@@ -10,13 +10,16 @@ adjoint (:func:`geometry.adjoint`), so that T_ct' = Exp(eta) T_ct with eta = (om
 * ``sync``: the time offset's sigma times the target's twist in the camera frame;
 * ``mocap``: Motive's per-sample noise of the rig (eta = -Ad(X^-1) xi) and of the body
   (eta = Ad(T_ct Y^-1) xi), after the smoothing of the tracks.
+* ``stereo``: the thermal camera's only: T_lwir_rgb' = Exp(eps) T_lwir_rgb (calib.yaml's
+  ``stereo.cov_lwir_rgb``) gives eta = eps in the thermal camera's frame; 0 for the visible
+  camera, and where calib.yaml has no covariance.
 
 The sources are independent to first order, so the covariances add.  The target origin's
 position error is omega x t + v, its attitude error omega.  ``SS/poses_sigma.csv`` (and
 ``SS/poses_lwir_sigma.csv``, the thermal camera's: the same sources at the thermal
-exposures, moved by the stereo extrinsics, :func:`moved`) keeps each source's per-axis
-variance (camera frame) so that a later step (``labkit register``) can replace one of them;
-``sigma_*`` are the totals.
+exposures, moved by the stereo extrinsics with :func:`labkit.core.covariance.moved`, plus
+the extrinsics' own error) keeps each source's per-axis variance (camera frame) so that a
+later step (``labkit register``) can replace one of them; ``sigma_*`` are the totals.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from labkit.core.dataset import read_poses, read_table
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path
 
-SOURCES = ("handeye", "body_cad", "sync", "mocap")
+SOURCES = ("handeye", "body_cad", "sync", "mocap", "stereo")
 AXES = ("x", "y", "z")
 SIGMA_COLUMNS = ["frame", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "sigma_att_deg",
                  *[f"{s}_{a}_mm" for s in SOURCES for a in AXES],
@@ -111,14 +114,6 @@ def mocap_eta(T_ct: np.ndarray, X: np.ndarray, Y: np.ndarray, rig_var: np.ndarra
         A_body @ np.diag(body_var) @ np.swapaxes(A_body, 1, 2)
 
 
-def moved(eta_cov: np.ndarray, T_ba: np.ndarray) -> np.ndarray:
-    """(N, 6, 6) camera-frame twist covariances of frame a, expressed in frame b, where
-    T_ba (4, 4) takes points from a to b (T' = Exp(eta) T_a gives T_ba T' =
-    Exp(Ad(T_ba) eta) T_ba T_a)."""
-    A = geo.adjoint(T_ba)
-    return A @ eta_cov @ A.T
-
-
 def sigma_table(frame: np.ndarray, T_ct: np.ndarray, valid: np.ndarray,
                 etas: dict[str, np.ndarray]) -> pd.DataFrame:
     """The poses_sigma.csv table (SIGMA_COLUMNS) from each source's camera-frame twist
@@ -177,7 +172,8 @@ ADVICE = {"handeye": "a longer calibration capture with the board closer and mor
           "body_cad": "run labkit register (T_body_cad from the images), or measure the "
                       "mock-up's markers better",
           "sync": "hardware-trigger the cameras or give --time-offset",
-          "mocap": "more markers, further apart, on the rig and the mock-up"}
+          "mocap": "more markers, further apart, on the rig and the mock-up",
+          "stereo": "more calibration views that both cameras see, closer and tilted"}
 
 
 def budget_lines(budget: dict | None) -> list[str]:
@@ -239,24 +235,6 @@ def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray, stem: str = "poses
     return error_budget(out, track.T_ct, track.valid)
 
 
-def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Covariance of a least-squares solution whose residuals come in correlated clusters
-    (rows bounds[i]:bounds[i + 1]: a board view's corners, a frame's outline samples, which
-    share one mocap pose and timing error): the sandwich H^-1 (sum_c g_c g_c^T) H^-1
-    C / (C - 1), H = J^T J, g_c = J_c^T r_c.  Unknowns the data do not determine get
-    infinite variance."""
-    J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
-    H = J.T @ J
-    scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
-    w, V = np.linalg.eigh(H / np.outer(scale, scale))
-    if w.min() < 1e-12 * w.max():
-        return np.diag(np.full(len(H), np.inf))
-    H_inv = (V / w) @ V.T / np.outer(scale, scale)
-    G = np.stack([J[a:b].T @ fun[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)])
-    n = len(G)
-    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
-
-
 def marker_fit_covariance(model_markers: np.ndarray, fit_rms_m: float) -> np.ndarray:
     """(6, 6) covariance of T_body_model Exp(xi) (model frame) from a rigid fit of K model
     markers (K, 3) m with RMS residual ``fit_rms_m``: the markers' per-axis error is
@@ -276,18 +254,3 @@ def marker_fit_covariance(model_markers: np.ndarray, fit_rms_m: float) -> np.nda
     cov[:3, :3] = cov_w
     cov[3:, 3:] = s2 / K * np.eye(3)
     return M @ cov @ M.T
-
-
-def param_to_right_twist(X: np.ndarray, cov_params: np.ndarray) -> np.ndarray:
-    """(6, 6) covariance of xi with X' = X Exp(xi), from that of X's parameters
-    (rotation vector, translation) as the solve uses them."""
-    p0 = np.r_[geo.matrix_to_axis_angle(X[:3, :3]), X[:3, 3]]
-    J = np.zeros((6, 6))
-    h = 1e-7
-    for i in range(6):
-        p = p0.copy()
-        p[i] += h
-        Xp = geo.make_transform(geo.axis_angle_to_matrix(p[:3]), p[3:])
-        D = geo.invert_transform(X) @ Xp
-        J[:, i] = np.r_[geo.matrix_to_axis_angle(D[:3, :3]), D[:3, 3]] / h
-    return J @ cov_params @ J.T

@@ -229,6 +229,17 @@ def test_dataset_mode_against_truth(mini_copy):
     for png in ("per_view_error", "residuals", "coverage", "rectified_pair"):
         assert (mini_copy / "reports" / "calib" / f"{png}.png").is_file()
     calib = read_calib(mini_copy / "calib.yaml")
+    # The stereo extrinsics' stated sigma against their true error, per component (one
+    # capture: a bound, not a spread; an optimistic covariance fails it).
+    from labkit.core import geometry as geo
+
+    D = calib.T_lwir_rgb @ geo.invert_transform(read_calib(mini_copy / "truth" /
+                                                           "calib.yaml").T_lwir_rgb)
+    eps = np.r_[geo.matrix_to_axis_angle(D[:3, :3]), D[:3, 3]]
+    z = eps / np.sqrt(np.diag(calib.stereo_cov))
+    assert np.abs(z).max() < 4
+    assert max(report["stereo"]["std_rot_deg"]) < 0.1
+    assert max(report["stereo"]["std_trans_mm"]) < 2.0
     from calib.export import export
 
     # This thermal lens (k3 extrapolated where the board never went) has no 4-coefficient

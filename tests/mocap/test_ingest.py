@@ -14,21 +14,38 @@ from labkit.sim.score import score
 from tests.conftest import run_cli
 
 
-def _truth_intrinsics(dataset):
+def _truth_intrinsics(dataset, stereo_cov=None):
     """calib.yaml with the true cameras and stereo but no mocap results, so ingest is scored
-    on its own (calibration has its own tests)."""
+    on its own (calibration has its own tests); stereo_cov: the stereo covariance it says."""
     t = read_calib(dataset / "truth" / "calib.yaml")
     write_calib(dataset / "calib.yaml", RigCalibration(t.rgb, t.lwir, t.R_lwir_rgb,
-                                                       t.t_lwir_rgb))
+                                                       t.t_lwir_rgb, stereo_cov=stereo_cov))
 
 
 def test_ingest_against_truth(mini_copy):
     from labkit.mocap.ingest import IngestOptions, ingest
 
-    _truth_intrinsics(mini_copy)
+    # A stereo covariance as calibrate states one, small (the extrinsics here are exact,
+    # and the spreads below would drop): 0.002 deg about each thermal camera axis, 0.02 /
+    # 0.03 / 0.05 mm along them.
+    stereo_cov = np.diag(np.r_[np.full(3, np.radians(0.002)), 2e-5, 3e-5, 5e-5] ** 2)
+    _truth_intrinsics(mini_copy, stereo_cov)
     report = ingest(mini_copy, options=IngestOptions(export_tum=True),
                     run=RunOptions(progress=False))
     s = score(mini_copy)
+    from labkit.core import geometry as geo
+    from labkit.mocap.uncertainty import read_sigma
+
+    for stem, att in (("poses", 0.0), ("poses_lwir", 0.002)):
+        table = read_sigma(mini_copy / "03" / f"{stem}_sigma.csv")
+        ok = np.isfinite(table.sigma_x_mm)
+        np.testing.assert_allclose(table.stereo_att_deg[ok], att, atol=1e-9)
+        if att:  # the target's position error: omega x t + v (t: its position, m)
+            t = read_poses(mini_copy / "03" / "poses_lwir.csv").T_ct[ok.to_numpy(), :3, 3]
+            P = np.concatenate([-geo.skew(t), np.broadcast_to(np.eye(3), (len(t), 3, 3))], 2)
+            expect = 1000 * np.sqrt(np.einsum("nij,jk,nik->ni", P, stereo_cov, P))
+            np.testing.assert_allclose(table[["stereo_x_mm", "stereo_y_mm", "stereo_z_mm"]]
+                                       .to_numpy()[ok], expect, rtol=1e-4)
     # The mini capture has 'typical' lab realism: the board's and the mock-up's markers are
     # off by 1.5 mm against board.yaml and markers.json, and Motive glitches now and then.
     assert s["sync"]["time_offset_err_ms"] < 1.5

@@ -6,6 +6,7 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
+from labkit.core import covariance
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.errors import LabError
@@ -63,7 +64,7 @@ def test_a_cameras_sigma_moves_to_the_other_camera_like_monte_carlo():
     eta = rng.multivariate_normal(np.zeros(6), cov, 20000)
     P = np.stack([L_ext @ _exp(e) @ T_ct[0] for e in eta])
     T_lwir = L_ext @ T_ct[0]
-    pos_var, att_var = unc.camera_errors(T_lwir[None], unc.moved(cov[None], L_ext))
+    pos_var, att_var = unc.camera_errors(T_lwir[None], covariance.moved(cov[None], L_ext))
     np.testing.assert_allclose(np.std(P[:, :3, 3] - T_lwir[:3, 3], axis=0),
                                np.sqrt(pos_var[0]), rtol=0.03)
     rot = geo.matrix_to_axis_angle(P[:, :3, :3] @ T_lwir[:3, :3].T)
