@@ -10,6 +10,7 @@ from pathlib import Path
 
 from chinet import ChiNetError
 from labkit.core.clitools import configure_logging, run_cli
+from labkit.core.options import CadSpec
 
 
 def build_train_parser() -> argparse.ArgumentParser:
@@ -38,6 +39,11 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--frame-store", default="auto", metavar="DIR",
                     help="where the decoded, resized frames are kept and memory-mapped "
                     "(default DATA/.framestore); none: decode them into memory")
+    ap.add_argument("--cad", help="the target's OBJ: its keypoints (else its bounding box's "
+                    "corners) make Stage 3's reprojection loss (default: lab.yaml's cad, "
+                    "else cad/jason1.obj)")
+    ap.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                    help="unit of the OBJ coordinates (default: m)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
@@ -79,7 +85,8 @@ def _train(argv: Sequence[str] | None) -> int:
     try:
         for run_cfg, out in runs:
             trainer = Trainer(args.data, train, run_cfg, out, args.modality, args.arch,
-                              progress=not args.quiet, data=data)
+                              progress=not args.quiet, data=data,
+                              cad=CadSpec(args.cad, args.cad_units))
             result = trainer.run(stage_list(args.stages, args.arch), resume=args.resume)
             if trainer.rank == 0:
                 print(_summary_line(result))

@@ -49,11 +49,13 @@ log = logging.getLogger(__name__)
 
 
 class Trainer(StageSteps):
-    """Runs the stages for one run folder.  Pure training logic; files: the run folder."""
+    """Runs the stages for one run folder.  Pure training logic; files: the run folder.
+    cad: the target's model, whose landmarks Stage 3's reprojection loss uses (default: the
+    dataset's, lab.yaml's, else the shipped Jason-1)."""
 
     def __init__(self, dataset: Path, train: list[str], cfg: dict, out: Path,
                  modality: str = "rgbt", arch: str = "drcnn", progress: bool = True,
-                 data: DataOptions | None = None):
+                 data: DataOptions | None = None, cad: CadSpec | None = None):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
         self.modality, self.arch, self.progress = modality, arch, progress
         data = data or DataOptions()
@@ -65,7 +67,7 @@ class Trainer(StageSteps):
         self.K_in, _ = input_camera(calib.rgb, self.size)
         self.seqs: list[Sequence] = self._load(data.store_for(self.dataset))
         self.fingerprint = fingerprint(self.dataset, train, self.size)
-        cad = CadSpec().resolve_or_shipped(self.dataset).load()
+        cad = (cad or CadSpec()).resolve_or_shipped(self.dataset).load()
         self.device = resolve_device(cfg.get("device", "auto"))
         if self.world > 1 and self.device.type == "cuda":
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))

@@ -23,6 +23,7 @@ from labkit.core.dataset import (
     write_poses,
 )
 from labkit.core.fileio import write_image
+from labkit.core.options import CadSpec
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="timestamp association tolerance for --predictions (s)")
     ap.add_argument("--data-root", type=Path, help="data root (default $LABKIT_DATA or data)")
     ap.add_argument("--out", type=Path, help="output folder (default results/NAME)")
+    ap.add_argument("--cad", help="the target's OBJ for the frames.png overlays (default: "
+                    "lab.yaml's cad, else cad/jason1.obj)")
+    ap.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                    help="unit of the OBJ coordinates (default: m)")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 
@@ -87,13 +92,12 @@ def _unique_keys(path: Path, key: np.ndarray, T: np.ndarray, what: str):
 
 
 def _qualitative(out: Path, dataset: Path, seq: str, gt: PoseTrack, est: np.ndarray,
-                 ok: np.ndarray) -> None:
+                 ok: np.ndarray, cad_spec: CadSpec) -> None:
     """A few frames with the CAD landmarks and their convex hull at the estimate (red) and the
-    ground truth (green), over the input image."""
+    ground truth (green), over the input image; cad_spec: the target's CadSpec."""
     from labkit.core.dataset import read_calib, read_frames
-    from labkit.core.options import CadSpec
 
-    cad = CadSpec().resolve_or_shipped(dataset).load()
+    cad = cad_spec.resolve_or_shipped(dataset).load()
     calib_path = dataset / "calib.yaml"
     cam = read_calib(calib_path if calib_path.is_file() else
                      dataset / "truth" / "calib.yaml").rgb
@@ -183,7 +187,8 @@ def _main(argv: Sequence[str] | None) -> int:
                 rows[key + (f" [{label}]" if label else "")] = summary
             curves[label or name] = (gt.t[ok] - gt.t[0], err)
             if label is None or (by_seed and k == 0):
-                _qualitative(out, dataset, seq, gt, est, ok)
+                _qualitative(out, dataset, seq, gt, est, ok,
+                             CadSpec(args.cad, args.cad_units))
         R.plot_errors(out, curves, f"{dataset.name}/{seq}",
                       lighting_spans(dataset, seq, gt.t - gt.t[0]))
     df, std = R.over_seeds(per_seed) if by_seed else (R.table_frame(rows), None)

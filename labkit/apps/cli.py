@@ -159,7 +159,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     options = IngestOptions(max_gap=args.max_gap, time_offset=args.time_offset,
                             fit_drift=args.fit_drift, export_tum=args.export == "tum",
                             rig_body=args.rig_body, target_body=args.target_body,
-                            take_clock=args.take_clock)
+                            take_clock=args.take_clock, cad=_cad(args))
     print(ingest(args.data, options=options, run=_run(args)).summary())
     return 0
 
@@ -452,6 +452,10 @@ def _add_ingest(sub) -> None:
                     "else CameraRig)")
     ig.add_argument("--target-body", help="Motive rigid body of the mock-up (default: "
                     "lab.yaml's, else Jason1)")
+    ig.add_argument("--cad", help="the mock-up's OBJ, whose markers.json beside it gives "
+                    "T_body_cad (default: lab.yaml's cad, else cad/jason1.obj)")
+    ig.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
+                    help="unit of the OBJ and markers.json coordinates (default: m)")
     ig.set_defaults(func=cmd_ingest)
 
 

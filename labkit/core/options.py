@@ -65,7 +65,10 @@ class CadSpec:
 
     def resolve_or_shipped(self, dataset: str | Path) -> CadSpec:
         """As :meth:`resolve`, falling back to the shipped Jason-1 when the dataset has no
-        model file (a simulated dataset's truth is enough for training)."""
+        model file (a simulated dataset's truth is enough for training); a path given is
+        kept (:meth:`load` refuses it, naming it, if it is not a model)."""
+        if self.path is not None:
+            return self
         spec = self.resolve(dataset)
         return spec if Path(spec.path).is_file() else CadSpec(DEFAULT_CAD, self.units)
 

@@ -65,7 +65,8 @@ class IngestOptions:
     CameraRig and Jason1); take_clock: 'shared' (every take's times on one mocap clock, the
     calibration capture's) or 'start' (each take's times start at its own 0: they are moved
     onto the calibration take's clock by the difference of the takes' starts,
-    :func:`labkit.mocap.motive.take_start_s`)."""
+    :func:`labkit.mocap.motive.take_start_s`); cad: the mock-up's model, whose
+    markers.json gives T_body_cad (default: the dataset's, lab.yaml's)."""
 
     max_gap: float = 0.1
     smooth_s: float = 0.25
@@ -76,6 +77,7 @@ class IngestOptions:
     rig_body: str | None = None
     target_body: str | None = None
     take_clock: str = "shared"
+    cad: CadSpec = CadSpec()
 
 
 @dataclass
@@ -518,7 +520,7 @@ def _solve_body_cad(dataset: Path, takes: dict, bodies: dict, options: IngestOpt
     to its rigid body in every sequence (bodies: sequence -> (rig, mock-up) tracks),
     robustly averaged; and its covariance (6, 6), CAD frame, from the fits' residuals (the
     markers' measurement error shows there)."""
-    spec = CadSpec().resolve(dataset)
+    spec = options.cad.resolve(dataset)
     cad_path = Path(spec.path)
     cad = spec.load() if cad_path.is_file() else None
     if cad is None or len(cad.markers) == 0:

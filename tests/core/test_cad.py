@@ -2,6 +2,7 @@
 
 import json
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -74,3 +75,24 @@ def test_missing_cad_and_bad_keypoints(tmp_path):
     (tmp_path / "keypoints.json").write_text(json.dumps({"points": {"a": [0, 0]}}))
     with pytest.raises(LabError, match="keypoints.json"):
         load_cad(obj)
+
+
+def test_the_dataset_model_comes_from_lab_yaml_with_its_units(tmp_path):
+    """A dataset's model is lab.yaml's cad in its cad_units; without a model file the
+    shipped Jason-1 stands in, but a model named explicitly is never swapped for it."""
+    from labkit.core.dataset import LabConfig
+    from labkit.core.options import CadSpec
+    from tests.sim.test_own_cad import write_model
+
+    write_model(tmp_path / "cad")
+    (tmp_path / "lab.yaml").write_text(LabConfig(cad="cad/sat.obj", cad_units="mm").to_yaml())
+    spec = CadSpec().resolve(tmp_path)
+    assert (Path(spec.path), spec.units) == (tmp_path / "cad" / "sat.obj", "mm")
+    assert spec.load().bounds[1, 0] == pytest.approx(0.6)
+    assert CadSpec().resolve_or_shipped(tmp_path / "elsewhere").load().path.name == "jason1.obj"
+    missing = CadSpec(tmp_path / "nope.obj").resolve_or_shipped(tmp_path)
+    with pytest.raises(LabError, match="nope.obj: no such CAD file"):
+        missing.load()
+    (tmp_path / "lab.yaml").write_text("cad_units: inches\n")
+    with pytest.raises(LabError, match="cad_units must be m, cm or mm"):
+        CadSpec().resolve(tmp_path)
