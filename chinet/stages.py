@@ -39,11 +39,6 @@ class StageSteps:
     :class:`chinet.loader.Batches`)."""
 
     # -- batches ---------------------------------------------------------------------------
-    def _frame_batch(self, items: list[Item]):
-        """Images (B, 1, C, H, W) on the device and labels T_ct (B, 4, 4), made here."""
-        x, T = self.frame_data.batch(items)
-        return x.to(self.device, non_blocking=True), T
-
     def _batches(self, planned: list[list[Item]]):
         """The planned batches in order, made by the DataLoader's workers, on the device."""
         for x, T in self.make_batches(planned):
@@ -267,6 +262,11 @@ class StageSteps:
         total, parts_sum = torch.zeros(()), {}
         starts = list(range(0, max(1, length - win + 1), stride))
         n = len(starts)
+        # A trainable CNN sees the images: the step's windows are planned first, and the
+        # DataLoader's workers decode and augment them ahead, as for the frame stages.
+        made = None if cache is not None else self._batches(
+            [plan([(si, st + w0 + j) for si, st, _ in chunks for j in range(win)], rng,
+                  aug=True) for w0 in starts])
         for k, w0 in enumerate(starts):
             # The windows' graphs are independent (the carried state is detached), so the
             # gradient of the mean is the sum of per-window gradients: back-propagating each
@@ -274,7 +274,8 @@ class StageSteps:
             # (one all-reduce per step, whatever the window count of each process).
             sync = self.world == 1 or k == n - 1
             with contextlib.nullcontext() if sync else self.forward.no_sync():
-                loss, parts, state = self._window(stage, chunks, copies, cache, w0, state, rng)
+                loss, parts, state = self._window(stage, chunks, copies, cache, w0, state,
+                                                  None if made is None else next(made))
                 if torch.isfinite(loss.detach()):
                     (loss / n).backward()
             total = total + loss.detach().cpu()
@@ -282,9 +283,10 @@ class StageSteps:
                 parts_sum[key] = parts_sum.get(key, 0.0) + v
         return total / n, {key: v / n for key, v in parts_sum.items()}
 
-    def _window(self, stage, chunks, copies, cache, w0, state, rng):
+    def _window(self, stage, chunks, copies, cache, w0, state, batch):
         """Loss of one window of ``stage2.window`` frames at offset w0 of every chunk, from
-        ``state``; returns (loss, parts, the state after ``stride`` frames, detached)."""
+        ``state``, on the cached features or (trainable CNN) the window's ``batch`` of
+        images; returns (loss, parts, the state after ``stride`` frames, detached)."""
         c = self.cfg["stage2"]
         win, stride = int(c["window"]), int(c["stride"])
         if cache is not None:
@@ -300,8 +302,7 @@ class StageSteps:
                                    state=state, keep_state_at=stride)
             t, r6 = self._labels(np.stack(T))
         else:
-            frames = [(si, st + w0 + j) for si, st, _ in chunks for j in range(win)]
-            x, T = self._frame_batch(plan(frames, rng, aug=True))
+            x, T = batch
             with self._autocast():
                 out = self.forward(x.view(len(chunks), win, *x.shape[2:]), state=state,
                                    keep_state_at=stride)

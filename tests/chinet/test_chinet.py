@@ -194,14 +194,16 @@ def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
 
 def test_frame_store_and_workers_leave_the_training_bit_exact(trainable, tmp_path):
     """Frames decoded into memory and made in the training process, or mapped from the
-    frame store and made by 2 DataLoader workers: the same weights, bit for bit."""
+    frame store and made by 2 DataLoader workers: the same weights, bit for bit, through
+    every stage (Stage 3 with a trainable CNN, whose windows the workers make too)."""
     import torch
 
     from chinet.data import DataOptions
 
     cfg = load_config("tiny", {"stage1.epochs": 1, "stage2.epochs_cnn": 1,
-                               "stage2.epochs_rnn": 1})
-    stages = stage_list("1,2", "drcnn")
+                               "stage2.epochs_rnn": 1, "stage3.epochs": 1,
+                               "stage3.train_cnn": True})
+    stages = stage_list("1,2,3", "drcnn")
     runs = {}
     for name, data in (("memory", DataOptions(0, None)),
                        ("store", DataOptions(2, tmp_path / "store"))):
