@@ -28,8 +28,9 @@ MARKERS_MM = {"A": [150, 80, 350], "B": [-150, -40, 120], "C": [60, 150, 30],
               "D": [-90, -150, 300], "E": [95, -75, 600]}
 
 
-def write_model(folder, markers=MARKERS_MM):
-    """sat.obj + sat.mtl (one material group per part) and markers.json, all in mm."""
+def write_model(folder, markers=MARKERS_MM, keypoints=None):
+    """sat.obj + sat.mtl (one material group per part), markers.json and, if given,
+    keypoints.json, all in mm."""
     folder.mkdir(parents=True, exist_ok=True)
     lines, offset = ["mtllib sat.mtl"], 1
     for material, boxes in PARTS_MM.items():
@@ -45,6 +46,8 @@ def write_model(folder, markers=MARKERS_MM):
         f"newmtl {m}\nKd {r} {g} {b}\n\n" for m, (r, g, b) in COLOURS.items()))
     if markers is not None:
         (folder / "markers.json").write_text(json.dumps({"markers": markers}))
+    if keypoints is not None:
+        (folder / "keypoints.json").write_text(json.dumps({"points": keypoints}))
     return folder / "sat.obj"
 
 
@@ -59,6 +62,10 @@ def test_the_model_loads_in_metres_with_bounding_box_landmarks(tmp_path):
     assert corners.shape == (8, 3)
     np.testing.assert_allclose(np.sort(np.unique(corners[:, 0])), [-0.6, 0.6])
     np.testing.assert_allclose(np.sort(np.unique(corners[:, 2])), [0.0, 0.6])
+    # With its own keypoints (the wing tips and the boom's end), those stand for it.
+    tips = {"wing_l": [-600, 0, 260], "wing_r": [600, 0, 260], "boom": [80, -60, 600]}
+    own = load_cad(write_model(tmp_path / "kp", keypoints=tips), units="mm")
+    np.testing.assert_allclose(own.landmarks, np.array(list(tips.values())) / 1000)
 
 
 def test_synth_refuses_a_model_without_markers(tmp_path):
