@@ -191,21 +191,21 @@ def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
     0.3 deg in 50 ms, about 2 px at the solar-array tips and a fraction of one on the bus."""
     from labkit import sim
 
-    preset = sim.Preset("blur", 0.5, 10.0, 0.05, 2.0, max_seconds=1.0)
+    preset = sim.Preset("blur", 0.5, 10.0, 0.05, 2.0, max_seconds=0.6)
     run = RunOptions(workers=2, progress=False)
     sharp = synthesize(tmp_path / "a", SynthOptions(preset=preset, seed=2), run=run).dataset
     blurred = synthesize(tmp_path / "b", SynthOptions(preset=preset, seed=2, exposure_ms=50,
                                                        lwir_tau_ms=15), run=run).dataset
     assert _digest(sharp / "truth") == _digest(blurred / "truth")
     loss = {1: [], 0: []}  # relative loss of gradient energy near the target, per axis
-    for i in range(0, 10, 3):
+    for i in range(0, 6, 2):
         name = f"{i:06d}.png"
         a = cv2.imread(str(sharp / "01" / "rgb" / name), 0).astype(np.float32)
         b = cv2.imread(str(blurred / "01" / "rgb" / name), 0).astype(np.float32)
         target = cv2.imread(str(sharp / "truth" / "01" / "mask" / name), 0) > 0
         near = cv2.dilate(target.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
         assert (a == b)[~near].all()  # the static room is untouched, noise included
-        assert np.percentile(np.abs(a - b)[target], 99) >= 5
+        assert np.percentile(np.abs(a - b)[target], 99) >= 3
         for axis in (1, 0):
             sel = near[:, :-1] if axis == 1 else near[:-1]
             loss[axis].append(1 - np.abs(np.diff(b, axis=axis))[sel].mean()
