@@ -131,7 +131,7 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
     def d(name):
         r = rows[name]
         return (f"{name}: dt_r {100 * r['dtr_mean']:.2f} %, dq {r['dq_mean_deg']:.2f} deg, "
-                f"p95 dt {r['dt_p95_m']:.3f} m, {r['spikes']} spikes")
+                f"p95 dt {r['dt_p95_m']:.3f} m, {r['spikes']:.3g} spikes")
 
     details = " " + "; ".join(d(n) for n in STUDIES[study]) + "."
     if study == "stages":
@@ -148,10 +148,10 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
         c, r = rows["S1,S2"], rows["DRCNN S1,S2"]
         if c["spikes"] == 0:
             answer = (f"Not tested: the CNN shows no spikes on this sequence (0 frames above "
-                      f"3x its median position error; DRCNN {r['spikes']})")
+                      f"3x its median position error; DRCNN {r['spikes']:.3g})")
         else:
             answer = (f"{'Yes' if r['spikes'] < c['spikes'] else 'No'}: spikes "
-                      f"{c['spikes']} -> {r['spikes']}")
+                      f"{c['spikes']:.3g} -> {r['spikes']:.3g}")
         return (f"Does the LSTM remove position-error spikes? {answer}. p95 position error "
                 f"{c['dt_p95_m']:.3f} -> {r['dt_p95_m']:.3f} m, mean position error "
                 f"{_pct(c['dt_mean_m'], r['dt_mean_m'])}, mean attitude error "
@@ -170,17 +170,18 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
             + details)
 
 
-# The comparisons each study's verdict rests on, and the number compared.
-FINDINGS = {"stages": [("S2-E", "S1,S2"), ("S1,S2", "S1,S2,S3")],
-            "recurrence": [("S1,S2", "DRCNN S1,S2")],
-            "modality": [("S1,S2", "RGBT S1,S2")]}
+# The comparisons each study's verdict rests on, and the number compared (the recurrence
+# study: the paper's three claims, spikes, position and attitude).
+FINDINGS = {"stages": [("S2-E", "S1,S2", "esa_mean"), ("S1,S2", "S1,S2,S3", "esa_mean")],
+            "recurrence": [("S1,S2", "DRCNN S1,S2", k)
+                           for k in ("spikes", "dtr_mean", "dq_mean_deg")],
+            "modality": [("S1,S2", "RGBT S1,S2", "esa_mean")]}
 
 
 def spread_note(study: str, rows: dict[str, dict], spread: dict[str, dict], seeds: int) -> str:
     """Whether each of the study's gaps exceeds the seeds' spread: only then is it a finding."""
-    key = "spikes" if study == "recurrence" else "esa_mean"
     parts = []
-    for a, b in FINDINGS[study]:
+    for a, b, key in FINDINGS[study]:
         gap = rows[b][key] - rows[a][key]
         noise = max(spread[a][key], spread[b][key])
         found = abs(gap) > noise

@@ -172,3 +172,21 @@ def test_ablation_verdict_counts_a_gap_only_beyond_the_seeds_spread():
     rows["RGBT S1,S2"], spread["RGBT S1,S2"] = c, sc
     note = spread_note("modality", rows, spread, 3)
     assert "a finding" in note and "not a finding" not in note
+
+
+def test_the_recurrence_verdict_weighs_each_of_the_papers_claims_against_the_spread():
+    """Spikes, position and attitude each get their own verdict: here the spike gap lies
+    within the seeds' spread while the position error rises beyond it."""
+    from eval.ablate import _over_seeds, spread_note
+
+    def run(spikes, dtr, dq):
+        return (None, None, {"spikes": spikes, "dtr_mean": dtr, "dq_mean_deg": dq})
+
+    a, sa = _over_seeds([run(6, 0.041, 9.0), run(16, 0.046, 5.0), run(29, 0.051, 3.9)])
+    b, sb = _over_seeds([run(5, 0.055, 4.6), run(7, 0.061, 4.9), run(11, 0.066, 5.1)])
+    note = spread_note("recurrence", {"S1,S2": a, "DRCNN S1,S2": b},
+                       {"S1,S2": sa, "DRCNN S1,S2": sb}, 3)
+    spikes, dtr, dq = note.split("; ")
+    assert "spikes" in spikes and "not a finding" in spikes
+    assert "dtr_mean" in dtr and "not a finding" not in dtr and "a finding" in dtr
+    assert "dq_mean_deg" in dq and "not a finding" in dq
