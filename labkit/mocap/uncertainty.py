@@ -198,8 +198,13 @@ def write_sigma(path: str | Path, table: pd.DataFrame) -> None:
 
 
 def read_sigma(path: str | Path) -> pd.DataFrame:
-    """poses_sigma.csv (SIGMA_COLUMNS: mm and deg, 1 sigma, camera frame)."""
-    return read_table(Path(path), SIGMA_COLUMNS)
+    """poses_sigma.csv (SIGMA_COLUMNS: mm and deg, 1 sigma, camera frame).  A table that
+    ingest wrote before the stereo source existed reads with that source at 0."""
+    table = read_table(Path(path), [c for c in SIGMA_COLUMNS if not c.startswith("stereo_")])
+    for col in SIGMA_COLUMNS:
+        if col not in table.columns:
+            table[col] = 0.0
+    return table
 
 
 def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray, stem: str = "poses"

@@ -152,3 +152,16 @@ def test_a_board_turned_about_one_axis_is_refused_with_how_to_capture_it():
     args, _ = _board_views((25, 0, 0), np.random.default_rng(4))
     with pytest.raises(LabError, match="turning the board about at least two different axes"):
         solve_sync(*args, IngestOptions(time_offset=0.0, smooth_s=0.0))
+
+
+def test_a_sigma_table_from_before_the_stereo_source_still_reads(tmp_path):
+    """poses_sigma.csv as ingest wrote it before the stereo source: the source reads as 0;
+    a table missing any other column is refused, naming the file and the column."""
+    cols = [c for c in unc.SIGMA_COLUMNS if not c.startswith("stereo_")]
+    (tmp_path / "old.csv").write_text(",".join(cols) + "\n" + ",".join(["1"] * len(cols)) + "\n")
+    table = unc.read_sigma(tmp_path / "old.csv")
+    assert table.stereo_att_deg.tolist() == [0.0] and table.sigma_x_mm.tolist() == [1.0]
+    (tmp_path / "bad.csv").write_text(",".join(cols[:-1]) + "\n" + ",".join(["1"] *
+                                                                            (len(cols) - 1)))
+    with pytest.raises(LabError, match=f"bad.csv: missing column.*{cols[-1]}"):
+        unc.read_sigma(tmp_path / "bad.csv")
