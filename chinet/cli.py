@@ -42,8 +42,9 @@ def build_train_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cad", help="the target's OBJ: its keypoints (else its bounding box's "
                     "corners) make Stage 3's reprojection loss (default: lab.yaml's cad, "
                     "else cad/jason1.obj)")
-    ap.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
-                    help="unit of the OBJ coordinates (default: m)")
+    ap.add_argument("--cad-units", default=None, choices=["m", "cm", "mm"],
+                    help="unit of the OBJ coordinates (default: m; for the dataset's model, "
+                    "lab.yaml's cad_units)")
     ap.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap

@@ -48,8 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, help="output folder (default results/NAME)")
     ap.add_argument("--cad", help="the target's OBJ for the frames.png overlays (default: "
                     "lab.yaml's cad, else cad/jason1.obj)")
-    ap.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
-                    help="unit of the OBJ coordinates (default: m)")
+    ap.add_argument("--cad-units", default=None, choices=["m", "cm", "mm"],
+                    help="unit of the OBJ coordinates (default: m; for the dataset's model, "
+                    "lab.yaml's cad_units)")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap
 

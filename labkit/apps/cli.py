@@ -305,8 +305,9 @@ def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = Fals
     if cad:
         p.add_argument("--cad", help="OBJ or shipped model name (default: the dataset's, "
                        "lab.yaml's cad or cad/jason1.obj)")
-        p.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
-                       help="unit of the OBJ coordinates (default: m)")
+        p.add_argument("--cad-units", default=None, choices=["m", "cm", "mm"],
+                       help="unit of the OBJ coordinates (default: m; for the dataset's "
+                       "model, lab.yaml's cad_units)")
     p.add_argument("--workers", type=int, help=f"{workers} (default: all cores)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
@@ -454,8 +455,9 @@ def _add_ingest(sub) -> None:
                     "lab.yaml's, else Jason1)")
     ig.add_argument("--cad", help="the mock-up's OBJ, whose markers.json beside it gives "
                     "T_body_cad (default: lab.yaml's cad, else cad/jason1.obj)")
-    ig.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
-                    help="unit of the OBJ and markers.json coordinates (default: m)")
+    ig.add_argument("--cad-units", default=None, choices=["m", "cm", "mm"],
+                    help="unit of the OBJ and markers.json coordinates (default: m; for the "
+                    "dataset's model, lab.yaml's cad_units)")
     ig.set_defaults(func=cmd_ingest)
 
 

@@ -47,36 +47,38 @@ class RunOptions:
 @dataclass(frozen=True)
 class CadSpec:
     """The target's CAD model: an OBJ path (keypoints.json and markers.json beside it are
-    read too) or a shipped model's name, and the unit of its coordinates (m, cm, mm).
-    path None: the dataset's own model (lab.yaml's ``cad`` in its ``cad_units``, else
-    ``cad/jason1.obj`` in metres)."""
+    read too) or a shipped model's name, and the unit of its coordinates (m, cm, mm; None:
+    metres for a path given, lab.yaml's ``cad_units`` for the dataset's own model).
+    path None: the dataset's own model (lab.yaml's ``cad``, else ``cad/jason1.obj``)."""
 
     path: str | Path | None = None
-    units: str = "m"
+    units: str | None = None
 
     def resolve(self, dataset: str | Path) -> CadSpec:
-        """This spec with the dataset's model filled in where no path was given."""
+        """This spec with the dataset's model (and its units) filled in where no path was
+        given; a unit given explicitly wins over lab.yaml's."""
         if self.path is not None:
-            return self
+            return CadSpec(self.path, self.units or "m")
         from labkit.core.dataset import read_lab
 
         lab = read_lab(dataset)
-        return CadSpec(Path(dataset) / lab.cad, lab.cad_units)
+        return CadSpec(Path(dataset) / lab.cad, self.units or lab.cad_units)
 
     def resolve_or_shipped(self, dataset: str | Path) -> CadSpec:
         """As :meth:`resolve`, falling back to the shipped Jason-1 when the dataset has no
         model file (a simulated dataset's truth is enough for training); a path given is
         kept (:meth:`load` refuses it, naming it, if it is not a model)."""
-        if self.path is not None:
-            return self
         spec = self.resolve(dataset)
-        return spec if Path(spec.path).is_file() else CadSpec(DEFAULT_CAD, self.units)
+        if self.path is not None or Path(spec.path).is_file():
+            return spec
+        return CadSpec(DEFAULT_CAD, self.units or "m")
 
     def load(self):
         """The :class:`labkit.core.cad.CadModel` (path None: the shipped Jason-1)."""
         from labkit.core.cad import load_cad
 
-        return load_cad(self.path if self.path is not None else DEFAULT_CAD, self.units)
+        return load_cad(self.path if self.path is not None else DEFAULT_CAD,
+                        self.units or "m")
 
 
 class StepReport(Mapping):

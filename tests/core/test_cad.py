@@ -89,6 +89,8 @@ def test_the_dataset_model_comes_from_lab_yaml_with_its_units(tmp_path):
     spec = CadSpec().resolve(tmp_path)
     assert (Path(spec.path), spec.units) == (tmp_path / "cad" / "sat.obj", "mm")
     assert spec.load().bounds[1, 0] == pytest.approx(0.6)
+    assert CadSpec(None, "cm").resolve(tmp_path).units == "cm"  # a unit given wins
+    assert CadSpec(tmp_path / "cad" / "sat.obj").resolve(tmp_path).units == "m"
     assert CadSpec().resolve_or_shipped(tmp_path / "elsewhere").load().path.name == "jason1.obj"
     missing = CadSpec(tmp_path / "nope.obj").resolve_or_shipped(tmp_path)
     with pytest.raises(LabError, match="nope.obj: no such CAD file"):
