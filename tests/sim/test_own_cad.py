@@ -79,6 +79,7 @@ def test_synth_refuses_a_model_without_markers(tmp_path):
         SynthOptions(rig_body="Rig", target_body="Rig").check()
 
 
+@pytest.mark.integration  # synthesizes its own capture
 def test_own_cad_and_names_from_synth_to_masks(tmp_path):
     from labkit import sim
     from labkit.imaging.align import align_dataset

@@ -183,6 +183,7 @@ def test_lighting_schedule_is_in_the_images_and_the_truth(mini):
         (0.0, 2.0, "eclipse"), (2.0, 3.0, "sunlight")]
 
 
+@pytest.mark.integration  # synthesizes two captures
 def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
     """A 50 ms exposure and a 15 ms bolometer time constant on the spinning mock-up at 1.1 m
     (01: static rig): the room stays exactly as it was; the target is smeared along its
