@@ -396,6 +396,7 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     # A view's corners share camera 0's error of its board pose: one cluster per view.
     cov_params = clustered_covariance(sol.jac, sol.fun, 2 * sizes)[:6, :6]
     cov = moved(param_to_right_twist(T, cov_params), T)
+    cov = cov if np.isfinite(cov).all() else None  # the views do not determine it
     per_view = {k: float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i, k in enumerate(keys)}
     method = ("motion-compensated least squares (camera-0 board poses interpolated to "

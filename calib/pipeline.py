@@ -443,8 +443,7 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
     else:
         log.warning("too few consecutive visible detections to compensate the board motion "
                     "between the two exposures; using the uncompensated stereo solution")
-    stereo_cov = stereo.cov if stereo.cov is not None and np.isfinite(stereo.cov).all() \
-        else None
+    stereo_cov = stereo.cov
     calib = RigCalibration(mono_rgb.camera, lwir_cam, stereo.R, stereo.t,
                            extras={"rgb_rms_px": mono_rgb.rms, "lwir_rms_px": mono_lwir.rms,
                                    "stereo_rms_px": stereo.rms}, stereo_cov=stereo_cov)

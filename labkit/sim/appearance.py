@@ -100,20 +100,20 @@ def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
-def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float]],
-                  sensor: ThermalSensor, fpn: tuple[np.ndarray, np.ndarray], t: float,
-                  rng: np.random.Generator, supersample: int = 1,
-                  weights: np.ndarray | None = None) -> np.ndarray:
-    """(H, W) uint16 14-bit counts from a (s H, s W) part-id map rendered at ``supersample``
-    s times the sensor resolution, or from (K, s H, s W) maps of K instants whose radiance
-    the sensor integrates with ``weights`` (K,) (a microbolometer's time response).
+def thermal_image(part_maps: np.ndarray, weights: np.ndarray,
+                  part_props: dict[int, tuple[float, float]], sensor: ThermalSensor,
+                  fpn: tuple[np.ndarray, np.ndarray], t: float, rng: np.random.Generator,
+                  supersample: int = 1) -> np.ndarray:
+    """(H, W) uint16 14-bit counts from (K, s H, s W) part-id maps of K instants, rendered
+    at ``supersample`` s times the sensor resolution, whose radiance the sensor integrates
+    with ``weights`` (K,) (a microbolometer's time response; K = 1, weight 1: one instant).
 
     Radiance per sub-pixel = e B(T) + (1 - e) B(room) (low-emissivity parts reflect the
     room), integrated over each pixel; then optics blur, vignetting, temporal noise (NETD),
     row/column fixed-pattern noise and a slow offset drift.  part_props: id -> (T K,
     emissivity); ids not listed see the room.
     """
-    lut_T = np.zeros(int(part_map.max()) + 1)
+    lut_T = np.zeros(int(part_maps.max()) + 1)
     lut_e = np.ones_like(lut_T)
     lut_T[:] = ROOM_K
     for pid, (T, e) in part_props.items():
@@ -123,11 +123,8 @@ def thermal_image(part_map: np.ndarray, part_props: dict[int, tuple[float, float
     dB = B[1] - B[0]
     L_lut = lut_e * planck_band_radiance(lut_T) + (1 - lut_e) * B[0]
     L_lut = L_lut.astype(np.float32)
-    if part_map.ndim == 3:
-        radiance = sum(np.float32(w) * area_downsample(L_lut[m], supersample)
-                       for w, m in zip(weights, part_map, strict=True))
-    else:
-        radiance = area_downsample(L_lut[part_map], supersample)
+    radiance = sum(np.float32(w) * area_downsample(L_lut[m], supersample)
+                   for w, m in zip(weights, part_maps, strict=True))
     counts = sensor.counts_room + sensor.counts_per_k * (radiance - B[0]) / dB
     counts = cv2.GaussianBlur(counts.astype(np.float32), (0, 0), sensor.blur_sigma_px)
     counts = counts * (1 - sensor.vignetting * _radius2(*counts.shape))

@@ -181,8 +181,8 @@ def _render_frame(task: FrameTask) -> str:
     weights = np.array([w for w, _ in samples])
     gain = nuc_fpn_gain(task.t, cfg["realism"])
     fpn = cfg["fpn"] if gain == 1.0 else (cfg["fpn"][0] * gain, cfg["fpn"][1] * gain)
-    lwir = thermal_image(parts if len(parts) > 1 else parts[0], _STATE["props"],
-                         cfg["sensor"], fpn, task.t, rng, ss, weights)
+    lwir = thermal_image(parts, weights, _STATE["props"], cfg["sensor"], fpn, task.t, rng,
+                         ss)
     if cfg["lwir_agc"]:
         lwir = agc_8bit(lwir)
     write_image(out / "lwir" / name, lwir, atomic=False)
