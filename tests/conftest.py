@@ -55,6 +55,31 @@ def masked_copy(mini: Path, dst: Path, seqs: list[str] | None = None) -> Path:
     return ds
 
 
+@pytest.fixture(scope="session")
+def mini_masked(mini, tmp_path_factory):
+    """The mini dataset with the truth products, aligned and masked with the default
+    options, made once per test session.  Tests only read it; a test that writes works on a
+    copy (``shutil.copytree``)."""
+    return masked_copy(mini, tmp_path_factory.mktemp("masked") / "CITY")
+
+
+@pytest.fixture(scope="session")
+def mini_ingested(mini, tmp_path_factory):
+    """The mini dataset calibrated and ingested with the default options (calib.yaml,
+    calib_report.json, SS/poses*.csv), made once per test session.  Tests only read it; a
+    test that writes works on a copy."""
+    import shutil
+
+    from calib.pipeline import calibrate_dataset
+    from labkit.core.options import RunOptions
+    from labkit.mocap.ingest import ingest
+
+    ds = Path(shutil.copytree(mini, tmp_path_factory.mktemp("ingested") / "CITY"))
+    calibrate_dataset(ds, run=RunOptions(progress=False))
+    ingest(ds, run=RunOptions(progress=False))
+    return ds
+
+
 @pytest.fixture
 def mini_copy(mini, tmp_path):
     import shutil
@@ -64,7 +89,8 @@ def mini_copy(mini, tmp_path):
 
 # Fixtures that synthesize the mini capture (or train on it): a test that uses one is in the
 # integration tier, the rest is the fast tier (`pytest -m "not integration"`).
-INTEGRATION_FIXTURES = {"mini", "mini_copy", "trainable", "masked"}
+INTEGRATION_FIXTURES = {"mini", "mini_copy", "mini_masked", "mini_ingested", "trainable",
+                        "masked"}
 
 
 def pytest_collection_modifyitems(items):

@@ -33,17 +33,10 @@ def _digest(folder: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def masked(mini, tmp_path_factory):
-    """The mini capture with truth poses, aligned and masked (dilate 0); each test leaves
-    it aligned and masked as it found it."""
-    ds = Path(shutil.copytree(mini, tmp_path_factory.mktemp("faults") / "CITY"))
-    shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
-    for s in SEQS:
-        for f in ("poses.csv", "poses_lwir.csv"):
-            shutil.copy(ds / "truth" / s / f, ds / s / f)
-    align_dataset(ds, run=RunOptions(progress=False))
-    mask_dataset(ds, run=RunOptions(progress=False))
-    return ds
+def masked(mini_masked, tmp_path_factory):
+    """A copy of the mini capture with truth poses, aligned and masked (dilate 0); each
+    test leaves it aligned and masked as it found it."""
+    return Path(shutil.copytree(mini_masked, tmp_path_factory.mktemp("faults") / "CITY"))
 
 
 def test_ctrl_c_anywhere_in_mask_leaves_old_or_new_and_says_which(masked, tmp_path):

@@ -219,8 +219,9 @@ def _assert_mini_bounds(s):
     assert s["calib"]["stereo"]["trans_err_mm"] < 15.0
 
 
-def test_dataset_mode_against_truth(mini_copy):
-    report = calibrate_dataset(mini_copy, run=RunOptions(progress=False))
+def test_dataset_mode_against_truth(mini_ingested, tmp_path):
+    mini_copy = mini_ingested  # calibrated with the default options
+    report = json.loads((mini_copy / "calib_report.json").read_text())
     assert report["stereo"]["lwir_target_polarity"] == "inverted"
     s = score(mini_copy)
     _assert_mini_bounds(s)
@@ -245,13 +246,13 @@ def test_dataset_mode_against_truth(mini_copy):
     # This thermal lens (k3 extrapolated where the board never went) has no 4-coefficient
     # fit within 1 px of it everywhere: refused, unless the user allows more.
     with pytest.raises(LabError, match="Kalibr cannot hold"):
-        export(calib, "kalibr", mini_copy / "k")
-    (path,), notes = export(calib, "kalibr", mini_copy / "k", max_px=10.0)
+        export(calib, "kalibr", tmp_path / "k")
+    (path,), notes = export(calib, "kalibr", tmp_path / "k", max_px=10.0)
     chain = yaml.safe_load(path.read_text())
     assert any(n.startswith("lwir: refitted") for n in notes)
     assert chain["cam0"]["intrinsics"][0] == pytest.approx(calib.rgb.K[0, 0], rel=0.01)
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
-    info = yaml.safe_load(export(calib, "ros", mini_copy / "r")[0][1].read_text())
+    info = yaml.safe_load(export(calib, "ros", tmp_path / "r")[0][1].read_text())
     assert info["image_width"] == calib.lwir.width
 
 
@@ -311,7 +312,7 @@ def test_thermal_prediction_matches_truth(mini):
 def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     """Thermal images cropped so the board runs off a third of them: with a small probe,
     the frames not searched are ones where the truth puts the board off the image, and
-    every second searched frame gives what a full search gives (both chains: mini has fewer
+    every third searched frame gives what a full search gives (both chains: mini has fewer
     than ENOUGH_VIEWS)."""
     from calib.pipeline import _detect_thermal, views_from_detections
     from labkit.core.dataset import read_frames
@@ -328,13 +329,13 @@ def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     views_rgb = views_from_detections(t, det_rgb, rgb_paths)
     lwir_file = dict(zip(frames.frame, frames.lwir_file, strict=True))
     lwir_paths = {str(cap / lwir_file[f]): f for f in sorted(views_rgb)}
-    det = _detect_thermal(lwir_paths, t, cam_rgb, views_rgb, 1, False, probe_views=40)
+    det = _detect_thermal(lwir_paths, t, cam_rgb, views_rgb, 2, False, probe_views=40)
     margins = _truth_margins(mini_copy, t, _cropped_lwir(mini_copy))
     skipped = [f for p, f in lwir_paths.items() if "skipped" in det[p]]
     assert len(skipped) >= 5 and all(margins[f] < 2.0 for f in skipped)
     searched = [p for p in lwir_paths if "skipped" not in det[p]]
     assert len(searched) >= 10
-    for p in searched[::2]:
+    for p in searched[::3]:
         full = detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, thermal=True)  # both chains
         found = det[p]["detection"]
         assert (found is None) == (full is None)

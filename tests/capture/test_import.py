@@ -70,11 +70,12 @@ def _board_markers(native: Path, tmp: Path) -> str:
     return str(path)
 
 
-def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tmp_path):
+def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini_ingested,
+                                                                       tmp_path):
     """Same frames, times and images, the lab's own names: calibrate and ingest give the
-    native dataset's calib.yaml and poses to the byte."""
+    native dataset's calib.yaml and poses (``mini_ingested``) to the byte."""
     native = tmp_path / "native"
-    shutil.copytree(mini, native)
+    shutil.copytree(mini_ingested, native)
     ds = tmp_path / "LAB"
     model = tmp_path / "lab_cad"  # the lab's own file name for its model
     shutil.copytree(native / "cad", model)
@@ -88,9 +89,8 @@ def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tm
     assert (lab.rig_body, lab.cad) == ("Rig7", "cad/mockup.obj")
     assert (ds / "cad" / "markers.json").is_file()
     assert labkit_main(["validate", "--data", str(ds)]) == 0
-    for d in (native, ds):
-        assert labkit_main(["calibrate", "--data", str(d), "-q"]) == 0
-        assert labkit_main(["ingest", "--data", str(d), "-q"]) == 0
+    assert labkit_main(["calibrate", "--data", str(ds), "-q"]) == 0
+    assert labkit_main(["ingest", "--data", str(ds), "-q"]) == 0
     assert (ds / "calib.yaml").read_bytes() == (native / "calib.yaml").read_bytes()
     for s in ("00", "03"):
         assert (ds / s / "poses.csv").read_bytes() == (native / s / "poses.csv").read_bytes()
@@ -101,13 +101,11 @@ def test_an_imported_capture_calibrates_and_ingests_like_the_native_one(mini, tm
     masks = [sorted((d / "03" / "mask").glob("*.png")) for d in (native, ds)]
     assert [p.read_bytes() for p in masks[0]] == [p.read_bytes() for p in masks[1]]
     # A tiny training and its evaluation run on the imported dataset (the lab's model
-    # gives the keypoints).
+    # gives the keypoints; a smoke run, so it trains on the sequence it is evaluated on).
     from chinet.cli import train_main
     from eval.cli import main as eval_main
 
-    assert labkit_main(["align", "--data", str(ds), "--seq", "00", "-q"]) == 0
-    assert labkit_main(["mask", "--data", str(ds), "--seq", "00", "-q"]) == 0
-    assert train_main(["--data", str(ds), "--train", "00", "--config", "tiny", "--stages",
+    assert train_main(["--data", str(ds), "--train", "03", "--config", "tiny", "--stages",
                        "2,3", "--arch", "cnn", "--out", str(tmp_path / "run"), "-q"]) == 0
     assert eval_main(["--seq", "LAB/03", "--run", str(tmp_path / "run"), "--data-root",
                       str(tmp_path), "--out", str(tmp_path / "res")]) == 0

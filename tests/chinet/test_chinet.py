@@ -166,11 +166,9 @@ def test_viewsphere_balanced_plan():
 
 
 @pytest.fixture(scope="module")
-def trainable(tmp_path_factory, mini):
+def trainable(tmp_path_factory, mini_masked):
     """A copy of the mini dataset with truth poses and the masking done on them."""
-    from tests.conftest import masked_copy
-
-    return masked_copy(mini, tmp_path_factory.mktemp("chinet") / "CITY")
+    return shutil.copytree(mini_masked, tmp_path_factory.mktemp("chinet") / "CITY")
 
 
 def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):

@@ -25,32 +25,32 @@ from tests.conftest import run_cli, with_truth_products
 QUIET = RunOptions(progress=False)
 
 
-def test_align_and_mask_with_truth_poses(mini_copy):
-    with_truth_products(mini_copy)
-    rep = align_dataset(mini_copy, run=QUIET)
-    assert all(r["mode"] == "depth" for r in rep.values())
-    report = mask_dataset(mini_copy, run=QUIET)
-    s = score(mini_copy)
+def test_align_and_mask_with_truth_poses(mini_masked):
+    ds = mini_masked
+    for seq in ("00", "01", "02", "03"):
+        assert json.loads((ds / seq / "align_report.json").read_text())["mode"] == "depth"
+    report = json.loads((ds / "mask_report.json").read_text())
+    s = score(ds)
     for seq in ("00", "01", "02", "03"):
         assert s["align"][seq]["err_px_median"] <= 0.5
         assert s["align"][seq]["err_px_p95"] <= 1.5
         # The CAD is not the mock-up ('typical' realism: 0.2 % in scale, parts 1 mm off).
         assert s["masks"][seq]["iou_mean"] >= 0.98
-    img = cv2.imread(str(mini_copy / "03" / "masked" / "lwir" / "000000.png"),
+    img = cv2.imread(str(ds / "03" / "masked" / "lwir" / "000000.png"),
                      cv2.IMREAD_UNCHANGED)
-    mask = cv2.imread(str(mini_copy / "03" / "mask" / "000000.png"), 0) > 0
+    mask = cv2.imread(str(ds / "03" / "mask" / "000000.png"), 0) > 0
     # The background is the coldest the thermal camera saw: at most 0.1 % of the aligned
     # pixels it covered (non-zero) are colder, and the target is warmer.
-    level = json.loads((mini_copy / "03" / "masked" / "background.json").read_text())["lwir"]
+    level = json.loads((ds / "03" / "masked" / "background.json").read_text())["lwir"]
     assert level == report["00"]["cold_space_level"] == report["03"]["cold_space_level"]
     aligned = [cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-               for f in sorted((mini_copy / "03" / "lwir_aligned").glob("*.png"))[::7]]
+               for f in sorted((ds / "03" / "lwir_aligned").glob("*.png"))[::7]]
     covered = np.concatenate([a[a > 0] for a in aligned])
     assert level > 1000 and np.mean(covered < level) <= 0.001
     assert img.dtype == np.uint16 and (img[~mask] == level).all() and img[mask].min() > level
-    assert (mini_copy / "reports" / "mask" / "03.png").is_file()
-    assert (mini_copy / "reports" / "align" / "03.png").is_file()
-    assert (mini_copy / "03" / "mask" / "skipped.csv").read_text().startswith("frame,reason")
+    assert (ds / "reports" / "mask" / "03.png").is_file()
+    assert (ds / "reports" / "align" / "03.png").is_file()
+    assert (ds / "03" / "mask" / "skipped.csv").read_text().startswith("frame,reason")
 
 
 def test_depth_mode_beats_plane_at_close_range(mini):
@@ -121,29 +121,28 @@ def _offset_poses(ds, x, seqs):
         write_poses(ds / s / "poses_lwir.csv", pl)
 
 
-def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_copy):
+def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_masked, tmp_path):
     seqs = ["00", "01"]  # 3.8 m and 1.1 m
-    with_truth_products(mini_copy)
-    align_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
+    ds = shutil.copytree(mini_masked, tmp_path / "CITY")  # aligned on truth poses
     # Every second frame refined (the CLI run below refines them all): half the renders.
     half = MaskOptions(refine=True, refine_config=RefineConfig(samples=20))
-    rep = mask_dataset(mini_copy, options=half, run=RunOptions(seqs=seqs, progress=False))
-    s = score(mini_copy)
+    rep = mask_dataset(ds, options=half, run=RunOptions(seqs=seqs, progress=False))
+    s = score(ds)
     for seq in seqs:  # true poses: the images show no error, so nothing moves
         assert rep[seq]["refine"]["refined_frames"] == min(20, rep[seq]["masked"])
         assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
         assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
-    _offset_poses(mini_copy, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
-    mask_dataset(mini_copy, run=RunOptions(seqs=seqs, progress=False))
-    before = score(mini_copy)
-    r = run_cli(["labkit.apps.cli", "mask", "--data", str(mini_copy), "--seq", "01", "--refine",
+    _offset_poses(ds, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
+    mask_dataset(ds, run=RunOptions(seqs=seqs, progress=False))
+    before = score(ds)
+    r = run_cli(["labkit.apps.cli", "mask", "--data", str(ds), "--seq", "01", "--refine",
                  "-q"])
     assert r.returncode == 0, r.stderr
     assert "01: refine accepted" in r.stdout
-    assert (mini_copy / "01" / "poses_refined_lwir.csv").is_file()
-    assert (mini_copy / "01" / "mask" / "refine.csv").read_text().startswith("frame,accepted")
-    mask_dataset(mini_copy, options=half, run=RunOptions(seqs=["00"], progress=False))
-    after = score(mini_copy)
+    assert (ds / "01" / "poses_refined_lwir.csv").is_file()
+    assert (ds / "01" / "mask" / "refine.csv").read_text().startswith("frame,accepted")
+    mask_dataset(ds, options=half, run=RunOptions(seqs=["00"], progress=False))
+    after = score(ds)
     for seq in seqs:
         b, a = before["poses"][seq], after["poses_refined"][seq]
         assert b["trans_err_mm_mean"] > 11.0
