@@ -167,10 +167,14 @@ def _match_frame(task: dict) -> list:
     """Per camera (points (N, 3) m CAD frame, normals (N, 2), edges (N, 2) px)."""
     cfg = _W["cfg"]
     out = []
+    s = task["scale"]
     for c, (camera, path) in enumerate(zip(cfg["cameras"], task["images"], strict=True)):
+        # Rendered at the current scale too: the later rounds' edge searches are shorter
+        # than the outline moves when a mock-up is a percent off its CAD's size.
         T = task["T_cam_cad"][c] @ task["E"]
-        depth = _W["renderers"][c].render({"target": T}).depth
+        depth = _W["renderers"][c].render({"target": T @ np.diag([s, s, s, 1.0])}).depth
         pts, uv, n = contour_samples(depth, camera, T, 4 * cfg["max_points"])
+        pts = pts / s  # CAD frame: the residuals scale them again
         keep = silhouette_samples(depth, uv, n, cfg["min_width_px"])
         pts, uv, n = pts[keep], uv[keep], n[keep]
         if len(uv) > cfg["max_points"]:
@@ -316,7 +320,7 @@ def _register(frames: list, cameras, cad, cfg: RegisterOptions, run: RunOptions,
             "min_width_px": cfg.min_width_px}
     before, dropped = None, 0
     for k, search in enumerate(cfg.search_px):
-        _match(frames, x, search, work, run, f"register (round {k + 1})")
+        _match(frames, x, search, work, run, f"register (round {k + 1})", cfg.fit_scale)
         if before is None:
             before = _median_distance(_residuals(x, frames, cameras, n_cam, cfg.fit_scale))
         sol = _solve(frames, cameras, x, cfg)
@@ -366,10 +370,10 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
 
 
 def _match(frames: list, x: np.ndarray, search: float, work: dict, run: RunOptions,
-           desc: str) -> None:
-    E = correction(x)
-    tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "search": search}
-             for f in frames]
+           desc: str, fit_scale: bool) -> None:
+    E, scale = correction(x), 1.0 + (x[6] if fit_scale else 0.0)
+    tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
+              "search": search} for f in frames]
     for f, ev in zip(frames, run_frames(_init, _match_frame, tasks, work, run.workers, desc,
                                         progress=run.progress, close=_close), strict=True):
         f["evidence"] = ev

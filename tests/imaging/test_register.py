@@ -29,6 +29,11 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert h1["body_cad_rot_err_deg"] < 0.8 * h0["body_cad_rot_err_deg"]
     assert h1["body_cad_trans_err_mm"] < 2.0
     assert h1["body_cad_rot_err_deg"] < 3 * np.sqrt(3) * rep["sigma_deg"]
+    # The mock-up is 0.18 % smaller than its CAD ('typical' realism): the fitted scale finds
+    # it, within its stated sigma (rendered at the scale of the last round, not at 1).
+    true_scale = json.loads((mini_copy / "truth" / "lab.json").read_text())["mockup_scale"]
+    assert abs(true_scale - 1) > 0.001
+    assert abs(rep["scale"] - true_scale) < min(0.001, 2 * rep["scale_std"])
     for seq in ("00", "03"):
         assert registered["poses"][seq]["rot_err_deg_median"] < \
             markers["poses"][seq]["rot_err_deg_median"]
