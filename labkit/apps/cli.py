@@ -72,6 +72,15 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _range_scale_arg(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise LabError(f"--range-scale {text!r}: give a number (0.1 to 1) or auto") from None
+
+
 def _run(args: argparse.Namespace) -> RunOptions:
     """The RunOptions of the flags every dataset command shares."""
     seq = getattr(args, "seq", None)
@@ -102,7 +111,8 @@ def cmd_synth(args: argparse.Namespace) -> int:
                            lwir_agc=args.lwir_agc, overwrite=args.overwrite,
                            cad=args.cad, cad_units=args.cad_units, rig_body=args.rig_body,
                            target_body=args.target_body, board_body=args.board_body,
-                           exposure_ms=args.exposure_ms, lwir_tau_ms=args.lwir_tau_ms)
+                           exposure_ms=args.exposure_ms, lwir_tau_ms=args.lwir_tau_ms,
+                           range_scale=_range_scale_arg(args.range_scale))
     print(synthesize(args.out, options, run=_run(args)).summary())
     return 0
 
@@ -383,6 +393,10 @@ def _add_synth(sub) -> None:
                    "the turntable on its lowest point, +z up (default: the shipped Jason-1)")
     s.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
                    help="unit of the OBJ coordinates (default: m)")
+    s.add_argument("--range-scale", default="1", metavar="K|auto",
+                   help="City's sequence ranges (1.1-3.8 m) times K, 0.1 to 1 (default 1); "
+                   "auto: the model's size over Jason-1's, so a small mock-up fills the "
+                   "images as Jason-1 does")
     s.add_argument("--rig-body", default="CameraRig",
                    help="Motive rigid body of the camera rig (default CameraRig)")
     s.add_argument("--target-body", default="Jason1",

@@ -18,7 +18,9 @@ from labkit.sim.presets import SPIN_RATE
 from labkit.sim.room import BoardSpec
 
 TARGET_BASE = np.array([0.0, 1.0, 0.0])      # CAD origin (bus base) on the turntable, M frame
-TARGET_AIM = np.array([0.0, 1.3, 0.0])       # where the rig points, M frame
+TARGET_AIM = np.array([0.0, 1.3, 0.0])       # where the rig points at Jason-1, M frame
+AIM_HEIGHT = 0.3 / 0.65  # ... its bus centre, as a fraction of the model's height
+RIG_RISE = 0.05  # m at range scale 1: the rig's eye above the line it looks along
 R_M_CAD0 = geo.axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0]))  # cad z -> M y
 
 
@@ -27,6 +29,13 @@ def turntable_base(cad_bounds: np.ndarray) -> np.ndarray:
     stands on the turntable (at TARGET_BASE) on its lowest point, CAD +z up; Jason-1's
     origin is its bus base, so it sits at TARGET_BASE.  cad_bounds (2, 3), CAD frame, m."""
     return TARGET_BASE + np.array([0.0, -float(cad_bounds[0, 2]), 0.0])
+
+
+def target_aim(cad_bounds: np.ndarray) -> np.ndarray:
+    """(3,) M frame, m: where the rig points, AIM_HEIGHT of the model's height above the
+    turntable top (Jason-1: TARGET_AIM).  cad_bounds (2, 3), CAD frame, m."""
+    height = float(cad_bounds[1, 2] - cad_bounds[0, 2])
+    return TARGET_BASE + np.array([0.0, AIM_HEIGHT * height, 0.0])
 
 
 def T_M_cad(t: np.ndarray, spin0: float, base: np.ndarray) -> np.ndarray:
@@ -38,16 +47,18 @@ def T_M_cad(t: np.ndarray, spin0: float, base: np.ndarray) -> np.ndarray:
 
 
 def T_M_cam_approach(t: np.ndarray, d0: float, d1: float, duration: float,
-                     azimuth: float) -> np.ndarray:
+                     azimuth: float, aim: np.ndarray = TARGET_AIM, rise: float = RIG_RISE
+                     ) -> np.ndarray:
     """(N, 4, 4) visible-camera pose: on a horizontal straight line towards the target, from
-    range d0 to d1 over ``duration`` (constant range when d0 == d1), looking at the bus."""
+    range d0 to d1 (m) over ``duration`` (constant range when d0 == d1), ``rise`` m above
+    ``aim`` (M frame, :func:`target_aim`) and looking at it."""
     u = np.clip(np.asarray(t, np.float64) / max(duration, 1e-9), 0.0, 1.0)
     d = d0 + (d1 - d0) * u
     direction = np.array([np.sin(azimuth), 0.0, np.cos(azimuth)])
     out = np.empty((len(u), 4, 4))
     for i, di in enumerate(d):
-        eye = TARGET_AIM + di * direction + np.array([0.0, 0.05, 0.0])
-        out[i] = geo.invert_transform(geo.look_at(eye, TARGET_AIM, up=(0.0, 1.0, 0.0)))
+        eye = aim + di * direction + np.array([0.0, rise, 0.0])
+        out[i] = geo.invert_transform(geo.look_at(eye, aim, up=(0.0, 1.0, 0.0)))
     return out
 
 

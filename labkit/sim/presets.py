@@ -42,12 +42,14 @@ PRESETS = {
 }
 
 
-def sequence_plan(preset: Preset) -> dict[str, tuple[str, float, float, float, float]]:
-    """Per sequence (guidance, d0, d1, revolutions, duration) under the preset.  A shortened
-    sequence keeps its distances and spin rate (so its revolutions shrink with it)."""
+def sequence_plan(preset: Preset, range_scale: float = 1.0
+                  ) -> dict[str, tuple[str, float, float, float, float]]:
+    """Per sequence (guidance, d0, d1, revolutions, duration) under the preset, its
+    distances (m) times ``range_scale``.  A shortened sequence keeps its distances and spin
+    rate (so its revolutions shrink with it)."""
     plan = {}
     for name, (g, d0, d1, rev, length) in CITY_SEQUENCES.items():
         dur = min(length * preset.duration_scale, preset.max_seconds)
-        plan[name] = (g, d0, d1, rev * dur / length, dur)
+        plan[name] = (g, d0 * range_scale, d1 * range_scale, rev * dur / length, dur)
     return plan
 

@@ -42,7 +42,9 @@ def transform_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, floa
 
 def align_errors(dataset: Path, seq: str, truth) -> dict:
     """Thermal sampling positions chosen by ``labkit align`` at sampled target pixels against
-    the true correspondences (truth depth and poses), in thermal pixels."""
+    the true correspondences (truth depth and poses), in thermal pixels; pixels whose true
+    correspondence falls outside the thermal image (close up, the visible camera sees more
+    of the target) have none and are left out."""
     samples_path = dataset / seq / "lwir_aligned" / "samples.npy"
     if not samples_path.is_file():
         return {"err_px_median": None, "err_px_p95": None}
@@ -60,8 +62,11 @@ def align_errors(dataset: Path, seq: str, truth) -> dict:
         ok = z > 0
         i = index[f]
         T = p_lwir_true.T_ct[i] @ geo.invert_transform(p_rgb_true.T_ct[i])
-        uv_true = truth.lwir.project(geo.transform_points(T, rays[v[ok], u[ok]] * z[ok, None]))
-        errs.append(np.linalg.norm(sm[ok, 3:5] - uv_true, axis=1))
+        p_lwir = geo.transform_points(T, rays[v[ok], u[ok]] * z[ok, None])
+        uv_true = truth.lwir.project(p_lwir)
+        seen = (p_lwir[:, 2] > 0) & (uv_true >= 0).all(1) & \
+            (uv_true < [truth.lwir.width, truth.lwir.height]).all(1)
+        errs.append(np.linalg.norm(sm[ok, 3:5][seen] - uv_true[seen], axis=1))
     e = np.concatenate(errs) if errs else np.zeros(0)
     if e.size == 0:
         return {"err_px_median": None, "err_px_p95": None}

@@ -43,7 +43,7 @@ from labkit.sim.appearance import (
     thermal_properties,
     visible_image,
 )
-from labkit.sim.motion import T_M_cad, T_M_cam_approach, board_motion
+from labkit.sim.motion import RIG_RISE, T_M_cad, T_M_cam_approach, board_motion, target_aim
 from labkit.sim.presets import PRESETS, Preset, sequence_plan
 from labkit.sim.realism import (
     PhysicalLab,
@@ -75,6 +75,9 @@ DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
 # their truth masks and depth are point-sampled at pixel centres anyway, by a
 # sensor-resolution renderer, the renderer `labkit mask` uses.
 CALIB_SUPERSAMPLE = 2
+# The smallest range scale: City's closest sequence (1.1 m) at 0.11 m, a few times the
+# visible-thermal baseline and the renderer's near plane.
+MIN_RANGE_SCALE = 0.1
 
 
 @dataclass
@@ -275,7 +278,10 @@ class SynthOptions:
     exposure_ms: the visible exposure time, over which the image integrates the moving
     scene (0: instantaneous, no motion blur).  lwir_tau_ms: the microbolometer's thermal
     time constant, whose exponential response over the past blurs and delays the thermal
-    image (0: none).  The truth poses stay at the time stamps.
+    image (0: none).  The truth poses stay at the time stamps.  range_scale: City's
+    sequence ranges (1.1-3.8 m) times this, and the rig aims at the model's middle
+    (:func:`labkit.sim.motion.target_aim`); 'auto': the model's size over Jason-1's, for a
+    mock-up much smaller than Jason-1's 2 m (:func:`range_scale`).
     """
 
     preset: str | Preset = "city"
@@ -296,6 +302,7 @@ class SynthOptions:
     board_body: str = "CalibBoard"
     exposure_ms: float = 0.0
     lwir_tau_ms: float = 0.0
+    range_scale: float | str = 1.0
 
     def lab_config(self) -> LabConfig:
         """The lab.yaml the capture is written with."""
@@ -362,6 +369,7 @@ class SynthPlan:
     board: BoardSpec
     lab: PhysicalLab
     captures: list[CapturePlan]
+    range_scale: float
 
 
 class SynthReport(StepReport):
@@ -434,18 +442,21 @@ def plan_synthesis(options: SynthOptions) -> SynthPlan:
                                                      up=(0.0, 1.0, 0.0)))
     rig_markers_M = geo.transform_points(T_M_cam_calib, rig.rig_markers_cam)
     rig.T_rig_cam = geo.invert_transform(body_frame(rig_markers_M)) @ T_M_cam_calib
-    lab = draw_physical_lab(realism_level(options.lab_realism), _mockup_cad(options),
-                            board.markers(), options.seed)
+    cad = _mockup_cad(options)
+    lab = draw_physical_lab(realism_level(options.lab_realism), cad, board.markers(),
+                            options.seed)
     spin_create = rng.uniform(0, 2 * np.pi)
     T_M_cad_create = T_M_cad(np.array([0.0]), spin_create, lab.cad_base)[0]
     # Motive creates the rigid body from the markers where they really are.
     rig.T_body_cad = geo.invert_transform(body_frame(
         geo.transform_points(T_M_cad_create, lab.cad_markers))) @ T_M_cad_create
-    sequences = sequence_plan(P)
+    k = range_scale(options.range_scale, cad)
+    sequences = sequence_plan(P, k)
+    view = (target_aim(cad.bounds), RIG_RISE * k)
     captures = [_plan_capture(options, P, rig, board, lab, T_M_cam_calib, cap_i, cap,
-                              sequences.get(cap))
+                              sequences.get(cap), view)
                 for cap_i, cap in enumerate(["calib", *sequences])]
-    return SynthPlan(options, P, rig, board, lab, captures)
+    return SynthPlan(options, P, rig, board, lab, captures, k)
 
 
 def _mockup_cad(options: SynthOptions) -> CadModel:
@@ -458,10 +469,26 @@ def _mockup_cad(options: SynthOptions) -> CadModel:
     return cad
 
 
+def range_scale(value: float | str, cad: CadModel) -> float:
+    """The factor on City's sequence ranges: ``value``, or for 'auto' the model's size
+    (bounding-box diagonal) over Jason-1's, so that it fills the images as Jason-1 does."""
+    if value == "auto":
+        jason = load_cad(DEFAULT_CAD).bounds
+        value = float(np.linalg.norm(np.ptp(cad.bounds, 0)) / np.linalg.norm(np.ptp(jason, 0)))
+        what = f"--range-scale auto ({value:.3g}, the model's size over Jason-1's)"
+    else:
+        value, what = float(value), f"--range-scale {value}"
+    if not MIN_RANGE_SCALE <= value <= 1.0:
+        raise LabError(f"{what}: the simulated room fits range scales {MIN_RANGE_SCALE:g} to 1 "
+                       "(City's 1.1-3.8 m, with the walls 4 m from the turntable)")
+    return value
+
+
 def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
-                    T_M_cam_calib: np.ndarray):
+                    T_M_cam_calib: np.ndarray, view: tuple[np.ndarray, float]):
     """(visible camera pose at times t, board pose at times t or None), both (N, 4, 4) in
-    the M frame, of one capture; draws the capture's motion parameters from ``crng``."""
+    the M frame, of one capture; draws the capture's motion parameters from ``crng``.
+    view: the point the rig looks at (M frame, m) and its rise above it (m)."""
     if cap == "calib":
         board_seed = crng.integers(1 << 31)
 
@@ -476,13 +503,13 @@ def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
     az = crng.uniform(-0.4, 0.4)
 
     def cam_approach(t):
-        return T_M_cam_approach(np.asarray(t) - 1.0, d0, d1, dur, az)
+        return T_M_cam_approach(np.asarray(t) - 1.0, d0, d1, dur, az, *view)
     return cam_approach, None
 
 
 def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                   lab: PhysicalLab, T_M_cam_calib: np.ndarray, cap_i: int, cap: str,
-                  sequence) -> CapturePlan:
+                  sequence, view: tuple[np.ndarray, float]) -> CapturePlan:
     """One capture's exposures, true poses, frames to render and motion capture."""
     crng = np.random.default_rng([options.seed, 1000 + cap_i])
     is_calib = cap == "calib"
@@ -490,7 +517,7 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
     n = max(int(round(duration * P.rate_hz)), 2)
     t_rgb, t_lwir = exposure_times(n, P.rate_hz, rig, crng, t0=1.0)
     spin0 = crng.uniform(0, 2 * np.pi)
-    cam_at, board_at = _capture_motion(cap, sequence, crng, rig, board, T_M_cam_calib)
+    cam_at, board_at = _capture_motion(cap, sequence, crng, rig, board, T_M_cam_calib, view)
     obj = "board" if is_calib else "target"
 
     def seen_at(t, T_cam_rgb):
@@ -612,7 +639,7 @@ def _write_tables(root: Path, plan: SynthPlan) -> None:
     write_json(root / "truth" / "lab.json",
                {**plan.lab.truth(plan.lab.mockup.marker_names),
                 "T_bb_board": calib_plan.T_bb_board.tolist(),
-                "T_body_cad": rig.T_body_cad.tolist()})
+                "T_body_cad": rig.T_body_cad.tolist(), "range_scale": plan.range_scale})
     write_calib(root / "truth" / "calib.yaml",
                 RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
                                time_offset=rig.time_offset, time_drift=rig.time_drift,

@@ -3,6 +3,7 @@ does not know, no keypoints.json), other rigid-body names, through ingest, align
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -28,16 +29,17 @@ MARKERS_MM = {"A": [150, 80, 350], "B": [-150, -40, 120], "C": [60, 150, 30],
               "D": [-90, -150, 300], "E": [95, -75, 600]}
 
 
-def write_model(folder, markers=MARKERS_MM, keypoints=None):
+def write_model(folder, markers=MARKERS_MM, keypoints=None, scale=1.0):
     """sat.obj + sat.mtl (one material group per part), markers.json and, if given,
-    keypoints.json, all in mm."""
+    keypoints.json, all in mm; the model and its markers ``scale`` times PARTS_MM's."""
     folder.mkdir(parents=True, exist_ok=True)
     lines, offset = ["mtllib sat.mtl"], 1
     for material, boxes in PARTS_MM.items():
         lines.append(f"usemtl {material}")
         for extents, centre in boxes:
-            box = trimesh.creation.box(extents, trimesh.transformations.translation_matrix(
-                centre))
+            box = trimesh.creation.box(np.multiply(extents, scale),
+                                       trimesh.transformations.translation_matrix(
+                                           np.multiply(centre, scale)))
             lines += [f"v {x:.3f} {y:.3f} {z:.3f}" for x, y, z in box.vertices]
             lines += [f"f {a + offset} {b + offset} {c + offset}" for a, b, c in box.faces]
             offset += len(box.vertices)
@@ -45,7 +47,8 @@ def write_model(folder, markers=MARKERS_MM, keypoints=None):
     (folder / "sat.mtl").write_text("".join(
         f"newmtl {m}\nKd {r} {g} {b}\n\n" for m, (r, g, b) in COLOURS.items()))
     if markers is not None:
-        (folder / "markers.json").write_text(json.dumps({"markers": markers}))
+        (folder / "markers.json").write_text(json.dumps(
+            {"markers": {k: list(np.multiply(p, scale)) for k, p in markers.items()}}))
     if keypoints is not None:
         (folder / "keypoints.json").write_text(json.dumps({"points": keypoints}))
     return folder / "sat.obj"
@@ -130,3 +133,73 @@ def test_own_cad_and_names_from_synth_to_masks(tmp_path):
     # Rendered from the nominal mm model at the ingested poses, against the physical
     # mock-up's truth masks (0.2 % scale, parts 1 mm off).
     assert masks["iou_mean"] > 0.95
+
+
+def test_range_scale_outside_the_room_is_refused(tmp_path, jason1):
+    from labkit.sim.synth import range_scale
+
+    assert range_scale(1.0, jason1) == 1.0 and range_scale("auto", jason1) == 1.0
+    for bad in (2.0, 0.05):
+        with pytest.raises(LabError, match="range scales 0.1 to 1"):
+            range_scale(bad, jason1)
+    big = load_cad(write_model(tmp_path / "big", scale=3.0), units="mm")  # 4.1 m diagonal
+    with pytest.raises(LabError, match=r"auto \(1\.89"):
+        range_scale("auto", big)
+    r = run_cli(["labkit", "synth", "--out", str(tmp_path / "d"), "--range-scale", "x", "-q"])
+    assert r.returncode == 2 and "--range-scale 'x'" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.integration  # synthesizes its own capture
+def test_a_small_mock_up_is_filmed_at_ranges_scaled_to_its_size(mini, tmp_path):
+    """A 24 cm model with --range-scale auto: the rig films it from City's ranges times its
+    size over Jason-1's, so it fills the images as Jason-1 does, and ingest, align and mask
+    work at 14 cm."""
+    from labkit import sim
+    from labkit.core.dataset import read_poses
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
+    from labkit.mocap.ingest import ingest
+    from labkit.sim.score import score
+    from tests.mocap.test_ingest import _truth_intrinsics
+
+    obj = write_model(tmp_path / "model", scale=0.2)
+    jason = load_cad("jason1.obj").bounds
+    k = np.linalg.norm([0.24, 0.06, 0.12]) / np.linalg.norm(jason[1] - jason[0])
+    preset = sim.Preset("small", 0.5, 10.0, 0.05, 8.0, max_seconds=2.0)
+    ds = synthesize(tmp_path / "data", SynthOptions(
+        preset=preset, seed=11, cad=obj, cad_units="mm", range_scale="auto"),
+        run=RunOptions(workers=2, progress=False)).dataset
+    assert json.loads((ds / "truth" / "lab.json").read_text())["range_scale"] == \
+        pytest.approx(k)
+    # Sequence 00 is City's 3.8 m: the camera is 3.8 k from the model's middle.
+    T = read_poses(ds / "truth" / "00" / "poses.csv").T_ct
+    middle = np.array([0.0, 0.0, 0.06])
+    assert np.median(np.linalg.norm(geo.transform_points(T, middle[None])[:, 0], axis=1)) \
+        == pytest.approx(3.8 * k, rel=0.03)
+
+    def image_share(dataset, seq):
+        masks = sorted((dataset / "truth" / seq / "mask").glob("*.png"))
+        return np.mean([np.mean(cv2.imread(str(p), 0) > 0) for p in masks])
+
+    for seq in ("00", "03"):
+        assert 0.5 < image_share(ds, seq) / image_share(mini, seq) < 2.0, seq
+    _truth_intrinsics(ds)
+    ingest(ds, run=RunOptions(progress=False))
+    run = RunOptions(seqs=["01"], workers=1, progress=False)  # City's 1.1 m: 14 cm here
+    align_dataset(ds, run=run)
+    mask_dataset(ds, run=run)
+    s = score(ds)
+    assert s["poses"]["01"]["trans_err_mm_median"] < 3.0
+    assert s["masks"]["01"]["iou_mean"] > 0.9
+    assert s["align"]["01"]["err_px_median"] < 1.0
+    # Close up the visible camera sees parts of the target the thermal one does not (half
+    # of it here): those pixels have no thermal correspondence, and the score leaves them
+    # out, whatever align put there.
+    path = ds / "01" / "lwir_aligned" / "samples.npy"
+    samples = np.load(path)
+    lwir = read_calib(ds / "calib.yaml").lwir
+    off = ((samples[:, 3:5] < 0) | (samples[:, 3:5] >= [lwir.width, lwir.height])).any(1)
+    assert off.mean() > 0.3
+    samples[off, 3:5] = 1e4
+    np.save(path, samples)
+    assert score(ds)["align"]["01"]["err_px_median"] < 1.0
