@@ -471,17 +471,22 @@ def _mockup_cad(options: SynthOptions) -> CadModel:
 
 def range_scale(value: float | str, cad: CadModel) -> float:
     """The factor on City's sequence ranges: ``value``, or for 'auto' the model's size
-    (bounding-box diagonal) over Jason-1's, so that it fills the images as Jason-1 does."""
+    (bounding-box diagonal) over Jason-1's, so that it fills the images as Jason-1 does,
+    held to what the room fits (with a warning)."""
+    room = (f"the simulated room fits range scales {MIN_RANGE_SCALE:g} to 1 (City's "
+            "1.1-3.8 m, with the walls 4 m from the turntable)")
     if value == "auto":
         jason = load_cad(DEFAULT_CAD).bounds
-        value = float(np.linalg.norm(np.ptp(cad.bounds, 0)) / np.linalg.norm(np.ptp(jason, 0)))
-        what = f"--range-scale auto ({value:.3g}, the model's size over Jason-1's)"
-    else:
-        value, what = float(value), f"--range-scale {value}"
-    if not MIN_RANGE_SCALE <= value <= 1.0:
-        raise LabError(f"{what}: the simulated room fits range scales {MIN_RANGE_SCALE:g} to 1 "
-                       "(City's 1.1-3.8 m, with the walls 4 m from the turntable)")
-    return value
+        size = float(np.linalg.norm(np.ptp(cad.bounds, 0)) / np.linalg.norm(np.ptp(jason, 0)))
+        value = float(np.clip(size, MIN_RANGE_SCALE, 1.0))
+        if value != size:
+            log.warning("--range-scale auto: the model is %.3g times Jason-1's size, but %s: "
+                        "using %g, so it fills the images %s than Jason-1 does", size, room,
+                        value, "more" if size > 1 else "less")
+        return value
+    if not MIN_RANGE_SCALE <= float(value) <= 1.0:
+        raise LabError(f"--range-scale {value}: {room}")
+    return float(value)
 
 
 def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,

@@ -135,16 +135,17 @@ def test_own_cad_and_names_from_synth_to_masks(tmp_path):
     assert masks["iou_mean"] > 0.95
 
 
-def test_range_scale_outside_the_room_is_refused(tmp_path, jason1):
+def test_range_scale_outside_the_room_is_refused(tmp_path, jason1, caplog):
     from labkit.sim.synth import range_scale
 
     assert range_scale(1.0, jason1) == 1.0 and range_scale("auto", jason1) == 1.0
     for bad in (2.0, 0.05):
         with pytest.raises(LabError, match="range scales 0.1 to 1"):
             range_scale(bad, jason1)
-    big = load_cad(write_model(tmp_path / "big", scale=3.0), units="mm")  # 4.1 m diagonal
-    with pytest.raises(LabError, match=r"auto \(1\.89"):
-        range_scale("auto", big)
+    # auto holds a model larger than Jason-1 (4.1 m diagonal: 1.89 times) to the room.
+    big = load_cad(write_model(tmp_path / "big", scale=3.0), units="mm")
+    assert range_scale("auto", big) == 1.0
+    assert "1.89 times Jason-1's size" in caplog.text and "fills the images more" in caplog.text
     r = run_cli(["labkit", "synth", "--out", str(tmp_path / "d"), "--range-scale", "x", "-q"])
     assert r.returncode == 2 and "--range-scale 'x'" in r.stderr and "Traceback" not in r.stderr
 
