@@ -18,8 +18,9 @@ from labkit.sim.presets import SPIN_RATE
 from labkit.sim.room import BoardSpec
 
 TARGET_BASE = np.array([0.0, 1.0, 0.0])      # CAD origin (bus base) on the turntable, M frame
-TARGET_AIM = np.array([0.0, 1.3, 0.0])       # where the rig points at Jason-1, M frame
-AIM_HEIGHT = 0.3 / 0.65  # ... its bus centre, as a fraction of the model's height
+# Where the rig points, as a fraction of the model's height: Jason-1's bus centre, 0.3 m up
+# its 0.65 m.
+AIM_HEIGHT = 0.3 / 0.65
 RIG_RISE = 0.05  # m at range scale 1: the rig's eye above the line it looks along
 R_M_CAD0 = geo.axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0]))  # cad z -> M y
 
@@ -33,7 +34,7 @@ def turntable_base(cad_bounds: np.ndarray) -> np.ndarray:
 
 def target_aim(cad_bounds: np.ndarray) -> np.ndarray:
     """(3,) M frame, m: where the rig points, AIM_HEIGHT of the model's height above the
-    turntable top (Jason-1: TARGET_AIM).  cad_bounds (2, 3), CAD frame, m."""
+    turntable top.  cad_bounds (2, 3), CAD frame, m."""
     height = float(cad_bounds[1, 2] - cad_bounds[0, 2])
     return TARGET_BASE + np.array([0.0, AIM_HEIGHT * height, 0.0])
 
@@ -47,8 +48,7 @@ def T_M_cad(t: np.ndarray, spin0: float, base: np.ndarray) -> np.ndarray:
 
 
 def T_M_cam_approach(t: np.ndarray, d0: float, d1: float, duration: float,
-                     azimuth: float, aim: np.ndarray = TARGET_AIM, rise: float = RIG_RISE
-                     ) -> np.ndarray:
+                     azimuth: float, aim: np.ndarray, rise: float) -> np.ndarray:
     """(N, 4, 4) visible-camera pose: on a horizontal straight line towards the target, from
     range d0 to d1 (m) over ``duration`` (constant range when d0 == d1), ``rise`` m above
     ``aim`` (M frame, :func:`target_aim`) and looking at it."""
