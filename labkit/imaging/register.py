@@ -202,12 +202,17 @@ def correction(x: np.ndarray) -> np.ndarray:
     return geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
 
 
+def fitted_scale(x: np.ndarray, fit_scale: bool) -> float:
+    """The mock-up's scale against its CAD under unknowns x (1 when it is not fitted)."""
+    return 1.0 + (x[6] if fit_scale else 0.0)
+
+
 def _residuals(x: np.ndarray, frames: list, cameras, n_cam: int, fit_scale: bool
                ) -> list[np.ndarray]:
     """Per frame, the signed point-to-edge distances (px) under unknowns x: the correction
     (6), the scale minus one (if fitted), one edge bias per camera."""
     E = correction(x)
-    s = 1.0 + (x[6] if fit_scale else 0.0)
+    s = fitted_scale(x, fit_scale)
     bias = x[-n_cam:]
     out = []
     for f in frames:
@@ -371,7 +376,7 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
 
 def _match(frames: list, x: np.ndarray, search: float, work: dict, run: RunOptions,
            desc: str, fit_scale: bool) -> None:
-    E, scale = correction(x), 1.0 + (x[6] if fit_scale else 0.0)
+    E, scale = correction(x), fitted_scale(x, fit_scale)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
               "search": search} for f in frames]
     for f, ev in zip(frames, run_frames(_init, _match_frame, tasks, work, run.workers, desc,
@@ -406,7 +411,7 @@ def _check_converging(x: np.ndarray, dataset: Path, cad, cfg: RegisterOptions) -
 
 def _report(x, cov, before, after, frames, dropped, seqs, cfg: RegisterOptions) -> dict:
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-    scale = 1.0 + x[6] if cfg.fit_scale else None
+    scale = fitted_scale(x, True) if cfg.fit_scale else None
     scale_std = float(sd[6]) if cfg.fit_scale else None
     note = None
     if cfg.fit_scale and abs(x[6]) > 3 * scale_std:
