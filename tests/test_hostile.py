@@ -431,6 +431,14 @@ def test_fuzzed_obj_files(tmp_path, data):
     _exits_cleanly(load_cad, path)
 
 
+def test_an_obj_vertex_without_coordinates_is_one_line(tmp_path):
+    """Found by test_fuzzed_obj_files: trimesh reads a "v" line of blanks into (N, 0) vertices."""
+    path = tmp_path / "model.obj"
+    path.write_text("v  \nv 0.5 0 0\nv 0 0.5 0\nv 0 0 0.5\nf 1 2 3\nf 1 3 4\nf 1 2 4\n")
+    with pytest.raises(LabError, match="not three finite coordinates"):
+        load_cad(path)
+
+
 @HYPO
 @given(data=st.data())
 def test_fuzzed_prediction_files(tmp_path, data):

@@ -165,6 +165,12 @@ def load_cad(spec: str | Path, units: str = "m") -> CadModel:
     for name, geom in scene.geometry.items():
         if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
             continue
+        v = np.asarray(geom.vertices)
+        if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all() or \
+                np.asarray(geom.faces).max() >= len(v):
+            raise LabError(f"{path}: part {name!r} has vertices that are not three finite "
+                           "coordinates each, or faces naming vertices it does not have: "
+                           "export the model again")
         mesh = geom.copy()
         mesh.apply_scale(scale)
         material = getattr(geom.visual, "material", None)
