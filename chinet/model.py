@@ -21,7 +21,9 @@ MODALITY_CHANNELS = {"rgbt": 4, "rgb": 3, "lwir": 1}
 @dataclass(frozen=True)
 class NetConfig:
     """Sizes.  width: multiplier of Darknet-19's channel counts (1.0 = the paper's);
-    hidden: LSTM units (1000 in the paper); arch: 'drcnn' (CNN + LSTM) or 'cnn'."""
+    hidden: LSTM units (1000 in the paper); arch: 'drcnn' (CNN + LSTM) or 'cnn'.
+    position_skip: the position head after the LSTM also reads the frame's CNN features
+    (not in the paper, whose heads read the LSTM's output only)."""
 
     modality: str = "rgbt"
     arch: str = "drcnn"
@@ -32,6 +34,7 @@ class NetConfig:
     zoneout_h: float = 0.15
     zoneout_c: float = 0.15
     n_classes: int = 1
+    position_skip: bool = False
 
 
 def conv_bn(cin: int, cout: int, k: int, stride: int = 1) -> nn.Sequential:
@@ -194,7 +197,7 @@ class ChiNet(nn.Module):
             "cnn_r6": nn.Linear(feat, 6),
         })
         if self.rnn is not None:
-            self.heads["rnn_t"] = nn.Linear(cfg.hidden, 3)
+            self.heads["rnn_t"] = nn.Linear(cfg.hidden + (feat if cfg.position_skip else 0), 3)
             self.heads["rnn_r6"] = nn.Linear(cfg.hidden, 6)
         # Positions are learned in units of the training set's range scale (set by the
         # trainer, kept in the state dict) and returned in metres: a head that starts near
@@ -228,6 +231,17 @@ class ChiNet(nn.Module):
         if head == "cnn":
             return {"t": self.heads["cnn_t"](f) * s, "r6": self.heads["cnn_r6"](f),
                     "state": None}
-        f, state, kept = self.rnn(f, state, keep_state_at)
-        return {"t": self.heads["rnn_t"](f) * s, "r6": self.heads["rnn_r6"](f),
+        h, state, kept = self.rnn(f, state, keep_state_at)
+        h_t = torch.cat([h, f], dim=-1) if self.cfg.position_skip else h
+        return {"t": self.heads["rnn_t"](h_t) * s, "r6": self.heads["rnn_r6"](h),
                 "state": state, "kept": kept}
+
+    @torch.no_grad()
+    def position_head_from_cnn(self) -> None:
+        """With ``position_skip``: the position head after the LSTM starts as the CNN's
+        (the LSTM's share zero), so the recurrent stage begins at the per-frame position
+        and learns what time adds to it."""
+        rnn, cnn = self.heads["rnn_t"], self.heads["cnn_t"]
+        rnn.weight.zero_()
+        rnn.weight[:, self.cfg.hidden:] = cnn.weight
+        rnn.bias.copy_(cnn.bias)

@@ -243,6 +243,8 @@ class Trainer(StageSteps):
                 if restore["epoch"] + 1 >= epochs:
                     continue
                 e0, best, bad = self._restore(restore, opt, sched)
+            if stage == "s2_rnn" and e0 == 0 and self.model.cfg.position_skip:
+                self.model.position_head_from_cnn()
             for epoch in range(e0, epochs):
                 metrics = self._train_epoch(stage, epoch, opt, sched)
                 history.append(metrics)

@@ -72,6 +72,19 @@ def test_windows_with_carried_state_equal_the_whole_sequence():
     torch.testing.assert_close(o2["t"], o["t"][:, 4:8])
 
 
+def test_position_skip_head_starts_at_the_per_frame_position():
+    torch.manual_seed(3)
+    m = ChiNet(NetConfig(width=0.125, hidden=16, n_classes=5, position_skip=True)).eval()
+    x = torch.randn(1, 5, 4, 48, 64)
+    assert not torch.allclose(m(x)["t"], m(x, head="cnn")["t"])
+    m.position_head_from_cnn()
+    rnn = m(x)
+    torch.testing.assert_close(rnn["t"], m(x, head="cnn")["t"])
+    # The LSTM's share is zero, not frozen: its weights get a gradient at the first step.
+    rnn["t"].sum().backward()
+    assert m.heads["rnn_t"].weight.grad[:, :16].abs().sum() > 0
+
+
 @pytest.mark.integration  # trains for several seconds
 def test_tiny_overfits_32_frames_and_uncertainty_weights_move():
     torch.manual_seed(2)
@@ -298,7 +311,9 @@ def test_export_matches_the_streaming_predictor(trainable, tmp_path, fmt):
     from chinet.cli import export_main
     from chinet.data import load_sequence
 
-    cfg = load_config("tiny", {"stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1})
+    # The position head reads the CNN features too, as in the demo's config.
+    cfg = load_config("tiny", {"stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1,
+                               "net.position_skip": True})
     Trainer(trainable, ["00"], cfg, tmp_path / "run", progress=False).run(
         stage_list("2", "drcnn"))
     ckpt = tmp_path / "run" / "model.pt"
