@@ -58,14 +58,7 @@ def _train(argv: Sequence[str] | None) -> int:
 
     args = build_train_parser().parse_args(argv)
     configure_logging(args.verbose)
-    overrides = {}
-    for item in args.set or []:
-        key, _, value = item.partition("=")
-        if not value:
-            raise ChiNetError(f"--set {item!r}: expected KEY=VALUE, e.g. stage1.epochs=3")
-        import yaml
-
-        overrides[key] = yaml.safe_load(value)
+    overrides = parse_overrides(args.set or [])
     if args.device:
         overrides["device"] = args.device
     cfg = load_config(args.config, overrides)
@@ -95,6 +88,24 @@ def _train(argv: Sequence[str] | None) -> int:
         if distributed:
             dist.destroy_process_group()
     return 0
+
+
+def parse_overrides(items: Sequence[str], option: str = "--set") -> dict:
+    """['stage1.epochs=3', ...] -> {'stage1.epochs': 3}: each value read as YAML (numbers,
+    true/false, [lists]); the keys are checked when the config is loaded."""
+    import yaml
+
+    overrides = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if not key.strip() or not value:
+            raise ChiNetError(f"{option} {item!r}: expected KEY=VALUE, e.g. stage1.epochs=3")
+        try:
+            overrides[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise ChiNetError(f"{option} {item!r}: the value is not a number, true/false, "
+                              "text or a [list]") from None
+    return overrides
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -57,6 +57,36 @@ SCHEMA: dict[str, dict[str, Key] | Key] = {
 }
 
 
+STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
+
+# Keys whose effect begins after Stage 1, and the stage it begins in.  Every other key
+# (the data split, the input, the CNN's width and dropout, the augmentation, the seed, the
+# device) changes Stage 1 already.  The network builds its recurrent part after the CNN's
+# heads, so the recurrent sizes leave the earlier stages' initial weights alone.
+_RNN_KEYS = ("stage2.epochs_rnn", "stage2.window", "stage2.stride", "stage2.chunk_lengths",
+             "stage2.chunks", "stage2.feature_copies", "net.hidden", "net.lstm_layers",
+             "net.zoneout_h", "net.zoneout_c", "net.position_skip")
+FIRST_STAGE = {**{k: "s2_cnn" for k in ("stage2.epochs_cnn", "stage2.batch", "stage2.lr",
+                                        "stage2.cycles")},
+               **{k: "s2_rnn" for k in _RNN_KEYS},
+               **{f"stage3.{k}": "s3" for k in SCHEMA["stage3"]}}
+
+
+def first_changed_stage(a: dict, b: dict) -> str | None:
+    """The first stage whose training differs between configs ``a`` and ``b`` (None: they
+    train the same).  Stages before it train bit for bit the same under both."""
+    def value(cfg, key):
+        node = cfg
+        for k in key.split("."):
+            if not isinstance(node, dict) or k not in node:
+                return None
+            node = node[k]
+        return node
+
+    changed = [FIRST_STAGE.get(k, "s1") for k in config_keys() if value(a, k) != value(b, k)]
+    return min(changed, key=STAGES.index) if changed else None
+
+
 def config_keys(schema=SCHEMA, prefix: str = "") -> list[str]:
     """Every valid dotted key, e.g. 'stage1.epochs'."""
     out = []

@@ -188,14 +188,16 @@ class ChiNet(nn.Module):
         self.cnn = Darknet19(MODALITY_CHANNELS[cfg.modality], cfg.width)
         feat = self.cnn.out_dim
         self.dropout = nn.Dropout(cfg.dropout)
-        self.rnn = (Recurrent(feat, cfg.hidden, cfg.lstm_layers, cfg.zoneout_h, cfg.zoneout_c)
-                    if cfg.arch == "drcnn" else None)
+        # Built in the order the stages train them, so the recurrent part's sizes do not
+        # change the initial weights of the CNN and its heads.
         self.heads = nn.ModuleDict({
             "cls_logits": nn.Linear(feat, max(cfg.n_classes, 1)),
             "cls_t": nn.Linear(feat, 3),
             "cnn_t": nn.Linear(feat, 3),
             "cnn_r6": nn.Linear(feat, 6),
         })
+        self.rnn = (Recurrent(feat, cfg.hidden, cfg.lstm_layers, cfg.zoneout_h, cfg.zoneout_c)
+                    if cfg.arch == "drcnn" else None)
         if self.rnn is not None:
             self.heads["rnn_t"] = nn.Linear(cfg.hidden + (feat if cfg.position_skip else 0), 3)
             self.heads["rnn_r6"] = nn.Linear(cfg.hidden, 6)

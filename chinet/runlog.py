@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import csv
 import logging
+import shutil
 from pathlib import Path
+
+from labkit.core.fileio import atomic_path
 
 log = logging.getLogger(__name__)
 
@@ -46,12 +49,23 @@ class RunLog:
         if last is None:
             return
         rows[last].update({k: v for k, v in values.items() if k in keys})
-        from labkit.core.fileio import atomic_path
-
         with atomic_path(self.path) as tmp, tmp.open("w", newline="") as f:
             w = csv.DictWriter(f, keys)
             w.writeheader()
             w.writerows(rows)
+
+    def keep_stages(self, source: Path, stages) -> None:
+        """Start this log as a copy of another run's rows and plots of ``stages`` (a run
+        that continues from that run's end of a stage)."""
+        with Path(source).open(newline="") as f:
+            header, *rows = list(csv.reader(f))
+        stage_col = header.index("stage")
+        with atomic_path(self.path) as tmp, tmp.open("w", newline="") as f:
+            csv.writer(f).writerows([header] + [r for r in rows if r[stage_col] in stages])
+        for stage in stages:
+            png = Path(source).parent / f"loss_{stage}.png"
+            if png.is_file():
+                shutil.copy(png, self.folder / png.name)
 
     def plot(self, stage: str) -> None:
         import matplotlib

@@ -25,10 +25,11 @@ from tqdm import tqdm
 
 from chinet import ChiNetError
 from chinet import losses as L
+from chinet.config import STAGES
 from chinet.loader import Item, plan
 from labkit.core import geometry as geo
 
-STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
+TORCH_STREAM = 0x7042  # tells the epoch's torch seed from its numpy generator
 
 
 class StageSteps:
@@ -153,8 +154,14 @@ class StageSteps:
                                                     np.mean(c["stage2"]["chunk_lengths"]))))
 
     def _epoch(self, stage: str, epoch: int, opt, sched) -> dict:
-        rng = np.random.default_rng([self.cfg.get("seed", 0), STAGES.index(stage), epoch] +
-                                    ([self.rank] if self.world > 1 else []))
+        key = [self.cfg.get("seed", 0), STAGES.index(stage), epoch] + (
+            [self.rank] if self.world > 1 else [])
+        rng = np.random.default_rng(key)
+        # Dropout and zoneout draw from torch's generator, seeded from the same key: an
+        # epoch's draws do not depend on what earlier stages consumed (a change to one stage
+        # leaves the others' alone), and a resumed epoch repeats them.
+        torch.manual_seed(int(np.random.SeedSequence(key + [TORCH_STREAM]).generate_state(
+            1, np.uint64)[0]))
         m = self.model
         m.train()
         frozen_cnn = self._cnn_frozen(stage)

@@ -1,7 +1,8 @@
 """Training a ChiNet run: data, model and the stages in order, with exact resume.
 
-Each epoch ends with an atomic checkpoint (model, optimiser, scheduler, stage, epoch, torch
-RNG, config, data fingerprint); ``resume`` continues from it exactly.  The stages' steps are
+Each epoch ends with an atomic checkpoint (model, optimiser, scheduler, stage, epoch, config,
+data fingerprint); each epoch's random draws come from (seed, stage, epoch), so ``resume``
+continues from it exactly.  The stages' steps are
 in :mod:`chinet.stages`, the run log in :mod:`chinet.runlog`, configs and checkpoints in
 :mod:`chinet.checkpoint`.
 """
@@ -22,6 +23,7 @@ import yaml
 from chinet import ChiNetError
 from chinet import losses as L
 from chinet.checkpoint import load_checkpoint, resolve_device, save_checkpoint
+from chinet.config import STAGES
 from chinet.data import (
     LWIR_OFFSET,
     LWIR_SCALE,
@@ -51,13 +53,16 @@ log = logging.getLogger(__name__)
 class Trainer(StageSteps):
     """Runs the stages for one run folder.  Pure training logic; files: the run folder.
     cad: the target's model, whose landmarks Stage 3's reprojection loss uses (default: the
-    dataset's, lab.yaml's, else the shipped Jason-1)."""
+    dataset's, lab.yaml's, else the shipped Jason-1).  keep_stage_ends: also keep each
+    stage's last checkpoint as ``end_STAGE.pt``, for runs that :meth:`start_after` it."""
 
     def __init__(self, dataset: Path, train: list[str], cfg: dict, out: Path,
                  modality: str = "rgbt", arch: str = "drcnn", progress: bool = True,
-                 data: DataOptions | None = None, cad: CadSpec | None = None):
+                 data: DataOptions | None = None, cad: CadSpec | None = None,
+                 keep_stage_ends: bool = False):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
         self.modality, self.arch, self.progress = modality, arch, progress
+        self.keep_stage_ends = keep_stage_ends
         data = data or DataOptions()
         # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
         self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
@@ -262,6 +267,9 @@ class Trainer(StageSteps):
                 if stop_after is not None and done >= stop_after:
                     return {"history": history, "model": None, "stopped": True}
             if self.rank == 0:
+                if self.keep_stage_ends:
+                    save_checkpoint(self.out / f"end_{stage}.pt", load_checkpoint(
+                        self.ckpt_path))
                 fit = self.fit(stage)
                 self.fits[stage] = fit
                 self.runlog.annotate_last(stage, fit)
@@ -273,6 +281,35 @@ class Trainer(StageSteps):
         if self.world > 1:
             dist.barrier()
         return {"history": history, "model": str(self.out / "model.pt"), "fit": self.fits}
+
+    def start_after(self, stage_end: Path) -> None:
+        """Make this run continue where another run on the same data ended a stage (its
+        ``end_STAGE.pt``): the modules that stage and the ones before it trained, and the
+        loss weights, come from there; the others keep this run's own initial weights.  When
+        this run's config differs only from the next stage on
+        (:func:`chinet.config.first_changed_stage`), ``run(stages, resume=True)`` then
+        trains bit for bit what training it from the start would."""
+        ck = load_checkpoint(stage_end)
+        if ck.get("fingerprint") != self.fingerprint:
+            raise ChiNetError(f"{stage_end}: trained on other data (fingerprint "
+                              f"{ck.get('fingerprint')} vs {self.fingerprint})")
+        done = STAGES[:STAGES.index(ck["stage"]) + 1]
+        trained = {id(p) for stage in done for p in self._params(stage)}
+        owners = {name.rsplit(".", 1)[0] for name, p in self.model.named_parameters()
+                  if id(p) in trained}
+        state = self.model.state_dict()
+        for key, value in ck["model"].items():
+            if key.rsplit(".", 1)[0] not in owners:
+                continue
+            if state[key].shape != value.shape:
+                raise ChiNetError(f"{stage_end}: {key} has shape {tuple(value.shape)}, this "
+                                  f"run's {tuple(state[key].shape)}: its config differs "
+                                  f"before {ck['stage']} ends")
+            state[key] = value
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(self.ckpt_path, {**ck, "model": state, "config": self.cfg,
+                                         "net": self.net})
+        self.runlog.keep_stages(stage_end.parent / "metrics.csv", done)
 
     # -- run helpers: resume, optimiser, one epoch, early stopping, checkpoint state -----------
     def _resume_point(self, stages: list[str]) -> tuple[int, dict | None]:
@@ -287,9 +324,6 @@ class Trainer(StageSteps):
         self.model.load_state_dict(ckpt["model"])
         for k, w in self.weights.items():
             w.load_state_dict(ckpt["weights"][k])
-        # The torch RNG (dropout, zoneout) continues from the checkpoint also when its stage
-        # was complete and the next one starts afresh.
-        torch.set_rng_state(ckpt["torch_rng"])
         return (stages.index(ckpt["stage"]) if ckpt["stage"] in stages else 0), ckpt
 
     def _optimiser(self, stage: str, epochs: int):
@@ -300,10 +334,9 @@ class Trainer(StageSteps):
 
     @staticmethod
     def _restore(ckpt: dict, opt, sched) -> tuple[int, float, int]:
-        """Optimiser, scheduler and RNG from a checkpoint; returns (first epoch, best, bad)."""
+        """Optimiser and scheduler from a checkpoint; returns (first epoch, best, bad)."""
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
-        torch.set_rng_state(ckpt["torch_rng"])
         return ckpt["epoch"] + 1, ckpt.get("best", math.inf), ckpt.get("bad", 0)
 
     def _train_epoch(self, stage: str, epoch: int, opt, sched) -> dict:
@@ -338,7 +371,7 @@ class Trainer(StageSteps):
             "model": self.model.state_dict(),
             "weights": {k: w.state_dict() for k, w in self.weights.items()},
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "stage": stage, "epoch": epoch, "torch_rng": torch.get_rng_state(),
+            "stage": stage, "epoch": epoch,
             "config": self.cfg, "net": self.net, "fingerprint": self.fingerprint,
             "classes": self.classes.tolist(), "best": best, "bad": bad,
             "input_size": list(self.size), "modality": self.modality,

@@ -10,11 +10,17 @@ Each variant is a ``chinet-train`` run under ``--runs`` (resumable: a finished r
 retrained; S1+S2+S3 continues from a copy of S1+S2, which is what training it from scratch
 would compute first).  Each study writes a table, overlaid error-vs-time plots, and a
 verdict with the numbers into ``--out``/STUDY/, and ``--out``/verdicts.md collects them.
+
+``--compare NAME:KEY=VALUE,...`` studies a user's own config changes (the DRCNN, RGBT, all
+stages) against the base config, paired by seed: a change that begins at a later stage
+continues from the base run's end of the last stage they share, which is bit for bit what
+training it from scratch would compute first.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from chinet.cli import parse_seeds
+from chinet.cli import parse_overrides, parse_seeds
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
@@ -71,6 +77,35 @@ def _run_folder(runs: Path, name: str, seed: int | None) -> Path:
     return runs / folder(name) if seed is None else runs / folder(name) / f"seed{seed}"
 
 
+def epoch_overrides(config: str, epochs_scale: float, s2_factor: float = 1.0) -> dict:
+    """Every stage's epochs times ``epochs_scale`` (Stage 2's CNN step also times
+    ``s2_factor``), at least 1, as --set overrides of ``config``."""
+    from chinet.checkpoint import load_config
+
+    base = load_config(config)
+    return {"stage1.epochs": max(1, round(base["stage1"]["epochs"] * epochs_scale)),
+            "stage2.epochs_cnn": max(1, round(base["stage2"]["epochs_cnn"] * epochs_scale *
+                                              s2_factor)),
+            "stage2.epochs_rnn": max(1, round(base["stage2"]["epochs_rnn"] * epochs_scale)),
+            "stage3.epochs": max(1, round(base["stage3"]["epochs"] * epochs_scale))}
+
+
+def write_study(out: Path, rows: dict[str, dict], spread: dict[str, dict] | None,
+                curves: dict, title: str, spans) -> tuple:
+    """A study's table (mean over seeds; with ``spread``, its std too), table files and
+    overlaid error-vs-time plot; returns (table, std table or None)."""
+    def frame(values):
+        df = R.table_frame({n: {k: r[k] for k in M.SUMMARY_KEYS} for n, r in values.items()},
+                           mean_row=False)
+        df.index.name = "variant"
+        return df
+
+    df, std = frame(rows), (frame(spread) if spread is not None else None)
+    R.write_tables(out, df, std)
+    R.plot_errors(out, curves, title, spans)
+    return df, std
+
+
 def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: Path,
                   epochs_scale: float, progress: bool, seed: int | None = None) -> Path:
     """Train (or resume, or skip when finished) one variant (with ``seed``: the config's
@@ -83,13 +118,7 @@ def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: P
     model = out / "model.pt"
     if model.is_file():
         return model
-    base = load_config(config)
-    overrides = {"stage1.epochs": max(1, round(base["stage1"]["epochs"] * epochs_scale)),
-                 "stage2.epochs_cnn": max(1, round(base["stage2"]["epochs_cnn"] *
-                                                   epochs_scale * v.s2_factor)),
-                 "stage2.epochs_rnn": max(1, round(base["stage2"]["epochs_rnn"] *
-                                                   epochs_scale)),
-                 "stage3.epochs": max(1, round(base["stage3"]["epochs"] * epochs_scale))}
+    overrides = epoch_overrides(config, epochs_scale, v.s2_factor)
     if seed is not None:
         overrides["seed"] = seed
     cfg = load_config(config, overrides)
@@ -178,10 +207,11 @@ FINDINGS = {"stages": [("S2-E", "S1,S2", "esa_mean"), ("S1,S2", "S1,S2,S3", "esa
             "modality": [("S1,S2", "RGBT S1,S2", "esa_mean")]}
 
 
-def spread_note(study: str, rows: dict[str, dict], spread: dict[str, dict], seeds: int) -> str:
-    """Whether each of the study's gaps exceeds the seeds' spread: only then is it a finding."""
+def spread_note(pairs, rows: dict[str, dict], spread: dict[str, dict], seeds: int) -> str:
+    """Whether each gap ((variant a, variant b, metric) in ``pairs``) exceeds the seeds'
+    spread: only then is it a finding."""
     parts = []
-    for a, b, key in FINDINGS[study]:
+    for a, b, key in pairs:
         gap = rows[b][key] - rows[a][key]
         noise = max(spread[a][key], spread[b][key])
         found = abs(gap) > noise
@@ -201,6 +231,116 @@ def _over_seeds(runs: list[tuple]) -> tuple[dict, dict]:
     return mean, std
 
 
+# -- --compare: a user's config changes against the base config ----------------------------
+COMPARE_STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")  # the DRCNN's stages, all of them
+COMPARED = ("dtr_mean", "dq_mean_deg")
+
+
+def parse_compare(text: str) -> tuple[str, dict]:
+    """'NAME:KEY=VALUE,KEY=VALUE' -> (NAME, overrides); a comma starts a new pair only
+    before a KEY=, so a [list] value may hold commas."""
+    name, sep, sets = text.partition(":")
+    if not sep or not re.fullmatch(r"[\w.-]+", name.strip()) or not sets.strip():
+        raise EvalError(f"--compare {text!r}: expected NAME:KEY=VALUE[,KEY=VALUE...], e.g. "
+                        "no_skip:net.position_skip=false (NAME: letters, digits, _ . -)")
+    if name.strip() == "base":
+        raise EvalError(f"--compare {text!r}: 'base' is the base config's own name")
+    return name.strip(), parse_overrides(re.split(r",(?=\s*[\w.]+=)", sets), "--compare")
+
+
+def train_compared(data: Path, train: list[str], cfg: dict, out: Path, progress: bool,
+                   base: tuple[dict, Path] | None = None) -> Path:
+    """Train (or resume, or skip when finished) one run of all the DRCNN's stages; returns
+    its model.pt.  base: (the base config, its run folder), whose stage ends a variant
+    starts after; without it this is the base run, which keeps its stage ends."""
+    from chinet.config import first_changed_stage
+    from chinet.train import Trainer
+
+    model = out / "model.pt"
+    if model.is_file():
+        return model
+    trainer = Trainer(data, train, cfg, out, progress=progress, keep_stage_ends=base is None)
+    if base is not None and not (out / "checkpoint.pt").is_file():
+        first = first_changed_stage(base[0], cfg)
+        shared = COMPARE_STAGES[:COMPARE_STAGES.index(first)]
+        if shared:
+            print(f"[ablate]   {', '.join(shared)} shared with base", flush=True)
+            trainer.start_after(base[1] / f"end_{shared[-1]}.pt")
+    trainer.run(list(COMPARE_STAGES), resume=True)
+    return model
+
+
+def paired_note(base: list[dict], variant: list[dict], seeds: list) -> str:
+    """Per seed, variant minus base, for each compared metric: how many seeds it lowers,
+    and the mean and std of the differences."""
+    parts = []
+    for key in COMPARED:
+        d = np.array([v[key] - b[key] for b, v in zip(base, variant, strict=True)])
+        scale, unit = (100, " points") if key == "dtr_mean" else (1, " deg")
+        per_seed = " / ".join(f"{scale * x:+.2f}" for x in d)
+        std = f" ± {scale * d.std(ddof=1):.2f}" if len(d) > 1 else ""
+        parts.append(f"{key} {per_seed} (seeds {', '.join(map(str, seeds))}), mean "
+                     f"{scale * d.mean():+.2f}{std}{unit}, lower on {int((d < 0).sum())} of "
+                     f"{len(d)}")
+    return " Paired by seed (variant - base): " + "; ".join(parts) + "."
+
+
+def compare_study(args, variants: list[tuple[str, dict]], seeds: list) -> str:
+    """Train the base and each variant on every seed, evaluate them on the test sequence,
+    write --out/compare/ and return its verdicts.md section."""
+    from chinet.checkpoint import load_config
+
+    train = [s.strip() for s in args.train.split(",") if s.strip()]
+    base_over = {**epoch_overrides(args.config, args.epochs_scale),
+                 **parse_overrides(args.set or [])}
+    configs = {"base": base_over, **{n: {**base_over, **o} for n, o in variants}}
+    if len(configs) != len(variants) + 1:
+        raise EvalError("--compare: each variant needs its own NAME")
+    # Every config is checked before anything trains.
+    cfgs = {seed: {name: load_config(args.config, {**over, **(
+        {} if seed is None else {"seed": seed})}) for name, over in configs.items()}
+        for seed in seeds}
+    for name in configs:
+        if name != "base" and cfgs[seeds[0]][name] == cfgs[seeds[0]]["base"]:
+            raise EvalError(f"--compare {name}: changes nothing against the base config")
+    per_seed: dict[str, list] = {n: [] for n in configs}
+    for seed in seeds:
+        base = (cfgs[seed]["base"], _run_folder(args.runs / "compare", "base", seed))
+        for name, cfg in cfgs[seed].items():
+            print(f"[ablate] compare {name}" + ("" if seed is None else f", seed {seed}"),
+                  flush=True)
+            model = train_compared(args.data, train, cfg,
+                                   _run_folder(args.runs / "compare", name, seed),
+                                   not args.quiet, None if name == "base" else base)
+            per_seed[name].append(evaluate(model, args.data, args.test))
+    rows, spread = {}, {}
+    for name, runs in per_seed.items():
+        rows[name], spread[name] = _over_seeds(runs)
+    out = args.out / "compare"
+    gt = ground_truth(args.data, args.test, "auto")
+    df, std = write_study(out, rows, spread if len(seeds) > 1 else None,
+                          {n: per_seed[n][0][:2] for n in configs},
+                          f"{args.data.name}/{args.test}: compare",
+                          lighting_spans(args.data, args.test, gt.t - gt.t[0]))
+    verdicts = {}
+    for name, over in variants:
+        change = ", ".join(f"{k}={v}" for k, v in over.items())
+        text = f"{name} ({change}) against base:"
+        if len(seeds) > 1:
+            text += spread_note([("base", name, k) for k in COMPARED], rows, spread,
+                                len(seeds))
+        text += paired_note([r[2] for r in per_seed["base"]],
+                            [r[2] for r in per_seed[name]], seeds)
+        verdicts[name] = text
+    write_json(out / "verdict.json", {"study": "compare", "verdicts": verdicts, "rows": rows,
+                                      "std_over_seeds": spread, "seeds": seeds,
+                                      "base_set": base_over,
+                                      "variants": {n: o for n, o in variants}})
+    section = f"## compare\n\n{R.markdown(df, std)}\n\n" + "\n\n".join(verdicts.values())
+    print(f"\n{section}")
+    return section + "\n"
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="chinet-ablate", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, required=True, help="dataset folder, e.g. data/CITY")
@@ -209,7 +349,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", default="cpu", help="chinet-train config (tiny, cpu, paper)")
     ap.add_argument("--epochs-scale", type=float, default=1.0,
                     help="multiply every stage's epochs (E = the config's Stage 2 epochs)")
-    ap.add_argument("--studies", default="stages,recurrence,modality")
+    ap.add_argument("--studies", help="the paper's comparisons to run (default: "
+                    "stages,recurrence,modality; none with --compare)")
+    ap.add_argument("--compare", action="append", metavar="NAME:KEY=VALUE,...",
+                    help="a config change to compare with the base config, paired by seed "
+                    "(DRCNN, RGBT, all stages), e.g. no_skip:net.position_skip=false "
+                    "(repeatable); runs in RUNS/compare/, results in OUT/compare/")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="override an entry of the base config for --compare (repeatable)")
     ap.add_argument("--seeds", metavar="S,S,...",
                     help="train every variant once per seed (RUNS/VARIANT/seedS) and give each "
                     "verdict with the spread over seeds (e.g. 0,1,2)")
@@ -223,13 +370,17 @@ def build_parser() -> argparse.ArgumentParser:
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.verbose)
-    studies = [s.strip() for s in args.studies.split(",") if s.strip()]
+    variants = [parse_compare(c) for c in args.compare or []]
+    studies_text = args.studies if args.studies is not None else (
+        "" if variants else ",".join(STUDIES))
+    studies = [s.strip() for s in studies_text.split(",") if s.strip()]
     unknown = [s for s in studies if s not in STUDIES]
     if unknown:
         raise EvalError(f"--studies: unknown {', '.join(unknown)} (use {', '.join(STUDIES)})")
     train = [s.strip() for s in args.train.split(",") if s.strip()]
     needed = list(dict.fromkeys(n for s in studies for n in STUDIES[s]))
     seeds = parse_seeds(args.seeds) if args.seeds else [None]
+    verdicts = [compare_study(args, variants, seeds)] if variants else []
     results, spread = {}, {}
     for name in needed:
         v = VARIANTS[name]
@@ -242,26 +393,17 @@ def _main(argv: Sequence[str] | None) -> int:
             per_seed.append(evaluate(model, args.data, args.test))
         mean, spread[name] = _over_seeds(per_seed)
         results[name] = (*per_seed[0][:2], mean)
-    verdicts = []
     gt = ground_truth(args.data, args.test, "auto")
     spans = lighting_spans(args.data, args.test, gt.t - gt.t[0])
     for study in studies:
         out = args.out / study
         rows = {n: results[n][2] for n in STUDIES[study]}
-        df = R.table_frame({n: {k: r[k] for k in M.SUMMARY_KEYS} for n, r in rows.items()},
-                           mean_row=False)
-        df.index.name = "variant"
-        std = None
-        if len(seeds) > 1:
-            std = R.table_frame({n: {k: spread[n][k] for k in M.SUMMARY_KEYS}
-                                 for n in STUDIES[study]}, mean_row=False)
-            std.index.name = "variant"
-        R.write_tables(out, df, std)
-        R.plot_errors(out, {n: results[n][:2] for n in STUDIES[study]},
-                      f"{args.data.name}/{args.test}: {study}", spans)
+        df, std = write_study(out, rows, {n: spread[n] for n in rows} if len(seeds) > 1
+                              else None, {n: results[n][:2] for n in STUDIES[study]},
+                              f"{args.data.name}/{args.test}: {study}", spans)
         text = verdict(study, rows)
         if len(seeds) > 1:
-            text += spread_note(study, rows, spread, len(seeds))
+            text += spread_note(FINDINGS[study], rows, spread, len(seeds))
         write_json(out / "verdict.json", {"study": study, "verdict": text, "rows": rows,
                                           "std_over_seeds": {n: spread[n] for n in rows},
                                           "seeds": seeds})

@@ -268,6 +268,42 @@ def test_resume_after_an_interrupt_anywhere_is_bit_exact(trainable, tmp_path, mo
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.parametrize("change", [{"net.position_skip": True, "net.hidden": 24},
+                                    {"stage3.lr": 0.003}])
+def test_a_run_started_after_a_shared_stage_equals_training_it_from_the_start(
+        trainable, tmp_path, change):
+    """A config that changes only later stages, started from another run's end of the
+    last stage it shares, trains bit for bit what it trains from scratch: each epoch's
+    draws depend only on (seed, stage, epoch), and the recurrent part's sizes leave the
+    CNN's initial weights alone."""
+    from chinet.config import first_changed_stage
+
+    base_cfg, cfg = load_config("tiny"), load_config("tiny", change)
+    stages = stage_list("1,2,3", "drcnn")
+    first = first_changed_stage(base_cfg, cfg)
+    assert first == ("s2_rnn" if "net.hidden" in change else "s3")
+    Trainer(trainable, ["00", "02"], base_cfg, tmp_path / "base", progress=False,
+            keep_stage_ends=True).run(stages)
+    Trainer(trainable, ["00", "02"], cfg, tmp_path / "full", progress=False).run(stages)
+    shared = Trainer(trainable, ["00", "02"], cfg, tmp_path / "shared", progress=False)
+    last_shared = stages[stages.index(first) - 1]
+    shared.start_after(tmp_path / "base" / f"end_{last_shared}.pt")
+    shared.run(stages, resume=True)
+    a = torch.load(tmp_path / "full" / "model.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "shared" / "model.pt", weights_only=True)["model"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    import pandas as pd
+
+    log_full = pd.read_csv(tmp_path / "full" / "metrics.csv")
+    log_shared = pd.read_csv(tmp_path / "shared" / "metrics.csv")
+    np.testing.assert_array_equal(log_shared["loss"], log_full["loss"])
+    # A run whose earlier stages differ is refused, naming the module.
+    other = Trainer(trainable, ["00", "02"], load_config("tiny", {"net.width": 0.25}),
+                    tmp_path / "other", progress=False)
+    with pytest.raises(ChiNetError, match="shape"):
+        other.start_after(tmp_path / "base" / "end_s2_cnn.pt")
+
+
 def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):
     from tests.conftest import run_cli
 

@@ -158,7 +158,7 @@ def test_ground_truth_refined_is_read_or_clearly_missing(tmp_path):
 
 
 def test_ablation_verdict_counts_a_gap_only_beyond_the_seeds_spread():
-    from eval.ablate import _over_seeds, spread_note
+    from eval.ablate import FINDINGS, _over_seeds, spread_note
 
     def run(esa):
         return (None, None, {"esa_mean": esa, "spikes": 0})
@@ -167,26 +167,59 @@ def test_ablation_verdict_counts_a_gap_only_beyond_the_seeds_spread():
     b, sb = _over_seeds([run(1.1), run(1.3), run(1.5)])
     assert sa["esa_mean"] == pytest.approx(0.2)  # ddof 1
     rows, spread = {"S1,S2": a, "RGBT S1,S2": b}, {"S1,S2": sa, "RGBT S1,S2": sb}
-    assert "not a finding" in spread_note("modality", rows, spread, 3)
+    assert "not a finding" in spread_note(FINDINGS["modality"], rows, spread, 3)
     c, sc = _over_seeds([run(0.5), run(0.52), run(0.54)])
     rows["RGBT S1,S2"], spread["RGBT S1,S2"] = c, sc
-    note = spread_note("modality", rows, spread, 3)
+    note = spread_note(FINDINGS["modality"], rows, spread, 3)
     assert "a finding" in note and "not a finding" not in note
 
 
 def test_the_recurrence_verdict_weighs_each_of_the_papers_claims_against_the_spread():
     """Spikes, position and attitude each get their own verdict: here the spike gap lies
     within the seeds' spread while the position error rises beyond it."""
-    from eval.ablate import _over_seeds, spread_note
+    from eval.ablate import FINDINGS, _over_seeds, spread_note
 
     def run(spikes, dtr, dq):
         return (None, None, {"spikes": spikes, "dtr_mean": dtr, "dq_mean_deg": dq})
 
     a, sa = _over_seeds([run(6, 0.041, 9.0), run(16, 0.046, 5.0), run(29, 0.051, 3.9)])
     b, sb = _over_seeds([run(5, 0.055, 4.6), run(7, 0.061, 4.9), run(11, 0.066, 5.1)])
-    note = spread_note("recurrence", {"S1,S2": a, "DRCNN S1,S2": b},
+    note = spread_note(FINDINGS["recurrence"], {"S1,S2": a, "DRCNN S1,S2": b},
                        {"S1,S2": sa, "DRCNN S1,S2": sb}, 3)
     spikes, dtr, dq = note.split("; ")
     assert "spikes" in spikes and "not a finding" in spikes
     assert "dtr_mean" in dtr and "not a finding" not in dtr and "a finding" in dtr
     assert "dq_mean_deg" in dq and "not a finding" in dq
+
+
+def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_path):
+    """chinet-ablate --compare: the base and each change trained per seed, a change that
+    begins at a later stage continuing from the base's end of the stages they share, and
+    the verdict paired by seed.  Bad variants exit 2 with one line."""
+    import shutil
+
+    ds = str(shutil.copytree(mini_masked, tmp_path / "CITY"))
+    common = ["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,02", "--test",
+              "03", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "-q"]
+    r = run_cli([*common, "--seeds", "0,1", "--compare",
+                 "skip:net.position_skip=true,stage2.chunk_lengths=[8, 12]",
+                 "--compare", "s3lr:stage3.lr=0.003"])
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("s1, s2_cnn shared with base") == 2
+    assert r.stdout.count("s1, s2_cnn, s2_rnn shared with base") == 2
+    v = json.loads((tmp_path / "out" / "compare" / "verdict.json").read_text())
+    assert set(v["rows"]) == {"base", "skip", "s3lr"} and v["seeds"] == [0, 1]
+    assert v["variants"]["skip"] == {"net.position_skip": True,
+                                     "stage2.chunk_lengths": [8, 12]}
+    assert "Paired by seed" in v["verdicts"]["skip"] and "of 2" in v["verdicts"]["s3lr"]
+    assert "## compare" in (tmp_path / "out" / "verdicts.md").read_text()
+    runs = tmp_path / "runs" / "compare"
+    base_log = (runs / "base" / "seed1" / "metrics.csv").read_text().splitlines()
+    skip_log = (runs / "skip" / "seed1" / "metrics.csv").read_text().splitlines()
+    shared = [row for row in base_log if row.startswith(("s1,", "s2_cnn,"))]
+    assert shared and skip_log[1:len(shared) + 1] == shared
+    assert not any(row.startswith("s1,") for row in skip_log[len(shared) + 1:])
+    for bad, msg in (("nocolon", "expected NAME:KEY=VALUE"), ("x:stage1.epoch=3", "epochs"),
+                     ("same:stage3.lr=0.001", "changes nothing")):
+        r = run_cli([*common, "--compare", bad])
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, bad
