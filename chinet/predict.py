@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from chinet import ChiNetError
 from chinet.checkpoint import build_model, load_checkpoint, lwir_norm
 from chinet.data import to_tensor
 from chinet.model import ChiNet
@@ -45,11 +46,26 @@ def predict_frames(model: ChiNet, x: torch.Tensor | Iterable[torch.Tensor], chun
 class Predictor:
     """``Predictor(checkpoint)``; ``reset()`` at a sequence start, then ``step(rgb, lwir)``
     per frame (uint8 RGB (H, W, 3) and uint16 thermal (H, W) at the training input size, or
-    any size: they are resized) -> T_ct (4, 4).  Deterministic (evaluation mode)."""
+    any size: they are resized) -> T_ct (4, 4).  Deterministic (evaluation mode).
 
-    def __init__(self, checkpoint: str | Path):
+    head: which pose heads to read; None: the model's own (after the LSTM for a DRCNN);
+    'cnn': the per-frame CNN heads Stage 2 trained, which a DRCNN keeps (what the LSTM
+    adds, without training a CNN of its own)."""
+
+    def __init__(self, checkpoint: str | Path, head: str | None = None):
+        from chinet.config import STAGES
+
         self.ckpt = load_checkpoint(checkpoint)
         self.model = build_model(self.ckpt).eval()
+        if head not in (None, "cnn", "rnn"):
+            raise ChiNetError(f"heads {head!r}: use cnn or rnn")
+        if head == "rnn" and self.model.rnn is None:
+            raise ChiNetError(f"{checkpoint}: a per-frame CNN has no heads after an LSTM "
+                              "(use cnn)")
+        if head == "cnn" and STAGES.index(self.ckpt.get("stage", "s3")) < 1:
+            raise ChiNetError(f"{checkpoint}: trained through {self.ckpt['stage']} only; its "
+                              "CNN pose heads are trained in Stage 2")
+        self.head = head
         self.size = tuple(self.ckpt["input_size"])
         self.modality = self.ckpt["modality"]
         self.lwir_norm = lwir_norm(self.ckpt)
@@ -68,11 +84,11 @@ class Predictor:
 
     @torch.no_grad()
     def step(self, rgb: np.ndarray, lwir: np.ndarray) -> np.ndarray:
-        o = self.model(self._input(rgb, lwir)[None, None], state=self.state)
+        o = self.model(self._input(rgb, lwir)[None, None], state=self.state, head=self.head)
         self.state = o["state"]
         return outputs_to_poses(o["t"][0, 0], o["r6"][0, 0])
 
     def predict_sequence(self, rgb: np.ndarray, lwir: np.ndarray) -> np.ndarray:
         """(T, H, W, 3) and (T, H, W) -> (T, 4, 4), from a reset state."""
         x = torch.stack([self._input(a, b) for a, b in zip(rgb, lwir, strict=True)])
-        return predict_frames(self.model, x)
+        return predict_frames(self.model, x, head=self.head)

@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "or results CSV, SPEED+ labels (the format is read from "
                     "the file)")
     ap.add_argument("--compare", nargs="+", type=Path, help="several runs, overlaid")
+    ap.add_argument("--heads", choices=["cnn", "rnn"],
+                    help="the pose heads to read (default: the model's own, after the LSTM "
+                    "for a DRCNN); cnn: a DRCNN's per-frame CNN heads from Stage 2")
     ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "refined", "truth"],
                     help="ground truth: SS/poses.csv (ingest), SS/poses_refined.csv "
                     "(labkit mask --refine), truth/ (simulated), or auto (ingest if present)")
@@ -173,7 +176,7 @@ def _main(argv: Sequence[str] | None) -> int:
                 est, have = _external(src, gt, args.max_diff, seq)
             else:
                 ckpt = src / "model.pt" if src.is_dir() else src
-                est = predict_checkpoint(ckpt, dataset, seq, gt)
+                est = predict_checkpoint(ckpt, dataset, seq, gt, args.heads)
                 have = np.ones(len(gt), bool)
                 write_poses(out / f"predictions_{dataset.name}_{seq}.csv" if not label else
                             out / f"predictions_{label}_{dataset.name}_{seq}.csv",

@@ -30,15 +30,16 @@ def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
     return read_poses(truth)
 
 
-def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack
-                       ) -> np.ndarray:
+def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack,
+                       head: str | None = None) -> np.ndarray:
     """(N, 4, 4) T_ct predicted statefully over the sequence's masked frames, from reset.
     Frames without a masked image (skipped by ``labkit mask``: invalid pose) are not fed to
-    the network, as a filter skips a dropped frame, and get NaN."""
+    the network, as a filter skips a dropped frame, and get NaN.  head: the pose heads to
+    read (:class:`chinet.predict.Predictor`)."""
     from chinet.data import load_sequence
     from chinet.predict import Predictor
 
-    p = Predictor(checkpoint)
+    p = Predictor(checkpoint, head)
     s = load_sequence(dataset, seq, tuple(p.size))
     if len(s) != len(gt):
         raise EvalError(f"{dataset / seq}: {len(s)} frames but the ground truth has {len(gt)}")

@@ -201,6 +201,20 @@ def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
     p.reset()
     T1 = np.stack([p.step(a, b) for a, b in zip(seq.rgb, seq.lwir, strict=True)])
     np.testing.assert_allclose(T1, T, atol=1e-5)
+    # The DRCNN's per-frame CNN heads: each frame on its own, through Stage 2's heads.
+    cnn = Predictor(tmp_path / "b" / "model.pt", head="cnn")
+    T_cnn = cnn.predict_sequence(seq.rgb, seq.lwir)
+    with torch.no_grad():
+        x = torch.stack([cnn._input(a, b) for a, b in zip(seq.rgb[:5], seq.lwir[:5],
+                                                           strict=True)])
+        f = cnn.model.cnn(x)
+        t = cnn.model.heads["cnn_t"](f) * cnn.model.position_scale_m
+        R = geo.sixd_to_matrix(cnn.model.heads["cnn_r6"](f).double().numpy())
+    np.testing.assert_allclose(T_cnn[:5, :3, 3], t.double().numpy(), atol=1e-5)
+    np.testing.assert_allclose(T_cnn[:5, :3, :3], R, atol=1e-5)
+    assert np.abs(T_cnn[:, :3, 3] - T[:, :3, 3]).max() > 1e-3
+    with pytest.raises(ChiNetError, match="heads"):
+        Predictor(tmp_path / "b" / "model.pt", head="lstm")
 
 
 def test_frame_store_and_workers_leave_the_training_bit_exact(trainable, tmp_path):

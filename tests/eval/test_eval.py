@@ -103,6 +103,13 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     for f in ("table.md", "table.csv", "table.tex", "metrics.json", "error_vs_time.png",
               "frames.png", "predictions_CITY_03.csv"):
         assert (tmp_path / "res" / f).is_file(), f
+    # The same model read through its per-frame CNN heads.
+    r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"), "--heads",
+                 "cnn", "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "cnn")])
+    assert r.returncode == 0, r.stderr
+    rnn, cnn = (json.loads((tmp_path / d / "metrics.json").read_text())["CITY/03"]
+                for d in ("res", "cnn"))
+    assert rnn["frames"] == cnn["frames"] and rnn["dt_mean_m"] != cnn["dt_mean_m"]
     r = run_cli(["labkit.apps.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
