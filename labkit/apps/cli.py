@@ -78,7 +78,7 @@ def _range_scale_arg(text: str) -> float | str:
     try:
         return float(text)
     except ValueError:
-        raise LabError(f"--range-scale {text!r}: give a number (0.1 to 1) or auto") from None
+        raise LabError(f"--range-scale {text!r}: give a number (0.1 to 3) or auto") from None
 
 
 def _run(args: argparse.Namespace) -> RunOptions:
@@ -394,9 +394,9 @@ def _add_synth(sub) -> None:
     s.add_argument("--cad-units", default="m", choices=["m", "cm", "mm"],
                    help="unit of the OBJ coordinates (default: m)")
     s.add_argument("--range-scale", default="1", metavar="K|auto",
-                   help="City's sequence ranges (1.1-3.8 m) times K, 0.1 to 1 (default 1); "
-                   "auto: the model's size over Jason-1's, so a small mock-up fills the "
-                   "images as Jason-1 does")
+                   help="City's sequence ranges (1.1-3.8 m) times K, 0.1 to 3 (default 1; "
+                   "above 1 the room grows with K); auto: the model's size over Jason-1's, "
+                   "so a mock-up of any size fills the images as Jason-1 does")
     s.add_argument("--rig-body", default="CameraRig",
                    help="Motive rigid body of the camera rig (default CameraRig)")
     s.add_argument("--target-body", default="Jason1",

@@ -20,9 +20,11 @@ from labkit.core.errors import LabError
 ROOM_PARTS = ("floor", "walls", "stand", "tripods", "lights")
 
 
-def room_parts() -> dict[str, trimesh.Trimesh]:
+def room_parts(scale: float = 1.0) -> dict[str, trimesh.Trimesh]:
     """The laboratory in the M frame: 8 x 3.2 x 8 m room, turntable stand, six mocap tripods
-    with cameras, ceiling light panels, a few wall panels for texture."""
+    with cameras, ceiling light panels, a few wall panels for texture.  scale (>= 1): the
+    room, its tripods and lights that many times larger about the turntable's foot, for
+    ranges beyond City's; the stand keeps its size."""
     floor = trimesh.creation.box((8.0, 0.02, 8.0))
     floor.apply_translation([0, -0.01, 0])
     walls = []
@@ -60,8 +62,12 @@ def room_parts() -> dict[str, trimesh.Trimesh]:
             b.apply_translation([x, 3.17, z])
             lights.append(b)
     cat = trimesh.util.concatenate
-    return {"floor": floor, "walls": cat(walls), "stand": cat([stand, plate]),
-            "tripods": cat(tripods), "lights": cat(lights)}
+    parts = {"floor": floor, "walls": cat(walls), "tripods": cat(tripods),
+             "lights": cat(lights)}
+    if scale != 1.0:
+        for mesh in parts.values():
+            mesh.apply_scale(scale)
+    return {**parts, "stand": cat([stand, plate])}
 
 
 

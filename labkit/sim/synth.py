@@ -76,8 +76,10 @@ DEPTH_UNIT_M = 1e-4  # truth depth PNGs: uint16 in 0.1 mm
 # sensor-resolution renderer, the renderer `labkit mask` uses.
 CALIB_SUPERSAMPLE = 2
 # The smallest range scale: City's closest sequence (1.1 m) at 0.11 m, a few times the
-# visible-thermal baseline and the renderer's near plane.
-MIN_RANGE_SCALE = 0.1
+# visible-thermal baseline and the renderer's near plane.  The largest: City's farthest
+# (3.8 m) at 11.4 m, a 6.5 m mock-up filmed as Jason-1's 2.2 m is; above 1 the room grows
+# with the ranges (room_scale).
+MIN_RANGE_SCALE, MAX_RANGE_SCALE = 0.1, 3.0
 
 
 @dataclass
@@ -110,7 +112,7 @@ def _init_worker(config: dict) -> None:
     from labkit.render import Renderer
 
     cad = config["mockup"]
-    room = CadModel(Path("room"), room_parts())
+    room = CadModel(Path("room"), room_parts(config["room_scale"]))
     board = CadModel(Path("board"), config["board"].mesh_parts())
     renderers = {}
     views = [(("truth", 1), config["rgb"])]
@@ -473,20 +475,28 @@ def range_scale(value: float | str, cad: CadModel) -> float:
     """The factor on City's sequence ranges: ``value``, or for 'auto' the model's size
     (bounding-box diagonal) over Jason-1's, so that it fills the images as Jason-1 does,
     held to what the room fits (with a warning)."""
-    room = (f"the simulated room fits range scales {MIN_RANGE_SCALE:g} to 1 (City's "
-            "1.1-3.8 m, with the walls 4 m from the turntable)")
+    room = (f"the simulated lab fits range scales {MIN_RANGE_SCALE:g} to "
+            f"{MAX_RANGE_SCALE:g} (City's 1.1-3.8 m times the scale; above 1 the room grows "
+            "with it)")
     if value == "auto":
         jason = load_cad(DEFAULT_CAD).bounds
         size = float(np.linalg.norm(np.ptp(cad.bounds, 0)) / np.linalg.norm(np.ptp(jason, 0)))
-        value = float(np.clip(size, MIN_RANGE_SCALE, 1.0))
+        value = float(np.clip(size, MIN_RANGE_SCALE, MAX_RANGE_SCALE))
         if value != size:
             log.warning("--range-scale auto: the model is %.3g times Jason-1's size, but %s: "
                         "using %g, so it fills the images %s than Jason-1 does", size, room,
                         value, "more" if size > 1 else "less")
         return value
-    if not MIN_RANGE_SCALE <= float(value) <= 1.0:
+    if not MIN_RANGE_SCALE <= float(value) <= MAX_RANGE_SCALE:
         raise LabError(f"--range-scale {value}: {room}")
     return float(value)
+
+
+def room_scale(range_scale: float) -> float:
+    """How many times City's 8 m room the lab is: 1 up to range scale 1 (the walls stay 4
+    m from the turntable, as in City's captures), then the range scale (the walls stay
+    1.05 times the farthest sequence's range away, as in City's)."""
+    return max(1.0, float(range_scale))
 
 
 def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
@@ -662,6 +672,7 @@ def _render(root: Path, plan: SynthPlan, run: RunOptions) -> None:
     config = {"seed": options.seed, "root": str(root), "rgb": rig.rgb, "lwir": rig.lwir,
               "supersample": {"calib": options.calib_supersample, "sequences": supersample},
               "board": plan.board, "sensor": sensor, "mockup": plan.lab.mockup,
+              "room_scale": room_scale(plan.range_scale),
               "realism": plan.lab.level, "lwir_agc": options.lwir_agc,
               "capture_ids": {c.name: i for i, c in enumerate(plan.captures)},
               "fpn": (frng.normal(0, sensor.fpn_col, rig.lwir.width),

@@ -54,6 +54,12 @@ def write_model(folder, markers=MARKERS_MM, keypoints=None, scale=1.0):
     return folder / "sat.obj"
 
 
+def image_share(dataset, seq):
+    """The mean share of the visible images the target covers (truth masks)."""
+    masks = sorted((dataset / "truth" / seq / "mask").glob("*.png"))
+    return np.mean([np.mean(cv2.imread(str(p), 0) > 0) for p in masks])
+
+
 def test_the_model_loads_in_metres_with_bounding_box_landmarks(tmp_path):
     cad = load_cad(write_model(tmp_path / "model"), units="mm")
     assert set(cad.part_names) == set(PARTS_MM)
@@ -139,15 +145,55 @@ def test_range_scale_outside_the_room_is_refused(tmp_path, jason1, caplog):
     from labkit.sim.synth import range_scale
 
     assert range_scale(1.0, jason1) == 1.0 and range_scale("auto", jason1) == 1.0
-    for bad in (2.0, 0.05):
-        with pytest.raises(LabError, match="range scales 0.1 to 1"):
+    for bad in (3.5, 0.05):
+        with pytest.raises(LabError, match="range scales 0.1 to 3"):
             range_scale(bad, jason1)
-    # auto holds a model larger than Jason-1 (4.1 m diagonal: 1.89 times) to the room.
+    # auto: a model larger than Jason-1 (4.1 m diagonal: 1.89 times) is filmed from
+    # farther; one 3 times larger still (5.66) is held to the largest scale, with a warning.
     big = load_cad(write_model(tmp_path / "big", scale=3.0), units="mm")
-    assert range_scale("auto", big) == 1.0
-    assert "1.89 times Jason-1's size" in caplog.text and "fills the images more" in caplog.text
+    jason_diag = np.linalg.norm(np.ptp(jason1.bounds, 0))
+    assert range_scale("auto", big) == pytest.approx(
+        np.linalg.norm(np.ptp(big.bounds, 0)) / jason_diag)
+    assert not caplog.text
+    huge = load_cad(write_model(tmp_path / "huge", scale=9.0), units="mm")
+    assert range_scale("auto", huge) == 3.0
+    assert "5.66 times Jason-1's size" in caplog.text and "fills the images more" in caplog.text
     r = run_cli(["labkit", "synth", "--out", str(tmp_path / "d"), "--range-scale", "x", "-q"])
     assert r.returncode == 2 and "--range-scale 'x'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_room_grows_with_range_scales_above_one():
+    from labkit.sim.room import room_parts
+    from labkit.sim.synth import room_scale
+
+    city, big = room_parts(), room_parts(room_scale(2.5))
+    assert room_scale(0.3) == 1.0
+    np.testing.assert_allclose(city["walls"].bounds, [[-4.025, 0, -4.025], [4.025, 3.225,
+                                                                             4.025]])
+    np.testing.assert_allclose(big["walls"].bounds, 2.5 * city["walls"].bounds)
+    np.testing.assert_allclose(big["stand"].bounds, city["stand"].bounds)
+
+
+@pytest.mark.integration  # synthesizes its own capture
+def test_a_large_mock_up_is_filmed_from_farther_in_a_larger_room(mini, tmp_path):
+    """A 4.1 m model with --range-scale auto (1.89): City's 3.8 m sequence at 7.2 m, inside
+    a room grown to match; the model fills the images as Jason-1 does."""
+    from labkit import sim
+    from labkit.core.dataset import read_poses
+
+    obj = write_model(tmp_path / "model", scale=3.0)
+    k = 3.0 * np.linalg.norm([1.2, 0.3, 0.6]) / np.linalg.norm(np.ptp(load_cad(
+        "jason1.obj").bounds, 0))
+    preset = sim.Preset("large", 0.5, 10.0, 0.05, 8.0, max_seconds=2.0)
+    ds = synthesize(tmp_path / "data", SynthOptions(
+        preset=preset, seed=12, cad=obj, cad_units="mm", range_scale="auto"),
+        run=RunOptions(workers=2, progress=False)).dataset
+    T = read_poses(ds / "truth" / "00" / "poses.csv").T_ct
+    middle = np.array([0.0, 0.0, 0.3 * 3.0])
+    assert np.median(np.linalg.norm(geo.transform_points(T, middle[None])[:, 0], axis=1)) \
+        == pytest.approx(3.8 * k, rel=0.03)
+    for seq in ("00", "03"):
+        assert 0.5 < image_share(ds, seq) / image_share(mini, seq) < 2.0, seq
 
 
 @pytest.mark.integration  # synthesizes its own capture
@@ -177,10 +223,6 @@ def test_a_small_mock_up_is_filmed_at_ranges_scaled_to_its_size(mini, tmp_path):
     middle = np.array([0.0, 0.0, 0.06])
     assert np.median(np.linalg.norm(geo.transform_points(T, middle[None])[:, 0], axis=1)) \
         == pytest.approx(3.8 * k, rel=0.03)
-
-    def image_share(dataset, seq):
-        masks = sorted((dataset / "truth" / seq / "mask").glob("*.png"))
-        return np.mean([np.mean(cv2.imread(str(p), 0) > 0) for p in masks])
 
     for seq in ("00", "03"):
         assert 0.5 < image_share(ds, seq) / image_share(mini, seq) < 2.0, seq
