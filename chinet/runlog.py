@@ -57,6 +57,8 @@ class RunLog:
     def keep_stages(self, source: Path, stages) -> None:
         """Start this log as a copy of another run's rows and plots of ``stages`` (a run
         that continues from that run's end of a stage)."""
+        if not Path(source).is_file():
+            return
         with Path(source).open(newline="") as f:
             header, *rows = list(csv.reader(f))
         stage_col = header.index("stage")

@@ -293,7 +293,8 @@ class Trainer(StageSteps):
         if ck.get("fingerprint") != self.fingerprint:
             raise ChiNetError(f"{stage_end}: trained on other data (fingerprint "
                               f"{ck.get('fingerprint')} vs {self.fingerprint})")
-        done = STAGES[:STAGES.index(ck["stage"]) + 1]
+        done = [st for st in STAGES[:STAGES.index(ck["stage"]) + 1]
+                if st != "s2_rnn" or self.model.rnn is not None]
         trained = {id(p) for stage in done for p in self._params(stage)}
         owners = {name.rsplit(".", 1)[0] for name, p in self.model.named_parameters()
                   if id(p) in trained}

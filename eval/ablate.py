@@ -263,9 +263,13 @@ def train_compared(data: Path, train: list[str], cfg: dict, out: Path, progress:
     if base is not None and not (out / "checkpoint.pt").is_file():
         first = first_changed_stage(base[0], cfg)
         shared = COMPARE_STAGES[:COMPARE_STAGES.index(first)]
-        if shared:
+        end = base[1] / f"end_{shared[-1]}.pt" if shared else None
+        if end is not None and end.is_file():
             print(f"[ablate]   {', '.join(shared)} shared with base", flush=True)
-            trainer.start_after(base[1] / f"end_{shared[-1]}.pt")
+            trainer.start_after(end)
+        elif end is not None:
+            print(f"[ablate]   {end} is missing (a base run trained elsewhere): training "
+                  "every stage", flush=True)
     trainer.run(list(COMPARE_STAGES), resume=True)
     return model
 
