@@ -188,15 +188,20 @@ def verdict(study: str, rows: dict[str, dict]) -> str:
                 f"error halve and the attitude error grow by 0.5-1 deg)." + details)
     a, b = rows["S1,S2"], rows["RGBT S1,S2"]
     better = b["esa_mean"] < a["esa_mean"]
-    ecl = ""
-    if "eclipse_dtr_mean" in a and "eclipse_dtr_mean" in b:
-        ecl = (f" In the eclipse half: dt_r {100 * a['eclipse_dtr_mean']:.2f} -> "
-               f"{100 * b['eclipse_dtr_mean']:.2f} %, dq {a['eclipse_dq_mean_deg']:.2f} -> "
-               f"{b['eclipse_dq_mean_deg']:.2f} deg.")
     return (f"Does RGBT beat RGB? {'Yes' if better else 'No'}: mean position error "
             f"{_pct(a['dt_mean_m'], b['dt_mean_m'])}, mean attitude error "
-            f"{_pct(a['dq_mean_deg'], b['dq_mean_deg'])} (the paper: -80 % and -50 %).{ecl}"
-            + details)
+            f"{_pct(a['dq_mean_deg'], b['dq_mean_deg'])} (the paper: -80 % and -50 %)."
+            f"{lighting_note(a, b)}" + details)
+
+
+def lighting_note(a: dict, b: dict) -> str:
+    """' In the sunlight half: ...; in the eclipse half: ...' from two evaluate() rows that
+    both have the simulator's lighting spans; '' otherwise."""
+    parts = [f"in the {half} half: dt_r {100 * a[f'{half}_dtr_mean']:.2f} -> "
+             f"{100 * b[f'{half}_dtr_mean']:.2f} %, dq {a[f'{half}_dq_mean_deg']:.2f} -> "
+             f"{b[f'{half}_dq_mean_deg']:.2f} deg" for half in ("sunlight", "eclipse")
+             if f"{half}_dtr_mean" in a and f"{half}_dtr_mean" in b]
+    return f" {'; '.join(parts)}.".replace(" in", " In", 1) if parts else ""
 
 
 # The comparisons each study's verdict rests on, and the number compared (the recurrence
@@ -335,6 +340,7 @@ def compare_study(args, variants: list[tuple[str, dict]], seeds: list) -> str:
                                 len(seeds))
         text += paired_note([r[2] for r in per_seed["base"]],
                             [r[2] for r in per_seed[name]], seeds)
+        text += lighting_note(rows["base"], rows[name])
         verdicts[name] = text
     write_json(out / "verdict.json", {"study": "compare", "verdicts": verdicts, "rows": rows,
                                       "std_over_seeds": spread, "seeds": seeds,

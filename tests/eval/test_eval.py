@@ -147,6 +147,12 @@ def test_ablation_verdicts_follow_the_numbers():
     worse = dict(row, esa_mean=0.3, dt_mean_m=0.4, dq_mean_deg=8.0)
     v = verdict("modality", {"S1,S2": row, "RGBT S1,S2": worse})
     assert v.startswith("Does RGBT beat RGB? No") and "+100 %" in v
+    halves = {"sunlight_dtr_mean": 0.02, "sunlight_dq_mean_deg": 1.5,
+              "eclipse_dtr_mean": 0.06, "eclipse_dq_mean_deg": 9.5}
+    v = verdict("modality", {"S1,S2": {**row, **halves},
+                             "RGBT S1,S2": {**worse, **halves, "eclipse_dq_mean_deg": 4.0}})
+    assert "In the sunlight half: dt_r 2.00 -> 2.00 %" in v
+    assert "in the eclipse half: dt_r 6.00 -> 6.00 %, dq 9.50 -> 4.00 deg" in v
 
 
 def test_ground_truth_refined_is_read_or_clearly_missing(tmp_path):
