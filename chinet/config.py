@@ -49,7 +49,7 @@ SCHEMA: dict[str, dict[str, Key] | Key] = {
                "train_cnn": Key("bool", required=False)},
     "augment": {"zoom": Key("float", 0.0, 0.9, required=False), "brightness": _SCALE,
                 "contrast": _SCALE, "blur_p": _SCALE, "noise": _SCALE, "dropout_p": _SCALE,
-                "rot_deg": Key("float", 0.0, 45.0, required=False)},
+                "rgb_drop_p": _SCALE, "rot_deg": Key("float", 0.0, 45.0, required=False)},
     "val_fraction": Key("float", 0.0, 0.9, required=False),
     "seed": Key("int", 0, required=False),
     "device": Key("str", required=False),

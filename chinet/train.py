@@ -50,6 +50,12 @@ from labkit.core.options import CadSpec
 log = logging.getLogger(__name__)
 
 
+def _check_modality(cfg: dict, modality: str) -> None:
+    if cfg["augment"].get("rgb_drop_p", 0.0) > 0 and modality != "rgbt":
+        raise ChiNetError(f"augment.rgb_drop_p blanks the visible image of an RGB+thermal "
+                          f"input; this run's modality is {modality} (set it to 0)")
+
+
 class Trainer(StageSteps):
     """Runs the stages for one run folder.  Pure training logic; files: the run folder.
     cad: the target's model, whose landmarks Stage 3's reprojection loss uses (default: the
@@ -61,8 +67,8 @@ class Trainer(StageSteps):
                  data: DataOptions | None = None, cad: CadSpec | None = None,
                  keep_stage_ends: bool = False):
         self.dataset, self.train, self.cfg, self.out = Path(dataset), train, cfg, Path(out)
-        self.modality, self.arch, self.progress = modality, arch, progress
-        self.keep_stage_ends = keep_stage_ends
+        self.modality, self.arch, self.progress, self.keep_stage_ends = (
+            modality, arch, progress, keep_stage_ends)
         data = data or DataOptions()
         # Under torchrun: one process per device, gradients averaged by DDP; rank 0 writes.
         self.rank, self.world = ((dist.get_rank(), dist.get_world_size())
@@ -86,6 +92,7 @@ class Trainer(StageSteps):
                                 for s in self.seqs])
         if len(all_T) < 8:
             raise ChiNetError("fewer than 8 valid training frames")
+        _check_modality(cfg, modality)
         s1 = cfg["stage1"]
         rng = np.random.default_rng(cfg.get("seed", 0))
         self.s1_idx, self.s1_labels, self.classes = balanced_plan(

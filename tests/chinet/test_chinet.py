@@ -168,6 +168,28 @@ def test_augmentation_keeps_the_thermal_background_at_its_level():
         assert out.min() == 5000 and (out == 5000).sum() > 40 * 50 and out.max() > 6500
 
 
+def test_rgb_drop_blanks_the_visible_image_and_leaves_the_rest_alone():
+    from chinet.augment import photometric
+
+    rng = np.random.default_rng(4)
+    rgb = rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    lwir = rng.integers(5000, 8000, (24, 32), dtype=np.uint16)
+    cfg = {"brightness": 0.2, "contrast": 0.2, "noise": 0.02, "dropout_p": 0.01}
+    _, kept_lwir = photometric(rgb, lwir, cfg, np.random.default_rng(9))
+    out_rgb, out_lwir = photometric(rgb, lwir, {**cfg, "rgb_drop_p": 1.0},
+                                    np.random.default_rng(9))
+    # The same draws as without the key, then the drop's own.
+    assert not out_rgb.any()
+    np.testing.assert_array_equal(out_lwir, kept_lwir)
+    drops = [not photometric(rgb, lwir, {**cfg, "rgb_drop_p": 0.3},
+                             np.random.default_rng(seed))[0].any() for seed in range(60)]
+    assert 0.15 < np.mean(drops) < 0.45
+    kept = [photometric(rgb, lwir, {**cfg, "rgb_drop_p": 0.3}, np.random.default_rng(seed))[0]
+            for seed in range(60)]
+    assert all(np.array_equal(k, photometric(rgb, lwir, cfg, np.random.default_rng(seed))[0])
+               for seed, k in enumerate(kept) if k.any())
+
+
 def test_viewsphere_balanced_plan():
     rng = np.random.default_rng(4)
     ang = rng.uniform(0, 2 * np.pi, 400)
@@ -352,6 +374,9 @@ def test_all_stages_run_and_bad_checkpoints_are_refused(trainable, tmp_path):
     r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "nope", "--out",
                  str(tmp_path / "x")])
     assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli(["chinet.cli", "--data", str(trainable), "--config", "tiny", "--modality",
+                 "rgb", "--set", "augment.rgb_drop_p=0.2", "--out", str(tmp_path / "x")])
+    assert r.returncode == 2 and "rgb_drop_p" in r.stderr and "Traceback" not in r.stderr
 
 
 @pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
