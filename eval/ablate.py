@@ -132,11 +132,12 @@ def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: P
     return model
 
 
-def evaluate(model: Path, data: Path, seq: str) -> tuple[np.ndarray, dict, dict]:
+def evaluate(model: Path, data: Path, seq: str, head: str | None = None
+             ) -> tuple[np.ndarray, dict, dict]:
     """Per-frame errors on the test sequence: (times s, errors, summary incl. spikes and
-    per-lighting means)."""
+    per-lighting means); head: the pose heads to read (default: the model's own)."""
     gt = ground_truth(data, seq, "auto")
-    est = predict_checkpoint(model, data, seq, gt)
+    est = predict_checkpoint(model, data, seq, gt, head)
     ok = gt.valid & np.isfinite(est).all((1, 2))
     err = M.frame_errors(est[ok], gt.T_ct[ok])
     t = gt.t[ok] - gt.t[0]
@@ -239,6 +240,9 @@ def _over_seeds(runs: list[tuple]) -> tuple[dict, dict]:
 # -- --compare: a user's config changes against the base config ----------------------------
 COMPARE_STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")  # the DRCNN's stages, all of them
 COMPARED = ("dtr_mean", "dq_mean_deg")
+# The base read through its per-frame CNN heads (Stage 2's, which the DRCNN keeps): a row
+# of every comparison, so each shows what the LSTM adds.
+BASE_CNN = "base, CNN heads"
 
 
 def parse_compare(text: str) -> tuple[str, dict]:
@@ -312,7 +316,7 @@ def compare_study(args, variants: list[tuple[str, dict]], seeds: list) -> str:
     for name in configs:
         if name != "base" and cfgs[seeds[0]][name] == cfgs[seeds[0]]["base"]:
             raise EvalError(f"--compare {name}: changes nothing against the base config")
-    per_seed: dict[str, list] = {n: [] for n in configs}
+    per_seed: dict[str, list] = {n: [] for n in [*configs, BASE_CNN]}
     for seed in seeds:
         base = (cfgs[seed]["base"], _run_folder(args.runs / "compare", "base", seed))
         for name, cfg in cfgs[seed].items():
@@ -322,6 +326,8 @@ def compare_study(args, variants: list[tuple[str, dict]], seeds: list) -> str:
                                    _run_folder(args.runs / "compare", name, seed),
                                    not args.quiet, None if name == "base" else base)
             per_seed[name].append(evaluate(model, args.data, args.test))
+            if name == "base":
+                per_seed[BASE_CNN].append(evaluate(model, args.data, args.test, "cnn"))
     rows, spread = {}, {}
     for name, runs in per_seed.items():
         rows[name], spread[name] = _over_seeds(runs)

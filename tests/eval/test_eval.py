@@ -221,7 +221,8 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
     assert r.stdout.count("s1, s2_cnn shared with base") == 2
     assert r.stdout.count("s1, s2_cnn, s2_rnn shared with base") == 2
     v = json.loads((tmp_path / "out" / "compare" / "verdict.json").read_text())
-    assert set(v["rows"]) == {"base", "skip", "s3lr"} and v["seeds"] == [0, 1]
+    assert set(v["rows"]) == {"base", "skip", "s3lr", "base, CNN heads"}
+    assert v["seeds"] == [0, 1] and v["rows"]["base, CNN heads"] != v["rows"]["base"]
     assert v["variants"]["skip"] == {"net.position_skip": True,
                                      "stage2.chunk_lengths": [8, 12]}
     assert "Paired by seed" in v["verdicts"]["skip"] and "of 2" in v["verdicts"]["s3lr"]
