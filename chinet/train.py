@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -44,7 +45,7 @@ from chinet.runlog import RunLog
 from chinet.stages import StageSteps
 from chinet.viewsphere import balanced_plan
 from labkit.core import geometry as geo
-from labkit.core.fileio import write_text
+from labkit.core.fileio import atomic_path, write_text
 from labkit.core.options import CadSpec
 
 log = logging.getLogger(__name__)
@@ -275,8 +276,8 @@ class Trainer(StageSteps):
                     return {"history": history, "model": None, "stopped": True}
             if self.rank == 0:
                 if self.keep_stage_ends:
-                    save_checkpoint(self.out / f"end_{stage}.pt", load_checkpoint(
-                        self.ckpt_path))
+                    with atomic_path(self.out / f"end_{stage}.pt") as tmp:
+                        shutil.copyfile(self.ckpt_path, tmp)
                 fit = self.fit(stage)
                 self.fits[stage] = fit
                 self.runlog.annotate_last(stage, fit)
