@@ -58,10 +58,12 @@ def zoom(rgb: np.ndarray, lwir: np.ndarray, T_ct: np.ndarray, K: np.ndarray, s: 
 def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Generator,
                 lwir_scale: float = 2000.0, lwir_background: float = 0.0):
     """Brightness/contrast, Gaussian blur, Gaussian noise (thermal: in units of the input's
-    ``lwir_scale``), pixel dropout (to background) and, with probability 'rgb_drop_p', a
-    black visible image (the thermal unchanged: a frame the visible camera cannot see, as
-    in eclipse).  The thermal contrast scales about ``lwir_background``, so the masked
-    background keeps its level."""
+    ``lwir_scale``), pixel dropout (to background), a visible tone curve (gamma drawn
+    log-uniform in [1 / (1 + 'rgb_gamma'), 1 + 'rgb_gamma']: above 1 the dark surfaces, such
+    as solar panels out of the floodlight, sink towards the background while the bright
+    ones stay) and, with probability 'rgb_drop_p', a black visible image (the thermal
+    unchanged: a frame the visible camera cannot see, as in eclipse).  The thermal contrast
+    scales about ``lwir_background``, so the masked background keeps its level."""
     rgb = rgb.astype(np.float32)
     lwir = lwir.astype(np.float32)
     b = cfg.get("brightness", 0.0)
@@ -81,7 +83,12 @@ def photometric(rgb: np.ndarray, lwir: np.ndarray, cfg: dict, rng: np.random.Gen
         drop = rng.random(rgb.shape[:2]) < p
         rgb[drop] = 0
         lwir[drop] = lwir_background
-    # Drawn last, so that the other draws are the same with and without it.
+    # The tone curve and the blanking are drawn last, so that the other draws are the
+    # same with and without them.
+    g = cfg.get("rgb_gamma", 0.0)
+    if g > 0:
+        gamma = float(np.exp(rng.uniform(-np.log1p(g), np.log1p(g))))
+        rgb = 255.0 * (np.clip(rgb, 0, 255) / 255.0) ** gamma
     if cfg.get("rgb_drop_p", 0.0) > 0 and rng.random() < cfg["rgb_drop_p"]:
         rgb[:] = 0
     return (np.clip(rgb, 0, 255).astype(np.uint8),

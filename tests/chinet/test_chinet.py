@@ -190,6 +190,27 @@ def test_rgb_drop_blanks_the_visible_image_and_leaves_the_rest_alone():
                for seed, k in enumerate(kept) if k.any())
 
 
+def test_rgb_gamma_is_one_tone_curve_per_frame_drawn_on_both_sides_of_one():
+    from chinet.augment import photometric
+
+    rgb = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    lwir = np.full((16, 16), 6000, np.uint16)
+    gammas = []
+    for seed in range(40):
+        out, out_lwir = photometric(rgb, lwir, {"rgb_gamma": 1.0}, np.random.default_rng(seed))
+        # The curve's exponent, read from one mid-grey pixel, must explain every pixel.
+        gamma = np.log(out[8, 0, 0] / 255.0) / np.log(128 / 255.0)
+        expected = 255.0 * (rgb / 255.0) ** gamma
+        assert np.abs(out - expected).max() <= 1.5
+        np.testing.assert_array_equal(out_lwir, lwir)
+        gammas.append(gamma)
+    assert 0.49 < min(gammas) < 0.8 and 1.3 < max(gammas) < 2.01
+    cfg = {"brightness": 0.2, "noise": 0.02}
+    bright = photometric(rgb, lwir, cfg, np.random.default_rng(3))[1]
+    np.testing.assert_array_equal(
+        photometric(rgb, lwir, {**cfg, "rgb_gamma": 1.0}, np.random.default_rng(3))[1], bright)
+
+
 def test_viewsphere_balanced_plan():
     rng = np.random.default_rng(4)
     ang = rng.uniform(0, 2 * np.pi, 400)
