@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The fast tier: no simulated capture, no training (under a minute).
+# The fast tier: no simulated capture, no training, no Monte Carlo (under a minute).
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not integration"
 

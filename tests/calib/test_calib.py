@@ -400,6 +400,7 @@ def test_many_views_seed_select_and_reject():
     np.testing.assert_allclose(mono.camera.K, ref, atol=1.0)
 
 
+@pytest.mark.integration
 def test_lateral_std_predicts_the_pose_error_at_range():
     """core.lateral_std_per_metre: over 40 calibrations of the same 40 views with fresh
     0.15 px corner noise, a target 4 m away solved by cv2.solvePnP under each calibrated

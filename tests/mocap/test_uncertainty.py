@@ -33,6 +33,7 @@ def test_adjoint_moves_a_twist_across_a_transform():
                                _exp(geo.adjoint(A) @ xi), atol=1e-12)
 
 
+@pytest.mark.integration
 def test_body_cad_and_hand_eye_sigma_match_monte_carlo():
     """T_ct Y^-1 (Y Exp(xi)) and inv(X Exp(xi)) ...: the predicted per-axis position and
     attitude sigma against the scatter of 20000 exactly perturbed poses."""
