@@ -13,7 +13,7 @@ import torch
 import yaml
 
 from chinet import ChiNetError
-from chinet.config import check_config, config_keys, suggest_key
+from chinet.config import changed_keys, check_config, config_keys, config_value, suggest_key
 from chinet.model import ChiNet, NetConfig
 from labkit.core.fileio import atomic_path
 
@@ -48,6 +48,22 @@ def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
     return check_config(cfg, f"{where} with --set" if overrides else where)
 
 
+
+
+def require_same_training(path: Path, ckpt: dict, cfg: dict, modality: str) -> None:
+    """Refuse to continue (or reuse) the run saved in ``path`` under another config or
+    modality: its weights would not be what this config trains.  Only 'device' may
+    change, since a run is the same on every device."""
+    if ckpt.get("modality", modality) != modality:
+        raise ChiNetError(f"{path}: trained on {ckpt['modality']} input, not {modality}; "
+                          "use the same --modality, or another --out")
+    changed = [k for k in changed_keys(ckpt.get("config", {}), cfg) if k != "device"]
+    if changed:
+        k = changed[0]
+        raise ChiNetError(f"{path}: trained with {k}={config_value(ckpt['config'], k)!r}, "
+                          f"this config has {config_value(cfg, k)!r}"
+                          + (f" (and {len(changed) - 1} more keys)" if len(changed) > 1 else "")
+                          + "; use the run's own config, or another --out/--runs")
 
 
 def save_checkpoint(path: Path, state: dict) -> None:

@@ -73,18 +73,25 @@ FIRST_STAGE = {**{k: "s2_cnn" for k in ("stage2.epochs_cnn", "stage2.batch", "st
                **{f"stage3.{k}": "s3" for k in SCHEMA["stage3"]}}
 
 
+def config_value(cfg: dict, key: str):
+    """The value of dotted ``key`` in ``cfg`` (None where it is not set)."""
+    node = cfg
+    for k in key.split("."):
+        if not isinstance(node, dict) or k not in node:
+            return None
+        node = node[k]
+    return node
+
+
+def changed_keys(a: dict, b: dict) -> list[str]:
+    """The dotted keys whose values differ between configs ``a`` and ``b``."""
+    return [k for k in config_keys() if config_value(a, k) != config_value(b, k)]
+
+
 def first_changed_stage(a: dict, b: dict) -> str | None:
     """The first stage whose training differs between configs ``a`` and ``b`` (None: they
     train the same).  Stages before it train bit for bit the same under both."""
-    def value(cfg, key):
-        node = cfg
-        for k in key.split("."):
-            if not isinstance(node, dict) or k not in node:
-                return None
-            node = node[k]
-        return node
-
-    changed = [FIRST_STAGE.get(k, "s1") for k in config_keys() if value(a, k) != value(b, k)]
+    changed = [FIRST_STAGE.get(k, "s1") for k in changed_keys(a, b)]
     return min(changed, key=STAGES.index) if changed else None
 
 

@@ -23,7 +23,12 @@ import yaml
 
 from chinet import ChiNetError
 from chinet import losses as L
-from chinet.checkpoint import load_checkpoint, resolve_device, save_checkpoint
+from chinet.checkpoint import (
+    load_checkpoint,
+    require_same_training,
+    resolve_device,
+    save_checkpoint,
+)
 from chinet.config import STAGES
 from chinet.data import (
     LWIR_OFFSET,
@@ -330,6 +335,7 @@ class Trainer(StageSteps):
         if ckpt.get("fingerprint") != self.fingerprint:
             raise ChiNetError(f"{self.ckpt_path}: trained on other data (fingerprint "
                               f"{ckpt.get('fingerprint')} vs {self.fingerprint})")
+        require_same_training(self.ckpt_path, ckpt, self.cfg, self.modality)
         self.model.load_state_dict(ckpt["model"])
         for k, w in self.weights.items():
             w.load_state_dict(ckpt["weights"][k])

@@ -106,6 +106,17 @@ def write_study(out: Path, rows: dict[str, dict], spread: dict[str, dict] | None
     return df, std
 
 
+def finished(model: Path, cfg: dict, modality: str) -> bool:
+    """Whether ``model`` is a finished run of this config; a run of another config in its
+    place (a --runs folder reused with another --set or --config) is refused."""
+    from chinet.checkpoint import load_checkpoint, require_same_training
+
+    if not model.is_file():
+        return False
+    require_same_training(model, load_checkpoint(model), cfg, modality)
+    return True
+
+
 def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: Path,
                   epochs_scale: float, progress: bool, seed: int | None = None) -> Path:
     """Train (or resume, or skip when finished) one variant (with ``seed``: the config's
@@ -115,13 +126,13 @@ def train_variant(v: Variant, data: Path, train: list[str], config: str, runs: P
     from chinet.train import Trainer
 
     out = _run_folder(runs, v.name, seed)
-    model = out / "model.pt"
-    if model.is_file():
-        return model
     overrides = epoch_overrides(config, epochs_scale, v.s2_factor)
     if seed is not None:
         overrides["seed"] = seed
     cfg = load_config(config, overrides)
+    model = out / "model.pt"
+    if finished(model, cfg, v.modality):
+        return model
     if v.continues and not (out / "checkpoint.pt").is_file():
         src = _run_folder(runs, v.continues, seed)
         out.mkdir(parents=True, exist_ok=True)
@@ -266,7 +277,7 @@ def train_compared(data: Path, train: list[str], cfg: dict, out: Path, progress:
     from chinet.train import Trainer
 
     model = out / "model.pt"
-    if model.is_file():
+    if finished(model, cfg, "rgbt"):
         return model
     trainer = Trainer(data, train, cfg, out, progress=progress, keep_stage_ends=base is None)
     if base is not None and not (out / "checkpoint.pt").is_file():

@@ -236,6 +236,12 @@ def test_resume_reproduces_the_next_epoch_exactly(trainable, tmp_path):
     resumed = Trainer(trainable, ["00", "02"], cfg, tmp_path / "b", progress=False).run(
         stages, resume=True)
     assert resumed["history"][0]["loss"] == full["history"][3]["loss"]
+    # Another config would not continue this run's training: refused, naming the key.
+    other = load_config("tiny", {"stage2.epochs_cnn": 2, "stage2.epochs_rnn": 2,
+                                 "stage2.window": cfg["stage2"]["window"] + 1})
+    with pytest.raises(ChiNetError, match="stage2.window"):
+        Trainer(trainable, ["00", "02"], other, tmp_path / "b", progress=False).run(
+            stages, resume=True)
     p = Predictor(tmp_path / "b" / "model.pt")
     from chinet.data import load_sequence
 

@@ -237,3 +237,8 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
                      ("same:stage3.lr=0.001", "changes nothing")):
         r = run_cli([*common, "--compare", bad])
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, bad
+    # The same --runs with another base: the finished base runs are not this base's.
+    r = run_cli([*common, "--seeds", "0,1", "--set", "stage3.lr=0.002",
+                 "--compare", "s3lr:stage3.lr=0.003"])
+    assert r.returncode == 2 and "stage3.lr=0.001" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
