@@ -42,7 +42,8 @@ SCHEMA: dict[str, dict[str, Key] | Key] = {
                "cycles": Key("int", 1, required=False), "window": Key("int", 2),
                "stride": _POS_INT, "chunk_lengths": Key("ints", 2),
                "chunks": Key("int", 1, required=False),
-               "feature_copies": Key("int", 0, required=False)},
+               "feature_copies": Key("int", 0, required=False),
+               "temporal_weight": Key("float", 0.0, 100.0, required=False)},
     "stage3": {"epochs": _epochs(), "lr": _LR, "step_every": Key("int", 1, required=False),
                "gamma": Key("float", 1e-6, 1.0, required=False),
                "patience": Key("int", 1, required=False),
@@ -65,8 +66,8 @@ STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")
 # device) changes Stage 1 already.  The network builds its recurrent part after the CNN's
 # heads, so the recurrent sizes leave the earlier stages' initial weights alone.
 _RNN_KEYS = ("stage2.epochs_rnn", "stage2.window", "stage2.stride", "stage2.chunk_lengths",
-             "stage2.chunks", "stage2.feature_copies", "net.hidden", "net.lstm_layers",
-             "net.zoneout_h", "net.zoneout_c", "net.position_skip")
+             "stage2.chunks", "stage2.feature_copies", "stage2.temporal_weight", "net.hidden",
+             "net.lstm_layers", "net.zoneout_h", "net.zoneout_c", "net.position_skip")
 FIRST_STAGE = {**{k: "s2_cnn" for k in ("stage2.epochs_cnn", "stage2.batch", "stage2.lr",
                                         "stage2.cycles")},
                **{k: "s2_rnn" for k in _RNN_KEYS},

@@ -39,6 +39,20 @@ def stage2_loss(r6_hat, r6, t_hat, t, w: UncertaintyWeights, position_scale: flo
     return total, {"rot6": float(lr.detach()), "pos_m": float(lt_m.detach())}
 
 
+def temporal_loss(r6_hat, t_hat, r6, t, position_scale: float = 1.0):
+    """Frame-to-frame consistency over windows: the predicted change from each frame to the
+    next against the true change, ||dr6_hat - dr6|| + ||dt_hat - dt|| / position_scale,
+    means over consecutive pairs.  r6 (B, W, 6), t (B, W, 3) metres, camera frame.  An
+    error that stays constant over the window costs nothing here; a jump (an attitude flip
+    to a symmetric pose, a range step) costs its size."""
+    def step(x):
+        return x[:, 1:] - x[:, :-1]
+
+    lr = (step(r6_hat) - step(r6)).norm(dim=-1).mean()
+    lt = (step(t_hat) - step(t)).norm(dim=-1).mean() / position_scale
+    return lr + lt
+
+
 # A predicted keypoint nearer than this fraction of the training set's range scale is
 # projected as if there (0.1 m at the demo's 2.7 m).
 MIN_DEPTH_FRACTION = 0.037

@@ -318,6 +318,10 @@ class StageSteps:
         if stage == "s2_rnn":
             loss, parts = L.stage2_loss(r6_hat, r6, t_hat, t, self.weights["s2"],
                                         self.position_scale)
+            if c.get("temporal_weight", 0.0) > 0:
+                temporal = L.temporal_loss(r6_hat, t_hat, r6, t, self.position_scale)
+                loss = loss + c["temporal_weight"] * temporal
+                parts["temporal"] = float(temporal.detach())
         else:
             loss, parts = L.stage3_loss(r6_hat, t_hat, r6, t, self.keypoints, self.K_in,
                                         min_depth=L.MIN_DEPTH_FRACTION * self.position_scale)

@@ -211,6 +211,24 @@ def test_rgb_gamma_is_one_tone_curve_per_frame_drawn_on_both_sides_of_one():
         photometric(rgb, lwir, {**cfg, "rgb_gamma": 1.0}, np.random.default_rng(3))[1], bright)
 
 
+def test_temporal_loss_costs_the_jumps_not_a_constant_error():
+    from chinet.losses import temporal_loss
+
+    rng = np.random.default_rng(2)
+    r6, t = rng.normal(size=(3, 8, 6)), rng.normal(size=(3, 8, 3)) + [0, 0, 3]
+    offset = torch.tensor(r6 + 0.3), torch.tensor(t + [0.1, -0.2, 0.5])
+    assert float(temporal_loss(*offset, torch.tensor(r6), torch.tensor(t))) < 1e-12
+    r6_hat, t_hat = r6.copy(), t.copy()
+    r6_hat[:, 5:] *= -1  # a flip for the window's last three frames
+    t_hat[:, 5:, 2] += 0.4  # and a range step with it
+    expected = np.mean([np.linalg.norm((r6_hat[b, k + 1] - r6_hat[b, k]) - (r6[b, k + 1]
+                                       - r6[b, k])) for b in range(3) for k in range(7)])
+    expected += 0.4 * 3 / 21 / 2.0
+    got = temporal_loss(torch.tensor(r6_hat), torch.tensor(t_hat), torch.tensor(r6),
+                        torch.tensor(t), position_scale=2.0)
+    assert float(got) == pytest.approx(expected, rel=1e-9)
+
+
 def test_viewsphere_balanced_plan():
     rng = np.random.default_rng(4)
     ang = rng.uniform(0, 2 * np.pi, 400)

@@ -215,7 +215,8 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
     common = ["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,02", "--test",
               "03", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "-q"]
     r = run_cli([*common, "--seeds", "0,1", "--compare",
-                 "skip:net.position_skip=true,stage2.chunk_lengths=[8, 12]",
+                 "skip:net.position_skip=true,stage2.chunk_lengths=[8, 12],"
+                 "stage2.temporal_weight=1.0",
                  "--compare", "s3lr:stage3.lr=0.003"])
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("s1, s2_cnn shared with base") == 2
@@ -224,7 +225,8 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
     assert set(v["rows"]) == {"base", "skip", "s3lr", "base, CNN heads"}
     assert v["seeds"] == [0, 1] and v["rows"]["base, CNN heads"] != v["rows"]["base"]
     assert v["variants"]["skip"] == {"net.position_skip": True,
-                                     "stage2.chunk_lengths": [8, 12]}
+                                     "stage2.chunk_lengths": [8, 12],
+                                     "stage2.temporal_weight": 1.0}
     assert "Paired by seed" in v["verdicts"]["skip"] and "of 2" in v["verdicts"]["s3lr"]
     assert "## compare" in (tmp_path / "out" / "verdicts.md").read_text()
     runs = tmp_path / "runs" / "compare"
