@@ -177,9 +177,15 @@ def test_the_room_grows_with_range_scales_above_one():
 @pytest.mark.integration  # synthesizes its own capture
 def test_a_large_mock_up_is_filmed_from_farther_in_a_larger_room(mini, tmp_path):
     """A 4.1 m model with --range-scale auto (1.89): City's 3.8 m sequence at 7.2 m, inside
-    a room grown to match; the model fills the images as Jason-1 does."""
+    a room grown to match; the model fills the images as Jason-1 does, and ingest, align
+    and mask work at 7.2 m."""
     from labkit import sim
     from labkit.core.dataset import read_poses
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import mask_dataset
+    from labkit.mocap.ingest import ingest
+    from labkit.sim.score import score
+    from tests.mocap.test_ingest import _truth_intrinsics
 
     obj = write_model(tmp_path / "model", scale=3.0)
     k = 3.0 * np.linalg.norm([1.2, 0.3, 0.6]) / np.linalg.norm(np.ptp(load_cad(
@@ -194,6 +200,21 @@ def test_a_large_mock_up_is_filmed_from_farther_in_a_larger_room(mini, tmp_path)
         == pytest.approx(3.8 * k, rel=0.03)
     for seq in ("00", "03"):
         assert 0.5 < image_share(ds, seq) / image_share(mini, seq) < 2.0, seq
+    _truth_intrinsics(ds)
+    ingest(ds, run=RunOptions(progress=False))
+    run = RunOptions(seqs=["00"], workers=1, progress=False)
+    align_dataset(ds, run=run)
+    mask_dataset(ds, run=run)
+    s = score(ds)
+    # The own-model test's bounds at City's ranges, the position's scaled by k: an angular
+    # error of the calibration or the hand-eye moves the target k times farther at k times
+    # the range.  The stated sigma must scale with it (a sigma left at City's scale would
+    # put the spread near 1.5 k).
+    assert s["poses"]["00"]["trans_err_mm_median"] < 5.0 * k
+    assert s["poses"]["00"]["rot_err_deg_median"] < 0.6
+    assert s["poses"]["00"]["normalised_error_spread_pos"] < 2.2
+    assert s["masks"]["00"]["iou_mean"] > 0.95
+    assert s["align"]["00"]["err_px_median"] < 1.0
 
 
 @pytest.mark.integration  # synthesizes its own capture
