@@ -160,6 +160,7 @@ def evaluate(model: Path, data: Path, seq: str, head: str | None = None
         if sel.any():
             row[f"{label}_dtr_mean"] = float(err["dtr"][sel].mean())
             row[f"{label}_dq_mean_deg"] = float(err["dq"][sel].mean())
+            row[f"{label}_range_bias"] = float(err["dr"][sel].mean())
     return t, err, row
 
 
@@ -211,7 +212,9 @@ def lighting_note(a: dict, b: dict) -> str:
     both have the simulator's lighting spans; '' otherwise."""
     parts = [f"in the {half} half: dt_r {100 * a[f'{half}_dtr_mean']:.2f} -> "
              f"{100 * b[f'{half}_dtr_mean']:.2f} %, dq {a[f'{half}_dq_mean_deg']:.2f} -> "
-             f"{b[f'{half}_dq_mean_deg']:.2f} deg" for half in ("sunlight", "eclipse")
+             f"{b[f'{half}_dq_mean_deg']:.2f} deg, range bias "
+             f"{100 * a[f'{half}_range_bias']:+.2f} -> {100 * b[f'{half}_range_bias']:+.2f} %"
+             for half in ("sunlight", "eclipse")
              if f"{half}_dtr_mean" in a and f"{half}_dtr_mean" in b]
     return f" {'; '.join(parts)}.".replace(" in", " In", 1) if parts else ""
 

@@ -12,7 +12,7 @@ import numpy as np
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
-from eval.sequences import ground_truth, lighting_spans, predict_checkpoint
+from eval.sequences import BLANKABLE, ground_truth, lighting_spans, predict_checkpoint
 from labkit.core import geometry as geo
 from labkit.core.clitools import configure_logging, run_cli
 from labkit.core.dataset import (
@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--heads", choices=["cnn", "rnn"],
                     help="the pose heads to read (default: the model's own, after the LSTM "
                     "for a DRCNN); cnn: a DRCNN's per-frame CNN heads from Stage 2")
+    ap.add_argument("--blank", choices=BLANKABLE,
+                    help="an RGBT model with one input replaced by its masked background on "
+                    "every frame (rgb: black; lwir: the cold background level): what it reads "
+                    "from the other camera alone")
     ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "refined", "truth"],
                     help="ground truth: SS/poses.csv (ingest), SS/poses_refined.csv "
                     "(labkit mask --refine), truth/ (simulated), or auto (ingest if present)")
@@ -147,6 +151,9 @@ def _sources(args) -> tuple[list[tuple[str | None, Path]], bool]:
         return [(p.name, p) for p in args.compare], False
     if len(given) != 1:
         raise EvalError("give exactly one of --run, --checkpoint, --predictions (or --compare)")
+    if args.blank and args.predictions:
+        raise EvalError("--blank changes a model's input; --predictions are poses already "
+                        "estimated (give --run or --checkpoint)")
     if args.run is not None and (seeds := seed_runs(args.run)):
         return [(p.name, p) for p in seeds], True
     return [(None, given[0])], False
@@ -176,7 +183,7 @@ def _main(argv: Sequence[str] | None) -> int:
                 est, have = _external(src, gt, args.max_diff, seq)
             else:
                 ckpt = src / "model.pt" if src.is_dir() else src
-                est = predict_checkpoint(ckpt, dataset, seq, gt, args.heads)
+                est = predict_checkpoint(ckpt, dataset, seq, gt, args.heads, args.blank)
                 have = np.ones(len(gt), bool)
                 write_poses(out / f"predictions_{dataset.name}_{seq}.csv" if not label else
                             out / f"predictions_{label}_{dataset.name}_{seq}.csv",

@@ -7,32 +7,38 @@ import numpy as np
 from eval import EvalError
 from labkit.core import geometry as geo
 
-SUMMARY_KEYS = ("dt_mean_m", "dt_median_m", "dtr_mean", "dtr_median", "dq_mean_deg",
-                "dq_median_deg", "esa_mean", "frames", "excluded_frames")
+SUMMARY_KEYS = ("dt_mean_m", "dt_median_m", "dtr_mean", "dtr_median", "range_bias",
+                "dq_mean_deg", "dq_median_deg", "esa_mean", "frames", "excluded_frames")
 
 
 def frame_errors(T_est: np.ndarray, T_gt: np.ndarray) -> dict[str, np.ndarray]:
     """Per-frame errors of (N, 4, 4) estimated vs ground-truth T_ct.
 
     dt = ||t_hat - t|| (m); dtr = dt / ||t|| (-); dq = 2 arccos |(q_hat^-1 (x) q)_w| (deg);
-    esa = dtr + dq in radians (the ESA pose score of SPEED/SPEED+).
+    esa = dtr + dq in radians (the ESA pose score of SPEED/SPEED+); dr = (||t_hat|| - ||t||)
+    / ||t|| (-), signed: the part of dtr along the line of sight (range), which a network
+    that misjudges the target's apparent size gets wrong while its bearing is right.
     """
     dt = np.linalg.norm(T_est[:, :3, 3] - T_gt[:, :3, 3], axis=1)
-    dtr = dt / np.linalg.norm(T_gt[:, :3, 3], axis=1)
+    rng = np.linalg.norm(T_gt[:, :3, 3], axis=1)
+    dtr = dt / rng
+    dr = np.linalg.norm(T_est[:, :3, 3], axis=1) / rng - 1.0
     _, q_est = geo.transform_to_pose(T_est)
     _, q_gt = geo.transform_to_pose(T_gt)
     dq = geo.quat_angle(q_est, q_gt)
-    return {"dt": dt, "dtr": dtr, "dq": np.degrees(dq), "esa": dtr + dq}
+    return {"dt": dt, "dtr": dtr, "dr": dr, "dq": np.degrees(dq), "esa": dtr + dq}
 
 
 def summarize(errors: dict[str, np.ndarray], excluded: int) -> dict[str, float]:
-    """The summary row of the paper's table (means and medians) plus the ESA score."""
+    """The summary row of the paper's table (means and medians), the ESA score and the range
+    bias (mean signed dr: above 0 the estimates are too far)."""
     if len(errors["dt"]) == 0:
         raise EvalError("no frame with valid ground truth to evaluate")
     return {"dt_mean_m": float(np.mean(errors["dt"])),
             "dt_median_m": float(np.median(errors["dt"])),
             "dtr_mean": float(np.mean(errors["dtr"])),
             "dtr_median": float(np.median(errors["dtr"])),
+            "range_bias": float(np.mean(errors["dr"])),
             "dq_mean_deg": float(np.mean(errors["dq"])),
             "dq_median_deg": float(np.median(errors["dq"])),
             "esa_mean": float(np.mean(errors["esa"])),

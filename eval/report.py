@@ -11,7 +11,7 @@ from eval.metrics import SUMMARY_KEYS
 from labkit.core.fileio import atomic_path, write_json, write_text
 
 HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
-          "dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")
+          "range bias (-) | dq mean (deg) | dq median (deg) | ESA mean | frames | excluded |")
 
 
 def _first_column(df: pd.DataFrame) -> str:
@@ -32,7 +32,7 @@ def table_frame(rows: dict[str, dict], mean_row: bool = True) -> pd.DataFrame:
 
 
 # Column -> decimals in Markdown (and LaTeX, where shown).
-_DECIMALS = {"dt_mean_m": 3, "dt_median_m": 3, "dtr_mean": 4, "dtr_median": 4,
+_DECIMALS = {"dt_mean_m": 3, "dt_median_m": 3, "dtr_mean": 4, "dtr_median": 4, "range_bias": 4,
              "dq_mean_deg": 2, "dq_median_deg": 2, "esa_mean": 4}
 SEED_ROW = "mean over seeds"
 
@@ -63,7 +63,7 @@ def _cell(r, k: str, std: pd.Series | None, fmt: str = "{:.{d}f}", pm: str = " �
 
 def markdown(df: pd.DataFrame, std: pd.DataFrame | None = None) -> str:
     """The table as Markdown; rows that ``std`` holds show mean ± std."""
-    lines = [HEADER.format(first=_first_column(df)), "|" + "---|" * 10]
+    lines = [HEADER.format(first=_first_column(df)), "|" + "---|" * 11]
     for seq, r in df.iterrows():
         sd = std.loc[seq] if std is not None and seq in std.index else None
         cells = [_cell(r, k, sd) for k in _DECIMALS]
@@ -74,7 +74,7 @@ def markdown(df: pd.DataFrame, std: pd.DataFrame | None = None) -> str:
 
 def latex(df: pd.DataFrame, std: pd.DataFrame | None = None) -> str:
     """booktabs LaTeX (siunitx S columns); mean ± std rows in braces."""
-    keys = [k for k in _DECIMALS if k != "esa_mean"]
+    keys = [k for k in _DECIMALS if k not in ("esa_mean", "range_bias")]  # the paper's six
     rows = []
     for seq, r in df.iterrows():
         sd = std.loc[seq] if std is not None and seq in std.index else None

@@ -30,22 +30,37 @@ def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
     return read_poses(truth)
 
 
+BLANKABLE = ("rgb", "lwir")
+
+
 def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack,
-                       head: str | None = None) -> np.ndarray:
+                       head: str | None = None, blank: str | None = None) -> np.ndarray:
     """(N, 4, 4) T_ct predicted statefully over the sequence's masked frames, from reset.
     Frames without a masked image (skipped by ``labkit mask``: invalid pose) are not fed to
     the network, as a filter skips a dropped frame, and get NaN.  head: the pose heads to
-    read (:class:`chinet.predict.Predictor`)."""
+    read (:class:`chinet.predict.Predictor`).  blank: 'rgb' or 'lwir', that input replaced
+    by its masked background (the visible image black, the thermal at the sequence's cold
+    background level) on every frame: what the model reads from the other one alone."""
     from chinet.data import load_sequence
     from chinet.predict import Predictor
 
     p = Predictor(checkpoint, head)
+    if blank is not None and blank not in BLANKABLE:
+        raise EvalError(f"--blank {blank}: use one of {', '.join(BLANKABLE)}")
+    if blank is not None and p.modality != "rgbt":
+        raise EvalError(f"--blank {blank}: {checkpoint} takes {p.modality} only; blanking "
+                        "needs an RGBT model")
     s = load_sequence(dataset, seq, tuple(p.size))
     if len(s) != len(gt):
         raise EvalError(f"{dataset / seq}: {len(s)} frames but the ground truth has {len(gt)}")
     est = np.full((len(s), 4, 4), np.nan)
     if s.has_image.any():
-        est[s.has_image] = p.predict_sequence(s.rgb[s.has_image], s.lwir[s.has_image])
+        rgb, lwir = s.rgb[s.has_image], s.lwir[s.has_image]
+        if blank == "rgb":
+            rgb = np.zeros_like(rgb)
+        elif blank == "lwir":
+            lwir = np.full_like(lwir, round(s.lwir_background))
+        est[s.has_image] = p.predict_sequence(rgb, lwir)
     return est
 
 

@@ -23,21 +23,41 @@ def test_metrics_hand_computed_and_double_cover():
     assert e["dtr"][0] == pytest.approx(0.25)
     assert e["dq"][0] == pytest.approx(10.0)
     assert e["esa"][0] == pytest.approx(0.25 + np.radians(10))
+    assert e["dr"][0] == pytest.approx(np.hypot(0.3, 2.4) / 2.0 - 1)  # too far: > 0
     # q and -q are the same attitude.
     T_neg = geo.pose_to_transform([[0.0, 0.0, 2.0]], -np.array([[1.0, 0, 0, 0]]))
     assert M.frame_errors(T_neg, T_gt)["dq"][0] == pytest.approx(0.0, abs=1e-6)
     s = M.summarize({"dt": np.array([1.0, 3.0]), "dtr": np.array([0.1, 0.3]),
-                     "dq": np.array([2.0, 4.0]), "esa": np.array([0.2, 0.4])}, 5)
+                     "dr": np.array([-0.1, 0.05]), "dq": np.array([2.0, 4.0]),
+                     "esa": np.array([0.2, 0.4])}, 5)
     assert s["dt_mean_m"] == 2.0 and s["dq_median_deg"] == 3.0 and s["excluded_frames"] == 5
+    assert s["range_bias"] == pytest.approx(-0.025)
     with pytest.raises(EvalError):
-        M.summarize({k: np.zeros(0) for k in ("dt", "dtr", "dq", "esa")}, 0)
+        M.summarize({k: np.zeros(0) for k in ("dt", "dtr", "dr", "dq", "esa")}, 0)
+
+
+def test_range_bias_is_the_line_of_sight_part_of_the_error():
+    """Every estimate 5 % too far along its own line of sight: dr = +0.05 and dtr = 0.05 on
+    each frame; moved across the line of sight instead, by the same distance: dr about 0
+    (second order) while dtr stays 0.05."""
+    rng = np.random.default_rng(0)
+    t = rng.uniform([-0.5, -0.5, 1.0], [0.5, 0.5, 4.0], (50, 3))
+    T_gt = geo.make_transform(np.tile(np.eye(3), (50, 1, 1)), t)
+    far = M.frame_errors(geo.make_transform(T_gt[:, :3, :3], 1.05 * t), T_gt)
+    np.testing.assert_allclose(far["dr"], 0.05, atol=1e-12)
+    np.testing.assert_allclose(far["dtr"], 0.05, atol=1e-12)
+    across = np.cross(t, rng.normal(size=(50, 3)))
+    across *= 0.05 * (np.linalg.norm(t, axis=1) / np.linalg.norm(across, axis=1))[:, None]
+    side = M.frame_errors(geo.make_transform(T_gt[:, :3, :3], t + across), T_gt)
+    np.testing.assert_allclose(side["dtr"], 0.05, atol=1e-12)
+    np.testing.assert_allclose(side["dr"], np.sqrt(1 + 0.05**2) - 1, atol=1e-12)
 
 
 def test_tables_round_trip(tmp_path):
-    rows = {"CITY/03": dict(zip(M.SUMMARY_KEYS, [0.1, 0.2, 0.01, 0.02, 5.0, 4.0, 0.1, 300, 3],
-                                strict=True)),
-            "CITY/02": dict(zip(M.SUMMARY_KEYS, [0.3, 0.2, 0.03, 0.02, 7.0, 6.0, 0.2, 300, 0],
-                                strict=True))}
+    rows = {"CITY/03": dict(zip(M.SUMMARY_KEYS,
+                                [0.1, 0.2, 0.01, 0.02, -0.01, 5.0, 4.0, 0.1, 300, 3], strict=True)),
+            "CITY/02": dict(zip(M.SUMMARY_KEYS,
+                                [0.3, 0.2, 0.03, 0.02, 0.02, 7.0, 6.0, 0.2, 300, 0], strict=True))}
     df = R.table_frame(rows)
     R.write_tables(tmp_path, df)
     back = R.read_table_csv(tmp_path / "table.csv")
@@ -110,6 +130,17 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     rnn, cnn = (json.loads((tmp_path / d / "metrics.json").read_text())["CITY/03"]
                 for d in ("res", "cnn"))
     assert rnn["frames"] == cnn["frames"] and rnn["dt_mean_m"] != cnn["dt_mean_m"]
+    # The thermal input blanked to its background: the same frames, other poses; blanking
+    # is refused for poses that another estimator already made.
+    r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"), "--blank",
+                 "lwir", "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "bl")])
+    assert r.returncode == 0, r.stderr
+    blank = json.loads((tmp_path / "bl" / "metrics.json").read_text())["CITY/03"]
+    assert blank["frames"] == rnn["frames"] and blank["dt_mean_m"] != rnn["dt_mean_m"]
+    r = run_cli(["eval.cli", "--seq", "CITY/03", "--blank", "rgb", "--predictions",
+                 str(tmp_path / "res" / "predictions_CITY_03.csv"), "--data-root",
+                 str(mini_copy.parent), "--out", str(tmp_path / "bl2")])
+    assert r.returncode == 2 and "--blank" in r.stderr and not (tmp_path / "bl2").exists()
     r = run_cli(["labkit.apps.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
@@ -147,12 +178,13 @@ def test_ablation_verdicts_follow_the_numbers():
     worse = dict(row, esa_mean=0.3, dt_mean_m=0.4, dq_mean_deg=8.0)
     v = verdict("modality", {"S1,S2": row, "RGBT S1,S2": worse})
     assert v.startswith("Does RGBT beat RGB? No") and "+100 %" in v
-    halves = {"sunlight_dtr_mean": 0.02, "sunlight_dq_mean_deg": 1.5,
-              "eclipse_dtr_mean": 0.06, "eclipse_dq_mean_deg": 9.5}
+    halves = {"sunlight_dtr_mean": 0.02, "sunlight_dq_mean_deg": 1.5, "sunlight_range_bias": 0.0,
+              "eclipse_dtr_mean": 0.06, "eclipse_dq_mean_deg": 9.5, "eclipse_range_bias": -0.05}
     v = verdict("modality", {"S1,S2": {**row, **halves},
                              "RGBT S1,S2": {**worse, **halves, "eclipse_dq_mean_deg": 4.0}})
     assert "In the sunlight half: dt_r 2.00 -> 2.00 %" in v
-    assert "in the eclipse half: dt_r 6.00 -> 6.00 %, dq 9.50 -> 4.00 deg" in v
+    assert ("in the eclipse half: dt_r 6.00 -> 6.00 %, dq 9.50 -> 4.00 deg, range bias "
+            "-5.00 -> -5.00 %") in v
 
 
 def test_ground_truth_refined_is_read_or_clearly_missing(tmp_path):
