@@ -21,9 +21,10 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The fast tier: no simulated capture, no training, no Monte Carlo (under a minute).
+# The fast tier: no simulated capture, no training, no Monte Carlo (under a minute), its tests
+# spread over the cores (pytest-xdist): most of them start a CLI process.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not integration"
+	$(BIN)/python -m pytest -m "not integration" -n auto
 
 lint: $(STAMP)
 	$(BIN)/ruff check labkit calib chinet eval tests
