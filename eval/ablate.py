@@ -253,6 +253,7 @@ def _over_seeds(runs: list[tuple]) -> tuple[dict, dict]:
 
 # -- --compare: a user's config changes against the base config ----------------------------
 COMPARE_STAGES = ("s1", "s2_cnn", "s2_rnn", "s3")  # the DRCNN's stages, all of them
+COMPARE_MODALITY = "rgbt"  # what every --compare run trains on
 COMPARED = ("dtr_mean", "dq_mean_deg")
 # The base read through its per-frame CNN heads (Stage 2's, which the DRCNN keeps): a row
 # of every comparison, so each shows what the LSTM adds.
@@ -280,9 +281,10 @@ def train_compared(data: Path, train: list[str], cfg: dict, out: Path, progress:
     from chinet.train import Trainer
 
     model = out / "model.pt"
-    if finished(model, cfg, "rgbt"):
+    if finished(model, cfg, COMPARE_MODALITY):
         return model
-    trainer = Trainer(data, train, cfg, out, progress=progress, keep_stage_ends=base is None)
+    trainer = Trainer(data, train, cfg, out, modality=COMPARE_MODALITY, progress=progress,
+                      keep_stage_ends=base is None)
     if base is not None and not (out / "checkpoint.pt").is_file():
         first = first_changed_stage(base[0], cfg)
         shared = COMPARE_STAGES[:COMPARE_STAGES.index(first)]
