@@ -177,7 +177,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def cmd_register(args: argparse.Namespace) -> int:
     from labkit.imaging.register import RegisterOptions, register_body_cad
 
-    options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale)
+    options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
+                              fit_parts=args.fit_parts, reference_part=args.reference_part)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
@@ -570,13 +571,21 @@ def _add_register(sub) -> None:
                         description="After labkit ingest: render the CAD at the ingested poses "
                         "of frames of every sequence in both cameras, match its outline to the "
                         "image edges, and solve the one T_body_cad (and the mock-up's scale "
-                        "against the CAD) that fits them all; rewrites calib.yaml, SS/poses.csv, "
+                        "against the CAD; with --fit-parts, where each of its parts sits) "
+                        "that fits them all; rewrites calib.yaml, SS/poses.csv, "
                         "SS/poses_lwir.csv and SS/poses_sigma.csv, writes register_report.json.")
     _dataset_args(rg, seq=False, cad=True)
     rg.add_argument("--frames", type=int, default=24,
                     help="frames per sequence (evenly spaced; default 24)")
     rg.add_argument("--no-scale", action="store_true",
                     help="do not fit the mock-up's scale against the CAD")
+    rg.add_argument("--fit-parts", action="store_true",
+                    help="also fit where each part of the mock-up sits against the reference "
+                    "part: finds a part millimetres off its CAD position; T_body_cad itself "
+                    "is better on some captures and worse on others (docs/ingest.md)")
+    rg.add_argument("--reference-part", metavar="NAME",
+                    help="with --fit-parts: the CAD part (material) whose pose T_body_cad "
+                    "gives (default: the largest by area)")
     rg.set_defaults(func=cmd_register)
 
 

@@ -10,12 +10,14 @@ import numpy as np
 from labkit.core import geometry as geo
 
 
-def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray,
+                         prior_rows: int = 0) -> np.ndarray:
     """Covariance of a least-squares solution whose residuals come in correlated clusters
     (rows bounds[i]:bounds[i + 1]: a board view's corners, a frame's outline samples, which
     share one mocap pose and timing error): the sandwich H^-1 (sum_c g_c g_c^T) H^-1
-    C / (C - 1), H = J^T J, g_c = J_c^T r_c.  Unknowns the data do not determine get
-    infinite variance."""
+    C / (C - 1), H = J^T J, g_c = J_c^T r_c.  The last ``prior_rows`` rows, after the
+    clusters, are a whitened Gaussian prior: in H, and in the middle as their own
+    information J_p^T J_p.  Unknowns the data do not determine get infinite variance."""
     J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
     H = J.T @ J
     scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
@@ -25,7 +27,9 @@ def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray) -> np.ndarray
     H_inv = (V / w) @ V.T / np.outer(scale, scale)
     G = np.stack([J[a:b].T @ fun[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)])
     n = len(G)
-    return H_inv @ (G.T @ G) @ H_inv * n / max(n - 1, 1)
+    J_prior = J[len(J) - prior_rows:] if prior_rows else J[:0]
+    middle = G.T @ G * n / max(n - 1, 1) + J_prior.T @ J_prior
+    return H_inv @ middle @ H_inv
 
 
 def param_to_right_twist(X: np.ndarray, cov_params: np.ndarray) -> np.ndarray:

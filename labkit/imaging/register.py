@@ -10,8 +10,14 @@ search), and one correction of T_body_cad, shared by all frames, minimises the r
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
 Each camera has its own edge bias (edges sit a fraction of a pixel inside the outline), and
 the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  Frames whose edges disagree with the rest (a bad
-exposure, an occlusion) are dropped after the first solve.
+mock-up is rarely its CAD's size).  On request (``fit_parts``) so is where each of its
+parts sits against the CAD: a dish or an antenna glued on a millimetre off tilts a rigid
+registration (at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference one
+then gets an offset, held near zero by a prior, and the pose is the reference part's, by
+default the CAD's largest by area.  It is not the default: the images cannot tell a part's
+offset from its edges' own bias of a pixel or so, and on some captures the fitted offsets
+tilt T_body_cad more than the parts do (docs/ingest.md).  Frames whose edges disagree with
+the rest (a bad exposure, an occlusion) are dropped after the first solve.
 
 The correction ``E = (omega, v)`` acts in the CAD frame, T_body_cad' = T_body_cad E, so every
 pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncertainty
@@ -64,7 +70,11 @@ class RegisterOptions:
     correction larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
-    (median)."""
+    (median).  fit_parts: fit each part's offset against the CAD (module docstring), with
+    a prior of part_prior_mm per axis; reference_part: the part that has none (the pose is
+    its pose); None takes the largest by area.  Each part's offset has a floor of its own,
+    systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
+    such as solar cells in their frame, has edges biased by a pixel or more."""
 
     frames: int = 24
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
@@ -78,6 +88,10 @@ class RegisterOptions:
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
+    fit_parts: bool = False
+    part_prior_mm: float = 2.0
+    reference_part: str | None = None
+    systematic_part_mm: float = 1.3
 
 
 class RegisterReport(StepReport):
@@ -97,6 +111,7 @@ class RegisterReport(StepReport):
                          f"+- {100 * r['scale_std']:.3f} %")
         if r.get("scale_note"):
             lines.append(r["scale_note"])
+        lines += r.get("part_notes", [])
         for s, budget in r["error_budget"].items():
             if budget:
                 lines += [f"{s}:", *budget_lines(budget)]
@@ -114,8 +129,10 @@ def _init(cfg: dict) -> None:
 
     cad = cfg["cad"].load()
     renderers = [Renderer(cfg["cameras"][0]), Renderer(cfg["cameras"][1])]
+    # One object per part (part id k + 1), so that each is rendered at its own offset.
     for r in renderers:
-        r.add_object("target", cad)
+        for k, mesh in enumerate(cad.parts.values()):
+            r.add_object(f"part{k}", mesh, part_id_offset=k)
     _W.update(cfg=cfg, renderers=renderers, grads={})
 
 
@@ -164,90 +181,137 @@ def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
 
 
 def _match_frame(task: dict) -> list:
-    """Per camera (points (N, 3) m CAD frame, normals (N, 2), edges (N, 2) px)."""
+    """Per camera (points (N, 3) m nominal CAD frame, normals (N, 2), edges (N, 2) px,
+    part index (N,))."""
     cfg = _W["cfg"]
     out = []
-    s = task["scale"]
+    s, offsets = task["scale"], task["part_offsets"]
     for c, (camera, path) in enumerate(zip(cfg["cameras"], task["images"], strict=True)):
-        # Rendered at the current scale too: the later rounds' edge searches are shorter
-        # than the outline moves when a mock-up is a percent off its CAD's size.
+        # Rendered at the current scale and part offsets too: the later rounds' edge
+        # searches are shorter than the outline moves when a mock-up is a percent off its
+        # CAD's size.
         T = task["T_cam_cad"][c] @ task["E"]
-        depth = _W["renderers"][c].render({"target": T @ np.diag([s, s, s, 1.0])}).depth
+        poses = {f"part{k}": T @ geo.make_transform(np.eye(3), d) @ np.diag([s, s, s, 1.0])
+                 for k, d in enumerate(offsets)}
+        rendered = _W["renderers"][c].render(poses, parts=task["fit_parts"])
+        depth = rendered.depth
         pts, uv, n = contour_samples(depth, camera, T, 4 * cfg["max_points"])
-        pts = pts / s  # CAD frame: the residuals scale them again
-        keep = silhouette_samples(depth, uv, n, cfg["min_width_px"])
-        pts, uv, n = pts[keep], uv[keep], n[keep]
+        part = np.zeros(len(uv), int)
+        if task["fit_parts"]:
+            part = rendered.parts[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(int) - 1
+        keep = silhouette_samples(depth, uv, n, cfg["min_width_px"]) & (part >= 0)
+        pts, uv, n, part = pts[keep], uv[keep], n[keep], part[keep]
         if len(uv) > cfg["max_points"]:
             pick = np.linspace(0, len(uv) - 1, cfg["max_points"]).round().astype(int)
-            pts, uv, n = pts[pick], uv[pick], n[pick]
+            pts, uv, n, part = pts[pick], uv[pick], n[pick], part[pick]
+        pts = (pts - offsets[part]) / s  # nominal CAD frame: the residuals move them again
         scale = camera.K[0, 0] / cfg["cameras"][0].K[0, 0]
         edges, ok = match_edges(_gradient(path, camera), uv, n, task["search"] * scale)
         # The rendered outline goes through the same edge search: the sample sits on a
         # pixel centre inside the outline, the outline between pixels, by an amount that
         # changes with the outline's direction.  Measuring the image edge against the
         # rendered one, not against the sample, leaves no such bias.
-        rendered, ok_r = match_edges(edge_gradients((depth > 0).astype(np.float32)), uv, n,
-                                     2.0)
-        edges = edges - (rendered - uv)
+        outline, ok_r = match_edges(edge_gradients((depth > 0).astype(np.float32)), uv, n,
+                                    2.0)
+        edges = edges - (outline - uv)
         ok &= ok_r
-        out.append((pts[ok], n[ok], edges[ok]))
+        out.append((pts[ok], n[ok], edges[ok], part[ok]))
     return out
 
 
 # ---------------------------------------------------------------------------------------------
 # The solve
 # ---------------------------------------------------------------------------------------------
-def correction(x: np.ndarray) -> np.ndarray:
-    """(4, 4) E from x = (omega (3) rad, v (3) m[, ...]), CAD frame."""
-    return geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+@dataclass(frozen=True)
+class Unknowns:
+    """Layout of the solve's unknowns x: the correction E (omega (3) rad, v (3) m, CAD
+    frame), the mock-up's scale minus one (if fitted), the offset of each part but the
+    reference one (3 each, m, CAD frame: a point p of part k is at s p + d_k; if fitted),
+    one edge bias per camera (px)."""
+
+    n_parts: int
+    reference: int
+    fit_scale: bool
+    fit_parts: bool
+    n_cam: int
+
+    @property
+    def free_parts(self) -> list[int]:
+        return [k for k in range(self.n_parts) if k != self.reference] if self.fit_parts \
+            else []
+
+    @property
+    def _parts_at(self) -> int:
+        return 6 + int(self.fit_scale)
+
+    @property
+    def size(self) -> int:
+        return self._parts_at + 3 * len(self.free_parts) + self.n_cam
+
+    def correction(self, x: np.ndarray) -> np.ndarray:
+        """(4, 4) E, CAD frame."""
+        return geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+
+    def scale(self, x: np.ndarray) -> float:
+        """The mock-up's scale against its CAD (1 when it is not fitted)."""
+        return 1.0 + (x[6] if self.fit_scale else 0.0)
+
+    def part_offsets(self, x: np.ndarray) -> np.ndarray:
+        """(n_parts, 3) m, CAD frame; the reference part's (and every part's when they
+        are not fitted) is zero."""
+        d = np.zeros((self.n_parts, 3))
+        free = self.free_parts
+        d[free] = x[self._parts_at:self._parts_at + 3 * len(free)].reshape(-1, 3)
+        return d
+
+    def offset_slice(self) -> slice:
+        return slice(self._parts_at, self._parts_at + 3 * len(self.free_parts))
+
+    def bias(self, x: np.ndarray) -> np.ndarray:
+        return x[self.size - self.n_cam:]
 
 
-def fitted_scale(x: np.ndarray, fit_scale: bool) -> float:
-    """The mock-up's scale against its CAD under unknowns x (1 when it is not fitted)."""
-    return 1.0 + (x[6] if fit_scale else 0.0)
-
-
-def _residuals(x: np.ndarray, frames: list, cameras, n_cam: int, fit_scale: bool
-               ) -> list[np.ndarray]:
-    """Per frame, the signed point-to-edge distances (px) under unknowns x: the correction
-    (6), the scale minus one (if fitted), one edge bias per camera."""
-    E = correction(x)
-    s = fitted_scale(x, fit_scale)
-    bias = x[-n_cam:]
+def _residuals(x: np.ndarray, frames: list, cameras, u: Unknowns) -> list[np.ndarray]:
+    """Per frame, the signed point-to-edge distances (px) under unknowns x."""
+    E, s, D, bias = u.correction(x), u.scale(x), u.part_offsets(x), u.bias(x)
     out = []
     for f in frames:
         r = []
-        for c, (pts, n, edges) in enumerate(f["evidence"]):
+        for c, (pts, n, edges, part) in enumerate(f["evidence"]):
             if not len(pts):
                 continue
             T = f["T_cam_cad"][c] @ E
-            uv = cameras[c].project(geo.transform_points(T, s * pts))
+            uv = cameras[c].project(geo.transform_points(T, s * pts + D[part]))
             r.append(np.einsum("ij,ij->i", uv - edges, n) - bias[c])
         out.append(np.concatenate(r) if r else np.zeros(0))
     return out
 
 
-def _solve(frames: list, cameras, x0: np.ndarray, cfg: RegisterOptions):
-    n_cam = len(cameras)
+def _solve(frames: list, cameras, x0: np.ndarray, u: Unknowns, cfg: RegisterOptions):
+    """Robust edge distances, and the parts' offsets held near zero by their prior (the
+    last 3 x free parts residuals)."""
+    prior = cfg.part_prior_mm / 1000
 
     def fun(x):
-        return soft_l1(np.concatenate(_residuals(x, frames, cameras, n_cam, cfg.fit_scale))
-                       / cfg.edge_px)
+        edges = soft_l1(np.concatenate(_residuals(x, frames, cameras, u)) / cfg.edge_px)
+        return np.concatenate([edges, x[u.offset_slice()] / prior])
 
     scale = np.r_[np.full(3, np.radians(0.2)), np.full(3, 0.002),
-                  [0.002] if cfg.fit_scale else [], np.full(n_cam, 0.5)]
+                  [0.002] if u.fit_scale else [], np.full(3 * len(u.free_parts), 0.001),
+                  np.full(u.n_cam, 0.5)]
     return least_squares(fun, x0, x_scale=scale, method="trf")
 
 
-def _between_sequences(frames: list, cameras, x: np.ndarray, cfg: RegisterOptions
-                       ) -> tuple[np.ndarray, dict]:
+def _between_sequences(frames: list, cameras, x: np.ndarray, u: Unknowns,
+                       cfg: RegisterOptions) -> tuple[np.ndarray, dict]:
     """Covariance of the pooled estimate from how the sequences' own estimates scatter:
     what the edges get wrong changes with the view (range, the side the target shows, the
     lighting), and each sequence sees the target its own way, so their spread measures
     what the frames' residuals alone do not (the squared standard error of their mean).
     Returns it and each sequence's correction (omega rad, v m, ...)."""
     seqs = sorted({f["seq"] for f in frames})
-    xs = {s: _solve([f for f in frames if f["seq"] == s], cameras, x, cfg).x for s in seqs}
+    xs = {s: _solve([f for f in frames if f["seq"] == s], cameras, x, u, cfg).x
+          for s in seqs}
     if len(xs) < 2:
         return np.zeros((len(x), len(x))), {s: v.tolist() for s, v in xs.items()}
     X = np.stack(list(xs.values()))
@@ -284,18 +348,25 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
         cameras = (calib.rgb, calib.lwir)
-        sol, frames, dropped, before, after, res = _register(frames, cameras, cad, cfg, run,
-                                                             dataset)
+        parts = cad.load().parts
+        u = Unknowns(len(parts), _reference_part(parts, cfg.reference_part, cad),
+                     cfg.fit_scale, cfg.fit_parts, len(cameras))
+        sol, frames, dropped, before, after, res = _register(frames, cameras, cad, u, cfg,
+                                                             run, dataset)
         x = sol.x
-        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]))
-        between, per_sequence = _between_sequences(frames, cameras, x, cfg)
+        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
+                                   prior_rows=3 * len(u.free_parts))
+        between, per_sequence = _between_sequences(frames, cameras, x, u, cfg)
         cov += between
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.systematic_deg) ** 2),
                                      np.full(3, (cfg.systematic_mm / 1000) ** 2)])
+        offsets = u.offset_slice()
+        cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
+            (cfg.systematic_part_mm / 1000) ** 2
         if cfg.fit_scale:
             cov[6, 6] += (cfg.systematic_scale) ** 2
-        E = correction(x)
-        report = _report(x, cov, before, after, frames, dropped, seqs, cfg)
+        E = u.correction(x)
+        report = _report(x, cov, u, list(parts), before, after, frames, dropped, seqs, cfg)
         report["per_sequence_correction"] = per_sequence
         T_body_cad = Y_markers @ E
         # Everything is solved: write.
@@ -315,26 +386,36 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         return RegisterReport(report, dataset)
 
 
-def _register(frames: list, cameras, cad, cfg: RegisterOptions, run: RunOptions,
-              dataset: Path):
+def _reference_part(parts: dict, name: str | None, cad) -> int:
+    """Index of the part whose pose the registration gives: ``name``, or the largest."""
+    names = list(parts)
+    if name is None:
+        return int(np.argmax([m.area for m in parts.values()]))
+    if name not in names:
+        raise LabError(f"{cad.path}: no part {name!r} for --reference-part (its parts, one "
+                       f"per material: {', '.join(names)})")
+    return names.index(name)
+
+
+def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
+              run: RunOptions, dataset: Path):
     """The rounds of matching and solving; returns (solution, frames kept, frames dropped,
     median edge distance px before and after, the kept frames' residuals)."""
-    n_cam = len(cameras)
-    x = np.zeros(6 + int(cfg.fit_scale) + n_cam)
+    x = np.zeros(u.size)
     work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
             "min_width_px": cfg.min_width_px}
     before, dropped = None, 0
     for k, search in enumerate(cfg.search_px):
-        _match(frames, x, search, work, run, f"register (round {k + 1})", cfg.fit_scale)
+        _match(frames, x, search, work, run, f"register (round {k + 1})", u)
         if before is None:
-            before = _median_distance(_residuals(x, frames, cameras, n_cam, cfg.fit_scale))
-        sol = _solve(frames, cameras, x, cfg)
+            before = _median_distance(_residuals(x, frames, cameras, u))
+        sol = _solve(frames, cameras, x, u, cfg)
         if k == 0:
-            frames, dropped = _drop_outliers(frames, sol.x, cameras, cfg)
-            sol = _solve(frames, cameras, sol.x, cfg)
+            frames, dropped = _drop_outliers(frames, sol.x, cameras, u)
+            sol = _solve(frames, cameras, sol.x, u, cfg)
         x = sol.x
         _check_converging(x, dataset, cad, cfg)
-    res = _residuals(x, frames, cameras, n_cam, cfg.fit_scale)
+    res = _residuals(x, frames, cameras, u)
     after = _median_distance(res)
     if not after <= cfg.max_edge_px:
         raise LabError(f"{cad.path}: after registration the CAD's outline is still "
@@ -375,20 +456,20 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
 
 
 def _match(frames: list, x: np.ndarray, search: float, work: dict, run: RunOptions,
-           desc: str, fit_scale: bool) -> None:
-    E, scale = correction(x), fitted_scale(x, fit_scale)
+           desc: str, u: Unknowns) -> None:
+    E, scale, offsets = u.correction(x), u.scale(x), u.part_offsets(x)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
-              "search": search} for f in frames]
+              "part_offsets": offsets, "fit_parts": bool(u.free_parts), "search": search}
+             for f in frames]
     for f, ev in zip(frames, run_frames(_init, _match_frame, tasks, work, run.workers, desc,
                                         progress=run.progress, close=_close), strict=True):
         f["evidence"] = ev
 
 
-def _drop_outliers(frames: list, x: np.ndarray, cameras, cfg: RegisterOptions
-                   ) -> tuple[list, int]:
+def _drop_outliers(frames: list, x: np.ndarray, cameras, u: Unknowns) -> tuple[list, int]:
     """Frames whose median edge distance is far above the others' (a bad exposure, an
     occlusion, a frame the mocap got wrong) stay out of the solve."""
-    res = _residuals(x, frames, cameras, len(cameras), cfg.fit_scale)
+    res = _residuals(x, frames, cameras, u)
     med = np.array([np.median(np.abs(r)) if len(r) >= 12 else np.inf for r in res])
     finite = med[np.isfinite(med)]
     if not finite.size:
@@ -409,15 +490,36 @@ def _check_converging(x: np.ndarray, dataset: Path, cad, cfg: RegisterOptions) -
                        "or markers.json in another frame than the CAD")
 
 
-def _report(x, cov, before, after, frames, dropped, seqs, cfg: RegisterOptions) -> dict:
+def _part_report(x, sd, u: Unknowns, names: list[str]) -> tuple[dict, list[str]]:
+    """The parts' fitted offsets and 1-sigma (mm, CAD frame), and a note for each one that
+    sits off its CAD position by more than its uncertainty explains (3 dof, 99 %)."""
+    d = 1000 * u.part_offsets(x)
+    sigma = np.zeros_like(d)
+    sigma[u.free_parts] = 1000 * sd[u.offset_slice()].reshape(-1, 3)
+    notes = []
+    for k in u.free_parts:
+        if np.sum((d[k] / sigma[k]) ** 2) > 11.34:
+            notes.append(f"part {names[k]!r} sits {np.linalg.norm(d[k]):.2f} mm off its CAD "
+                         f"position ({', '.join(f'{v:+.2f}' for v in d[k])} mm +- "
+                         f"{sigma[k].max():.2f}, CAD axes) against "
+                         f"{names[u.reference]!r}, whose pose the registration gives")
+    offsets = {"reference_part": names[u.reference],
+               "part_offsets_mm": {n: d[k].tolist() for k, n in enumerate(names)},
+               "part_offsets_sigma_mm": {n: sigma[k].tolist() for k, n in enumerate(names)}}
+    return offsets, notes
+
+
+def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, dropped, seqs,
+            cfg: RegisterOptions) -> dict:
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-    scale = fitted_scale(x, True) if cfg.fit_scale else None
-    scale_std = float(sd[6]) if cfg.fit_scale else None
+    scale = u.scale(x) if u.fit_scale else None
+    scale_std = float(sd[6]) if u.fit_scale else None
     note = None
-    if cfg.fit_scale and abs(x[6]) > 3 * scale_std:
+    if u.fit_scale and abs(x[6]) > 3 * scale_std:
         note = (f"the mock-up and its CAD disagree in scale by {100 * x[6]:+.3f} % (more "
                 f"than 3 sigma, {100 * scale_std:.3f} %): check the CAD's units or the "
                 "mock-up's build scale")
+    offsets, part_notes = _part_report(x, sd, u, names)
     return {"shift_mm": float(1000 * np.linalg.norm(x[3:6])),
             "turn_deg": float(np.degrees(np.linalg.norm(x[:3]))),
             "correction": {"omega_rad": x[:3].tolist(), "v_m": x[3:6].tolist()},
@@ -425,9 +527,9 @@ def _report(x, cov, before, after, frames, dropped, seqs, cfg: RegisterOptions) 
             "sigma_deg": float(np.degrees(sd[:3].max())),
             "covariance_T_body_cad": cov[:6, :6].tolist(),
             "scale": None if scale is None else float(scale), "scale_std": scale_std,
-            "scale_note": note, "edge_bias_px": x[-2:].tolist(),
+            "scale_note": note, **offsets, "part_notes": part_notes,
+            "edge_bias_px": u.bias(x).tolist(),
             "edge_px_before": before, "edge_px_after": after,
             "frames_used": len(frames), "frames_dropped": dropped, "sequences": list(seqs),
             "error_budget": {},
             "options": asdict(cfg)}
-

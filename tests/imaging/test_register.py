@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -49,6 +50,56 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "wrong model" in r.stderr or "mock-up's model" in r.stderr
     assert (mini_copy / "calib.yaml").read_bytes() == before
+
+
+def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
+    """Copy an OBJ (with its MTL and json files) with one material's vertices shifted."""
+    out.mkdir()
+    for f in obj.parent.iterdir():
+        shutil.copy(f, out / f.name)
+    lines, current = [], None
+    for line in obj.read_text().splitlines():
+        if line.startswith("usemtl"):
+            current = line.split()[1]
+        if line.startswith("v ") and current == material:
+            v = np.array(line.split()[1:4], float) + shift
+            line = "v " + " ".join(f"{c:.9f}" for c in v)
+        lines.append(line)
+    (out / obj.name).write_text("\n".join(lines) + "\n")
+    return out / obj.name
+
+
+def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
+    """The CAD's dish 10 mm off the mock-up's, sideways at the bus top (0.6 m from its
+    base): --fit-parts finds the offset and keeps T_body_cad, which a rigid fit tilts."""
+    ds = str(mini_copy)
+    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
+    assert r.returncode == 0, r.stderr
+    shift = np.array([0.0, 0.010, 0.0])
+    cad = _move_part(mini_copy / "cad" / "jason1.obj", tmp_path / "moved", "dish", shift)
+    truth = json.loads((mini_copy / "truth" / "lab.json").read_text())
+    args = ["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q", "--cad",
+            str(cad)]
+    r = run_cli([*args, "--fit-parts"])
+    assert r.returncode == 0, r.stderr
+    assert "part 'dish' sits" in r.stdout
+    rep = json.loads((mini_copy / "register_report.json").read_text())
+    parts = score(mini_copy)["handeye"]
+    # The mock-up's dish is truth's offset from its array frame (the simulator's reference,
+    # the largest part); the CAD's is 10 mm beside it.  At half resolution a pixel of edge
+    # bias is 2.5 mm at 1.15 m, so only the moved axis is checked, and the offsets' prior
+    # (2 mm) shrinks 10 mm by a fifth.
+    assert rep["reference_part"] == "array_frame"
+    expected = 1000 * (np.array(truth["mockup_part_offsets_m"]["dish"]) - shift)
+    found = np.array(rep["part_offsets_mm"]["dish"])
+    assert abs(found[1] - expected[1]) < 2.5, (found, expected)
+    r = run_cli(args)
+    assert r.returncode == 0, r.stderr
+    rigid = score(mini_copy)["handeye"]
+    assert parts["body_cad_rot_err_deg"] < 0.7 * rigid["body_cad_rot_err_deg"], (parts, rigid)
+    r = run_cli([*args, "--fit-parts", "--reference-part", "hull"])
+    assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
 
 
 def test_register_needs_ingest_first(mini_copy):
