@@ -44,7 +44,9 @@ class StereoCalibration:
     """T_lwir_rgb as R (3, 3), t (3,): p_cam1 = R p_cam0 + t.  rms (px) over both cameras;
     per_view_rms: id -> px; method: how it was solved.  cov: (6, 6) covariance of eta
     with T' = Exp(eta) T (camera 1's frame; rad, m), each view's residuals a correlated
-    cluster; None where the solver gives none."""
+    cluster; None where the solver gives none.  time_offset_s: camera 1's exposure minus
+    its time stamp, fitted from a moving board (an uncooled microbolometer's image lags its
+    stamp by about its time constant); None where it was not fitted."""
 
     R: np.ndarray
     t: np.ndarray
@@ -53,6 +55,8 @@ class StereoCalibration:
     views: list
     method: str
     cov: np.ndarray | None = None
+    time_offset_s: float | None = None
+    time_offset_std_s: float | None = None
 
 
 def _flags(rational: bool) -> int:
@@ -355,14 +359,24 @@ def _ids(obj: np.ndarray) -> np.ndarray:
         np.round(obj[:, 1] * 1e5).astype(np.int64)
 
 
+# Half-spacing (s) of the board poses about camera 1's stamp from which the motion-compensated
+# stereo solve takes the board's velocity and acceleration.
+LAG_STEP_S = 0.005
+# 1-sigma (s) of the prior that keeps camera 1's time offset defined when the board is still.
+LAG_PRIOR_S = 0.1
+
+
 def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
                               init: StereoCalibration, refine_intrinsics: bool = True
                               ) -> tuple[StereoCalibration, Camera]:
     """Refine T_cam1_cam0 when the two cameras exposed at different times.
 
-    board_in_cam0: id -> T_cam0_board (4, 4) *at camera 1's exposure time* (interpolated from
-    neighbouring camera-0 frames by the caller); views1: id -> camera-1 view.  Minimises the
-    camera-1 reprojection error (robust soft-L1 loss) from ``init``.  With
+    board_in_cam0: id -> (3, 4, 4) T_cam0_board at camera 1's time stamp - LAG_STEP_S, at the
+    stamp and at + LAG_STEP_S (interpolated from neighbouring camera-0 frames by the
+    caller); views1: id -> camera-1 view.  Minimises the camera-1 reprojection error (robust
+    soft-L1 loss) from ``init``, with camera 1's exposure time offset from its stamp as an
+    unknown: a thermal camera's image is the bolometer's recent past, and a moving board
+    tells that lag apart from the extrinsics (as Kalibr's camera-IMU time shift).  With
     ``refine_intrinsics`` camera 1's intrinsics are refined jointly: the board poses from
     camera 0 then fix camera 1's scale, which its own views determine less well (a 1 % focal
     error is 1 % of the board distance in depth).  Returns the solution and camera 1.
@@ -370,40 +384,49 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     keys = [k for k in views1 if k in board_in_cam0]
     if len(keys) < 3:
         raise CalibError(f"only {len(keys)} views for the motion-compensated stereo solve")
-    P = np.concatenate([geo.transform_points(board_in_cam0[k], views1[k][0].astype(np.float64))
-                        for k in keys])
+    # Board points in camera 0 about the stamp: p(dt) = p0 + dt v + dt^2 a / 2.
+    P3 = np.stack([np.concatenate([geo.transform_points(board_in_cam0[k][i],
+                                                        views1[k][0].astype(np.float64))
+                                   for k in keys]) for i in range(3)])
+    h = LAG_STEP_S
+    P0, V, A = P3[1], (P3[2] - P3[0]) / (2 * h), (P3[2] - 2 * P3[1] + P3[0]) / h ** 2
     uv = np.concatenate([views1[k][1].astype(np.float64) for k in keys])
     n_dist = cam1.dist.size
 
     def unpack(x):
         T = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
         if not refine_intrinsics:
-            return T, cam1.K, cam1.dist
-        K = np.array([[x[6], 0, x[8]], [0, x[7], x[9]], [0, 0, 1.0]])
-        return T, K, x[10:10 + n_dist]
+            return T, x[6], cam1.K, cam1.dist
+        K = np.array([[x[7], 0, x[9]], [0, x[8], x[10]], [0, 0, 1.0]])
+        return T, x[6], K, x[11:11 + n_dist]
 
     def residual(x):
-        T, K, dist = unpack(x)
-        return (geo.project_points(geo.transform_points(T, P), K, dist) - uv).ravel()
+        T, dt, K, dist = unpack(x)
+        P = P0 + dt * V + 0.5 * dt * dt * A
+        reproj = (geo.project_points(geo.transform_points(T, P), K, dist) - uv).ravel()
+        return np.r_[reproj, dt / LAG_PRIOR_S]
 
-    x0 = np.concatenate([geo.matrix_to_axis_angle(init.R), init.t])
+    x0 = np.concatenate([geo.matrix_to_axis_angle(init.R), init.t, [0.0]])
     if refine_intrinsics:
         x0 = np.concatenate([x0, cam1.K[[0, 1, 0, 1], [0, 1, 2, 2]], cam1.dist])
+    # scipy's robust loss applies to the prior's residual too; it stays in the loss's
+    # quadratic part for any lag under about LAG_PRIOR_S.
     sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0, x_scale="jac")
-    T, K, dist = unpack(sol.x)
-    r = sol.fun.reshape(-1, 2)
+    T, dt, K, dist = unpack(sol.x)
+    r = sol.fun[:-1].reshape(-1, 2)
     sizes = np.cumsum([0] + [len(views1[k][0]) for k in keys])
     # A view's corners share camera 0's error of its board pose: one cluster per view.
-    cov_params = clustered_covariance(sol.jac, sol.fun, 2 * sizes)[:6, :6]
-    cov = moved(param_to_right_twist(T, cov_params), T)
+    cov_all = clustered_covariance(sol.jac, sol.fun, 2 * sizes, prior_rows=1)
+    cov = moved(param_to_right_twist(T, cov_all[:6, :6]), T)
     cov = cov if np.isfinite(cov).all() else None  # the views do not determine it
+    dt_std = float(np.sqrt(cov_all[6, 6])) if np.isfinite(cov_all[6, 6]) else None
     per_view = {k: float(np.sqrt((r[sizes[i]:sizes[i + 1]] ** 2).sum(1).mean()))
                 for i, k in enumerate(keys)}
     method = ("motion-compensated least squares (camera-0 board poses interpolated to "
-              "camera-1 exposure times" + (", camera-1 intrinsics refined)" if
-                                           refine_intrinsics else ")"))
+              "camera-1 exposure times, camera-1 time offset fitted" +
+              (", camera-1 intrinsics refined)" if refine_intrinsics else ")"))
     return (StereoCalibration(T[:3, :3], T[:3, 3], float(np.sqrt((r**2).sum(1).mean())),
-                              per_view, keys, method, cov),
+                              per_view, keys, method, cov, float(dt), dt_std),
             Camera(cam1.width, cam1.height, K, dist))
 
 

@@ -333,6 +333,11 @@ class CalibrationReport(StepReport):
                                                            st["std_rot_deg"]) + " deg, +- "
                                  + ", ".join(f"{v:.3f}" for v in st["std_trans_mm"])
                                  + " mm (1 sigma, thermal camera axes)")
+                if st.get("lwir_time_offset_ms") is not None:
+                    lines.append(f"stereo: the thermal image is exposed "
+                                 f"{st['lwir_time_offset_ms']:+.2f} ms from its time stamp "
+                                 f"(+- {st['lwir_time_offset_std_ms'] or float('nan'):.2f}; "
+                                 "negative: it shows the past, as a bolometer does)")
             else:  # generic mode: in the target's units
                 lines.append(f"stereo: |T| {st['baseline']:.4f}, RMS {st['rms_px']:.3f} px")
         lines.append(f"wrote {self.out}")
@@ -458,6 +463,10 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
                    "baseline_m": float(np.linalg.norm(stereo.t)), "rms_px": stereo.rms,
                    "method": stereo.method, "views": [str(v) for v in stereo.views],
                    **sigma,
+                   "lwir_time_offset_ms": None if stereo.time_offset_s is None
+                   else 1000 * stereo.time_offset_s,
+                   "lwir_time_offset_std_ms": None if stereo.time_offset_std_s is None
+                   else 1000 * stereo.time_offset_std_s,
                    "lwir_target_polarity": "inverted" if lwir_inverted else "same",
                    "lwir_K_mono": mono_lwir.camera.K.tolist(),
                    "lwir_dist_mono": mono_lwir.camera.dist.tolist(),
@@ -473,9 +482,10 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
 
 def _board_at_thermal_exposures(capture: _Capture, cam_rgb: Camera, views_rgb: dict,
                                 views_lwir: dict, run: RunOptions) -> dict:
-    """frame -> T_cam_board (4, 4) at the thermal exposure time, interpolated from the
-    visible board poses of the frame and its neighbours (searched here when they were not
-    before), for every stereo frame with a neighbour."""
+    """frame -> (3, 4, 4) T_cam_board about the thermal time stamp (``core.LAG_STEP_S``
+    before, at, after), interpolated from the visible board poses of the frame and its
+    neighbours (searched here when they were not before), for every stereo frame with a
+    neighbour."""
     cap, frames, row_of, target = capture.folder, capture.frames, capture.row_of, capture.target
     t_rgb = frames.t_rgb.to_numpy()
     t_lwir = frames.t_lwir.to_numpy()
@@ -494,8 +504,9 @@ def _board_at_thermal_exposures(capture: _Capture, cam_rgb: Camera, views_rgb: d
         if len(near) < 2 or f not in near:
             continue
         T = np.stack([core.board_pose(cam_rgb, all_rgb[f2])[0] for f2 in near])
-        board_at_lwir[f] = core.interpolate_pose(t_rgb[[row_of[f2] for f2 in near]], T,
-                                                 t_lwir[row_of[f]])
+        times = t_rgb[[row_of[f2] for f2 in near]]
+        board_at_lwir[f] = np.stack([core.interpolate_pose(times, T, t_lwir[row_of[f]] + d)
+                                     for d in (-core.LAG_STEP_S, 0.0, core.LAG_STEP_S)])
     return board_at_lwir
 
 

@@ -466,3 +466,45 @@ def test_bundle_adjustment_matches_opencv_calibration():
     np.testing.assert_allclose(ba.std, ref.std, rtol=1e-3)
     assert ba.rms == pytest.approx(ref.rms, rel=1e-6)
     assert abs(ba.camera.K[0, 2] - start.camera.K[0, 2]) > 0.05  # it did move
+
+
+@pytest.mark.parametrize("lag_s", [0.0, -0.0085])
+def test_motion_compensated_stereo_finds_the_thermal_lag(lag_s):
+    """core.stereo_motion_compensated: a board swept past the rig, the second camera's
+    views made where the board was lag_s after their stamps (a bolometer shows the past):
+    the fitted time offset is the lag, and the extrinsics are the true ones."""
+    from calib import core
+    from labkit.core import geometry as geo
+
+    rng = np.random.default_rng(5)
+    cam1 = Camera(640, 512, np.array([[700.0, 0, 320.0], [0, 700.0, 256.0], [0, 0, 1]]),
+                  np.zeros(5))
+    T_1_0 = geo.make_transform(geo.axis_angle_to_matrix(np.radians([0.5, -1.0, 0.3])),
+                               np.array([0.045, 0.002, -0.001]))
+    obj = parse_target("chessboard:9x6:0.05").object_points().astype(np.float64)
+    centre = obj.mean(0)
+
+    def board(t, k):
+        # Each sweep has its own direction and spin (about 0.4 m/s and 40 deg/s).
+        d = rng_dirs[k]
+        R = geo.axis_angle_to_matrix(np.r_[np.pi, 0, 0] + spins[k] * t)
+        return geo.make_transform(R, np.array([0.0, 0.0, 1.2]) + d * t - R @ centre)
+
+    rng_dirs = [rng.normal(size=3) * 0.25 for _ in range(30)]
+    spins = [rng.normal(size=3) * 0.4 for _ in range(30)]
+    board_in_cam0, views1 = {}, {}
+    for k in range(30):
+        t1 = rng.uniform(-0.2, 0.2)
+        board_in_cam0[k] = np.stack([board(t1 + d, k) for d in
+                                     (-core.LAG_STEP_S, 0.0, core.LAG_STEP_S)])
+        uv = cam1.project(geo.transform_points(T_1_0 @ board(t1 + lag_s, k), obj))
+        views1[k] = (obj, uv + rng.normal(0, 0.05, uv.shape))
+    init = core.StereoCalibration(geo.axis_angle_to_matrix(np.radians([0.4, -0.8, 0.2])),
+                                  T_1_0[:3, 3] + 0.003, 0.0, {}, [], "init")
+    stereo, _ = core.stereo_motion_compensated(cam1, board_in_cam0, views1, init,
+                                               refine_intrinsics=False)
+    assert abs(stereo.time_offset_s - lag_s) < 3e-4
+    assert stereo.time_offset_std_s < 1e-3
+    T = geo.make_transform(stereo.R, stereo.t)
+    rot_err = np.degrees(np.linalg.norm(geo.matrix_to_axis_angle(T[:3, :3] @ T_1_0[:3, :3].T)))
+    assert rot_err < 0.01 and np.linalg.norm(T[:3, 3] - T_1_0[:3, 3]) < 2e-4
