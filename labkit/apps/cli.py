@@ -177,6 +177,9 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def cmd_register(args: argparse.Namespace) -> int:
     from labkit.imaging.register import RegisterOptions, register_body_cad
 
+    if args.reference_part and not args.fit_parts:
+        raise LabError("--reference-part names the part whose pose --fit-parts gives: add "
+                       "--fit-parts")
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
                               fit_parts=args.fit_parts, reference_part=args.reference_part)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())

@@ -100,6 +100,8 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     assert parts["body_cad_rot_err_deg"] < 0.7 * rigid["body_cad_rot_err_deg"], (parts, rigid)
     r = run_cli([*args, "--fit-parts", "--reference-part", "hull"])
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
+    r = run_cli([*args, "--reference-part", "dish"])
+    assert r.returncode == 2 and "add --fit-parts" in r.stderr
 
 
 def test_register_needs_ingest_first(mini_copy):
