@@ -492,7 +492,10 @@ def _check_converging(x: np.ndarray, dataset: Path, cad, cfg: RegisterOptions) -
 
 def _part_report(x, sd, u: Unknowns, names: list[str]) -> tuple[dict, list[str]]:
     """The parts' fitted offsets and 1-sigma (mm, CAD frame), and a note for each one that
-    sits off its CAD position by more than its uncertainty explains (3 dof, 99 %)."""
+    sits off its CAD position by more than its uncertainty explains (3 dof, 99 %); nothing
+    when the parts are not fitted."""
+    if not u.free_parts:
+        return {}, []
     d = 1000 * u.part_offsets(x)
     sigma = np.zeros_like(d)
     sigma[u.free_parts] = 1000 * sd[u.offset_slice()].reshape(-1, 3)
