@@ -334,9 +334,10 @@ class CalibrationReport(StepReport):
                                  + ", ".join(f"{v:.3f}" for v in st["std_trans_mm"])
                                  + " mm (1 sigma, thermal camera axes)")
                 if st.get("lwir_time_offset_ms") is not None:
+                    std = st["lwir_time_offset_std_ms"]
                     lines.append(f"stereo: the thermal image is exposed "
                                  f"{st['lwir_time_offset_ms']:+.2f} ms from its time stamp "
-                                 f"(+- {st['lwir_time_offset_std_ms'] or float('nan'):.2f}; "
+                                 f"(+- {'?' if std is None else f'{std:.2f}'}; "
                                  "negative: it shows the past, as a bolometer does)")
             else:  # generic mode: in the target's units
                 lines.append(f"stereo: |T| {st['baseline']:.4f}, RMS {st['rms_px']:.3f} px")
