@@ -369,6 +369,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         report = _report(x, cov, u, list(parts), before, after, frames, dropped, seqs, cfg)
         report["per_sequence_correction"] = per_sequence
         T_body_cad = Y_markers @ E
+        report["T_body_cad"] = T_body_cad.tolist()
         # Everything is solved: write.
         calib.T_body_cad = T_body_cad
         write_calib(dataset / "calib.yaml", calib)

@@ -89,6 +89,35 @@ def normalised_error_spread(est, true, sigma) -> tuple[float, float] | tuple[Non
     return float(np.sqrt(np.mean(e_p**2))), float(np.sqrt(np.mean(e_a**2)))
 
 
+def body_cad_normalised_errors(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray
+                               ) -> tuple[float, float]:
+    """(position, attitude) normalised error of one T_body_cad (4, 4) against the truth's:
+    sqrt(e^T C^-1 e / 3) for each half of the error e = (omega, v) of T_true = T_est Exp(e),
+    CAD frame, with cov (6, 6) the stated covariance of that e (ingest's marker fit or
+    register's).  About 1 on average over captures when the covariance is honest; one
+    capture is one draw (of a chi distribution with 3 degrees of freedom, over 3)."""
+    D = geo.invert_transform(T_est) @ T_true
+    e_att, e_pos = geo.matrix_to_axis_angle(D[:3, :3]), D[:3, 3]
+    att = e_att @ np.linalg.solve(cov[:3, :3], e_att) / 3
+    pos = e_pos @ np.linalg.solve(cov[3:, 3:], e_pos) / 3
+    return float(np.sqrt(pos)), float(np.sqrt(att))
+
+
+def _stated_body_cad_covariance(dataset: Path, T_body_cad: np.ndarray) -> np.ndarray | None:
+    """The covariance the step that wrote calib.yaml's T_body_cad stated for it: labkit
+    register's when its report has that transform, else labkit ingest's marker fit."""
+    for name, cov_key in (("register_report.json", "covariance_T_body_cad"),
+                          ("ingest_report.json", "T_body_cad_covariance")):
+        path = dataset / name
+        if not path.is_file():
+            continue
+        report = json.loads(path.read_text())
+        if "T_body_cad" in report and cov_key in report and \
+                np.allclose(np.array(report["T_body_cad"]), T_body_cad, atol=1e-9):
+            return np.array(report[cov_key])
+    return None
+
+
 def _pose_errors(est_path: Path, true_path: Path) -> dict:
     """Translation (mm) and rotation (deg) error statistics of a poses.csv against the
     truth's, over its valid rows, and the normalised error spreads when the stated
@@ -132,7 +161,9 @@ def score(dataset: str | Path) -> ScoreReport:
                  "sync": {"time_offset_err_ms": None, "time_drift_err_ppm": None},
                  "handeye": dict.fromkeys(("rig_cam_trans_err_mm", "rig_cam_rot_err_deg",
                                            "body_cad_trans_err_mm", "body_cad_rot_err_deg",
-                                           "bb_board_trans_err_mm", "bb_board_rot_err_deg")),
+                                           "bb_board_trans_err_mm", "bb_board_rot_err_deg",
+                                           "body_cad_normalised_error_pos",
+                                           "body_cad_normalised_error_att")),
                  "poses": {}, "poses_lwir": {}, "masks": {}, "align": {}}
     out["calib"]["stereo"] = {"rot_err_deg": None, "trans_err_mm": None}
     if (dataset / "calib.yaml").is_file():
@@ -152,6 +183,12 @@ def score(dataset: str | Path) -> ScoreReport:
                 dt, dr = transform_errors(getattr(est, attr), getattr(truth, attr))
                 out["handeye"][f"{key}_trans_err_mm"] = float(dt)
                 out["handeye"][f"{key}_rot_err_deg"] = float(dr)
+        cov = None if est.T_body_cad is None or truth.T_body_cad is None else \
+            _stated_body_cad_covariance(dataset, est.T_body_cad)
+        if cov is not None:
+            pos, att = body_cad_normalised_errors(est.T_body_cad, truth.T_body_cad, cov)
+            out["handeye"]["body_cad_normalised_error_pos"] = pos
+            out["handeye"]["body_cad_normalised_error_att"] = att
     lab_truth, ingest_report = truth_dir / "lab.json", dataset / "ingest_report.json"
     if lab_truth.is_file() and ingest_report.is_file():
         est_bb = json.loads(ingest_report.read_text()).get("T_bb_board")

@@ -8,7 +8,7 @@ import numpy as np
 import trimesh
 
 from labkit.core.dataset import read_calib, write_calib
-from labkit.sim.score import score
+from labkit.sim.score import body_cad_normalised_errors, score
 from tests.conftest import run_cli
 
 
@@ -33,6 +33,14 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     # The mock-up is 0.18 % smaller than its CAD ('typical' realism): the fitted scale finds
     # it, within its stated sigma (rendered at the scale of the last round, not at 1).
     true_scale = json.loads((mini_copy / "truth" / "lab.json").read_text())["mockup_scale"]
+    # score whitens T_body_cad's error with the covariance of the step that wrote it.
+    T_true = read_calib(mini_copy / "truth" / "calib.yaml").T_body_cad
+    ingested = json.loads((mini_copy / "ingest_report.json").read_text())
+    for h, T, cov in ((h0, ingested["T_body_cad"], ingested["T_body_cad_covariance"]),
+                      (h1, rep["T_body_cad"], rep["covariance_T_body_cad"])):
+        expected = body_cad_normalised_errors(np.array(T), T_true, np.array(cov))
+        assert np.allclose((h["body_cad_normalised_error_pos"],
+                            h["body_cad_normalised_error_att"]), expected, rtol=1e-9)
     assert abs(true_scale - 1) > 0.001
     assert abs(rep["scale"] - true_scale) < min(0.001, 2 * rep["scale_std"])
     for seq in ("00", "03"):
