@@ -95,7 +95,8 @@ def body_cad_normalised_errors(T_est: np.ndarray, T_true: np.ndarray, cov: np.nd
     sqrt(e^T C^-1 e / 3) for each half of the error e = (omega, v) of T_true = T_est Exp(e),
     CAD frame, with cov (6, 6) the stated covariance of that e (ingest's marker fit or
     register's).  About 1 on average over captures when the covariance is honest; one
-    capture is one draw (of a chi distribution with 3 degrees of freedom, over 3)."""
+    capture is one draw (of a chi distribution with 3 degrees of freedom, over sqrt(3)).
+    """
     D = geo.invert_transform(T_est) @ T_true
     e_att, e_pos = geo.matrix_to_axis_angle(D[:3, :3]), D[:3, 3]
     att = e_att @ np.linalg.solve(cov[:3, :3], e_att) / 3
