@@ -382,16 +382,19 @@ def _add_synth(sub) -> None:
                    help="what the lab cannot know exactly (default typical): marker "
                    "coordinates off by 1.5 mm (poor 4 mm), a mock-up 0.2 %% off its CAD's "
                    "scale with parts 1 mm off, Motive glitches and ghost markers, thermal "
-                   "NUC drift; ideal: the files are exact. truth/lab.json has the draws")
+                   "NUC drift, motion blur (10 ms exposure, 10 ms bolometer); ideal: the files are "
+                   "exact and the images sharp. truth/lab.json has the draws")
     s.add_argument("--lwir-agc", action="store_true",
                    help="8-bit thermal images after a per-frame automatic gain control")
-    s.add_argument("--exposure-ms", type=float, default=0.0, metavar="MS",
+    s.add_argument("--exposure-ms", type=float, metavar="MS",
                    help="visible exposure time: the image integrates the moving scene over "
-                   "it (motion blur; default 0, instantaneous)")
-    s.add_argument("--lwir-tau-ms", type=float, default=0.0, metavar="MS",
+                   "it (motion blur; default the realism level's: ideal 0, typical 10, "
+                   "poor 20; mini preset 0; 0 is instantaneous)")
+    s.add_argument("--lwir-tau-ms", type=float, metavar="MS",
                    help="the microbolometer's thermal time constant: its exponential "
-                   "response blurs and delays the thermal image (default 0; 8-12 ms is "
-                   "typical of uncooled LWIR cameras)")
+                   "response blurs and delays the thermal image (default the realism "
+                   "level's: ideal 0, typical 10, poor 12; mini preset 0; uncooled LWIR "
+                   "cameras have 8-12)")
     s.add_argument("--cad", help="the mock-up's OBJ, with markers.json (at least 3 mocap "
                    "markers, CAD frame) and optionally keypoints.json beside it; it stands on "
                    "the turntable on its lowest point, +z up (default: the shipped Jason-1)")

@@ -35,6 +35,9 @@ class LabRealism:
     ghosts_per_min: unlabelled ghost markers appearing per minute.  fpn_growth: the
     thermal fixed-pattern noise grows by this fraction of itself between two
     non-uniformity corrections (NUC), every nuc_period_s, then resets.
+    exposure_ms: the visible camera's exposure time (motion blur; 0: instantaneous).
+    lwir_tau_ms: the microbolometer's thermal time constant (its image is blurred and lags
+    its stamp by about 0.8 tau; 0: none).
     """
 
     name: str
@@ -46,12 +49,16 @@ class LabRealism:
     ghosts_per_min: float
     fpn_growth: float
     nuc_period_s: float
+    exposure_ms: float
+    lwir_tau_ms: float
 
 
 REALISM = {
-    "ideal": LabRealism("ideal", 0.0, 0.0, 0.0, 0.0002, 0.0, 0.0, 0.0, 60.0),
-    "typical": LabRealism("typical", 0.0015, 0.002, 0.001, 0.0003, 2.0, 6.0, 1.0, 60.0),
-    "poor": LabRealism("poor", 0.004, 0.005, 0.003, 0.0006, 10.0, 30.0, 3.0, 45.0),
+    "ideal": LabRealism("ideal", 0.0, 0.0, 0.0, 0.0002, 0.0, 0.0, 0.0, 60.0, 0.0, 0.0),
+    "typical": LabRealism("typical", 0.0015, 0.002, 0.001, 0.0003, 2.0, 6.0, 1.0, 60.0,
+                          10.0, 10.0),
+    "poor": LabRealism("poor", 0.004, 0.005, 0.003, 0.0006, 10.0, 30.0, 3.0, 45.0,
+                       20.0, 12.0),
 }
 
 

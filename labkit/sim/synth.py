@@ -280,7 +280,8 @@ class SynthOptions:
     exposure_ms: the visible exposure time, over which the image integrates the moving
     scene (0: instantaneous, no motion blur).  lwir_tau_ms: the microbolometer's thermal
     time constant, whose exponential response over the past blurs and delays the thermal
-    image (0: none).  The truth poses stay at the time stamps.  range_scale: City's
+    image (0: none).  None for either: the realism level's (:func:`blur_ms`).  The truth
+    poses stay at the time stamps.  range_scale: City's
     sequence ranges (1.1-3.8 m) times this, and the rig aims at the model's middle
     (:func:`labkit.sim.motion.target_aim`); 'auto': the model's size over Jason-1's, for a
     mock-up much smaller than Jason-1's 2 m (:func:`range_scale`).
@@ -302,8 +303,8 @@ class SynthOptions:
     rig_body: str = "CameraRig"
     target_body: str = "Jason1"
     board_body: str = "CalibBoard"
-    exposure_ms: float = 0.0
-    lwir_tau_ms: float = 0.0
+    exposure_ms: float | None = None
+    lwir_tau_ms: float | None = None
     range_scale: float | str = 1.0
 
     def lab_config(self) -> LabConfig:
@@ -312,6 +313,14 @@ class SynthOptions:
         return LabConfig(self.rig_body, self.target_body, self.board_body,
                          "agc8" if self.lwir_agc else "counts", 8 if self.lwir_agc else 14,
                          f"cad/{model.name}", self.cad_units)
+
+    def blur_ms(self) -> tuple[float, float]:
+        """(visible exposure, thermal time constant) in ms: as given, else the realism
+        level's (none for a preset without motion blur, :class:`Preset`)."""
+        level = realism_level(self.lab_realism)
+        on = self.resolved_preset().motion_blur
+        return (level.exposure_ms * on if self.exposure_ms is None else self.exposure_ms,
+                level.lwir_tau_ms * on if self.lwir_tau_ms is None else self.lwir_tau_ms)
 
     def resolved_preset(self) -> Preset:
         if isinstance(self.preset, Preset):
@@ -328,7 +337,7 @@ class SynthOptions:
         if not 0.0 <= self.eclipse_from <= 1.0:
             raise LabError(f"--eclipse-from must be between 0 and 1, got {self.eclipse_from}")
         period_ms = 1000.0 / self.resolved_preset().rate_hz
-        for flag, ms in (("--exposure-ms", self.exposure_ms), ("--lwir-tau-ms", self.lwir_tau_ms)):
+        for flag, ms in zip(("--exposure-ms", "--lwir-tau-ms"), self.blur_ms(), strict=True):
             if not 0.0 <= ms <= period_ms / 2:
                 raise LabError(f"{flag} must be 0 to half the frame period ({period_ms / 2:g} "
                                f"ms), got {ms:g}")
@@ -552,8 +561,9 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
 
     T_rgb_M, obj_rgb = seen_at(t_rgb, np.eye(4))
     T_lwir_M, obj_lwir = seen_at(t_lwir, rig.T_lwir_rgb)
-    rgb_blur = blur(t_rgb, np.eye(4), shutter_samples(options.exposure_ms / 1000))
-    lwir_blur = blur(t_lwir, rig.T_lwir_rgb, bolometer_samples(options.lwir_tau_ms / 1000))
+    exposure_ms, lwir_tau_ms = options.blur_ms()
+    rgb_blur = blur(t_rgb, np.eye(4), shutter_samples(exposure_ms / 1000))
+    lwir_blur = blur(t_lwir, rig.T_lwir_rgb, bolometer_samples(lwir_tau_ms / 1000))
     frames = pd.DataFrame({"frame": np.arange(n), "t_rgb": t_rgb, "t_lwir": t_lwir,
                            "rgb_file": [f"rgb/{i:06d}.png" for i in range(n)],
                            "lwir_file": [f"lwir/{i:06d}.png" for i in range(n)]})
@@ -654,7 +664,8 @@ def _write_tables(root: Path, plan: SynthPlan) -> None:
     write_json(root / "truth" / "lab.json",
                {**plan.lab.truth(plan.lab.mockup.marker_names),
                 "T_bb_board": calib_plan.T_bb_board.tolist(),
-                "T_body_cad": rig.T_body_cad.tolist(), "range_scale": plan.range_scale})
+                "T_body_cad": rig.T_body_cad.tolist(), "range_scale": plan.range_scale,
+                **dict(zip(("exposure_ms", "lwir_tau_ms"), options.blur_ms(), strict=True))})
     write_calib(root / "truth" / "calib.yaml",
                 RigCalibration(rig.rgb, rig.lwir, T_lwir_rgb[:3, :3], T_lwir_rgb[:3, 3],
                                time_offset=rig.time_offset, time_drift=rig.time_drift,

@@ -194,10 +194,17 @@ def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
 
     preset = sim.Preset("blur", 0.5, 10.0, 0.05, 2.0, max_seconds=0.6)
     run = RunOptions(workers=2, progress=False)
-    sharp = synthesize(tmp_path / "a", SynthOptions(preset=preset, seed=2), run=run).dataset
+    sharp = synthesize(tmp_path / "a", SynthOptions(preset=preset, seed=2, exposure_ms=0,
+                                                     lwir_tau_ms=0), run=run).dataset
     blurred = synthesize(tmp_path / "b", SynthOptions(preset=preset, seed=2, exposure_ms=50,
                                                        lwir_tau_ms=15), run=run).dataset
-    assert _digest(sharp / "truth") == _digest(blurred / "truth")
+    digests = [_digest(d / "truth") for d in (sharp, blurred)]
+    assert digests[0].pop("lab.json") != digests[1].pop("lab.json")
+    assert digests[0] == digests[1]
+    labs = [json.loads((d / "truth" / "lab.json").read_text()) for d in (sharp, blurred)]
+    assert [(lab.pop("exposure_ms"), lab.pop("lwir_tau_ms")) for lab in labs] == \
+        [(0, 0), (50, 15)]
+    assert labs[0] == labs[1]
     loss = {1: [], 0: []}  # relative loss of gradient energy near the target, per axis
     for i in range(0, 6, 2):
         name = f"{i:06d}.png"
@@ -215,6 +222,15 @@ def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
                   for d in (sharp, blurred))
         assert np.median(np.abs(la - lb)) == 0 and np.abs(la - lb).max() > 50
     assert np.mean(loss[1]) > 0.005 and np.mean(loss[1]) > 2 * np.mean(loss[0])
+
+
+def test_the_realism_level_sets_the_blur_unless_given():
+    assert SynthOptions(lab_realism="ideal").blur_ms() == (0.0, 0.0)
+    assert SynthOptions().blur_ms() == (10.0, 10.0)
+    assert SynthOptions(lab_realism="poor", lwir_tau_ms=0).blur_ms() == (20.0, 0)
+    # mini's approaches are ten times faster than the lab's: sharp unless asked.
+    assert SynthOptions(preset="mini").blur_ms() == (0.0, 0.0)
+    assert SynthOptions(preset="mini", exposure_ms=5).blur_ms() == (5, 0.0)
 
 
 def test_exposure_longer_than_half_a_frame_is_refused():
