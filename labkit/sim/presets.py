@@ -19,10 +19,7 @@ SPIN_RATE = np.radians(6.0)  # rad/s, the City dataset's turntable
 class Preset:
     """Sizes of a simulated capture.  scale: image resolution factor; duration_scale: the
     fraction of each sequence's length that is simulated (1.0 = the paper's), capped at
-    max_seconds; supersample: the sequence images' default supersampling factor;
-    motion_blur: whether the realism level's exposure and bolometer lag apply by default
-    (not where duration_scale compresses the approaches in time, which would smear and lag
-    them by that factor more than in the lab)."""
+    max_seconds; supersample: the sequence images' default supersampling factor."""
 
     name: str
     scale: float
@@ -34,12 +31,18 @@ class Preset:
     mocap_hz: float = 120.0
     max_seconds: float = float("inf")
     supersample: int = 1
-    motion_blur: bool = True
+
+    @property
+    def motion_blur(self) -> bool:
+        """Whether the realism level's exposure and bolometer lag apply by default: not
+        where duration_scale compresses the approaches in time, which would smear and lag
+        them by that factor more than in the lab."""
+        return self.duration_scale >= 1.0
 
 
 PRESETS = {
     "city": Preset("city", 1.0, 10.0, 1.0, 120.0),
-    "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0, motion_blur=False),
+    "mini": Preset("mini", 0.5, 10.0, 0.1, 8.0, max_seconds=4.0),
     # make demo: the city sequences at full length, half resolution and 5 Hz, with
     # antialiased sequence images (cheap at this size, and closer to a real sensor).
     "demo": Preset("demo", 0.5, 5.0, 1.0, 120.0, supersample=2),

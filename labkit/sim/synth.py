@@ -318,9 +318,10 @@ class SynthOptions:
         """(visible exposure, thermal time constant) in ms: as given, else the realism
         level's (none for a preset without motion blur, :class:`Preset`)."""
         level = realism_level(self.lab_realism)
-        on = self.resolved_preset().motion_blur
-        return (level.exposure_ms * on if self.exposure_ms is None else self.exposure_ms,
-                level.lwir_tau_ms * on if self.lwir_tau_ms is None else self.lwir_tau_ms)
+        blurred = self.resolved_preset().motion_blur
+        exposure, tau = (level.exposure_ms, level.lwir_tau_ms) if blurred else (0.0, 0.0)
+        return (exposure if self.exposure_ms is None else self.exposure_ms,
+                tau if self.lwir_tau_ms is None else self.lwir_tau_ms)
 
     def resolved_preset(self) -> Preset:
         if isinstance(self.preset, Preset):
