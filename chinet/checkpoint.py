@@ -13,14 +13,22 @@ import torch
 import yaml
 
 from chinet import ChiNetError
-from chinet.config import changed_keys, check_config, config_keys, config_value, suggest_key
+from chinet.config import (
+    changed_keys,
+    check_config,
+    config_keys,
+    config_value,
+    suggest_key,
+    with_defaults,
+)
 from chinet.model import ChiNet, NetConfig
 from labkit.core.fileio import atomic_path
 
 
 def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
     """A shipped config (tiny, cpu, paper) or a YAML file, with dotted overrides
-    (``{"stage1.epochs": 3}``), checked against :data:`chinet.config.SCHEMA`."""
+    (``{"stage1.epochs": 3}``), checked against :data:`chinet.config.SCHEMA`, with every key
+    it leaves out at the schema's default."""
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml"):
         if not p.is_file():
@@ -45,7 +53,7 @@ def load_config(name_or_path: str, overrides: dict | None = None) -> dict:
         for k in path:
             node = node.setdefault(k, {})
         node[last] = value
-    return check_config(cfg, f"{where} with --set" if overrides else where)
+    return with_defaults(check_config(cfg, f"{where} with --set" if overrides else where))
 
 
 

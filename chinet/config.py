@@ -11,51 +11,55 @@ from dataclasses import dataclass
 
 from chinet import ChiNetError
 
+REQUIRED = object()  # a Key's default where every config must give the key
+
 
 @dataclass(frozen=True)
 class Key:
     """kind: 'int', 'float', 'bool', 'str' or 'ints' (a non-empty list of ints); lo, hi:
-    inclusive bounds (None: open); required: every config must give it."""
+    inclusive bounds (None: open); default: the value of a key a config leaves out (REQUIRED:
+    it may not; None: derived from other keys where it is used)."""
 
     kind: str
     lo: float | None = None
     hi: float | None = None
-    required: bool = True
+    default: object = REQUIRED
+
+    @property
+    def required(self) -> bool:
+        return self.default is REQUIRED
 
 
-def _epochs(required: bool = True) -> Key:
-    return Key("int", 0, required=required)
-
-
-_POS_INT, _RATE = Key("int", 1), Key("float", 0.0, 1.0)
-_LR, _SCALE = Key("float", 1e-12, 10.0), Key("float", 0.0, 1.0, required=False)
+_POS_INT, _RATE, _EPOCHS = Key("int", 1), Key("float", 0.0, 1.0), Key("int", 0)
+# An augmentation left out is off.
+_LR, _SCALE = Key("float", 1e-12, 10.0), Key("float", 0.0, 1.0, default=0.0)
 SCHEMA: dict[str, dict[str, Key] | Key] = {
     "input": {"width": Key("int", 8, 8192), "height": Key("int", 8, 8192),
-              "keep_aspect": Key("bool", required=False)},
+              "keep_aspect": Key("bool", default=True)},
     "net": {"width": Key("float", 0.01, 8.0), "hidden": _POS_INT, "lstm_layers": _POS_INT,
             "dropout": _RATE, "zoneout_h": _RATE, "zoneout_c": _RATE,
-            "position_skip": Key("bool", required=False)},
-    "stage1": {"epochs": _epochs(), "samples": _POS_INT, "az_step": Key("float", 1.0, 180.0),
+            "position_skip": Key("bool", default=False)},
+    "stage1": {"epochs": _EPOCHS, "samples": _POS_INT, "az_step": Key("float", 1.0, 180.0),
                "el_step": Key("float", 1.0, 90.0), "depth_bins": _POS_INT, "batch": _POS_INT,
-               "lr": _LR, "cycles": Key("int", 1, required=False)},
-    "stage2": {"epochs_cnn": _epochs(), "epochs_rnn": _epochs(), "batch": _POS_INT, "lr": _LR,
-               "cycles": Key("int", 1, required=False), "window": Key("int", 2),
+               "lr": _LR, "cycles": Key("int", 1, default=5)},
+    "stage2": {"epochs_cnn": _EPOCHS, "epochs_rnn": _EPOCHS, "batch": _POS_INT, "lr": _LR,
+               "cycles": Key("int", 1, default=5), "window": Key("int", 2),
                "stride": _POS_INT, "chunk_lengths": Key("ints", 2),
-               "chunks": Key("int", 1, required=False),
-               "feature_copies": Key("int", 0, required=False),
-               "temporal_weight": Key("float", 0.0, 100.0, required=False)},
-    "stage3": {"epochs": _epochs(), "lr": _LR, "step_every": Key("int", 1, required=False),
-               "gamma": Key("float", 1e-6, 1.0, required=False),
-               "patience": Key("int", 1, required=False),
-               "train_cnn": Key("bool", required=False)},
-    "augment": {"zoom": Key("float", 0.0, 0.9, required=False), "brightness": _SCALE,
+               "chunks": Key("int", 1, default=None),  # None: a quarter of the batch
+               "feature_copies": Key("int", 0, default=4),
+               "temporal_weight": Key("float", 0.0, 100.0, default=0.0)},
+    "stage3": {"epochs": _EPOCHS, "lr": _LR, "step_every": Key("int", 1, default=9),
+               "gamma": Key("float", 1e-6, 1.0, default=0.5),
+               "patience": Key("int", 1, default=3),
+               "train_cnn": Key("bool", default=False)},
+    "augment": {"zoom": Key("float", 0.0, 0.9, default=0.0), "brightness": _SCALE,
                 "contrast": _SCALE, "blur_p": _SCALE, "noise": _SCALE, "dropout_p": _SCALE,
-                "rgb_drop_p": _SCALE, "rgb_gamma": Key("float", 0.0, 3.0, required=False),
-                "rot_deg": Key("float", 0.0, 45.0, required=False)},
-    "val_fraction": Key("float", 0.0, 0.9, required=False),
-    "seed": Key("int", 0, required=False),
-    "device": Key("str", required=False),
-    "amp": Key("bool", required=False),
+                "rgb_drop_p": _SCALE, "rgb_gamma": Key("float", 0.0, 3.0, default=0.0),
+                "rot_deg": Key("float", 0.0, 45.0, default=0.0)},
+    "val_fraction": Key("float", 0.0, 0.9, default=0.15),
+    "seed": Key("int", 0, default=0),
+    "device": Key("str", default="auto"),
+    "amp": Key("bool", default=True),
 }
 
 
@@ -74,14 +78,36 @@ FIRST_STAGE = {**{k: "s2_cnn" for k in ("stage2.epochs_cnn", "stage2.batch", "st
                **{f"stage3.{k}": "s3" for k in SCHEMA["stage3"]}}
 
 
+def _spec(key: str) -> Key | None:
+    node = SCHEMA
+    for k in key.split("."):
+        node = node.get(k) if isinstance(node, dict) else None
+    return node if isinstance(node, Key) else None
+
+
 def config_value(cfg: dict, key: str):
-    """The value of dotted ``key`` in ``cfg`` (None where it is not set)."""
+    """The value of dotted ``key`` in ``cfg``: where it is not set, the schema's default (so
+    a config that leaves a key out trains as one that gives its default), else None."""
     node = cfg
     for k in key.split("."):
         if not isinstance(node, dict) or k not in node:
-            return None
+            spec = _spec(key)
+            return None if spec is None or spec.required else spec.default
         node = node[k]
     return node
+
+
+def with_defaults(cfg: dict) -> dict:
+    """A copy of ``cfg`` with every key it leaves out set to the schema's default (keys
+    whose default is derived, such as stage2.chunks, stay out)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in cfg.items()}
+    for name, spec in SCHEMA.items():
+        keys = spec.items() if isinstance(spec, dict) else [(name, spec)]
+        node = out.setdefault(name, {}) if isinstance(spec, dict) else out
+        for key, k_spec in keys:
+            if key not in node and not k_spec.required and k_spec.default is not None:
+                node[key] = k_spec.default
+    return out
 
 
 def changed_keys(a: dict, b: dict) -> list[str]:

@@ -101,7 +101,7 @@ def input_size(cfg: dict, camera: Camera) -> tuple[int, int]:
     default), in which case the height follows the camera (a 640x640 camera with a 186x122
     config is trained at 186x186, not squashed)."""
     w, h = int(cfg["input"]["width"]), int(cfg["input"]["height"])
-    if not cfg["input"].get("keep_aspect", True):
+    if not cfg["input"]["keep_aspect"]:
         return w, h
     h_cam = max(8, round(w * camera.height / camera.width))
     if abs(h_cam - h) > ASPECT_TOLERANCE * h:

@@ -73,10 +73,10 @@ class StageSteps:
         on a CPU."""
         if self._cache is not None:
             return self._cache
-        copies = 1 + int(self.cfg["stage2"].get("feature_copies", 4))
-        seed = self.cfg.get("seed", 0)
+        copies = 1 + int(self.cfg["stage2"]["feature_copies"])
+        seed = self.cfg["seed"]
         rng = np.random.default_rng([seed, 7919])
-        z = float(self.cfg["augment"].get("zoom", 0.0))
+        z = float(self.cfg["augment"]["zoom"])
         planned, where = [], []
         for si, s in enumerate(self.seqs):
             # Every rank draws the same zoom profiles; each computes its own frames (its
@@ -117,13 +117,13 @@ class StageSteps:
     # -- stage runners ---------------------------------------------------------------------
     def _scheduler(self, opt, kind: str, steps: int, stage_cfg: dict):
         if kind == "cyclic":
-            cycles = int(stage_cfg.get("cycles", 5))
+            cycles = int(stage_cfg["cycles"])
             half = max(1, steps // (2 * cycles))
             return torch.optim.lr_scheduler.CyclicLR(
                 opt, base_lr=stage_cfg["lr"] / 10, max_lr=stage_cfg["lr"], step_size_up=half,
                 cycle_momentum=False)
-        return torch.optim.lr_scheduler.StepLR(opt, stage_cfg.get("step_every", 9),
-                                               stage_cfg.get("gamma", 0.5))
+        return torch.optim.lr_scheduler.StepLR(opt, stage_cfg["step_every"],
+                                               stage_cfg["gamma"])
 
     def _params(self, stage: str):
         m = self.model
@@ -140,7 +140,7 @@ class StageSteps:
         ps = list(m.heads[f"{head}_t"].parameters()) + list(m.heads[f"{head}_r6"].parameters())
         if m.rnn is not None:
             ps += list(m.rnn.parameters())
-        if self.cfg["stage3"].get("train_cnn", False) or m.rnn is None:
+        if self.cfg["stage3"]["train_cnn"] or m.rnn is None:
             ps += list(m.cnn.parameters())
         return ps
 
@@ -154,7 +154,7 @@ class StageSteps:
                                                     np.mean(c["stage2"]["chunk_lengths"]))))
 
     def _epoch(self, stage: str, epoch: int, opt, sched) -> dict:
-        key = [self.cfg.get("seed", 0), STAGES.index(stage), epoch] + (
+        key = [self.cfg["seed"], STAGES.index(stage), epoch] + (
             [self.rank] if self.world > 1 else [])
         rng = np.random.default_rng(key)
         # Dropout and zoneout draw from torch's generator, seeded from the same key: an
@@ -318,7 +318,7 @@ class StageSteps:
         if stage == "s2_rnn":
             loss, parts = L.stage2_loss(r6_hat, r6, t_hat, t, self.weights["s2"],
                                         self.position_scale)
-            if c.get("temporal_weight", 0.0) > 0:
+            if c["temporal_weight"] > 0:
                 temporal = L.temporal_loss(r6_hat, t_hat, r6, t, self.position_scale)
                 loss = loss + c["temporal_weight"] * temporal
                 parts["temporal"] = float(temporal.detach())

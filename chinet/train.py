@@ -57,7 +57,7 @@ log = logging.getLogger(__name__)
 
 
 def _check_modality(cfg: dict, modality: str) -> None:
-    if cfg["augment"].get("rgb_drop_p", 0.0) > 0 and modality != "rgbt":
+    if cfg["augment"]["rgb_drop_p"] > 0 and modality != "rgbt":
         raise ChiNetError(f"augment.rgb_drop_p blanks the visible image of an RGB+thermal "
                           f"input; this run's modality is {modality} (set it to 0)")
 
@@ -85,14 +85,14 @@ class Trainer(StageSteps):
         self.seqs: list[Sequence] = self._load(data.store_for(self.dataset))
         self.fingerprint = fingerprint(self.dataset, train, self.size)
         cad = (cad or CadSpec()).resolve_or_shipped(self.dataset).load()
-        self.device = resolve_device(cfg.get("device", "auto"))
+        self.device = resolve_device(cfg["device"])
         if self.world > 1 and self.device.type == "cuda":
             self.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
         # bfloat16 autocast on CUDA (no loss scaling needed); full precision on the CPU.
-        self.amp = self.device.type == "cuda" and bool(cfg.get("amp", True))
+        self.amp = self.device.type == "cuda" and cfg["amp"]
         self.keypoints = torch.tensor(cad.landmarks, dtype=torch.float32, device=self.device)
         # Held-out tail of every training sequence (early stopping, validation metrics).
-        vf = float(cfg.get("val_fraction", 0.15))
+        vf = float(cfg["val_fraction"])
         self.split = {s.name: int(len(s) * (1 - vf)) for s in self.seqs}
         all_T = np.concatenate([s.T_ct[:self.split[s.name]][s.valid[:self.split[s.name]]]
                                 for s in self.seqs])
@@ -100,7 +100,7 @@ class Trainer(StageSteps):
             raise ChiNetError("fewer than 8 valid training frames")
         _check_modality(cfg, modality)
         s1 = cfg["stage1"]
-        rng = np.random.default_rng(cfg.get("seed", 0))
+        rng = np.random.default_rng(cfg["seed"])
         self.s1_idx, self.s1_labels, self.classes = balanced_plan(
             all_T, int(s1["samples"]), s1["az_step"], s1["el_step"], int(s1["depth_bins"]), rng)
         self.frames = [(si, i) for si, s in enumerate(self.seqs)
@@ -119,7 +119,7 @@ class Trainer(StageSteps):
         self.frame_data = AugmentedFrames(self.seqs, self.K_in, cfg["augment"], modality,
                                           self.lwir_norm)
         self.make_batches = Batches(self.frame_data, data.workers)
-        torch.manual_seed(cfg.get("seed", 0))
+        torch.manual_seed(cfg["seed"])
         self.model = ChiNet(NetConfig(**net)).to(self.device)
         self.model.position_scale_m.fill_(self.position_scale)
         if self.device.type == "cuda":
@@ -274,7 +274,7 @@ class Trainer(StageSteps):
                     if improved:
                         save_checkpoint(self.out / "best.pt", state)
                 done += 1
-                if stage == "s3" and bad >= self.cfg["stage3"].get("patience", 3):
+                if stage == "s3" and bad >= self.cfg["stage3"]["patience"]:
                     log.info("early stopping after epoch %d", epoch + 1)
                     break
                 if stop_after is not None and done >= stop_after:
