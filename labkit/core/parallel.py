@@ -1,8 +1,10 @@
 """A process pool for per-frame work that needs per-process state (an OpenGL renderer).
 
 Workers start with ``spawn`` (a GL context must not be inherited through fork) and run
-``init(config)`` once; tasks then run in any order.  With one worker everything runs in this
-process, which is also what tests and debuggers like.
+``init(config)`` once; tasks then run in any order.  A :class:`FramePool` keeps its workers
+for any number of task lists (every sequence of a step, every round of a solve), since a
+worker's start (imports, a GL context, the CAD) costs as much as many frames.  With one
+worker everything runs in this process, which is also what tests and debuggers like.
 """
 
 from __future__ import annotations
@@ -14,32 +16,63 @@ from collections.abc import Callable, Iterable
 from tqdm import tqdm
 
 
-def run_frames(init: Callable[[dict], None], work: Callable, tasks: list, config: dict,
-               workers: int | None = None, desc: str = "frames", unit: str = "frame",
-               progress: bool = True, close: Callable[[], None] | None = None) -> list:
-    """Run ``work(task)`` for every task after ``init(config)`` in each worker; returns the
-    results in task order.  ``close`` frees the in-process state when workers == 1."""
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks) or 1))
-    bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress)
-    results: list = [None] * len(tasks)
-    try:
-        if workers == 1:
-            init(config)
-            try:
+class FramePool:
+    """``with FramePool(init, config, workers, close) as pool: pool.map(work, tasks)``.
+
+    workers: processes (None: all cores), no more than ``most_tasks`` (the longest task list
+    it will get, where known); ``close`` frees the in-process state when there is one
+    worker; the pool's state is gone after the ``with``."""
+
+    def __init__(self, init: Callable[[dict], None], config: dict, workers: int | None = None,
+                 close: Callable[[], None] | None = None, most_tasks: int | None = None):
+        workers = workers or os.cpu_count() or 1
+        self.workers = max(1, workers if most_tasks is None else min(workers, most_tasks))
+        self._init, self._config, self._close = init, config, close
+        self._pool, self._started = None, False
+
+    def __enter__(self) -> FramePool:
+        return self
+
+    def _start(self) -> None:
+        """Start the workers (or init this process) on the first task list, inside the
+        caller's work: a Ctrl-C while they start is the step's, as one while they run."""
+        if self.workers == 1:
+            self._init(self._config)
+        else:
+            self._pool = mp.get_context("spawn").Pool(self.workers, self._init, (self._config,))
+        self._started = True
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+        elif self._started and self._close is not None:
+            self._close()
+
+    def map(self, work: Callable, tasks: list, desc: str = "frames", unit: str = "frame",
+            progress: bool = True) -> list:
+        """``work(task)`` for every task; the results in task order."""
+        if not self._started:
+            self._start()
+        results: list = [None] * len(tasks)
+        with tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress) as bar:
+            if self._pool is None:
                 for i, t in enumerate(tasks):
                     results[i] = work(t)
                     bar.update()
-            finally:
-                if close is not None:
-                    close()
-        else:
-            with mp.get_context("spawn").Pool(workers, init, (config,)) as pool:
-                for i, r in pool.imap_unordered(_call, _tag(work, tasks), 4):
+            else:
+                for i, r in self._pool.imap_unordered(_call, _tag(work, tasks), 4):
                     results[i] = r
                     bar.update()
-    finally:
-        bar.close()
-    return results
+        return results
+
+
+def run_frames(init: Callable[[dict], None], work: Callable, tasks: list, config: dict,
+               workers: int | None = None, desc: str = "frames", unit: str = "frame",
+               progress: bool = True, close: Callable[[], None] | None = None) -> list:
+    """One task list on a pool of its own; see :class:`FramePool`."""
+    with FramePool(init, config, workers, close, len(tasks)) as pool:
+        return pool.map(work, tasks, desc, unit, progress)
 
 
 def _tag(work, tasks: Iterable):

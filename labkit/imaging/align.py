@@ -35,7 +35,7 @@ from labkit.core.fileio import (
 )
 from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
-from labkit.core.parallel import run_frames
+from labkit.core.parallel import FramePool
 
 log = logging.getLogger(__name__)
 
@@ -92,19 +92,29 @@ _W: dict = {}
 
 
 def _init(cfg: dict) -> None:
-    _W.update(cfg=cfg, rays=cfg["rgb"].pixel_rays())
-    if cfg["mode"] == "depth":
+    _W.update(cfg=cfg, rays=cfg["rgb"].pixel_rays(), static={})
+
+
+def _renderer():
+    """The worker's renderer of the CAD, made on its first depth-mode frame (plane and
+    infinity modes need no GL context)."""
+    if "renderer" not in _W:
         from labkit.render import Renderer
 
-        r = Renderer(cfg["rgb"])
-        r.add_object("target", cfg["cad"].load())
+        r = Renderer(_W["cfg"]["rgb"])
+        r.add_object("target", _W["cfg"]["cad"].load())
         _W["renderer"] = r
-    elif cfg["mode"] == "plane":
-        _W["static"] = maps_from_points(plane_points(_W["rays"], cfg["T_lwir_rgb"],
-                                                     cfg["distance"]), cfg["lwir"])
-    else:
-        _W["static"] = maps_from_points(infinity_points(_W["rays"], cfg["T_lwir_rgb"]),
-                                        cfg["lwir"])
+    return _W["renderer"]
+
+
+def _static_maps(mode: str):
+    """The remap of plane or infinity mode, the same for every frame."""
+    cfg = _W["cfg"]
+    if mode not in _W["static"]:
+        pts = (plane_points(_W["rays"], cfg["T_lwir_rgb"], cfg["distance"]) if mode == "plane"
+               else infinity_points(_W["rays"], cfg["T_lwir_rgb"]))
+        _W["static"][mode] = maps_from_points(pts, cfg["lwir"])
+    return _W["static"][mode]
 
 
 def _close() -> None:
@@ -119,19 +129,19 @@ def _align_frame(task: dict) -> dict:
         raise LabError(f"{task['lwir_path']}: image is {lwir.shape[1]}x{lwir.shape[0]}, "
                           f"calib.yaml says {cfg['lwir'].width}x{cfg['lwir'].height}")
     mask = None
-    if cfg["mode"] == "depth":
+    if task["mode"] == "depth":
         if task["T_rgb"] is None:
             map_x, map_y = maps_from_points(plane_points(_W["rays"], cfg["T_lwir_rgb"],
                                                          task["fallback_distance"]),
                                             cfg["lwir"])
         else:
-            depth = _W["renderer"].render({"target": task["T_rgb"]}).depth.astype(np.float64)
+            depth = _renderer().render({"target": task["T_rgb"]}).depth.astype(np.float64)
             mask = depth > 0
             map_x, map_y = maps_from_points(depth_points(_W["rays"], depth, task["T_rgb"],
                                                          task["T_lwir"], cfg["T_lwir_rgb"]),
                                             cfg["lwir"])
     else:
-        map_x, map_y = _W["static"]
+        map_x, map_y = _static_maps(task["mode"])
     aligned = cv2.remap(lwir, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     write_image(Path(task["out"]) / task["name"], aligned, atomic=False)
     out = {"frame": task["frame"], "mi": float("nan")}
@@ -193,18 +203,20 @@ def align_dataset(dataset: str | Path, *, options: AlignOptions | None = None,
     dataset = Path(dataset)
     with dataset_lock(dataset, "align"):
         calib = read_calib(dataset / "calib.yaml")
-        cad = options.cad.resolve(dataset)
-        report = run.each_sequence(
-            dataset, lambda s: _align_one(dataset, s, calib, options, cad, run))
+        cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
+               "distance": options.distance, "cad": options.cad.resolve(dataset)}
+        with FramePool(_init, cfg, run.workers, _close) as pool:
+            report = run.each_sequence(
+                dataset, lambda s: _align_one(dataset, s, options, pool, run))
         return AlignReport(report, dataset)
 
 
-def _align_one(dataset: Path, s: str, calib, options: AlignOptions, cad: CadSpec,
+def _align_one(dataset: Path, s: str, options: AlignOptions, pool: FramePool,
                run: RunOptions) -> dict:
     seq = dataset / s
     frames = read_frames(seq / "frames.csv")
     mode, poses, poses_l = _plan_sequence(seq, frames, options)
-    results = _align_sequence(seq, frames, mode, poses, poses_l, calib, options, cad, run)
+    results = _align_sequence(seq, frames, mode, poses, poses_l, options, pool, run)
     return _write_sequence(dataset, seq, s, mode, results)
 
 
@@ -225,8 +237,8 @@ def _plan_sequence(seq: Path, frames, options: AlignOptions):
     return mode, poses, poses_l
 
 
-def _align_sequence(seq: Path, frames, mode: str, poses, poses_l, calib,
-                    options: AlignOptions, cad: CadSpec, run: RunOptions) -> list[dict]:
+def _align_sequence(seq: Path, frames, mode: str, poses, poses_l, options: AlignOptions,
+                    pool: FramePool, run: RunOptions) -> list[dict]:
     """Every frame aligned into a fresh SS/lwir_aligned/; returns the per-frame results."""
     median_range = float(np.nanmedian(poses.T_ct[poses.valid, 2, 3])) \
         if poses is not None and poses.valid.any() else options.distance
@@ -234,17 +246,15 @@ def _align_sequence(seq: Path, frames, mode: str, poses, poses_l, calib,
         tasks = []
         for i in range(len(frames)):
             ok = poses is not None and poses.valid[i] and poses_l.valid[i]
-            tasks.append({"frame": int(frames.frame[i]), "name": thermal_name(frames.lwir_file[i]),
+            tasks.append({"frame": int(frames.frame[i]), "mode": mode,
+                          "name": thermal_name(frames.lwir_file[i]),
                           "lwir_path": str(seq / frames.lwir_file[i]),
                           "rgb_path": str(seq / frames.rgb_file[i]), "out": str(out),
                           "T_rgb": poses.T_ct[i] if ok else None,
                           "T_lwir": poses_l.T_ct[i] if ok else None,
                           "fallback_distance": median_range,
                           "preview": i == len(frames) // 2})
-        cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
-               "mode": mode, "distance": options.distance, "cad": cad}
-        return run_frames(_init, _align_frame, tasks, cfg, run.workers, f"align {seq.name}",
-                          progress=run.progress, close=_close)
+        return pool.map(_align_frame, tasks, f"align {seq.name}", progress=run.progress)
 
 
 def _write_sequence(dataset: Path, seq: Path, name: str, mode: str, results: list[dict]

@@ -32,7 +32,7 @@ from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_dir, dataset_lock, read_image, write_image, write_json
 from labkit.core.image import to_uint8
 from labkit.core.options import CadSpec, RunOptions, StepReport
-from labkit.core.parallel import run_frames
+from labkit.core.parallel import FramePool
 
 COLD_FRAMES = 8  # aligned thermal frames per sequence that the cold-space level is read from
 COLD_PERCENTILE = 0.1  # of a frame's pixels: below it, dead pixels and hot-pixel noise
@@ -168,14 +168,16 @@ def mask_dataset(dataset: str | Path, *, options: MaskOptions | None = None,
         cad = options.cad.resolve(dataset)
         cad.load()  # fail here, once, if the model does not load
         cold = cold_space_level(dataset) if options.cold_level is None else options.cold_level
-        report = run.each_sequence(
-            dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run, cold))
+        cfg = {"rgb": calib.rgb, "cad": cad, "dilate": options.dilate, "cold": cold}
+        with FramePool(_init, cfg, run.workers, _close) as pool:
+            report = run.each_sequence(
+                dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run, pool, cold))
         write_json(dataset / "mask_report.json", report)
         return MaskReport(report, dataset)
 
 
 def _mask_one(dataset: Path, s: str, calib, options: MaskOptions, cad: CadSpec,
-              run: RunOptions, cold: int) -> dict:
+              run: RunOptions, pool: FramePool, cold: int) -> dict:
     """One sequence: refine (on request), mask, write; returns its report."""
     seq = dataset / s
     frames, poses, poses_lwir = _read_sequence(seq)
@@ -188,7 +190,7 @@ def _mask_one(dataset: Path, s: str, calib, options: MaskOptions, cad: CadSpec,
         refined = refine_track(seq, frames, poses, poses_lwir, calib, cad=cad,
                                config=options.refine_config, run=run)
         poses = PoseTrack(poses.frame, poses.t, refined.T_rgb, poses.valid)
-    results = _mask_sequence(seq, frames, poses, refined, calib, options, cad, run, cold)
+    results = _mask_sequence(seq, frames, poses, refined, pool, run, cold)
     rep = _write_sequence(dataset, s, poses, poses_lwir, refined, results)
     return {**rep, "cold_space_level": cold}
 
@@ -208,8 +210,8 @@ def _read_sequence(seq: Path):
     return frames, poses, read_poses(lwir) if lwir.is_file() else None
 
 
-def _mask_sequence(seq: Path, frames, poses, refined, calib, options: MaskOptions,
-                   cad: CadSpec, run: RunOptions, cold: int) -> list[dict]:
+def _mask_sequence(seq: Path, frames, poses, refined, pool: FramePool, run: RunOptions,
+                   cold: int) -> list[dict]:
     """Every valid frame masked into fresh SS/masked/ and SS/mask/ folders."""
     valid = np.flatnonzero(poses.valid)
     with atomic_dir(seq / "masked") as masked, atomic_dir(seq / "mask") as mask_dir:
@@ -222,9 +224,7 @@ def _mask_sequence(seq: Path, frames, poses, refined, calib, options: MaskOption
                   "preview": k == len(valid) // 2}
                  for k, i in enumerate(valid)]
         write_json(masked / "background.json", {"rgb": 0, "lwir": cold})
-        cfg = {"rgb": calib.rgb, "cad": cad, "dilate": options.dilate, "cold": cold}
-        results = run_frames(_init, _mask_frame, tasks, cfg, run.workers, f"mask {seq.name}",
-                             progress=run.progress, close=_close)
+        results = pool.map(_mask_frame, tasks, f"mask {seq.name}", progress=run.progress)
         if tasks and not any(r["pixels"] for r in results):
             raise LabError(f"{seq}: the CAD's silhouette never overlaps the image: wrong "
                            "--cad-units, or a wrong T_body_cad in calib.yaml?")

@@ -47,7 +47,7 @@ from labkit.core.dataset import (
 from labkit.core.errors import LabError
 from labkit.core.fileio import dataset_lock, read_image, write_json
 from labkit.core.options import CadSpec, RunOptions, StepReport
-from labkit.core.parallel import run_frames
+from labkit.core.parallel import FramePool
 from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
 from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
@@ -406,16 +406,18 @@ def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
     work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
             "min_width_px": cfg.min_width_px}
     before, dropped = None, 0
-    for k, search in enumerate(cfg.search_px):
-        _match(frames, x, search, work, run, f"register (round {k + 1})", u)
-        if before is None:
-            before = _median_distance(_residuals(x, frames, cameras, u))
-        sol = _solve(frames, cameras, x, u, cfg)
-        if k == 0:
-            frames, dropped = _drop_outliers(frames, sol.x, cameras, u)
-            sol = _solve(frames, cameras, sol.x, u, cfg)
-        x = sol.x
-        _check_converging(x, dataset, cad, cfg)
+    # One pool for every round: its workers keep their renderers and image gradients.
+    with FramePool(_init, work, run.workers, _close, len(frames)) as pool:
+        for k, search in enumerate(cfg.search_px):
+            _match(frames, x, search, pool, f"register (round {k + 1})", u, run.progress)
+            if before is None:
+                before = _median_distance(_residuals(x, frames, cameras, u))
+            sol = _solve(frames, cameras, x, u, cfg)
+            if k == 0:
+                frames, dropped = _drop_outliers(frames, sol.x, cameras, u)
+                sol = _solve(frames, cameras, sol.x, u, cfg)
+            x = sol.x
+            _check_converging(x, dataset, cad, cfg)
     res = _residuals(x, frames, cameras, u)
     after = _median_distance(res)
     if not after <= cfg.max_edge_px:
@@ -456,14 +458,14 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
     return out
 
 
-def _match(frames: list, x: np.ndarray, search: float, work: dict, run: RunOptions,
-           desc: str, u: Unknowns) -> None:
+def _match(frames: list, x: np.ndarray, search: float, pool: FramePool, desc: str,
+           u: Unknowns, progress: bool) -> None:
     E, scale, offsets = u.correction(x), u.scale(x), u.part_offsets(x)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
               "part_offsets": offsets, "fit_parts": bool(u.free_parts), "search": search}
              for f in frames]
-    for f, ev in zip(frames, run_frames(_init, _match_frame, tasks, work, run.workers, desc,
-                                        progress=run.progress, close=_close), strict=True):
+    for f, ev in zip(frames, pool.map(_match_frame, tasks, desc, progress=progress),
+                     strict=True):
         f["evidence"] = ev
 
 
