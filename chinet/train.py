@@ -388,6 +388,7 @@ class Trainer(StageSteps):
             "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "stage": stage, "epoch": epoch,
             "config": self.cfg, "net": self.net, "fingerprint": self.fingerprint,
+            "train": list(self.train),
             "classes": self.classes.tolist(), "best": best, "bad": bad,
             "input_size": list(self.size), "modality": self.modality,
             "K_input": self.K_in.tolist(), "lwir_norm": list(self.lwir_norm),

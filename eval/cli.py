@@ -12,7 +12,14 @@ import numpy as np
 from eval import EvalError
 from eval import metrics as M
 from eval import report as R
-from eval.sequences import BLANKABLE, ground_truth, lighting_spans, predict_checkpoint
+from eval.sequences import (
+    BLANKABLE,
+    ground_truth,
+    lighting_spans,
+    predict_checkpoint,
+    trained_on,
+    training_poses,
+)
 from labkit.core import geometry as geo
 from labkit.core.clitools import configure_logging, run_cli
 from labkit.core.dataset import (
@@ -49,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--gt", default="auto", choices=["auto", "ingest", "refined", "truth"],
                     help="ground truth: SS/poses.csv (ingest), SS/poses_refined.csv "
                     "(labkit mask --refine), truth/ (simulated), or auto (ingest if present)")
+    ap.add_argument("--train", help="the sequences the model was trained on, comma-separated "
+                    "(default: a run's own, as its checkpoint records them), for coverage.md: "
+                    "the errors by how far each frame's attitude is from the nearest "
+                    "training frame's at its range")
     ap.add_argument("--max-diff", type=float, default=0.02,
                     help="timestamp association tolerance for --predictions (s)")
     ap.add_argument("--data-root", type=Path, help="data root (default $LABKIT_DATA or data)")
@@ -159,6 +170,30 @@ def _sources(args) -> tuple[list[tuple[str | None, Path]], bool]:
     return [(None, given[0])], False
 
 
+def _given_training(text: str | None, datasets: set[Path]) -> list[str] | None:
+    """--train's sequences, each checked to be in every dataset under evaluation."""
+    if text is None:
+        return None
+    seqs = [s for s in text.split(",") if s]
+    for dataset in sorted(datasets):
+        missing = [s for s in seqs if not (dataset / s / "frames.csv").is_file()]
+        if not seqs or missing:
+            raise EvalError(f"--train {text}: no sequence {missing[0] if missing else ''} in "
+                            f"{dataset} (give the training sequences, e.g. --train 00,01,02)")
+    return seqs
+
+
+def _training_sequences(given: list[str] | None, args, src: Path, dataset: Path
+                        ) -> list[str] | None:
+    """--train, else the sequences a run or checkpoint recorded (where they are this
+    dataset's); None for predictions without --train."""
+    if given:
+        return given
+    if args.predictions and not args.compare:
+        return None
+    return trained_on(src / "model.pt" if src.is_dir() else src, dataset)
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging(args.verbose)
@@ -172,9 +207,10 @@ def _main(argv: Sequence[str] | None) -> int:
             raise EvalError(f"{dataset}: no sequences")
     else:
         seqs = [resolve_sequence(args.seq, root)]
+    given_train = _given_training(args.train, {d for d, _ in seqs})
     name = (args.run or args.checkpoint or args.predictions or args.compare[0]).stem
     out = args.out or Path("results") / name
-    rows, per_seed = {}, {}
+    rows, per_seed, coverage = {}, {}, {}
     for dataset, seq in seqs:
         gt = ground_truth(dataset, seq, args.gt)
         curves = {}
@@ -197,6 +233,10 @@ def _main(argv: Sequence[str] | None) -> int:
             else:
                 rows[key + (f" [{label}]" if label else "")] = summary
             curves[label or name] = (gt.t[ok] - gt.t[0], err)
+            train = _training_sequences(given_train, args, src, dataset)
+            if train:
+                near = M.training_coverage(gt.T_ct[ok], training_poses(dataset, train, args.gt))
+                coverage.setdefault(key, {})[label] = M.coverage_summary(err, near)
             if label is None or (by_seed and k == 0):
                 _qualitative(out, dataset, seq, gt, est, ok,
                              CadSpec(args.cad, args.cad_units))
@@ -205,8 +245,10 @@ def _main(argv: Sequence[str] | None) -> int:
     df, std = R.over_seeds(per_seed) if by_seed else (R.table_frame(rows), None)
     R.write_tables(out, df, std)
     print(R.markdown(df, std))
+    if coverage:
+        print("\n" + R.write_coverage(out, coverage, by_seed))
     print(f"wrote {out}/ (table.md/.csv/.tex, metrics.json, error_vs_time.png/.pdf, "
-          "frames.png)")
+          f"frames.png{', coverage.md/.json' if coverage else ''})")
     return 0
 
 

@@ -65,3 +65,43 @@ def associate(t_gt: np.ndarray, t_est: np.ndarray, max_diff: float) -> tuple[np.
                         f"timestamp (ground truth {t_gt.min():.3f}-{t_gt.max():.3f} s, "
                         f"predictions {ts.min():.3f}-{ts.max():.3f} s): another clock?")
     return np.flatnonzero(ok), order[best[ok]]
+
+
+# Nearest training attitude (deg) that bounds each coverage class: within the first, a frame
+# repeats a training view; beyond the last (or with no training frame at its range) the
+# network has to extrapolate.
+COVERAGE_EDGES_DEG = (10.0, 30.0)
+COVERAGE_CLASSES = ("near", "between", "far")
+
+
+def training_coverage(T_ct: np.ndarray, T_train: np.ndarray, range_tol: float = 0.15
+                      ) -> np.ndarray:
+    """(N,) deg: for each of the (N, 4, 4) T_ct, the attitude difference to the nearest of
+    the (M, 4, 4) training T_ct whose range is within a factor 1 +- ``range_tol`` of its
+    own; inf where no training frame is at that range.  Poses only, so any lab's capture
+    gets it: how far a test frame lies from what the network was shown."""
+    if len(T_train) == 0:
+        return np.full(len(T_ct), np.inf)
+    r = np.linalg.norm(T_ct[:, :3, 3], axis=1)
+    r_train = np.linalg.norm(T_train[:, :3, 3], axis=1)
+    _, q = geo.transform_to_pose(T_ct)
+    _, q_train = geo.transform_to_pose(T_train)
+    near_range = np.abs(np.log(r_train[None, :] / r[:, None])) <= np.log1p(range_tol)
+    dot = np.abs(q @ q_train.T)  # (N, M): cos of half the angle between attitudes
+    best = np.where(near_range, dot, -1.0).max(axis=1)
+    return np.where(best >= 0, np.degrees(2 * np.arccos(np.clip(best, 0.0, 1.0))), np.inf)
+
+
+def coverage_summary(errors: dict[str, np.ndarray], nearest_deg: np.ndarray) -> dict:
+    """Per coverage class (:data:`COVERAGE_CLASSES`, split at :data:`COVERAGE_EDGES_DEG`)
+    of the frames' nearest training attitude: frames, dtr_mean, dq_mean_deg, range_bias
+    (NaN for a class without frames)."""
+    cls = np.searchsorted(np.asarray(COVERAGE_EDGES_DEG), nearest_deg, side="right")
+    out = {}
+    for k, name in enumerate(COVERAGE_CLASSES):
+        sel = cls == k
+        out[name] = {"frames": int(sel.sum()),
+                     **{key: float(np.mean(errors[e][sel])) if sel.any() else float("nan")
+                        for key, e in (("dtr_mean", "dtr"), ("dq_mean_deg", "dq"),
+                                       ("range_bias", "dr"))}}
+    return out

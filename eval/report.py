@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from eval.metrics import SUMMARY_KEYS
+from eval.metrics import COVERAGE_CLASSES, COVERAGE_EDGES_DEG, SUMMARY_KEYS
 from labkit.core.fileio import atomic_path, write_json, write_text
 
 HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
@@ -121,6 +121,57 @@ def write_tables(out: Path, df: pd.DataFrame, std: pd.DataFrame | None = None) -
         csv.to_csv(tmp, float_format="%.6g")
     write_text(out / "table.tex", latex(df, std))
     write_json(out / "metrics.json", _metrics(df, std))
+
+
+_NEAR, _FAR = COVERAGE_EDGES_DEG
+_COVERAGE_LABELS = dict(zip(COVERAGE_CLASSES, (
+    f"within {_NEAR:g} deg", f"{_NEAR:g}-{_FAR:g} deg",
+    f"over {_FAR:g} deg (or none at its range)"), strict=True))
+_COVERAGE_ERRORS = ("dtr_mean", "dq_mean_deg", "range_bias")
+
+
+def write_coverage(out: Path, per_seq: dict[str, dict[str, dict]], by_seed: bool) -> str:
+    """coverage.md and coverage.json from {sequence: {label: coverage_summary}} (label None
+    for a single run); with ``by_seed`` each class also gets the mean and std over the seeds
+    (``*_mean_over_seeds``, ``*_std_over_seeds``, ddof 1).  Returns the Markdown."""
+    lines = ["| sequence | nearest training attitude (range within 15 %) | frames | "
+             "dt_r mean (%) | dq mean (deg) | range bias (%) |", "|" + "---|" * 6]
+    doc = {}
+    for seq, runs in per_seq.items():
+        entry = doc.setdefault(seq, {"edges_deg": list(COVERAGE_EDGES_DEG)})
+        for name in COVERAGE_CLASSES:
+            rows = {label: r[name] for label, r in runs.items()}
+            frames = next(iter(rows.values()))["frames"]
+            cls = {"frames": frames}
+            for label, r in rows.items():
+                tag = f"{seq} [{label}]" if label else seq
+                lines.append(f"| {tag} | {_COVERAGE_LABELS[name]} | {frames} | "
+                             + " | ".join(_pct_or_deg(k, r[k]) for k in _COVERAGE_ERRORS) + " |")
+                if label:
+                    cls.setdefault("runs", {})[label] = {k: r[k] for k in _COVERAGE_ERRORS}
+                else:
+                    cls.update({k: r[k] for k in _COVERAGE_ERRORS})
+            if by_seed:
+                table = pd.DataFrame.from_dict(rows, orient="index")[list(_COVERAGE_ERRORS)]
+                mean, std = table.mean(), table.std(ddof=1)
+                cls.update({f"{k}_mean_over_seeds": float(mean[k]) for k in _COVERAGE_ERRORS})
+                cls.update({f"{k}_std_over_seeds": float(std[k]) for k in _COVERAGE_ERRORS})
+                lines.append(f"| {seq} {SEED_ROW} | {_COVERAGE_LABELS[name]} | {frames} | "
+                             + " | ".join(_pct_or_deg(k, mean[k], std[k])
+                                          for k in _COVERAGE_ERRORS) + " |")
+            entry[name] = cls
+    text = "\n".join(lines)
+    write_text(out / "coverage.md", text + "\n")
+    write_json(out / "coverage.json", doc)
+    return text
+
+
+def _pct_or_deg(key: str, value: float, std: float | None = None) -> str:
+    """A coverage cell: degrees as they are, fractions in percent; '-' for no frames."""
+    if not np.isfinite(value):
+        return "-"
+    k = 1.0 if key == "dq_mean_deg" else 100.0
+    return f"{k * value:.2f}" + ("" if std is None else f" ± {k * std:.2f}")
 
 
 def read_table_csv(path: Path) -> pd.DataFrame:

@@ -33,6 +33,28 @@ def ground_truth(dataset: Path, seq: str, which: str) -> PoseTrack:
 BLANKABLE = ("rgb", "lwir")
 
 
+def trained_on(checkpoint: Path, dataset: Path) -> list[str] | None:
+    """The sequences ``checkpoint`` was trained on, where they are ``dataset``'s as they were
+    then (the run's data fingerprint matches); None for a run on other data, or from before
+    runs recorded their sequences."""
+    from chinet.checkpoint import load_checkpoint
+    from chinet.data import fingerprint
+
+    ckpt = load_checkpoint(checkpoint)
+    seqs = ckpt.get("train")
+    if not seqs or not all((dataset / s / "frames.csv").is_file() for s in seqs):
+        return None
+    same = fingerprint(dataset, list(seqs), tuple(ckpt["input_size"])) == ckpt["fingerprint"]
+    return list(seqs) if same else None
+
+
+def training_poses(dataset: Path, seqs: list[str], which: str) -> np.ndarray:
+    """(M, 4, 4) T_ct, the ground truth (``which``, as :func:`ground_truth`) of every valid
+    frame of the training sequences ``seqs``."""
+    tracks = [ground_truth(dataset, s, which) for s in seqs]
+    return np.concatenate([t.T_ct[t.valid] for t in tracks]) if tracks else np.zeros((0, 4, 4))
+
+
 def predict_checkpoint(checkpoint: Path, dataset: Path, seq: str, gt: PoseTrack,
                        head: str | None = None, blank: str | None = None) -> np.ndarray:
     """(N, 4, 4) T_ct predicted statefully over the sequence's masked frames, from reset.

@@ -53,6 +53,32 @@ def test_range_bias_is_the_line_of_sight_part_of_the_error():
     np.testing.assert_allclose(side["dr"], np.sqrt(1 + 0.05**2) - 1, atol=1e-12)
 
 
+def test_training_coverage_is_the_nearest_attitude_at_the_frames_range():
+    """Against scipy's rotation distance: training frames at 5, 20 and 50 deg from the test
+    attitude, the nearest of them also twice as far away (out of the range window)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    base = Rotation.random(random_state=4)
+    axes = rng.normal(size=(4, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    turns = Rotation.from_rotvec(axes * np.radians([[2.0], [20.0], [50.0], [5.0]]))
+    train_rot = turns * base
+    ranges = np.array([4.0, 2.1, 1.9, 2.0])  # the 2 deg frame is at twice the range
+    T_train = geo.make_transform(train_rot.as_matrix(), ranges[:, None] * [[0.0, 0.0, 1.0]])
+    T_test = geo.make_transform(base.as_matrix()[None], [[0.1, 0.0, 2.0]])
+    near = M.training_coverage(T_test, T_train)
+    expected = np.degrees((train_rot[3] * base.inv()).magnitude())
+    assert near[0] == pytest.approx(expected, abs=1e-9) and near[0] == pytest.approx(5.0)
+    assert M.training_coverage(T_test, T_train[:1])[0] == np.inf  # none at its range
+    errors = {"dtr": np.array([0.01, 0.02, 0.05]), "dq": np.array([1.0, 2.0, 9.0]),
+              "dr": np.array([0.0, -0.01, -0.04])}
+    summary = M.coverage_summary(errors, np.array([3.0, 10.0, np.inf]))
+    assert summary["near"] == {"frames": 1, "dtr_mean": 0.01, "dq_mean_deg": 1.0,
+                               "range_bias": 0.0}
+    assert summary["between"]["frames"] == 1 and summary["far"]["dq_mean_deg"] == 9.0
+
+
 def test_tables_round_trip(tmp_path):
     rows = {"CITY/03": dict(zip(M.SUMMARY_KEYS,
                                 [0.1, 0.2, 0.01, 0.02, -0.01, 5.0, 4.0, 0.1, 300, 3], strict=True)),
@@ -88,17 +114,22 @@ def test_external_predictions_and_bad_inputs(mini_copy, tmp_path):
     write_tum(tmp_path / "est.tum", PoseTrack(gt.frame, gt.t + 0.003, est, gt.valid))
     out = tmp_path / "res"
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--predictions", str(tmp_path / "est.tum"),
-                 "--data-root", str(mini_copy.parent), "--gt", "truth", "--out", str(out)])
+                 "--data-root", str(mini_copy.parent), "--gt", "truth", "--out", str(out),
+                 "--train", "00,01,02"])
     assert r.returncode == 0, r.stderr
     m = json.loads((out / "metrics.json").read_text())["CITY/03"]
     assert m["dt_mean_m"] == pytest.approx(0.1, abs=1e-6) and m["dq_mean_deg"] < 1e-3
+    coverage = json.loads((out / "coverage.json").read_text())["CITY/03"]
+    assert sum(coverage[c]["frames"] for c in M.COVERAGE_CLASSES) == m["frames"]
     assert (out / "error_vs_time.png").is_file() and (out / "error_vs_time.pdf").is_file()
     write_poses(tmp_path / "empty.csv", PoseTrack(gt.frame[:0], gt.t[:0], est[:0],
                                                   gt.valid[:0]))
     for extra, msg in ((["--predictions", str(tmp_path / "empty.csv"), "--gt", "truth"],
                         "empty"),
                        (["--predictions", str(tmp_path / "est.tum"), "--gt", "ingest"],
-                        "labkit ingest")):
+                        "labkit ingest"),
+                       (["--predictions", str(tmp_path / "est.tum"), "--gt", "truth",
+                         "--train", "00,09"], "no sequence 09")):
         r = run_cli(["eval.cli", "--seq", "CITY/03", "--data-root", str(mini_copy.parent),
                      "--out", str(tmp_path / "x"), *extra])
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
@@ -130,6 +161,9 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     rnn, cnn = (json.loads((tmp_path / d / "metrics.json").read_text())["CITY/03"]
                 for d in ("res", "cnn"))
     assert rnn["frames"] == cnn["frames"] and rnn["dt_mean_m"] != cnn["dt_mean_m"]
+    # The run recorded its training sequences: every evaluated frame is in one coverage class.
+    coverage = json.loads((tmp_path / "res" / "coverage.json").read_text())["CITY/03"]
+    assert sum(coverage[c]["frames"] for c in M.COVERAGE_CLASSES) == rnn["frames"]
     # The thermal input blanked to its background: the same frames, other poses; blanking
     # is refused for poses that another estimator already made.
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"), "--blank",
