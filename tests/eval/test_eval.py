@@ -194,6 +194,15 @@ def test_whole_pipeline_on_mini(mini_copy, tmp_path):
     s123 = (tmp_path / "abl_runs" / "S1S2S3" / "metrics.csv").read_text()
     assert "s3," in s123 and s123.count("s1,") == (tmp_path / "abl_runs" / "S1S2" /
                                                    "metrics.csv").read_text().count("s1,")
+    # The run's training sequences count for coverage only while their data is unchanged.
+    from eval.sequences import trained_on
+
+    model = tmp_path / "run" / "model.pt"
+    assert trained_on(model, mini_copy) == ["00", "01", "02"]
+    poses = read_poses(mini_copy / "01" / "poses.csv")
+    poses.T_ct[0, 0, 3] += 0.001
+    write_poses(mini_copy / "01" / "poses.csv", poses)
+    assert trained_on(model, mini_copy) is None
 
 
 def test_ablation_verdicts_follow_the_numbers():
