@@ -72,10 +72,11 @@ def associate(t_gt: np.ndarray, t_est: np.ndarray, max_diff: float) -> tuple[np.
 # network has to extrapolate.
 COVERAGE_EDGES_DEG = (10.0, 30.0)
 COVERAGE_CLASSES = ("near", "between", "far")
+COVERAGE_RANGE_TOL = 0.15  # a training frame counts at a test frame's range within this factor
 
 
-def training_coverage(T_ct: np.ndarray, T_train: np.ndarray, range_tol: float = 0.15
-                      ) -> np.ndarray:
+def training_coverage(T_ct: np.ndarray, T_train: np.ndarray,
+                      range_tol: float = COVERAGE_RANGE_TOL) -> np.ndarray:
     """(N,) deg: for each of the (N, 4, 4) T_ct, the attitude difference to the nearest of
     the (M, 4, 4) training T_ct whose range is within a factor 1 +- ``range_tol`` of its
     own; inf where no training frame is at that range.  Poses only, so any lab's capture

@@ -7,7 +7,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from eval.metrics import COVERAGE_CLASSES, COVERAGE_EDGES_DEG, SUMMARY_KEYS
+from eval.metrics import (
+    COVERAGE_CLASSES,
+    COVERAGE_EDGES_DEG,
+    COVERAGE_RANGE_TOL,
+    SUMMARY_KEYS,
+)
 from labkit.core.fileio import atomic_path, write_json, write_text
 
 HEADER = ("| {first} | dt mean (m) | dt median (m) | dt_r mean (-) | dt_r median (-) | "
@@ -134,11 +139,13 @@ def write_coverage(out: Path, per_seq: dict[str, dict[str, dict]], by_seed: bool
     """coverage.md and coverage.json from {sequence: {label: coverage_summary}} (label None
     for a single run); with ``by_seed`` each class also gets the mean and std over the seeds
     (``*_mean_over_seeds``, ``*_std_over_seeds``, ddof 1).  Returns the Markdown."""
-    lines = ["| sequence | nearest training attitude (range within 15 %) | frames | "
-             "dt_r mean (%) | dq mean (deg) | range bias (%) |", "|" + "---|" * 6]
+    lines = [f"| sequence | nearest training attitude (range within "
+             f"{100 * COVERAGE_RANGE_TOL:g} %) | frames | dt_r mean (%) | dq mean (deg) | "
+             "range bias (%) |", "|" + "---|" * 6]
     doc = {}
     for seq, runs in per_seq.items():
-        entry = doc.setdefault(seq, {"edges_deg": list(COVERAGE_EDGES_DEG)})
+        entry = doc.setdefault(seq, {"edges_deg": list(COVERAGE_EDGES_DEG),
+                                     "range_tol": COVERAGE_RANGE_TOL})
         for name in COVERAGE_CLASSES:
             rows = {label: r[name] for label, r in runs.items()}
             frames = next(iter(rows.values()))["frames"]
