@@ -88,9 +88,8 @@ def training_coverage(T_ct: np.ndarray, T_train: np.ndarray,
     _, q = geo.transform_to_pose(T_ct)
     _, q_train = geo.transform_to_pose(T_train)
     near_range = np.abs(np.log(r_train[None, :] / r[:, None])) <= np.log1p(range_tol)
-    dot = np.abs(q @ q_train.T)  # (N, M): cos of half the angle between attitudes
-    best = np.where(near_range, dot, -1.0).max(axis=1)
-    return np.where(best >= 0, np.degrees(2 * np.arccos(np.clip(best, 0.0, 1.0))), np.inf)
+    angle = np.degrees(geo.quat_angle(q[:, None, :], q_train[None, :, :]))  # (N, M)
+    return np.where(near_range, angle, np.inf).min(axis=1)
 
 
 def coverage_summary(errors: dict[str, np.ndarray], nearest_deg: np.ndarray) -> dict:
