@@ -240,29 +240,33 @@ def bench_export(data: str = "data/CITY") -> dict[str, float]:
 
 def bench_accuracy(data: str = "data/CITY", seeds: str = "0,1,2",
                    runs: str = "runs/bench_accuracy") -> dict[str, float]:
-    """The demo's training (cpu config, S1-S3, RGBT, DRCNN, on 00-02) once per seed, and
-    CITY/03's mean dt_r (%) and dq (deg) for each seed and as mean +- std over seeds (ddof
-    1).  Runs are kept in ``runs`` (resumed, not retrained, when run again)."""
+    """The demo's training (cpu config, S1-S3, RGBT, DRCNN, on every sequence of ``data``
+    but 03) once per seed, and CITY/03's mean dt_r (%) and dq (deg) for each seed and as
+    mean +- std over seeds (ddof 1).  Runs are kept in ``runs`` (resumed, not retrained,
+    when run again)."""
     import json
     import tempfile
     from pathlib import Path
 
     from chinet.cli import train_main
     from eval.cli import main as eval_main
+    from labkit.core.dataset import sequences
+    from labkit.sim.presets import TEST_SEQUENCE
 
-    rc = train_main(["--data", data, "--train", "00,01,02", "--config", "cpu", "--stages",
+    train = ",".join(s for s in sequences(data) if s != TEST_SEQUENCE)
+    rc = train_main(["--data", data, "--train", train, "--config", "cpu", "--stages",
                      "1,2,3", "--modality", "rgbt", "--arch", "drcnn", "--out", runs,
                      "--seeds", seeds, "--resume", "-q"])
     if rc:
         raise SystemExit(rc)
     with tempfile.TemporaryDirectory() as tmp:
         ds = Path(data)
-        rc = eval_main(["--seq", f"{ds.name}/03", "--run", runs, "--data-root", str(ds.parent),
-                        "--out", tmp])
+        rc = eval_main(["--seq", f"{ds.name}/{TEST_SEQUENCE}", "--run", runs, "--data-root",
+                        str(ds.parent), "--out", tmp])
         if rc:
             raise SystemExit(rc)
         m = json.loads((Path(tmp) / "metrics.json").read_text())
-    key = f"{Path(data).name}/03"
+    key = f"{ds.name}/{TEST_SEQUENCE}"
     out = {}
     for s in m[key]["seeds"]:
         out[f"seed{s}_dtr_mean_pct"] = 100 * m[f"{key} [seed{s}]"]["dtr_mean"]

@@ -103,6 +103,11 @@ def cmd_synth(args: argparse.Namespace) -> int:
         if not 2.0 <= args.calib_seconds <= 600.0:
             raise LabError(f"--calib-seconds {args.calib_seconds:g}: give 2 to 600 s")
         preset = dataclasses.replace(preset, calib_seconds=args.calib_seconds)
+    if args.approach_phases is not None:
+        if not 1 <= args.approach_phases <= 12:
+            raise LabError(f"--approach-phases {args.approach_phases}: give 1 (City's "
+                           "capture) to 12")
+        preset = dataclasses.replace(preset, approach_phases=args.approach_phases)
     options = SynthOptions(preset=preset, seed=args.seed, name=args.name,
                            supersample=args.supersample,
                            calib_supersample=args.calib_supersample,
@@ -370,6 +375,10 @@ def _add_synth(sub) -> None:
     s.add_argument("--calib-seconds", type=float, metavar="S",
                    help="length of the calibration capture (default: the preset's, 120 s for "
                    "city and demo, 8 s for mini)")
+    s.add_argument("--approach-phases", type=int, metavar="N",
+                   help="fly the training approach 02 at N turntable phases 360/N deg apart, "
+                   "the repeats as sequences 04, 05, ... (default: the preset's, 4 for demo, "
+                   "1 = City's capture otherwise)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
                    "0.5; 1: all sunlight, 0: all eclipse)")

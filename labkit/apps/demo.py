@@ -1,9 +1,10 @@
 """``make demo``: the main job, end to end, on the built-in simulated laboratory.
 
 synth (city sequences, half resolution, 5 Hz) -> calibrate -> ingest -> register -> align ->
-mask -> chinet-train (cpu config, stages 1-3, RGBT, DRCNN, on 00,01,02) -> chinet-eval
-CITY/03 -> labkit score.  A step whose outputs exist and are newer than its inputs is skipped, so an
-interrupted demo resumes where it stopped.
+mask -> chinet-train (cpu config, stages 1-3, RGBT, DRCNN, on every sequence but 03: City's
+00, 01, 02 and the demo preset's repeats of 02 at other turntable phases, 04-06) ->
+chinet-eval CITY/03 -> labkit score.  A step whose outputs exist and are newer than its
+inputs is skipped, so an interrupted demo resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -13,9 +14,7 @@ import time
 from pathlib import Path
 
 from labkit.apps.cli import main as labkit_main
-
-TRAIN = "00,01,02"
-TEST = "03"
+from labkit.sim.presets import PRESETS, TEST_SEQUENCE, sequence_plan, training_sequences
 
 
 def _newer(outputs: list[Path], inputs: list[Path]) -> bool:
@@ -31,11 +30,12 @@ def main(argv=None) -> int:
     ap.add_argument("--data-root", type=Path, default=Path("data"))
     ap.add_argument("--results", type=Path, default=Path("results/demo"))
     ap.add_argument("--runs", type=Path, default=Path("runs"))
-    ap.add_argument("--preset", default="demo")
+    ap.add_argument("--preset", default="demo", choices=list(PRESETS))
     ap.add_argument("--config", default="cpu", help="chinet-train config")
     args = ap.parse_args(argv)
     ds = args.data_root / "CITY"
-    seqs = [ds / s for s in ("00", "01", "02", "03")]
+    seqs = [ds / s for s in sequence_plan(PRESETS[args.preset])]
+    train_seqs = ",".join(training_sequences(PRESETS[args.preset]))
     run = args.runs / "demo"
     args.results.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -52,7 +52,10 @@ def main(argv=None) -> int:
     def labkit(*a):
         return lambda: labkit_main(list(a))
 
-    step("synth: simulated laboratory", [ds / "truth" / "calib.yaml"], [],
+    # Every sequence's frames.csv: a capture made before the preset gained sequences is
+    # made again (synth then names what it would replace).
+    step("synth: simulated laboratory",
+         [ds / "truth" / "calib.yaml", *(s / "frames.csv" for s in seqs)], [],
          labkit("synth", "--out", str(args.data_root), "--preset", args.preset))
     step("calibrate", [ds / "calib.yaml"], [ds / "calib" / "frames.csv"],
          labkit("calibrate", "--data", str(ds), "-q"))
@@ -68,7 +71,7 @@ def main(argv=None) -> int:
     def train():
         from chinet.cli import train_main
 
-        return train_main(["--data", str(ds), "--train", TRAIN, "--config", args.config,
+        return train_main(["--data", str(ds), "--train", train_seqs, "--config", args.config,
                            "--stages", "1,2,3", "--modality", "rgbt", "--arch", "drcnn",
                            "--out", str(run), "--resume"])
 
@@ -78,10 +81,10 @@ def main(argv=None) -> int:
     def evaluate():
         from eval.cli import main as eval_main
 
-        return eval_main(["--seq", f"CITY/{TEST}", "--run", str(run), "--data-root",
+        return eval_main(["--seq", f"CITY/{TEST_SEQUENCE}", "--run", str(run), "--data-root",
                           str(args.data_root), "--out", str(args.results)])
 
-    step(f"chinet-eval CITY/{TEST}", [args.results / "metrics.json"], [run / "model.pt"],
+    step(f"chinet-eval CITY/{TEST_SEQUENCE}", [args.results / "metrics.json"], [run / "model.pt"],
          evaluate)
     rc = labkit_main(["score", "--data", str(ds), "--json", str(args.results / "score.json")])
     print(f"[demo] done in {time.time() - t0:.0f} s: {args.results}/ (table.md, metrics.json, "

@@ -44,7 +44,7 @@ from labkit.sim.appearance import (
     visible_image,
 )
 from labkit.sim.motion import RIG_RISE, T_M_cad, T_M_cam_approach, board_motion, target_aim
-from labkit.sim.presets import PRESETS, Preset, sequence_plan
+from labkit.sim.presets import PRESETS, Preset, SequencePlan, sequence_plan
 from labkit.sim.realism import (
     PhysicalLab,
     draw_physical_lab,
@@ -356,7 +356,8 @@ class SynthOptions:
 class CapturePlan:
     """One capture (``calib`` or a sequence), drawn and not yet written: frames.csv, the
     true poses of the object each camera sees (target or board), the lighting (None for the
-    calibration capture), the frames to render and the Motive take."""
+    calibration capture), the frames to render, the Motive take and the motion's start
+    (turntable angle at t = 0, approach azimuth; rad, the azimuth None for calib)."""
 
     name: str
     frames: pd.DataFrame
@@ -368,6 +369,7 @@ class CapturePlan:
     bodies: list[RigidBodyTrack]
     labelled: dict[str, np.ndarray]
     start_time: str
+    start: tuple[float, float | None]
     T_bb_board: np.ndarray | None = None
 
 
@@ -465,10 +467,16 @@ def plan_synthesis(options: SynthOptions) -> SynthPlan:
     k = range_scale(options.range_scale, cad)
     sequences = sequence_plan(P, k)
     view = (target_aim(cad.bounds), RIG_RISE * k)
-    captures = [_plan_capture(options, P, rig, board, lab, T_M_cam_calib, cap_i, cap,
-                              sequences.get(cap), view)
-                for cap_i, cap in enumerate(["calib", *sequences])]
-    return SynthPlan(options, P, rig, board, lab, captures, k)
+    planned: dict[str, CapturePlan] = {}
+    for cap_i, cap in enumerate(["calib", *sequences]):
+        sequence = sequences.get(cap)
+        start = None
+        if sequence is not None and sequence.phase_of is not None:
+            spin0, azimuth = planned[sequence.phase_of].start
+            start = (spin0 + np.radians(sequence.phase_deg), azimuth)
+        planned[cap] = _plan_capture(options, P, rig, board, lab, T_M_cam_calib, cap_i, cap,
+                                      sequence, view, start)
+    return SynthPlan(options, P, rig, board, lab, list(planned.values()), k)
 
 
 def _mockup_cad(options: SynthOptions) -> CadModel:
@@ -509,11 +517,13 @@ def room_scale(range_scale: float) -> float:
     return max(1.0, float(range_scale))
 
 
-def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
-                    T_M_cam_calib: np.ndarray, view: tuple[np.ndarray, float]):
-    """(visible camera pose at times t, board pose at times t or None), both (N, 4, 4) in
-    the M frame, of one capture; draws the capture's motion parameters from ``crng``.
-    view: the point the rig looks at (M frame, m) and its rise above it (m)."""
+def _capture_motion(cap: str, sequence: SequencePlan | None, crng, rig: Rig,
+                    board: BoardSpec, T_M_cam_calib: np.ndarray,
+                    view: tuple[np.ndarray, float], azimuth: float | None):
+    """(visible camera pose at times t, board pose at times t or None, approach azimuth rad
+    or None), the poses (N, 4, 4) in the M frame, of one capture; draws the capture's motion
+    parameters from ``crng`` (the azimuth replaced by ``azimuth`` where given).  view: the
+    point the rig looks at (M frame, m) and its rise above it (m)."""
     if cap == "calib":
         board_seed = crng.integers(1 << 31)
 
@@ -523,26 +533,31 @@ def _capture_motion(cap: str, sequence, crng, rig: Rig, board: BoardSpec,
         def board_at(t):
             return board_motion(t, T_M_cam_calib, board, rig.rgb,
                                 np.random.default_rng(board_seed))
-        return cam_at, board_at
-    _, d0, d1, _, dur = sequence
-    az = crng.uniform(-0.4, 0.4)
+        return cam_at, board_at, None
+    drawn = crng.uniform(-0.4, 0.4)
+    az = drawn if azimuth is None else azimuth
 
     def cam_approach(t):
-        return T_M_cam_approach(np.asarray(t) - 1.0, d0, d1, dur, az, *view)
-    return cam_approach, None
+        return T_M_cam_approach(np.asarray(t) - 1.0, sequence.d0, sequence.d1,
+                                sequence.duration, az, *view)
+    return cam_approach, None, az
 
 
 def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
                   lab: PhysicalLab, T_M_cam_calib: np.ndarray, cap_i: int, cap: str,
-                  sequence, view: tuple[np.ndarray, float]) -> CapturePlan:
-    """One capture's exposures, true poses, frames to render and motion capture."""
+                  sequence: SequencePlan | None, view: tuple[np.ndarray, float],
+                  start: tuple[float, float] | None = None) -> CapturePlan:
+    """One capture's exposures, true poses, frames to render and motion capture.  start:
+    (turntable angle at t = 0, approach azimuth), rad, in place of the capture's own draws."""
     crng = np.random.default_rng([options.seed, 1000 + cap_i])
     is_calib = cap == "calib"
-    duration = P.calib_seconds if is_calib else sequence[4]
+    duration = P.calib_seconds if is_calib else sequence.duration
     n = max(int(round(duration * P.rate_hz)), 2)
     t_rgb, t_lwir = exposure_times(n, P.rate_hz, rig, crng, t0=1.0)
-    spin0 = crng.uniform(0, 2 * np.pi)
-    cam_at, board_at = _capture_motion(cap, sequence, crng, rig, board, T_M_cam_calib, view)
+    spin0 = crng.uniform(0, 2 * np.pi) if start is None else start[0]
+    cam_at, board_at, azimuth = _capture_motion(cap, sequence, crng, rig, board,
+                                                T_M_cam_calib, view,
+                                                None if start is None else start[1])
     obj = "board" if is_calib else "target"
 
     def seen_at(t, T_cam_rgb):
@@ -582,7 +597,7 @@ def _plan_capture(options: SynthOptions, P: Preset, rig: Rig, board: BoardSpec,
     return CapturePlan(cap, frames, PoseTrack(np.arange(n), t_rgb, obj_rgb, ones),
                        PoseTrack(np.arange(n), t_lwir, obj_lwir, ones), sunlit, tasks, tau,
                        bodies, labelled, f"2026-03-{12 + cap_i:02d} 02.15.40.000 PM",
-                       T_bb_board)
+                       (spin0, azimuth), T_bb_board)
 
 
 def _plan_mocap(options: SynthOptions, P: Preset, rig: Rig, lab: PhysicalLab, cap_i: int,

@@ -43,9 +43,11 @@ def test_corrupt_obj(tmp_path):
     assert r.returncode == 2 and "bad.obj" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_synth_refuses_an_implausible_calibration_length(tmp_path):
+@pytest.mark.parametrize("flag, value", [("--calib-seconds", "1"),
+                                         ("--approach-phases", "0")])
+def test_synth_refuses_an_implausible_capture_plan(tmp_path, flag, value):
     r = run_cli(["labkit.apps.cli", "synth", "--out", str(tmp_path), "--preset", "mini",
-                 "--calib-seconds", "1"])
+                 flag, value])
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert "--calib-seconds 1" in r.stderr.strip().splitlines()[-1]
+    assert f"{flag} {value}" in r.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "CITY").exists()
