@@ -534,8 +534,7 @@ def _capture_motion(cap: str, sequence: SequencePlan | None, crng, rig: Rig,
             return board_motion(t, T_M_cam_calib, board, rig.rgb,
                                 np.random.default_rng(board_seed))
         return cam_at, board_at, None
-    drawn = crng.uniform(-0.4, 0.4)
-    az = drawn if azimuth is None else azimuth
+    az = crng.uniform(-0.4, 0.4) if azimuth is None else azimuth
 
     def cam_approach(t):
         return T_M_cam_approach(np.asarray(t) - 1.0, sequence.d0, sequence.d1,
