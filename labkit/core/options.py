@@ -6,7 +6,8 @@ keyword-only) and returns a :class:`StepReport`.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,18 +31,25 @@ class RunOptions:
 
         return list(self.seqs) if self.seqs else sequences(dataset)
 
-    def each_sequence(self, dataset: str | Path, step) -> dict:
-        """{sequence: step(sequence)} for the sequences in order; Ctrl-C part-way raises
-        :class:`Interrupted` saying which sequences were done and which were not."""
+    @contextmanager
+    def sequence_step(self, dataset: str | Path) -> Iterator[Callable[[Callable], dict]]:
+        """The body of a step that writes sequence by sequence; yields ``each_sequence(step)
+        -> {sequence: step(sequence)}`` over the sequences in order.  A Ctrl-C anywhere in
+        the body (while the step prepares, inside a sequence, or as it writes its report)
+        raises :class:`Interrupted` saying which sequences were updated and which were not."""
         from labkit.core.errors import Interrupted
 
         seqs, done = self.sequences(dataset), {}
-        try:
+
+        def each_sequence(step: Callable) -> dict:
             for s in seqs:
                 done[s] = step(s)
+            return dict(done)
+
+        try:
+            yield each_sequence
         except KeyboardInterrupt:
             raise Interrupted.after(list(done), seqs) from None
-        return done
 
 
 @dataclass(frozen=True)

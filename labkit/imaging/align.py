@@ -201,13 +201,12 @@ def align_dataset(dataset: str | Path, *, options: AlignOptions | None = None,
     each sequence."""
     options, run = options or AlignOptions(), run or RunOptions()
     dataset = Path(dataset)
-    with dataset_lock(dataset, "align"):
+    with dataset_lock(dataset, "align"), run.sequence_step(dataset) as each_sequence:
         calib = read_calib(dataset / "calib.yaml")
         cfg = {"rgb": calib.rgb, "lwir": calib.lwir, "T_lwir_rgb": calib.T_lwir_rgb,
                "distance": options.distance, "cad": options.cad.resolve(dataset)}
         with FramePool(_init, cfg, run.workers, _close) as pool:
-            report = run.each_sequence(
-                dataset, lambda s: _align_one(dataset, s, options, pool, run))
+            report = each_sequence(lambda s: _align_one(dataset, s, options, pool, run))
         return AlignReport(report, dataset)
 
 

@@ -163,15 +163,15 @@ def mask_dataset(dataset: str | Path, *, options: MaskOptions | None = None,
     those, and the report holds each sequence's refinement summary."""
     options, run = options or MaskOptions(), run or RunOptions()
     dataset = Path(dataset)
-    with dataset_lock(dataset, "mask"):
+    with dataset_lock(dataset, "mask"), run.sequence_step(dataset) as each_sequence:
         calib = read_calib(dataset / "calib.yaml")
         cad = options.cad.resolve(dataset)
         cad.load()  # fail here, once, if the model does not load
         cold = cold_space_level(dataset) if options.cold_level is None else options.cold_level
         cfg = {"rgb": calib.rgb, "cad": cad, "dilate": options.dilate, "cold": cold}
         with FramePool(_init, cfg, run.workers, _close) as pool:
-            report = run.each_sequence(
-                dataset, lambda s: _mask_one(dataset, s, calib, options, cad, run, pool, cold))
+            report = each_sequence(
+                lambda s: _mask_one(dataset, s, calib, options, cad, run, pool, cold))
         write_json(dataset / "mask_report.json", report)
         return MaskReport(report, dataset)
 
