@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation, Slerp
@@ -67,6 +67,8 @@ def test_axis_angle_matches_scipy(rv):
 
 @given(quats, quats, st.floats(0.0, 1.0))
 def test_slerp_matches_scipy(q0, q1, u):
+    # Half a turn apart, both ways round are the shorter arc: neither answer is wrong.
+    assume(geo.quat_angle(q0, q1) < np.pi - 1e-6)
     ref = Slerp([0.0, 1.0], Rotation.concatenate([scipy_rot(q0), scipy_rot(q1)]))([u])
     got = geo.slerp(q0, q1, u)
     assert geo.quat_angle(got, ref.as_quat()[0, [3, 0, 1, 2]]) < 1e-6
