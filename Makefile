@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# Two test processes (pytest-xdist), the cores of a CI machine: most tests run on one core.
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2
 
 # The fast tier: no simulated capture, no training, no Monte Carlo (under a minute), its tests
 # spread over the cores (pytest-xdist): most of them start a CLI process.

@@ -1,8 +1,14 @@
 import os
-import sys
 from pathlib import Path
 
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Test processes side by side share the cores: torch's OpenMP threads would spin against
+    # each other and take CPU time from the other process.  Set before torch is imported.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from tests.cli_runner import run_cli  # noqa: F401  (the tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -97,15 +103,6 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.integration)
-
-
-def run_cli(args, cwd=None, env=None):
-    """Run a console command in a subprocess; returns CompletedProcess (text)."""
-    import subprocess
-
-    full_env = dict(os.environ, **(env or {}))
-    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
-                          cwd=cwd, env=full_env, timeout=600)
 
 
 from hypothesis import settings  # noqa: E402

@@ -8,7 +8,8 @@ from tests.conftest import run_cli
 
 @pytest.mark.parametrize("module", ["labkit.apps.cli", "chinet.cli", "eval.cli"])
 def test_help(module):
-    r = run_cli([module, "--help"])
+    """The entry points in an interpreter of their own (the other tests fork theirs)."""
+    r = run_cli([module, "--help"], fresh=True)
     assert r.returncode == 0 and "usage" in r.stdout
 
 
