@@ -46,7 +46,8 @@ class StereoCalibration:
     with T' = Exp(eta) T (camera 1's frame; rad, m), each view's residuals a correlated
     cluster; None where the solver gives none.  time_offset_s: camera 1's exposure minus
     its time stamp, fitted from a moving board (an uncooled microbolometer's image lags its
-    stamp by about its time constant); None where it was not fitted."""
+    stamp by about its time constant); None where it was not fitted.  rejected: id -> why
+    a view was left out."""
 
     R: np.ndarray
     t: np.ndarray
@@ -57,6 +58,7 @@ class StereoCalibration:
     cov: np.ndarray | None = None
     time_offset_s: float | None = None
     time_offset_std_s: float | None = None
+    rejected: dict = field(default_factory=dict)
 
 
 def _flags(rational: bool) -> int:
@@ -367,7 +369,8 @@ LAG_PRIOR_S = 0.1
 
 
 def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
-                              init: StereoCalibration, refine_intrinsics: bool = True
+                              init: StereoCalibration, refine_intrinsics: bool = True,
+                              reject_factor: float = 3.0, reject_floor_px: float = 0.5
                               ) -> tuple[StereoCalibration, Camera]:
     """Refine T_cam1_cam0 when the two cameras exposed at different times.
 
@@ -379,11 +382,39 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     tells that lag apart from the extrinsics (as Kalibr's camera-IMU time shift).  With
     ``refine_intrinsics`` camera 1's intrinsics are refined jointly: the board poses from
     camera 0 then fix camera 1's scale, which its own views determine less well (a 1 % focal
-    error is 1 % of the board distance in depth).  Returns the solution and camera 1.
+    error is 1 % of the board distance in depth).  Views whose camera-1 RMS exceeds
+    max(reject_factor x median, reject_floor_px), the rule of :func:`calibrate_mono`, are
+    dropped and the rest solved again (the solution's ``rejected``): one camera's view can
+    be consistent on its own and not with the other camera's (a board numbered from its
+    other end in one of them, a frame torn by the motion).  Returns the solution and
+    camera 1.
     """
     keys = [k for k in views1 if k in board_in_cam0]
-    if len(keys) < 3:
-        raise CalibError(f"only {len(keys)} views for the motion-compensated stereo solve")
+    rejected: dict = {}
+    while True:
+        if len(keys) < 3:
+            raise CalibError(f"only {len(keys)} views for the motion-compensated stereo solve")
+        stereo, cam = _stereo_motion_compensated_once(cam1, board_in_cam0, views1, keys,
+                                                      init, refine_intrinsics)
+        per_view = stereo.per_view_rms
+        median = float(np.median(list(per_view.values())))
+        limit = max(reject_factor * median, reject_floor_px)
+        worse = [k for k in keys if per_view[k] > limit]
+        if not worse:
+            stereo.rejected = rejected
+            return stereo, cam
+        for k in worse:
+            rejected[k] = (f"stereo view RMS {per_view[k]:.3f} px > {limit:.3f} px "
+                           f"({reject_factor:g} x median {median:.3f} px)")
+            log.info("rejected stereo view %s: %s", k, rejected[k])
+        keys = [k for k in keys if k not in rejected]
+
+
+def _stereo_motion_compensated_once(cam1: Camera, board_in_cam0: dict, views1: dict,
+                                    keys: list, init: StereoCalibration,
+                                    refine_intrinsics: bool
+                                    ) -> tuple[StereoCalibration, Camera]:
+    """One solve of :func:`stereo_motion_compensated` over the views ``keys``."""
     # Board points in camera 0 about the stamp: p(dt) = p0 + dt v + dt^2 a / 2.
     P3 = np.stack([np.concatenate([geo.transform_points(board_in_cam0[k][i],
                                                         views1[k][0].astype(np.float64))

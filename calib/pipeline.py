@@ -326,8 +326,10 @@ class CalibrationReport(StepReport):
         if "stereo" in r:
             st = r["stereo"]
             if "baseline_m" in st:
+                rejected = len(st.get("rejected_views", {}))
                 lines.append(f"stereo: baseline {1000 * st['baseline_m']:.2f} mm, RMS "
-                             f"{st['rms_px']:.3f} px ({st['method']})")
+                             f"{st['rms_px']:.3f} px over {len(st['views'])} views "
+                             f"({rejected} rejected; {st['method']})")
                 if "std_rot_deg" in st:
                     lines.append("stereo: +- " + ", ".join(f"{v:.4f}" for v in
                                                            st["std_rot_deg"]) + " deg, +- "
@@ -473,7 +475,8 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
                    "lwir_dist_mono": mono_lwir.camera.dist.tolist(),
                    "uncompensated": {"R_lwir_rgb": init.R.tolist(),
                                      "t_lwir_rgb": init.t.tolist(), "rms_px": init.rms},
-                   "per_view_rms_px": {str(k): v for k, v in stereo.per_view_rms.items()}},
+                   "per_view_rms_px": {str(k): v for k, v in stereo.per_view_rms.items()},
+                   "rejected_views": {str(k): v for k, v in stereo.rejected.items()}},
     }
     report["warnings"] = (_warn_coverage("rgb", report["rgb"]["coverage"], size_rgb) +
                           _warn_coverage("lwir", report["lwir"]["coverage"], size_lwir))

@@ -472,7 +472,9 @@ def test_bundle_adjustment_matches_opencv_calibration():
 def test_motion_compensated_stereo_finds_the_thermal_lag(lag_s):
     """core.stereo_motion_compensated: a board swept past the rig, the second camera's
     views made where the board was lag_s after their stamps (a bolometer shows the past):
-    the fitted time offset is the lag, and the extrinsics are the true ones."""
+    the fitted time offset is the lag, and the extrinsics are the true ones.  One more view
+    has the second camera's corners numbered from the board's other end (consistent on its
+    own, not with the first camera): it is rejected, and the rest fit to their noise."""
     from calib import core
     from labkit.core import geometry as geo
 
@@ -499,10 +501,13 @@ def test_motion_compensated_stereo_finds_the_thermal_lag(lag_s):
                                      (-core.LAG_STEP_S, 0.0, core.LAG_STEP_S)])
         uv = cam1.project(geo.transform_points(T_1_0 @ board(t1 + lag_s, k), obj))
         views1[k] = (obj, uv + rng.normal(0, 0.05, uv.shape))
+    board_in_cam0["turned"], views1["turned"] = board_in_cam0[0], (obj, views1[0][1][::-1])
     init = core.StereoCalibration(geo.axis_angle_to_matrix(np.radians([0.4, -0.8, 0.2])),
                                   T_1_0[:3, 3] + 0.003, 0.0, {}, [], "init")
     stereo, _ = core.stereo_motion_compensated(cam1, board_in_cam0, views1, init,
                                                refine_intrinsics=False)
+    assert list(stereo.rejected) == ["turned"] and "turned" not in stereo.views
+    assert stereo.rms < 0.1
     assert abs(stereo.time_offset_s - lag_s) < 3e-4
     assert stereo.time_offset_std_s < 1e-3
     T = geo.make_transform(stereo.R, stereo.t)
