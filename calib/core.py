@@ -386,7 +386,7 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     max(reject_factor x median, reject_floor_px), the rule of :func:`calibrate_mono`, are
     dropped and the rest solved again (the solution's ``rejected``): one camera's view can
     be consistent on its own and not with the other camera's (a board numbered from its
-    other end in one of them, a frame torn by the motion).  Returns the solution and
+    other end in one of them, or found a row or two off).  Returns the solution and
     camera 1.
     """
     keys = [k for k in views1 if k in board_in_cam0]
