@@ -370,7 +370,7 @@ LAG_PRIOR_S = 0.1
 
 def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
                               init: StereoCalibration, refine_intrinsics: bool = True,
-                              reject_factor: float = 3.0, reject_floor_px: float = 0.5
+                              reject_factor: float = 3.0, reject_floor_px: float = 2.0
                               ) -> tuple[StereoCalibration, Camera]:
     """Refine T_cam1_cam0 when the two cameras exposed at different times.
 
@@ -383,11 +383,12 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
     ``refine_intrinsics`` camera 1's intrinsics are refined jointly: the board poses from
     camera 0 then fix camera 1's scale, which its own views determine less well (a 1 % focal
     error is 1 % of the board distance in depth).  Views whose camera-1 RMS exceeds
-    max(reject_factor x median, reject_floor_px), the rule of :func:`calibrate_mono`, are
-    dropped and the rest solved again (the solution's ``rejected``): one camera's view can
-    be consistent on its own and not with the other camera's (a board numbered from its
-    other end in one of them, or found a row or two off).  Returns the solution and
-    camera 1.
+    max(reject_factor x median, reject_floor_px) are dropped and the rest solved again (the
+    solution's ``rejected``): one camera's view can be consistent on its own and not with
+    the other camera's (a board numbered from its other end in one of them, or found a row
+    or two off).  The floor is higher than :func:`calibrate_mono`'s: a fast-moving board's
+    residuals here also carry the error of its interpolated pose, and those views are the
+    ones that tell the thermal lag apart.  Returns the solution and camera 1.
     """
     keys = [k for k in views1 if k in board_in_cam0]
     rejected: dict = {}
