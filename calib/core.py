@@ -65,6 +65,17 @@ def _flags(rational: bool) -> int:
     return cv2.CALIB_RATIONAL_MODEL if rational else 0
 
 
+def _views_over_limit(per_view: dict, reject_factor: float, reject_floor_px: float,
+                     where: str = "") -> dict:
+    """{id: reason} of the views whose RMS (``per_view``: id -> px) exceeds
+    max(reject_factor x median, reject_floor_px), the outlier rule of every solve here;
+    ``where`` names the solve in the reason."""
+    med = float(np.median(list(per_view.values())))
+    limit = max(reject_factor * med, reject_floor_px)
+    return {k: f"view RMS {r:.3f} px{where} > {limit:.3f} px ({reject_factor:g} x median "
+               f"{med:.3f} px)" for k, r in per_view.items() if r > limit}
+
+
 def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
                    reject_factor: float = 3.0, reject_floor_px: float = 0.5,
                    min_views: int = MIN_VIEWS) -> MonoCalibration:
@@ -84,14 +95,12 @@ def calibrate_mono(views: dict, size: tuple[int, int], rational: bool = False,
         rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
             obj, img, size, None, None, flags=_flags(rational), criteria=crit)
         per_view = per_view.ravel()
-        worst = int(np.argmax(per_view))
-        limit = max(reject_factor * float(np.median(per_view)), reject_floor_px)
-        if per_view[worst] <= limit:
+        over = _views_over_limit(dict(enumerate(per_view)), reject_factor, reject_floor_px)
+        if not over:
             break
-        reason = (f"view RMS {per_view[worst]:.3f} px > {limit:.3f} px "
-                  f"({reject_factor:g} x median {np.median(per_view):.3f} px)")
-        log.info("rejected view %s: %s", keys[worst], reason)
-        rejected[keys[worst]] = reason
+        worst = max(over, key=lambda i: per_view[i])
+        log.info("rejected view %s: %s", keys[worst], over[worst])
+        rejected[keys[worst]] = over[worst]
         del views[keys[worst]]
     n_dist = 8 if rational else 5
     cam = Camera(size[0], size[1], K, dist.ravel()[:n_dist])
@@ -234,11 +243,8 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
             poses[k], rms[k] = board_pose(seed.camera, views[k])
         except CalibError:
             rms[k] = np.inf
-    med = float(np.median(list(rms.values())))
-    limit = max(reject_factor * med, reject_floor_px)
-    rejected = {k: f"view RMS {r:.3f} px under the seed calibration > {limit:.3f} px "
-                   f"({reject_factor:g} x median {med:.3f} px)" for k, r in rms.items()
-                if r > limit}
+    rejected = _views_over_limit(rms, reject_factor, reject_floor_px,
+                                " under the seed calibration")
     kept = [k for k in poses if k not in rejected]
     chosen = select_diverse_views({k: poses[k] for k in kept},
                                   {k: views[k][1] for k in kept}, size, max_views)
@@ -250,13 +256,11 @@ def calibrate_mono_selected(views: dict, size: tuple[int, int], rational: bool =
         mono = refine_intrinsics(camera, {k: views[k] for k in chosen},
                                  {k: poses[k] for k in chosen})
         per_view = mono.per_view_rms
-        worst = max(per_view, key=per_view.get)
-        med = float(np.median(list(per_view.values())))
-        limit = max(reject_factor * med, reject_floor_px)
-        if per_view[worst] <= limit:
+        over = _views_over_limit(per_view, reject_factor, reject_floor_px)
+        if not over:
             break
-        rejected[worst] = (f"view RMS {per_view[worst]:.3f} px > {limit:.3f} px "
-                           f"({reject_factor:g} x median {med:.3f} px)")
+        worst = max(over, key=per_view.get)
+        rejected[worst] = over[worst]
         log.info("rejected view %s: %s", worst, rejected[worst])
         chosen.remove(worst)
         camera, poses = mono.camera, {**poses, **mono.poses}
@@ -397,17 +401,14 @@ def stereo_motion_compensated(cam1: Camera, board_in_cam0: dict, views1: dict,
             raise CalibError(f"only {len(keys)} views for the motion-compensated stereo solve")
         stereo, cam = _stereo_motion_compensated_once(cam1, board_in_cam0, views1, keys,
                                                       init, refine_intrinsics)
-        per_view = stereo.per_view_rms
-        median = float(np.median(list(per_view.values())))
-        limit = max(reject_factor * median, reject_floor_px)
-        worse = [k for k in keys if per_view[k] > limit]
-        if not worse:
+        over = _views_over_limit(stereo.per_view_rms, reject_factor, reject_floor_px,
+                                " in the stereo solve")
+        if not over:
             stereo.rejected = rejected
             return stereo, cam
-        for k in worse:
-            rejected[k] = (f"stereo view RMS {per_view[k]:.3f} px > {limit:.3f} px "
-                           f"({reject_factor:g} x median {median:.3f} px)")
-            log.info("rejected stereo view %s: %s", k, rejected[k])
+        for k, reason in over.items():
+            log.info("rejected stereo view %s: %s", k, reason)
+        rejected.update(over)
         keys = [k for k in keys if k not in rejected]
 
 
