@@ -14,10 +14,13 @@ mock-up is rarely its CAD's size).  On request (``fit_parts``) so is where each 
 parts sits against the CAD: a dish or an antenna glued on a millimetre off tilts a rigid
 registration (at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference one
 then gets an offset, held near zero by a prior, and the pose is the reference part's, by
-default the CAD's largest by area.  It is not the default: the images cannot tell a part's
-offset from its edges' own bias of a pixel or so, and on some captures the fitted offsets
-tilt T_body_cad more than the parts do (docs/ingest.md).  Frames whose edges disagree with
-the rest (a bad exposure, an occlusion) are dropped after the first solve.
+default the CAD's largest by area; the parts share one rotation, so their own outlines fix
+it whatever their offsets.  A part's offset is fitted to samples whose surface behind is
+that part's alone (:func:`silhouette_samples`).  It is not the default: on full-resolution
+captures it gives the better T_body_cad on four of five, but on the fifth, and at half
+resolution, the reference part's own edges move it a millimetre or more (docs/ingest.md).
+Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
+the first solve.
 
 The correction ``E = (omega, v)`` acts in the CAD frame, T_body_cad' = T_body_cad E, so every
 pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncertainty
@@ -62,11 +65,14 @@ class RegisterOptions:
     parts thinner than this behind them are left out (:func:`silhouette_samples`).
     edge_px: soft-L1 scale of the edge residuals.  fit_scale: fit the mock-up's scale
     against the CAD.  systematic_mm, systematic_deg, systematic_scale: per-axis 1-sigma of
-    what pooling frames and sequences does not average out: image edges sit off the true
-    outline by amounts that follow the model's shading and its parts (and a mock-up's parts
-    are not where its CAD has them), the same way in every sequence.  The images' estimate
-    has the frames' clustered covariance, the sequences' scatter
-    (:func:`_between_sequences`) and this floor.  max_shift_mm, max_turn_deg: a
+    what pooling frames, sequences and cameras does not average out: image edges sit off
+    the true outline by amounts that follow the model's shading and its parts (and a
+    mock-up's parts are not where its CAD has them), the same way in every sequence.  The
+    images' estimate has the frames' clustered covariance, the sequences' and the
+    cameras' scatter (:func:`_scatter`) and this floor.  systematic_deg None: 0.025 deg
+    with the parts fitted, 0.06 deg for a rigid fit (whose error includes the parts'
+    tilt): the RMS error per axis of each on the city captures of docs/ingest.md.
+    max_shift_mm, max_turn_deg: a
     correction larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
@@ -83,7 +89,7 @@ class RegisterOptions:
     edge_px: float = 0.5
     fit_scale: bool = True
     systematic_mm: float = 0.35
-    systematic_deg: float = 0.06
+    systematic_deg: float | None = None
     systematic_scale: float = 0.0005
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
@@ -92,6 +98,12 @@ class RegisterOptions:
     part_prior_mm: float = 2.0
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
+
+    def floor_deg(self) -> float:
+        """systematic_deg, or its default for the model fitted (class docstring)."""
+        if self.systematic_deg is not None:
+            return self.systematic_deg
+        return 0.025 if self.fit_parts else 0.06
 
 
 class RegisterReport(StepReport):
@@ -154,29 +166,37 @@ def _gradient(path: str, camera) -> np.ndarray:
 
 
 def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
-                       width_px: float, jump: float = 0.03) -> np.ndarray:
+                       width_px: float, jump: float = 0.03,
+                       parts: np.ndarray | None = None) -> np.ndarray:
     """(N,) bool: contour samples on the outline against the background whose near surface
     reaches at least ``width_px`` behind them (against the normal) at about their depth.
     The edge of a part a few pixels thin (an array seen edge-on, an antenna) is pulled
     inward by the optics' blur, which merges it with its other side, and an edge between
     two parts of the model depends on their shading: either would bias a registration that
-    pools thousands of samples."""
+    pools thousands of samples.  With ``parts`` (the rendered part ids, (H, W)) the surface
+    behind must also be the sample's own part: where a part's outline runs a pixel or two
+    beside another's (solar cells inside their frame, a radiator proud of the bus), the
+    image edge found is the other part's, and fitting the part's offset to it moves the
+    part millimetres off (docs/ingest.md)."""
     d0 = depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
     ok = np.ones(len(uv), bool)
     h, w = depth.shape
 
-    def depth_at(k):
+    def at(image, k):
         q = np.rint(uv + k * normals).astype(int)
         inside = (q[:, 0] >= 0) & (q[:, 0] < w) & (q[:, 1] >= 0) & (q[:, 1] < h)
         d = np.full(len(uv), np.nan)
-        d[inside] = depth[q[inside, 1], q[inside, 0]]
+        d[inside] = image[q[inside, 1], q[inside, 0]]
         return d
 
+    p0 = None if parts is None else parts[uv[:, 1].astype(int), uv[:, 0].astype(int)]
     for k in np.arange(1.0, width_px + 1e-9):
-        d = depth_at(-k)
+        d = at(depth, -k)
         ok &= (d > 0) & (np.abs(d - d0) <= jump * d0)
+        if parts is not None:
+            ok &= at(parts, -k) == p0
     for k in (1.0, 2.0, 3.0):
-        ok &= depth_at(k) == 0
+        ok &= at(depth, k) == 0
     return ok
 
 
@@ -199,7 +219,8 @@ def _match_frame(task: dict) -> list:
         part = np.zeros(len(uv), int)
         if task["fit_parts"]:
             part = rendered.parts[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(int) - 1
-        keep = silhouette_samples(depth, uv, n, cfg["min_width_px"]) & (part >= 0)
+        keep = silhouette_samples(depth, uv, n, cfg["min_width_px"], parts=rendered.parts) & \
+            (part >= 0)
         pts, uv, n, part = pts[keep], uv[keep], n[keep], part[keep]
         if len(uv) > cfg["max_points"]:
             pick = np.linspace(0, len(uv) - 1, cfg["max_points"]).round().astype(int)
@@ -302,20 +323,32 @@ def _solve(frames: list, cameras, x0: np.ndarray, u: Unknowns, cfg: RegisterOpti
     return least_squares(fun, x0, x_scale=scale, method="trf")
 
 
-def _between_sequences(frames: list, cameras, x: np.ndarray, u: Unknowns,
-                       cfg: RegisterOptions) -> tuple[np.ndarray, dict]:
-    """Covariance of the pooled estimate from how the sequences' own estimates scatter:
-    what the edges get wrong changes with the view (range, the side the target shows, the
-    lighting), and each sequence sees the target its own way, so their spread measures
-    what the frames' residuals alone do not (the squared standard error of their mean).
-    Returns it and each sequence's correction (omega rad, v m, ...)."""
-    seqs = sorted({f["seq"] for f in frames})
-    xs = {s: _solve([f for f in frames if f["seq"] == s], cameras, x, u, cfg).x
-          for s in seqs}
+def _scatter(groups: dict[str, list], cameras, x: np.ndarray, u: Unknowns,
+             cfg: RegisterOptions) -> tuple[np.ndarray, dict]:
+    """Covariance of the pooled estimate from how the estimates of independent subsets of
+    the evidence scatter (the squared standard error of their mean), and each subset's
+    unknowns.  groups: name -> frames.  What the edges get wrong changes with the view
+    (range, the side the target shows, the lighting) and with the camera (the thermal and
+    visible edges of one outline follow different contrasts), so the spread of the
+    sequences' and of the cameras' own estimates measures what the frames' residuals alone
+    do not."""
+    xs = {g: _solve(f, cameras, x, u, cfg).x for g, f in groups.items()}
     if len(xs) < 2:
-        return np.zeros((len(x), len(x))), {s: v.tolist() for s, v in xs.items()}
+        return np.zeros((len(x), len(x))), {g: v.tolist() for g, v in xs.items()}
     X = np.stack(list(xs.values()))
-    return np.cov(X.T, ddof=1) / len(X), {s: v.tolist() for s, v in xs.items()}
+    return np.cov(X.T, ddof=1) / len(X), {g: v.tolist() for g, v in xs.items()}
+
+
+def _by_sequence(frames: list) -> dict[str, list]:
+    return {s: [f for f in frames if f["seq"] == s] for s in sorted({f["seq"] for f in frames})}
+
+
+def _by_camera(frames: list, names: tuple[str, ...]) -> dict[str, list]:
+    """Each camera's evidence alone (the others' emptied)."""
+    def only(f, c):
+        return {**f, "evidence": [ev if k == c else tuple(a[:0] for a in ev)
+                                  for k, ev in enumerate(f["evidence"])]}
+    return {name: [only(f, c) for f in frames] for c, name in enumerate(names)}
 
 
 def _median_distance(res: list[np.ndarray]) -> float:
@@ -356,9 +389,11 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         x = sol.x
         cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
                                    prior_rows=3 * len(u.free_parts))
-        between, per_sequence = _between_sequences(frames, cameras, x, u, cfg)
-        cov += between
-        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.systematic_deg) ** 2),
+        between_seq, per_sequence = _scatter(_by_sequence(frames), cameras, x, u, cfg)
+        between_cam, per_camera = _scatter(_by_camera(frames, ("rgb", "lwir")), cameras, x,
+                                           u, cfg)
+        cov += between_seq + between_cam
+        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
                                      np.full(3, (cfg.systematic_mm / 1000) ** 2)])
         offsets = u.offset_slice()
         cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
@@ -368,6 +403,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         E = u.correction(x)
         report = _report(x, cov, u, list(parts), before, after, frames, dropped, seqs, cfg)
         report["per_sequence_correction"] = per_sequence
+        report["per_camera_correction"] = per_camera
         T_body_cad = Y_markers @ E
         report["T_body_cad"] = T_body_cad.tolist()
         # Everything is solved: write.

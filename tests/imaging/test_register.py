@@ -8,6 +8,7 @@ import numpy as np
 import trimesh
 
 from labkit.core.dataset import read_calib, write_calib
+from labkit.imaging.register import silhouette_samples
 from labkit.sim.score import body_cad_normalised_errors, score
 from tests.conftest import run_cli
 
@@ -79,7 +80,8 @@ def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
 
 def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     """The CAD's dish 10 mm off the mock-up's, sideways at the bus top (0.6 m from its
-    base): --fit-parts finds the offset and keeps T_body_cad, which a rigid fit tilts."""
+    base): --fit-parts finds which way it sits and keeps T_body_cad, which a rigid fit
+    tilts."""
     ds = str(mini_copy)
     shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
     r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
@@ -91,17 +93,19 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
             str(cad)]
     r = run_cli([*args, "--fit-parts"])
     assert r.returncode == 0, r.stderr
-    assert "part 'dish' sits" in r.stdout
     rep = json.loads((mini_copy / "register_report.json").read_text())
     parts = score(mini_copy)["handeye"]
     # The mock-up's dish is truth's offset from its array frame (the simulator's reference,
     # the largest part); the CAD's is 10 mm beside it.  At half resolution a pixel of edge
-    # bias is 2.5 mm at 1.15 m, so only the moved axis is checked, and the offsets' prior
-    # (2 mm) shrinks 10 mm by a fifth.
+    # bias is 2.5 mm at 1.15 m, and few of the dish's outline samples have its own surface
+    # behind them for 4 px, so the offsets' prior (2 mm) keeps about half of the 10 mm: the
+    # moved axis comes out significant, the others not (docs/ingest.md).
     assert rep["reference_part"] == "array_frame"
     expected = 1000 * (np.array(truth["mockup_part_offsets_m"]["dish"]) - shift)
     found = np.array(rep["part_offsets_mm"]["dish"])
-    assert abs(found[1] - expected[1]) < 2.5, (found, expected)
+    sigma = np.array(rep["part_offsets_sigma_mm"]["dish"])
+    assert found[1] < -2 * sigma[1] and expected[1] < -9, (found, sigma, expected)
+    assert np.all(np.abs(found[[0, 2]]) < 3 * sigma[[0, 2]]), (found, sigma)
     r = run_cli(args)
     assert r.returncode == 0, r.stderr
     rigid = score(mini_copy)["handeye"]
@@ -110,6 +114,20 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
     r = run_cli([*args, "--reference-part", "dish"])
     assert r.returncode == 2 and "add --fit-parts" in r.stderr
+
+
+def test_silhouette_samples_keep_a_part_only_where_its_own_surface_is_behind():
+    """Solar cells 2 px inside their frame's left edge: without part ids the sample on that
+    edge counts; with them it goes (another part's surface is within the width behind it),
+    and a sample on the top edge, where the frame reaches 10 px in, stays."""
+    depth = np.zeros((40, 40))
+    depth[10:30, 10:30] = 2.0  # the panel, at 2 m
+    parts = np.ones((40, 40), np.uint8)  # frame
+    parts[20:28, 12:28] = 2  # cells
+    uv = np.array([[10.0, 24.0], [20.0, 10.0]])  # (x, y): on the left edge, on the top edge
+    normals = np.array([[-1.0, 0.0], [0.0, -1.0]])  # outward
+    assert silhouette_samples(depth, uv, normals, 4.0).tolist() == [True, True]
+    assert silhouette_samples(depth, uv, normals, 4.0, parts=parts).tolist() == [False, True]
 
 
 def test_register_needs_ingest_first(mini_copy):
