@@ -596,8 +596,9 @@ def _add_register(sub) -> None:
                     help="do not fit the mock-up's scale against the CAD")
     rg.add_argument("--fit-parts", action="store_true",
                     help="also fit where each part of the mock-up sits against the reference "
-                    "part: finds a part millimetres off its CAD position; T_body_cad itself "
-                    "is better on some captures and worse on others (docs/ingest.md)")
+                    "part: finds a part millimetres off its CAD position; with --frames 48 "
+                    "T_body_cad is better on four of five full-resolution captures, worse "
+                    "on the fifth and at half resolution (docs/ingest.md)")
     rg.add_argument("--reference-part", metavar="NAME",
                     help="with --fit-parts: the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")
