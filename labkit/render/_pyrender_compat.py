@@ -25,12 +25,19 @@
   KeyboardInterrupt" with a traceback, and is lost. :class:`labkit.render.Renderer`
   deletes its renderer explicitly in ``close()``, so the finalisers are removed.
 
+* A Ctrl-C that lands while PyOpenGL converts a call's arguments comes out of ctypes as
+  ``ctypes.ArgumentError("argument 2: KeyboardInterrupt: ")``, not as the interrupt, so
+  the steps' Ctrl-C handling missed it and printed a traceback.
+  :func:`interrupt_passes_through` makes a render raise it as the ``KeyboardInterrupt``
+  it is.
+
 The patches were written against pyrender 0.1.45; :func:`install` warns once on another
 version, and a patch whose target has changed shape is skipped rather than forced.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import logging
@@ -65,11 +72,26 @@ def install():
     for cls in (gl_renderer.Renderer, pyrender.OffscreenRenderer):
         if "__del__" in vars(cls):
             del cls.__del__
+    pyrender.OffscreenRenderer.render = interrupt_passes_through(pyrender.OffscreenRenderer.render)
     storage = getattr(gl_renderer, "glRenderbufferStorageMultisample", None)
     if storage is not None:
         gl_renderer.glRenderbufferStorageMultisample = functools.partial(_single_sample_storage,
                                                                          storage)
     return pyrender
+
+
+def interrupt_passes_through(call):
+    """``call``, with a KeyboardInterrupt that ctypes wrapped in an ArgumentError raised as
+    itself."""
+    @functools.wraps(call)
+    def wrapped(*args, **kwargs):
+        try:
+            return call(*args, **kwargs)
+        except ctypes.ArgumentError as e:
+            if isinstance(e.__context__, KeyboardInterrupt) or "KeyboardInterrupt" in str(e):
+                raise KeyboardInterrupt from e
+            raise
+    return wrapped
 
 
 def _egl_delete_context_keep_display(self) -> None:
