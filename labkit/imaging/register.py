@@ -109,7 +109,8 @@ class RegisterOptions:
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
-    and dropped, and each sequence's new ground-truth error budget."""
+    and dropped, how far each camera's own solution is from the pooled one, and each
+    sequence's new ground-truth error budget."""
 
     def summary(self) -> str:
         r = self.content
@@ -118,6 +119,10 @@ class RegisterReport(StepReport):
                  f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
+        if len(r["per_camera_offset"]) > 1:
+            lines.append("each camera alone, from both: " + "; ".join(
+                f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg" for c, o in
+                r["per_camera_offset"].items()))
         if r["scale"] is not None:
             lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
                          f"+- {100 * r['scale_std']:.3f} %")
@@ -351,6 +356,13 @@ def _by_camera(frames: list, names: tuple[str, ...]) -> dict[str, list]:
     return {name: [only(f, c) for f in frames] for c, name in enumerate(names)}
 
 
+def _offset_from(x: np.ndarray, x_other: np.ndarray, u: Unknowns) -> dict[str, float]:
+    """How far another solution's T_body_cad is from x's (mm, deg)."""
+    D = geo.invert_transform(u.correction(x)) @ u.correction(x_other)
+    return {"mm": float(1000 * np.linalg.norm(D[:3, 3])),
+            "deg": float(np.degrees(geo.rotation_angle(D[:3, :3])))}
+
+
 def _median_distance(res: list[np.ndarray]) -> float:
     r = np.concatenate(res) if res else np.zeros(0)
     return float(np.median(np.abs(r))) if r.size else float("inf")
@@ -404,6 +416,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         report = _report(x, cov, u, list(parts), before, after, frames, dropped, seqs, cfg)
         report["per_sequence_correction"] = per_sequence
         report["per_camera_correction"] = per_camera
+        report["per_camera_offset"] = {c: _offset_from(x, np.array(v), u)
+                                       for c, v in per_camera.items()}
         T_body_cad = Y_markers @ E
         report["T_body_cad"] = T_body_cad.tolist()
         # Everything is solved: write.

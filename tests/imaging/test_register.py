@@ -23,8 +23,12 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
     assert r.returncode == 0, r.stderr
     assert "T_body_cad registered from" in r.stdout and "mock-up scale" in r.stdout
+    assert "each camera alone, from both: rgb" in r.stdout
     registered = score(mini_copy)
     rep = json.loads((mini_copy / "register_report.json").read_text())
+    # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
+    for offset in rep["per_camera_offset"].values():
+        assert offset["mm"] < 5 * rep["sigma_mm"] and offset["deg"] < 5 * rep["sigma_deg"]
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
