@@ -109,8 +109,9 @@ class RegisterOptions:
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
-    and dropped, how far each camera's own solution is from the pooled one, and each
-    sequence's new ground-truth error budget."""
+    and dropped, how far each camera's own solution is from the pooled one (and a warning,
+    ``camera_note``, when it is more than twice the systematic floor), and each sequence's new
+    ground-truth error budget."""
 
     def summary(self) -> str:
         r = self.content
@@ -123,6 +124,8 @@ class RegisterReport(StepReport):
             lines.append("each camera alone, from both: " + "; ".join(
                 f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg" for c, o in
                 r["per_camera_offset"].items()))
+        if r.get("camera_note"):
+            lines.append(r["camera_note"])
         if r["scale"] is not None:
             lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
                          f"+- {100 * r['scale_std']:.3f} %")
@@ -363,6 +366,23 @@ def _offset_from(x: np.ndarray, x_other: np.ndarray, u: Unknowns) -> dict[str, f
             "deg": float(np.degrees(geo.rotation_angle(D[:3, :3])))}
 
 
+def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> str | None:
+    """A warning when one camera's own solution is further from the pooled one than twice
+    the floor of what pooling does not average out (systematic_mm, floor_deg): then that
+    camera's edges are biased, or the rig's extrinsics are off, and pooling only splits
+    the difference (docs/ingest.md).  None when the cameras agree."""
+    limit_mm, limit_deg = 2 * cfg.systematic_mm, 2 * cfg.floor_deg()
+    name, worst = max(per_camera_offset.items(),
+                      key=lambda kv: max(kv[1]["mm"] / limit_mm, kv[1]["deg"] / limit_deg))
+    if worst["mm"] <= limit_mm and worst["deg"] <= limit_deg:
+        return None
+    advice = ("registering without --fit-parts is the safer choice" if cfg.fit_parts else
+              "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
+    return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
+            f"deg from both (more than {limit_mm:.2f} mm or {limit_deg:.3f} deg): one camera's "
+            f"edges are biased or the rig's extrinsics are off; {advice}")
+
+
 def _median_distance(res: list[np.ndarray]) -> float:
     r = np.concatenate(res) if res else np.zeros(0)
     return float(np.median(np.abs(r))) if r.size else float("inf")
@@ -418,6 +438,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         report["per_camera_correction"] = per_camera
         report["per_camera_offset"] = {c: _offset_from(x, np.array(v), u)
                                        for c, v in per_camera.items()}
+        report["camera_note"] = _camera_note(report["per_camera_offset"], cfg)
         T_body_cad = Y_markers @ E
         report["T_body_cad"] = T_body_cad.tolist()
         # Everything is solved: write.

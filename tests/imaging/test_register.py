@@ -29,6 +29,7 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
     for offset in rep["per_camera_offset"].values():
         assert offset["mm"] < 5 * rep["sigma_mm"] and offset["deg"] < 5 * rep["sigma_deg"]
+    assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
@@ -63,6 +64,24 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "wrong model" in r.stderr or "mock-up's model" in r.stderr
     assert (mini_copy / "calib.yaml").read_bytes() == before
+
+
+def test_register_says_when_the_cameras_disagree(mini_copy):
+    """A thermal camera 4 mm off where calib.yaml has it: its outline evidence wants another
+    T_body_cad than the visible camera's, and the summary says so (pooling alone would only
+    split the difference)."""
+    ds = str(mini_copy)
+    calib = read_calib(mini_copy / "truth" / "calib.yaml")
+    calib.t_lwir_rgb = calib.t_lwir_rgb + np.array([0.004, 0.0, 0.0])
+    write_calib(mini_copy / "calib.yaml", calib)
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
+    assert r.returncode == 0, r.stderr
+    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((mini_copy / "register_report.json").read_text())
+    assert rep["per_camera_offset"]["lwir"]["mm"] > 1.0, rep["per_camera_offset"]
+    assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
+    assert rep["camera_note"] in r.stdout and "T_lwir_rgb" in r.stdout
 
 
 def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
