@@ -185,8 +185,12 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.reference_part and not args.fit_parts:
         raise LabError("--reference-part names the part whose pose --fit-parts gives: add "
                        "--fit-parts")
+    if args.no_rigid_fallback and not args.fit_parts:
+        raise LabError("--no-rigid-fallback keeps a part fit whose cameras disagree: add "
+                       "--fit-parts")
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
-                              fit_parts=args.fit_parts, reference_part=args.reference_part)
+                              fit_parts=args.fit_parts, reference_part=args.reference_part,
+                              rigid_fallback=not args.no_rigid_fallback)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
@@ -597,8 +601,13 @@ def _add_register(sub) -> None:
     rg.add_argument("--fit-parts", action="store_true",
                     help="also fit where each part of the mock-up sits against the reference "
                     "part: finds a part millimetres off its CAD position; with --frames 48 "
-                    "T_body_cad is better on four of five full-resolution captures, worse "
-                    "on the fifth and at half resolution (docs/ingest.md)")
+                    "T_body_cad is better on four of five full-resolution captures; when "
+                    "its cameras disagree a rigid fit is tried too, and kept if its images "
+                    "agree better (docs/ingest.md)")
+    rg.add_argument("--no-rigid-fallback", action="store_true",
+                    help="with --fit-parts: keep the part fit even when its cameras disagree "
+                    "(by default the rigid fit is tried then, and kept if its cameras agree "
+                    "better)")
     rg.add_argument("--reference-part", metavar="NAME",
                     help="with --fit-parts: the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")

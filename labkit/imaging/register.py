@@ -19,6 +19,8 @@ it whatever their offsets.  A part's offset is fitted to samples whose surface b
 that part's alone (:func:`silhouette_samples`).  It is not the default: on full-resolution
 captures it gives the better T_body_cad on four of five, but on the fifth, and at half
 resolution, the reference part's own edges move it a millimetre or more (docs/ingest.md).
+When its cameras disagree, a rigid fit is made too, and kept if its cameras and its views
+agree better (:func:`_fall_back`).
 Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
 the first solve.
 
@@ -30,7 +32,7 @@ pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncer
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -78,7 +80,9 @@ class RegisterOptions:
     after registration the CAD's outline must lie this close to the image edges
     (median).  fit_parts: fit each part's offset against the CAD (module docstring), with
     a prior of part_prior_mm per axis; reference_part: the part that has none (the pose is
-    its pose); None takes the largest by area.  Each part's offset has a floor of its own,
+    its pose); None takes the largest by area.  rigid_fallback: when the part fit's
+    cameras disagree (``camera_note``), register rigidly too and keep whichever fit's
+    cameras agree better (:func:`_fall_back`).  Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
     such as solar cells in their frame, has edges biased by a pixel or more."""
 
@@ -95,6 +99,7 @@ class RegisterOptions:
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
     fit_parts: bool = False
+    rigid_fallback: bool = True
     part_prior_mm: float = 2.0
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
@@ -110,8 +115,9 @@ class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
     and dropped, how far each camera's own solution is from the pooled one (and a warning,
-    ``camera_note``, when it is more than twice the systematic floor), and each sequence's new
-    ground-truth error budget."""
+    ``camera_note``, when it is more than twice the systematic floor), which fit was kept
+    (``fit``; ``rigid_fallback``: both fits, when the part fit's cameras disagreed), and
+    each sequence's new ground-truth error budget."""
 
     def summary(self) -> str:
         r = self.content
@@ -124,7 +130,10 @@ class RegisterReport(StepReport):
             lines.append("each camera alone, from both: " + "; ".join(
                 f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg" for c, o in
                 r["per_camera_offset"].items()))
-        if r.get("camera_note"):
+        fallback = r.get("rigid_fallback")
+        if fallback:
+            lines.append(_fallback_line(fallback))
+        if r.get("camera_note") and not (fallback and fallback["kept"] == "parts"):
             lines.append(r["camera_note"])
         if r["scale"] is not None:
             lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
@@ -136,6 +145,25 @@ class RegisterReport(StepReport):
             if budget:
                 lines += [f"{s}:", *budget_lines(budget)]
         return "\n".join(lines)
+
+
+def _fallback_line(fallback: dict) -> str:
+    """The summary's line on a part fit whose cameras disagreed, and the rigid fit tried."""
+    def said(fit):
+        name, o = max(fit["per_camera_offset"].items(), key=lambda kv: kv[1]["mm"])
+        return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both, images +- "
+                f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
+    parts, rigid = fallback["part_fit"], fallback["rigid_fit"]
+    line = f"--fit-parts: {said(parts)}; rigid fit: {said(rigid)}: "
+    if fallback["kept"] == "rigid":
+        return line + (f"kept the rigid fit (the part fit's T_body_cad was "
+                       f"{parts['shift_mm']:.2f} mm, {parts['turn_deg']:.3f} deg from the "
+                       "marker fit; --no-rigid-fallback keeps it)")
+    line += "kept the part fit (the rigid fit's images do not agree better)"
+    if rigid["camera_note"]:
+        line += ("; the cameras disagree with either fit: check calib.yaml's T_lwir_rgb "
+                 "(labkit calibrate) and each camera's images")
+    return line
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,21 +394,29 @@ def _offset_from(x: np.ndarray, x_other: np.ndarray, u: Unknowns) -> dict[str, f
             "deg": float(np.degrees(geo.rotation_angle(D[:3, :3])))}
 
 
+def _disagreement(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> float:
+    """How far the camera furthest from the pooled solution is, in units of the limit of
+    :func:`_camera_note` (above 1: the cameras disagree)."""
+    limit_mm, limit_deg = 2 * cfg.systematic_mm, 2 * cfg.floor_deg()
+    return max(max(o["mm"] / limit_mm, o["deg"] / limit_deg)
+               for o in per_camera_offset.values())
+
+
 def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> str | None:
     """A warning when one camera's own solution is further from the pooled one than twice
     the floor of what pooling does not average out (systematic_mm, floor_deg): then that
     camera's edges are biased, or the rig's extrinsics are off, and pooling only splits
     the difference (docs/ingest.md).  None when the cameras agree."""
-    limit_mm, limit_deg = 2 * cfg.systematic_mm, 2 * cfg.floor_deg()
-    name, worst = max(per_camera_offset.items(),
-                      key=lambda kv: max(kv[1]["mm"] / limit_mm, kv[1]["deg"] / limit_deg))
-    if worst["mm"] <= limit_mm and worst["deg"] <= limit_deg:
+    if _disagreement(per_camera_offset, cfg) <= 1:
         return None
-    advice = ("registering without --fit-parts is the safer choice" if cfg.fit_parts else
+    name, worst = max(per_camera_offset.items(),
+                      key=lambda kv: _disagreement({kv[0]: kv[1]}, cfg))
+    advice = ("a rigid fit (without --fit-parts) is the safer choice" if cfg.fit_parts else
               "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
     return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
-            f"deg from both (more than {limit_mm:.2f} mm or {limit_deg:.3f} deg): one camera's "
-            f"edges are biased or the rig's extrinsics are off; {advice}")
+            f"deg from both (more than {2 * cfg.systematic_mm:.2f} mm or "
+            f"{2 * cfg.floor_deg():.3f} deg): one camera's edges are biased or the rig's "
+            f"extrinsics are off; {advice}")
 
 
 def _median_distance(res: list[np.ndarray]) -> float:
@@ -412,33 +448,16 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
-        cameras = (calib.rgb, calib.lwir)
-        parts = cad.load().parts
-        u = Unknowns(len(parts), _reference_part(parts, cfg.reference_part, cad),
-                     cfg.fit_scale, cfg.fit_parts, len(cameras))
-        sol, frames, dropped, before, after, res = _register(frames, cameras, cad, u, cfg,
-                                                             run, dataset)
-        x = sol.x
-        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
-                                   prior_rows=3 * len(u.free_parts))
-        between_seq, per_sequence = _scatter(_by_sequence(frames), cameras, x, u, cfg)
-        between_cam, per_camera = _scatter(_by_camera(frames, ("rgb", "lwir")), cameras, x,
-                                           u, cfg)
-        cov += between_seq + between_cam
-        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
-                                     np.full(3, (cfg.systematic_mm / 1000) ** 2)])
-        offsets = u.offset_slice()
-        cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
-            (cfg.systematic_part_mm / 1000) ** 2
-        if cfg.fit_scale:
-            cov[6, 6] += (cfg.systematic_scale) ** 2
+        capture = _Capture(frames, (calib.rgb, calib.lwir), cad, cad.load().parts, run,
+                           dataset)
+        fit = capture.fit(cfg)
+        if cfg.fit_parts and cfg.rigid_fallback and fit[3]["camera_note"]:
+            fit = _fall_back(fit, capture, cfg, Y_markers)
+        x, u, cov, report = fit
+        report.setdefault("rigid_fallback", None)
+        report["sequences"] = list(seqs)
+        report["options"] = asdict(cfg)
         E = u.correction(x)
-        report = _report(x, cov, u, list(parts), before, after, frames, dropped, seqs, cfg)
-        report["per_sequence_correction"] = per_sequence
-        report["per_camera_correction"] = per_camera
-        report["per_camera_offset"] = {c: _offset_from(x, np.array(v), u)
-                                       for c, v in per_camera.items()}
-        report["camera_note"] = _camera_note(report["per_camera_offset"], cfg)
         T_body_cad = Y_markers @ E
         report["T_body_cad"] = T_body_cad.tolist()
         # Everything is solved: write.
@@ -456,6 +475,89 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
             rewrite_sigma_body_cad(dataset / s, cov[:6, :6], "poses_lwir")
         write_json(dataset / "register_report.json", report)
         return RegisterReport(report, dataset)
+
+
+@dataclass(frozen=True)
+class _Capture:
+    """What every fit of one registration shares: the sampled frames (dicts of
+    :func:`_sample_frames`), the cameras, the CAD and its parts, the run options and the
+    dataset."""
+
+    frames: list
+    cameras: tuple
+    cad: CadSpec
+    parts: dict
+    run: RunOptions
+    dataset: Path
+
+    def fit(self, cfg: RegisterOptions) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+        """One registration, rigid or with the parts' offsets as cfg says: its unknowns x,
+        their layout, their covariance (the frames', the sequences' and the cameras'
+        scatter, the floors) and its report."""
+        u = Unknowns(len(self.parts), _reference_part(self.parts, cfg.reference_part,
+                                                      self.cad),
+                     cfg.fit_scale, cfg.fit_parts, len(self.cameras))
+        frames = [dict(f) for f in self.frames]  # each fit matches its own evidence
+        sol, frames, dropped, before, after, res = _register(
+            frames, self.cameras, self.cad, u, cfg, self.run, self.dataset)
+        x = sol.x
+        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
+                                   prior_rows=3 * len(u.free_parts))
+        between_seq, per_sequence = _scatter(_by_sequence(frames), self.cameras, x, u, cfg)
+        between_cam, per_camera = _scatter(_by_camera(frames, ("rgb", "lwir")), self.cameras,
+                                           x, u, cfg)
+        cov += between_seq + between_cam
+        images_sd = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
+        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
+                                     np.full(3, (cfg.systematic_mm / 1000) ** 2)])
+        offsets = u.offset_slice()
+        cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
+            (cfg.systematic_part_mm / 1000) ** 2
+        if cfg.fit_scale:
+            cov[6, 6] += (cfg.systematic_scale) ** 2
+        report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)
+        report["fit"] = "parts" if cfg.fit_parts else "rigid"
+        report["images_sigma_mm"] = float(1000 * images_sd[3:].max())
+        report["images_sigma_deg"] = float(np.degrees(images_sd[:3].max()))
+        report["per_sequence_correction"] = per_sequence
+        report["per_camera_correction"] = per_camera
+        report["per_camera_offset"] = {c: _offset_from(x, np.array(v), u)
+                                       for c, v in per_camera.items()}
+        report["camera_note"] = _camera_note(report["per_camera_offset"], cfg)
+        return x, u, cov, report
+
+
+def _fall_back(part_fit: tuple, capture: _Capture, cfg: RegisterOptions,
+               Y_markers: np.ndarray) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+    """The part fit's cameras disagree: register rigidly too, and keep the rigid fit when
+    its cameras agree better (each against its own limit, :func:`_disagreement`) and its
+    images agree with themselves at least as well, in position and in attitude (the
+    1-sigma of the frames and of the sequences' and cameras' scatter, without the floors).
+    A part fit whose cameras disagree has let one camera's edge bias move the reference
+    part (docs/ingest.md, city seed 3); a rigid fit is held by every part at once.  But
+    when a part really sits elsewhere, the rigid fit's views disagree (each tilts it its
+    own way), and the part fit is kept.  The report keeps both (``rigid_fallback``)."""
+    report = part_fit[3]
+    rigid_cfg = replace(cfg, fit_parts=False)
+    rigid = capture.fit(rigid_cfg)
+    keep_rigid = (_disagreement(rigid[3]["per_camera_offset"], rigid_cfg) <
+                  _disagreement(report["per_camera_offset"], cfg) and
+                  rigid[3]["images_sigma_mm"] <= report["images_sigma_mm"] and
+                  rigid[3]["images_sigma_deg"] <= report["images_sigma_deg"])
+
+    def brief(fit, *extra):
+        x, u, _, r = fit
+        return {k: r[k] for k in ("shift_mm", "turn_deg", "sigma_mm", "sigma_deg",
+                                  "images_sigma_mm", "images_sigma_deg",
+                                  "per_camera_offset", "camera_note", *extra)} | \
+            {"T_body_cad": (Y_markers @ u.correction(x)).tolist()}
+    fallback = {"kept": "rigid" if keep_rigid else "parts",
+                "part_fit": brief(part_fit, "reference_part", "part_offsets_mm",
+                                  "part_offsets_sigma_mm"),
+                "rigid_fit": brief(rigid)}
+    kept = rigid if keep_rigid else part_fit
+    kept[3]["rigid_fallback"] = fallback
+    return kept
 
 
 def _reference_part(parts: dict, name: str | None, cad) -> int:
@@ -586,8 +688,7 @@ def _part_report(x, sd, u: Unknowns, names: list[str]) -> tuple[dict, list[str]]
     return offsets, notes
 
 
-def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, dropped, seqs,
-            cfg: RegisterOptions) -> dict:
+def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, dropped) -> dict:
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     scale = u.scale(x) if u.fit_scale else None
     scale_std = float(sd[6]) if u.fit_scale else None
@@ -607,6 +708,4 @@ def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, droppe
             "scale_note": note, **offsets, "part_notes": part_notes,
             "edge_bias_px": u.bias(x).tolist(),
             "edge_px_before": before, "edge_px_after": after,
-            "frames_used": len(frames), "frames_dropped": dropped, "sequences": list(seqs),
-            "error_budget": {},
-            "options": asdict(cfg)}
+            "frames_used": len(frames), "frames_dropped": dropped, "error_budget": {}}

@@ -8,7 +8,8 @@ import numpy as np
 import trimesh
 
 from labkit.core.dataset import read_calib, write_calib
-from labkit.imaging.register import silhouette_samples
+from labkit.imaging import register
+from labkit.imaging.register import RegisterOptions, silhouette_samples
 from labkit.sim.score import body_cad_normalised_errors, score
 from tests.conftest import run_cli
 
@@ -84,6 +85,56 @@ def test_register_says_when_the_cameras_disagree(mini_copy):
     assert rep["camera_note"] in r.stdout and "T_lwir_rgb" in r.stdout
 
 
+def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[float, float]):
+    """A fit as register._Capture.fit returns it, with the thermal camera alone lwir (mm,
+    deg) from the pooled answer and the images' own 1-sigma (mm, deg)."""
+    u = register.Unknowns(3, 0, False, cfg.fit_parts, 2)
+    x = np.zeros(u.size)
+    x[3] = 0.001 if cfg.fit_parts else 0.0  # the part fit's T_body_cad 1 mm along x
+    offsets = {"rgb": {"mm": 0.1, "deg": 0.005}, "lwir": {"mm": lwir[0], "deg": lwir[1]}}
+    report = {"shift_mm": 1.0, "turn_deg": 0.1, "sigma_mm": 0.5, "sigma_deg": 0.05,
+              "images_sigma_mm": images[0], "images_sigma_deg": images[1],
+              "per_camera_offset": offsets,
+              "camera_note": register._camera_note(offsets, cfg),
+              "reference_part": "array_frame", "part_offsets_mm": {},
+              "part_offsets_sigma_mm": {}, "frames_used": 8, "frames_dropped": 0,
+              "edge_px_before": 0.5, "edge_px_after": 0.2, "scale": None,
+              "sequences": ["00"], "error_budget": {}}
+    return x, u, np.eye(u.size), report
+
+
+class _StubCapture:
+    def __init__(self, lwir, images):
+        self.lwir, self.images = lwir, images
+
+    def fit(self, cfg):
+        assert not cfg.fit_parts
+        return _stub_fit(cfg, self.lwir, self.images)
+
+
+def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees():
+    """City seed 3's numbers: the part fit's thermal camera alone is 1.25 mm from both, the
+    rigid fit's 0.46 mm, and the rigid fit's images agree with themselves better: its
+    T_body_cad is kept.  The mini capture with a dish 10 mm off in the CAD: the rigid fit's
+    cameras agree, but its sequences scatter 0.22 deg (each view tilts it its own way)
+    against the part fit's 0.08 deg: the part fit is kept."""
+    cfg = RegisterOptions(fit_parts=True)
+    part_fit = _stub_fit(cfg, (1.25, 0.082), (0.65, 0.044))
+    assert part_fit[3]["camera_note"]
+    x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.46, 0.031), (0.27, 0.016)),
+                                       cfg, np.eye(4))
+    assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
+    assert np.allclose(np.array(rep["rigid_fallback"]["part_fit"]["T_body_cad"])[:3, 3],
+                       [0.001, 0, 0])
+    summary = register.RegisterReport(rep).summary()
+    assert "kept the rigid fit" in summary and "--no-rigid-fallback" in summary
+    part_fit = _stub_fit(cfg, (1.18, 0.114), (1.05, 0.080))
+    x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.43, 0.050), (1.48, 0.223)),
+                                       cfg, np.eye(4))
+    assert u.fit_parts and x[3] == 0.001 and rep["rigid_fallback"]["kept"] == "parts"
+    assert "kept the part fit" in register.RegisterReport(rep).summary()
+
+
 def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
     """Copy an OBJ (with its MTL and json files) with one material's vertices shifted."""
     out.mkdir()
@@ -123,6 +174,10 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     # bias is 2.5 mm at 1.15 m, and few of the dish's outline samples have its own surface
     # behind them for 4 px, so the offsets' prior (2 mm) keeps about half of the 10 mm: the
     # moved axis comes out significant, the others not (docs/ingest.md).
+    # The cameras disagree about the part fit here (a part 10 mm off at half resolution),
+    # but a rigid fit's views disagree more (each tilts it its own way): the part fit stays.
+    fallback = rep["rigid_fallback"]
+    assert rep["fit"] == "parts" and (fallback is None or fallback["kept"] == "parts"), fallback
     assert rep["reference_part"] == "array_frame"
     expected = 1000 * (np.array(truth["mockup_part_offsets_m"]["dish"]) - shift)
     found = np.array(rep["part_offsets_mm"]["dish"])
@@ -135,8 +190,9 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     assert parts["body_cad_rot_err_deg"] < 0.7 * rigid["body_cad_rot_err_deg"], (parts, rigid)
     r = run_cli([*args, "--fit-parts", "--reference-part", "hull"])
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
-    r = run_cli([*args, "--reference-part", "dish"])
-    assert r.returncode == 2 and "add --fit-parts" in r.stderr
+    for option in (["--reference-part", "dish"], ["--no-rigid-fallback"]):
+        r = run_cli([*args, *option])
+        assert r.returncode == 2 and "add --fit-parts" in r.stderr, r.stderr
 
 
 def test_silhouette_samples_keep_a_part_only_where_its_own_surface_is_behind():
