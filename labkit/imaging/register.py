@@ -413,6 +413,9 @@ def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> st
                       key=lambda kv: _disagreement({kv[0]: kv[1]}, cfg))
     advice = ("a rigid fit (without --fit-parts) is the safer choice" if cfg.fit_parts else
               "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
+    if cfg.frames < RegisterOptions.frames:  # a low-resolution camera's own fit moves with them
+        advice = (f"on {cfg.frames} frames a sequence this may be the frames: register with "
+                  f"more --frames first; if it stays, {advice}")
     return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
             f"deg from both (more than {2 * cfg.systematic_mm:.2f} mm or "
             f"{2 * cfg.floor_deg():.3f} deg): one camera's edges are biased or the rig's "

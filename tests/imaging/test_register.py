@@ -30,7 +30,9 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
     for offset in rep["per_camera_offset"].values():
         assert offset["mm"] < 5 * rep["sigma_mm"] and offset["deg"] < 5 * rep["sigma_deg"]
-    assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
+    rgb = rep["per_camera_offset"]["rgb"]
+    assert rgb["mm"] < 2 * RegisterOptions().systematic_mm
+    assert rgb["deg"] < 2 * RegisterOptions().floor_deg()
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
@@ -65,6 +67,13 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "wrong model" in r.stderr or "mock-up's model" in r.stderr
     assert (mini_copy / "calib.yaml").read_bytes() == before
+    # Cameras that agree are not flagged, on the default 24 frames a sequence.  On 8, the
+    # thermal camera alone (half resolution) is 0.10-0.18 deg from both from machine to
+    # machine, about the rigid fit's 0.12 deg limit (docs/ingest.md).
+    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "-q"])
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((mini_copy / "register_report.json").read_text())
+    assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
 
 
 def test_register_says_when_the_cameras_disagree(mini_copy):
@@ -83,6 +92,7 @@ def test_register_says_when_the_cameras_disagree(mini_copy):
     assert rep["per_camera_offset"]["lwir"]["mm"] > 1.0, rep["per_camera_offset"]
     assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
     assert rep["camera_note"] in r.stdout and "T_lwir_rgb" in r.stdout
+    assert "on 8 frames a sequence this may be the frames" in rep["camera_note"]
 
 
 def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[float, float]):
