@@ -38,6 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import chi
 
 from labkit.core import geometry as geo
 from labkit.core.covariance import clustered_covariance
@@ -114,8 +115,8 @@ class RegisterOptions:
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
-    and dropped, how far each camera's own solution is from the pooled one (and a warning,
-    ``camera_note``, when it is more than twice the systematic floor), which fit was kept
+    and dropped, how far each camera's own solution is from the pooled one and the most it
+    may be (a warning, ``camera_note``, beyond that: :func:`_camera_limit`), which fit was kept
     (``fit``; ``rigid_fallback``: both fits, when the part fit's cameras disagreed), and
     each sequence's new ground-truth error budget."""
 
@@ -128,7 +129,8 @@ class RegisterReport(StepReport):
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
         if len(r["per_camera_offset"]) > 1:
             lines.append("each camera alone, from both: " + "; ".join(
-                f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg" for c, o in
+                f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg (limit {o['limit_mm']:.2f} mm, "
+                f"{o['limit_deg']:.3f} deg)" for c, o in
                 r["per_camera_offset"].items()))
         fallback = r.get("rigid_fallback")
         if fallback:
@@ -359,20 +361,35 @@ def _solve(frames: list, cameras, x0: np.ndarray, u: Unknowns, cfg: RegisterOpti
     return least_squares(fun, x0, x_scale=scale, method="trf")
 
 
-def _scatter(groups: dict[str, list], cameras, x: np.ndarray, u: Unknowns,
-             cfg: RegisterOptions) -> tuple[np.ndarray, dict]:
+def _solve_each(groups: dict[str, list], cameras, x: np.ndarray, u: Unknowns,
+                cfg: RegisterOptions) -> dict:
+    """Each subset of the evidence solved alone, from x.  groups: name -> frames."""
+    return {g: _solve(f, cameras, x, u, cfg) for g, f in groups.items()}
+
+
+def _scatter(solutions: dict) -> np.ndarray:
     """Covariance of the pooled estimate from how the estimates of independent subsets of
-    the evidence scatter (the squared standard error of their mean), and each subset's
-    unknowns.  groups: name -> frames.  What the edges get wrong changes with the view
-    (range, the side the target shows, the lighting) and with the camera (the thermal and
-    visible edges of one outline follow different contrasts), so the spread of the
-    sequences' and of the cameras' own estimates measures what the frames' residuals alone
-    do not."""
-    xs = {g: _solve(f, cameras, x, u, cfg).x for g, f in groups.items()}
-    if len(xs) < 2:
-        return np.zeros((len(x), len(x))), {g: v.tolist() for g, v in xs.items()}
-    X = np.stack(list(xs.values()))
-    return np.cov(X.T, ddof=1) / len(X), {g: v.tolist() for g, v in xs.items()}
+    the evidence scatter (the squared standard error of their mean).  What the edges get
+    wrong changes with the view (range, the side the target shows, the lighting) and with
+    the camera (the thermal and visible edges of one outline follow different contrasts),
+    so the spread of the sequences' and of the cameras' own estimates measures what the
+    frames' residuals alone do not."""
+    if len(solutions) < 2:
+        n = len(next(iter(solutions.values())).x)
+        return np.zeros((n, n))
+    X = np.stack([sol.x for sol in solutions.values()])
+    return np.cov(X.T, ddof=1) / len(X)
+
+
+def _inverse_information(sol) -> np.ndarray:
+    """(J^T J)^-1 of a solve: what its evidence leaves undetermined, per unit residual.
+    Unknowns its evidence does not touch (one camera's own solve leaves the other's edge
+    bias where it was) get infinite variance, and do not make the rest so."""
+    J = np.asarray(sol.jac.toarray() if hasattr(sol.jac, "toarray") else sol.jac)
+    live = np.flatnonzero(np.abs(J).sum(axis=0) > 0)
+    out = np.diag(np.full(J.shape[1], np.inf))
+    out[np.ix_(live, live)] = np.linalg.pinv(J[:, live].T @ J[:, live])
+    return out
 
 
 def _by_sequence(frames: list) -> dict[str, list]:
@@ -394,31 +411,59 @@ def _offset_from(x: np.ndarray, x_other: np.ndarray, u: Unknowns) -> dict[str, f
             "deg": float(np.degrees(geo.rotation_angle(D[:3, :3])))}
 
 
-def _disagreement(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> float:
-    """How far the camera furthest from the pooled solution is, in units of the limit of
-    :func:`_camera_note` (above 1: the cameras disagree)."""
-    limit_mm, limit_deg = 2 * cfg.systematic_mm, 2 * cfg.floor_deg()
-    return max(max(o["mm"] / limit_mm, o["deg"] / limit_deg)
+# A camera's offset from both is a 3-vector of rotation and one of translation: with unit
+# noise per axis its length stays below this 99 times in 100 (chi, 3 degrees of freedom).
+_NOISE_99 = float(chi(3).ppf(0.99))
+
+
+def _camera_limit(cfg: RegisterOptions, noise_mm: float, noise_deg: float) -> dict:
+    """The most one camera's own T_body_cad may be from the pooled one (limit_mm,
+    limit_deg): twice the floor of what pooling does not average out (systematic_mm,
+    floor_deg), and what that camera's frames leave undetermined, per axis 1-sigma
+    noise_mm, noise_deg, at 99 %.  A low-resolution camera, or few frames, has wide noise
+    (the tests' half-resolution capture: 0.1-0.2 deg on 8 frames a sequence)."""
+    return {"limit_mm": float(np.hypot(2 * cfg.systematic_mm, _NOISE_99 * noise_mm)),
+            "limit_deg": float(np.hypot(2 * cfg.floor_deg(), _NOISE_99 * noise_deg))}
+
+
+def _camera_offset(x: np.ndarray, cov: np.ndarray, info_inv: np.ndarray,
+                   x_camera: np.ndarray, info_inv_camera: np.ndarray, u: Unknowns,
+                   cfg: RegisterOptions) -> dict:
+    """How far one camera's own solution x_camera is from the pooled x (mm, deg), and its
+    limit (:func:`_camera_limit`).  The noise of the camera's own solution is the pooled
+    one's (cov, the frames' clustered covariance) scaled by how much less its evidence
+    determines each unknown (the ratio of the diagonals of (J^T J)^-1, info_inv_camera
+    over info_inv): its geometry, not its residuals, which an error of that camera's
+    extrinsics would inflate.  The pooled solution contains the camera's, so the variance
+    of their difference is the camera's less the pooled."""
+    ratio = np.diag(info_inv_camera)[:6] / np.diag(info_inv)[:6]
+    var = np.diag(cov)[:6] * np.clip(ratio - 1, 0, None)
+    noise_deg = float(np.degrees(np.sqrt(var[:3].max())))
+    noise_mm = float(1000 * np.sqrt(var[3:].max()))
+    return _offset_from(x, x_camera, u) | _camera_limit(cfg, noise_mm, noise_deg)
+
+
+def _disagreement(per_camera_offset: dict[str, dict]) -> float:
+    """How far the camera furthest from the pooled solution is, in units of its limit
+    (above 1: the cameras disagree)."""
+    return max(max(o["mm"] / o["limit_mm"], o["deg"] / o["limit_deg"])
                for o in per_camera_offset.values())
 
 
 def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> str | None:
-    """A warning when one camera's own solution is further from the pooled one than twice
-    the floor of what pooling does not average out (systematic_mm, floor_deg): then that
-    camera's edges are biased, or the rig's extrinsics are off, and pooling only splits
-    the difference (docs/ingest.md).  None when the cameras agree."""
-    if _disagreement(per_camera_offset, cfg) <= 1:
+    """A warning when one camera's own solution is further from the pooled one than its
+    limit (:func:`_camera_limit`): then that camera's edges are biased, or the rig's
+    extrinsics are off, and pooling only splits the difference (docs/ingest.md).  None
+    when the cameras agree."""
+    if _disagreement(per_camera_offset) <= 1:
         return None
     name, worst = max(per_camera_offset.items(),
-                      key=lambda kv: _disagreement({kv[0]: kv[1]}, cfg))
+                      key=lambda kv: _disagreement({kv[0]: kv[1]}))
     advice = ("a rigid fit (without --fit-parts) is the safer choice" if cfg.fit_parts else
               "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
-    if cfg.frames < RegisterOptions.frames:  # a low-resolution camera's own fit moves with them
-        advice = (f"on {cfg.frames} frames a sequence this may be the frames: register with "
-                  f"more --frames first; if it stays, {advice}")
     return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
-            f"deg from both (more than {2 * cfg.systematic_mm:.2f} mm or "
-            f"{2 * cfg.floor_deg():.3f} deg): one camera's edges are biased or the rig's "
+            f"deg from both (more than {worst['limit_mm']:.2f} mm or "
+            f"{worst['limit_deg']:.3f} deg): one camera's edges are biased or the rig's "
             f"extrinsics are off; {advice}")
 
 
@@ -504,12 +549,12 @@ class _Capture:
         sol, frames, dropped, before, after, res = _register(
             frames, self.cameras, self.cad, u, cfg, self.run, self.dataset)
         x = sol.x
-        cov = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
-                                   prior_rows=3 * len(u.free_parts))
-        between_seq, per_sequence = _scatter(_by_sequence(frames), self.cameras, x, u, cfg)
-        between_cam, per_camera = _scatter(_by_camera(frames, ("rgb", "lwir")), self.cameras,
-                                           x, u, cfg)
-        cov += between_seq + between_cam
+        cov_frames = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
+                                          prior_rows=3 * len(u.free_parts))
+        per_sequence = _solve_each(_by_sequence(frames), self.cameras, x, u, cfg)
+        camera_frames = _by_camera(frames, ("rgb", "lwir"))
+        per_camera = _solve_each(camera_frames, self.cameras, x, u, cfg)
+        cov = cov_frames + _scatter(per_sequence) + _scatter(per_camera)
         images_sd = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
                                      np.full(3, (cfg.systematic_mm / 1000) ** 2)])
@@ -522,10 +567,12 @@ class _Capture:
         report["fit"] = "parts" if cfg.fit_parts else "rigid"
         report["images_sigma_mm"] = float(1000 * images_sd[3:].max())
         report["images_sigma_deg"] = float(np.degrees(images_sd[:3].max()))
-        report["per_sequence_correction"] = per_sequence
-        report["per_camera_correction"] = per_camera
-        report["per_camera_offset"] = {c: _offset_from(x, np.array(v), u)
-                                       for c, v in per_camera.items()}
+        report["per_sequence_correction"] = {g: s.x.tolist() for g, s in per_sequence.items()}
+        report["per_camera_correction"] = {g: s.x.tolist() for g, s in per_camera.items()}
+        info_inv = _inverse_information(sol)
+        report["per_camera_offset"] = {
+            c: _camera_offset(x, cov_frames, info_inv, s.x, _inverse_information(s), u, cfg)
+            for c, s in per_camera.items()}
         report["camera_note"] = _camera_note(report["per_camera_offset"], cfg)
         return x, u, cov, report
 
@@ -543,8 +590,8 @@ def _fall_back(part_fit: tuple, capture: _Capture, cfg: RegisterOptions,
     report = part_fit[3]
     rigid_cfg = replace(cfg, fit_parts=False)
     rigid = capture.fit(rigid_cfg)
-    keep_rigid = (_disagreement(rigid[3]["per_camera_offset"], rigid_cfg) <
-                  _disagreement(report["per_camera_offset"], cfg) and
+    keep_rigid = (_disagreement(rigid[3]["per_camera_offset"]) <
+                  _disagreement(report["per_camera_offset"]) and
                   rigid[3]["images_sigma_mm"] <= report["images_sigma_mm"] and
                   rigid[3]["images_sigma_deg"] <= report["images_sigma_deg"])
 

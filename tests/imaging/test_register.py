@@ -30,9 +30,12 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
     for offset in rep["per_camera_offset"].values():
         assert offset["mm"] < 5 * rep["sigma_mm"] and offset["deg"] < 5 * rep["sigma_deg"]
-    rgb = rep["per_camera_offset"]["rgb"]
-    assert rgb["mm"] < 2 * RegisterOptions().systematic_mm
-    assert rgb["deg"] < 2 * RegisterOptions().floor_deg()
+    # Cameras that agree are not flagged.  The thermal camera at half resolution, on 8
+    # frames a sequence, leaves its own T_body_cad 0.1-0.2 deg uncertain (its limit is
+    # wider than the floors'); the visible camera holds most of the evidence.
+    assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
+    lwir = rep["per_camera_offset"]["lwir"]
+    assert lwir["limit_deg"] > 2 * RegisterOptions().floor_deg()
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
@@ -67,32 +70,51 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "wrong model" in r.stderr or "mock-up's model" in r.stderr
     assert (mini_copy / "calib.yaml").read_bytes() == before
-    # Cameras that agree are not flagged, on the default 24 frames a sequence.  On 8, the
-    # thermal camera alone (half resolution) is 0.10-0.18 deg from both from machine to
-    # machine, about the rigid fit's 0.12 deg limit (docs/ingest.md).
-    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "-q"])
-    assert r.returncode == 0, r.stderr
-    rep = json.loads((mini_copy / "register_report.json").read_text())
-    assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
 
 
 def test_register_says_when_the_cameras_disagree(mini_copy):
-    """A thermal camera 4 mm off where calib.yaml has it: its outline evidence wants another
-    T_body_cad than the visible camera's, and the summary says so (pooling alone would only
-    split the difference)."""
+    """A thermal camera 6 mm off where calib.yaml has it: its outline evidence wants another
+    T_body_cad than the visible camera's, further than its own noise allows, and the
+    summary says so (pooling alone would only split the difference).  At half resolution
+    on 8 frames a sequence, 4 mm is about at that limit (docs/ingest.md)."""
     ds = str(mini_copy)
     calib = read_calib(mini_copy / "truth" / "calib.yaml")
-    calib.t_lwir_rgb = calib.t_lwir_rgb + np.array([0.004, 0.0, 0.0])
+    calib.t_lwir_rgb = calib.t_lwir_rgb + np.array([0.006, 0.0, 0.0])
     write_calib(mini_copy / "calib.yaml", calib)
     r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
     assert r.returncode == 0, r.stderr
     r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
     assert r.returncode == 0, r.stderr
     rep = json.loads((mini_copy / "register_report.json").read_text())
-    assert rep["per_camera_offset"]["lwir"]["mm"] > 1.0, rep["per_camera_offset"]
+    lwir = rep["per_camera_offset"]["lwir"]
+    assert lwir["mm"] > lwir["limit_mm"], rep["per_camera_offset"]
     assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
     assert rep["camera_note"] in r.stdout and "T_lwir_rgb" in r.stdout
-    assert "on 8 frames a sequence this may be the frames" in rep["camera_note"]
+
+
+def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
+    """A camera alone whose T_body_cad differs from the pooled one by noise alone (Gaussian,
+    per axis the 1-sigma its frames leave, here a half-resolution camera on few frames) is
+    within its limit 99 times in 100; with no noise the limit is twice the floors, and an
+    offset beyond it names the camera."""
+    rng = np.random.default_rng(0)
+    noise_mm, noise_deg = 0.5, 0.06
+    mm = np.linalg.norm(rng.normal(0, noise_mm, (20000, 3)), axis=1)
+    deg = np.linalg.norm(rng.normal(0, noise_deg, (20000, 3)), axis=1)
+    no_floor = register._camera_limit(RegisterOptions(systematic_mm=0.0, systematic_deg=0.0),
+                                      noise_mm, noise_deg)
+    assert 0.008 < np.mean(mm > no_floor["limit_mm"]) < 0.012
+    assert 0.008 < np.mean(deg > no_floor["limit_deg"]) < 0.012
+    cfg = RegisterOptions()
+    limit = register._camera_limit(cfg, noise_mm, noise_deg)
+    assert np.mean(mm > limit["limit_mm"]) < 0.01 and np.mean(deg > limit["limit_deg"]) < 0.01
+    assert register._camera_limit(cfg, 0.0, 0.0) == {
+        "limit_mm": 2 * cfg.systematic_mm, "limit_deg": 2 * cfg.floor_deg()}
+    offsets = {"rgb": {"mm": 0.1, "deg": 0.01} | register._camera_limit(cfg, 0.0, 0.0),
+               "lwir": {"mm": 1.5, "deg": 0.01} | limit}
+    assert register._camera_note(offsets, cfg) is None
+    offsets["lwir"]["mm"] = 1.1 * limit["limit_mm"]
+    assert register._camera_note(offsets, cfg).startswith("the cameras disagree: lwir alone")
 
 
 def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[float, float]):
@@ -101,7 +123,11 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
     u = register.Unknowns(3, 0, False, cfg.fit_parts, 2)
     x = np.zeros(u.size)
     x[3] = 0.001 if cfg.fit_parts else 0.0  # the part fit's T_body_cad 1 mm along x
-    offsets = {"rgb": {"mm": 0.1, "deg": 0.005}, "lwir": {"mm": lwir[0], "deg": lwir[1]}}
+    # Full resolution, 48 frames a sequence: the cameras' own noise is small against the
+    # floors, so each limit is twice the floor.
+    limit = register._camera_limit(cfg, 0.0, 0.0)
+    offsets = {"rgb": {"mm": 0.1, "deg": 0.005} | limit,
+               "lwir": {"mm": lwir[0], "deg": lwir[1]} | limit}
     report = {"shift_mm": 1.0, "turn_deg": 0.1, "sigma_mm": 0.5, "sigma_deg": 0.05,
               "images_sigma_mm": images[0], "images_sigma_deg": images[1],
               "per_camera_offset": offsets,
