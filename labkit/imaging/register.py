@@ -152,8 +152,10 @@ class RegisterReport(StepReport):
 def _fallback_line(fallback: dict) -> str:
     """The summary's line on a part fit whose cameras disagreed, and the rigid fit tried."""
     def said(fit):
-        name, o = max(fit["per_camera_offset"].items(), key=lambda kv: kv[1]["mm"])
-        return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both, images +- "
+        name, o = max(fit["per_camera_offset"].items(),
+                      key=lambda kv: _disagreement({kv[0]: kv[1]}))
+        return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both (limit "
+                f"{o['limit_mm']:.2f} mm, {o['limit_deg']:.3f} deg), images +- "
                 f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
     parts, rigid = fallback["part_fit"], fallback["rigid_fit"]
     line = f"--fit-parts: {said(parts)}; rigid fit: {said(rigid)}: "

@@ -164,6 +164,9 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
                        [0.001, 0, 0])
     summary = register.RegisterReport(rep).summary()
     assert "kept the rigid fit" in summary and "--no-rigid-fallback" in summary
+    part_limit = part_fit[3]["per_camera_offset"]["lwir"]
+    assert (f"--fit-parts: lwir alone 1.25 mm, 0.082 deg from both (limit "
+            f"{part_limit['limit_mm']:.2f} mm, {part_limit['limit_deg']:.3f} deg)") in summary
     part_fit = _stub_fit(cfg, (1.18, 0.114), (1.05, 0.080))
     x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.43, 0.050), (1.48, 0.223)),
                                        cfg, np.eye(4))
