@@ -152,8 +152,7 @@ class RegisterReport(StepReport):
 def _fallback_line(fallback: dict) -> str:
     """The summary's line on a part fit whose cameras disagreed, and the rigid fit tried."""
     def said(fit):
-        name, o = max(fit["per_camera_offset"].items(),
-                      key=lambda kv: _disagreement({kv[0]: kv[1]}))
+        name, o = _worst_camera(fit["per_camera_offset"])
         return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both (limit "
                 f"{o['limit_mm']:.2f} mm, {o['limit_deg']:.3f} deg), images +- "
                 f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
@@ -445,11 +444,21 @@ def _camera_offset(x: np.ndarray, cov: np.ndarray, info_inv: np.ndarray,
     return _offset_from(x, x_camera, u) | _camera_limit(cfg, noise_mm, noise_deg)
 
 
+def _beyond_limit(offset: dict) -> float:
+    """One camera's offset from the pooled solution in units of its limit (above 1: it
+    disagrees)."""
+    return max(offset["mm"] / offset["limit_mm"], offset["deg"] / offset["limit_deg"])
+
+
+def _worst_camera(per_camera_offset: dict[str, dict]) -> tuple[str, dict]:
+    """The camera furthest beyond its limit, and its offset."""
+    return max(per_camera_offset.items(), key=lambda kv: _beyond_limit(kv[1]))
+
+
 def _disagreement(per_camera_offset: dict[str, dict]) -> float:
     """How far the camera furthest from the pooled solution is, in units of its limit
     (above 1: the cameras disagree)."""
-    return max(max(o["mm"] / o["limit_mm"], o["deg"] / o["limit_deg"])
-               for o in per_camera_offset.values())
+    return _beyond_limit(_worst_camera(per_camera_offset)[1])
 
 
 def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> str | None:
@@ -459,8 +468,7 @@ def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> st
     when the cameras agree."""
     if _disagreement(per_camera_offset) <= 1:
         return None
-    name, worst = max(per_camera_offset.items(),
-                      key=lambda kv: _disagreement({kv[0]: kv[1]}))
+    name, worst = _worst_camera(per_camera_offset)
     advice = ("a rigid fit (without --fit-parts) is the safer choice" if cfg.fit_parts else
               "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
     return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
