@@ -1,7 +1,10 @@
 """A process pool for per-frame work that needs per-process state (an OpenGL renderer).
 
-Workers start with ``spawn`` (a GL context must not be inherited through fork) and run
-``init(config)`` once; tasks then run in any order.  A :class:`FramePool` keeps its workers
+Workers are forked from multiprocessing's forkserver (a GL context must not be inherited
+through fork, and the server has none: it is a fresh interpreter that has only imported
+``init``'s module) and run ``init(config)`` once; tasks then run in any order.  Against
+``spawn``, each worker no longer imports numpy, OpenCV, scipy and trimesh for itself: the
+server did once, for every pool of the process.  A :class:`FramePool` keeps its workers
 for any number of task lists (every sequence of a step, every round of a solve), since a
 worker's start (imports, a GL context, the CAD) costs as much as many frames.  With one
 worker everything runs in this process, which is also what tests and debuggers like.
@@ -39,7 +42,11 @@ class FramePool:
         if self.workers == 1:
             self._init(self._config)
         else:
-            self._pool = mp.get_context("spawn").Pool(self.workers, self._init, (self._config,))
+            ctx = mp.get_context("forkserver")
+            # Read when the process's server starts, at its first pool; a server already
+            # running (another step's, or a test runner's) keeps what it imported.
+            ctx.set_forkserver_preload([self._init.__module__])
+            self._pool = ctx.Pool(self.workers, self._init, (self._config,))
         self._started = True
 
     def __exit__(self, *exc) -> None:
