@@ -15,11 +15,42 @@ SHARED = ROOT.parent / "shared" / "data"
 TEST_DATA = Path(__file__).parent / "data"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def command_server():
+    """The commands' forkserver (tests/cli_runner.py), started before any fixture's frame
+    pool would start the process's one server with only that pool's module imported."""
+    from multiprocessing import forkserver
+
+    forkserver.ensure_running()
+
+
 @pytest.fixture(scope="session")
 def jason1():
     from labkit.core.cad import load_cad
 
     return load_cad("jason1.obj")
+
+
+def made_once(tmp_path_factory, name: str, make) -> Path:
+    """``make(folder)``'s result (a path in ``folder``), made once per test session however
+    many test processes ask for it.  pytest-xdist's workers share their base temporary
+    folder's parent: the first to ask makes it there, under a lock, and the others wait and
+    reuse it instead of making their own on the same cores.  A worker that dies while making
+    it leaves no ``.made`` mark, and the next one starts again."""
+    import shutil
+
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    folder, mark = root / f"shared-{name}", root / f"shared-{name}.made"
+    with FileLock(f"{folder}.lock"):
+        if not mark.is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            made = Path(make(folder))
+            mark.write_text(str(made.relative_to(folder)))
+        return folder / mark.read_text()
 
 
 @pytest.fixture(scope="session")
@@ -29,8 +60,9 @@ def mini(tmp_path_factory):
     from labkit.core.options import RunOptions
     from labkit.sim.synth import SynthOptions, synthesize
 
-    return synthesize(tmp_path_factory.mktemp("synth"), SynthOptions(preset="mini", seed=3),
-                      run=RunOptions(workers=2, progress=False)).dataset
+    return made_once(tmp_path_factory, "mini", lambda folder: synthesize(
+        folder, SynthOptions(preset="mini", seed=3),
+        run=RunOptions(workers=2, progress=False)).dataset)
 
 
 def with_truth_products(ds: Path) -> Path:
@@ -66,7 +98,8 @@ def mini_masked(mini, tmp_path_factory):
     """The mini dataset with the truth products, aligned and masked with the default
     options, made once per test session.  Tests only read it; a test that writes works on a
     copy (``shutil.copytree``)."""
-    return masked_copy(mini, tmp_path_factory.mktemp("masked") / "CITY")
+    return made_once(tmp_path_factory, "masked",
+                     lambda folder: masked_copy(mini, folder / "CITY"))
 
 
 @pytest.fixture(scope="session")
@@ -80,10 +113,13 @@ def mini_ingested(mini, tmp_path_factory):
     from labkit.core.options import RunOptions
     from labkit.mocap.ingest import ingest
 
-    ds = Path(shutil.copytree(mini, tmp_path_factory.mktemp("ingested") / "CITY"))
-    calibrate_dataset(ds, run=RunOptions(progress=False))
-    ingest(ds, run=RunOptions(progress=False))
-    return ds
+    def make(folder):
+        ds = Path(shutil.copytree(mini, folder / "CITY"))
+        calibrate_dataset(ds, run=RunOptions(progress=False))
+        ingest(ds, run=RunOptions(progress=False))
+        return ds
+
+    return made_once(tmp_path_factory, "ingested", make)
 
 
 @pytest.fixture
@@ -103,6 +139,10 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.integration)
+    # The integration tier first (a stable sort: each module's tests keep their order): with
+    # the short tests last, pytest-xdist's workers end their queues together instead of one
+    # finishing a long test while the other waits.
+    items.sort(key=lambda item: item.get_closest_marker("integration") is None)
 
 
 from hypothesis import settings  # noqa: E402
