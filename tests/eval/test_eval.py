@@ -1,6 +1,7 @@
 """Evaluation: metrics by hand, tables, association, chinet-eval, and the whole pipeline."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -138,11 +139,14 @@ def test_external_predictions_and_bad_inputs(mini_copy, tmp_path):
     assert r.returncode == 2 and "sequences here" in r.stderr
 
 
-def test_whole_pipeline_on_mini(mini_copy, tmp_path):
-    """synth (fixture) -> calibrate -> ingest -> align -> mask -> train (tiny) -> eval."""
+def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
+    """synth -> calibrate -> ingest (fixtures: the commands write the same bytes,
+    tests/capture/test_import.py) -> align -> mask -> train (tiny) -> eval."""
+    import shutil
+
+    mini_copy = Path(shutil.copytree(mini_ingested, tmp_path / "data" / "CITY"))
     ds = str(mini_copy)
-    for cmd in (["calibrate", "--data", ds, "-q"], ["ingest", "--data", ds, "-q"],
-                ["align", "--data", ds, "-q"], ["mask", "--data", ds, "-q"]):
+    for cmd in (["align", "--data", ds, "-q"], ["mask", "--data", ds, "-q"]):
         r = run_cli(["labkit.apps.cli", *cmd])
         assert r.returncode == 0, (cmd, r.stderr)
     r = run_cli(["chinet.cli", "--data", ds, "--config", "tiny", "--out",
@@ -288,7 +292,8 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
 
     ds = str(shutil.copytree(mini_masked, tmp_path / "CITY"))
     common = ["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,02", "--test",
-              "03", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "-q"]
+              "03", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "-q",
+              "--epochs-scale", "0.5"]  # one epoch a stage: the pairing is what is tested
     r = run_cli([*common, "--seeds", "0,1", "--compare",
                  "skip:net.position_skip=true,stage2.chunk_lengths=[8, 12],"
                  "stage2.temporal_weight=1.0",
