@@ -22,8 +22,9 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2
 
-# The fast tier: no simulated capture, no training, no Monte Carlo (under a minute), its tests
-# spread over the cores (pytest-xdist): most of them start a CLI process.
+# The fast tier: no simulated capture, no training, no Monte Carlo (meant to take under a
+# minute; docs/benchmarks.md has what it takes), its tests spread over the cores
+# (pytest-xdist): most of them start a CLI process.
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not integration" -n auto
 
