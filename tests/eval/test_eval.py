@@ -1,6 +1,7 @@
 """Evaluation: metrics by hand, tables, association, chinet-eval, and the whole pipeline."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -142,10 +143,8 @@ def test_external_predictions_and_bad_inputs(mini_copy, tmp_path):
 def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
     """synth -> calibrate -> ingest (fixtures: the commands write the same bytes,
     tests/capture/test_import.py) -> align -> mask -> train (tiny) -> eval."""
-    import shutil
-
-    mini_copy = Path(shutil.copytree(mini_ingested, tmp_path / "data" / "CITY"))
-    ds = str(mini_copy)
+    dataset = Path(shutil.copytree(mini_ingested, tmp_path / "data" / "CITY"))
+    ds = str(dataset)
     for cmd in (["align", "--data", ds, "-q"], ["mask", "--data", ds, "-q"]):
         r = run_cli(["labkit.apps.cli", *cmd])
         assert r.returncode == 0, (cmd, r.stderr)
@@ -153,14 +152,14 @@ def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
                  str(tmp_path / "run"), "-q"])
     assert r.returncode == 0, r.stderr
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"),
-                 "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "res")])
+                 "--data-root", str(dataset.parent), "--out", str(tmp_path / "res")])
     assert r.returncode == 0, r.stderr
     for f in ("table.md", "table.csv", "table.tex", "metrics.json", "error_vs_time.png",
               "frames.png", "predictions_CITY_03.csv"):
         assert (tmp_path / "res" / f).is_file(), f
     # The same model read through its per-frame CNN heads.
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"), "--heads",
-                 "cnn", "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "cnn")])
+                 "cnn", "--data-root", str(dataset.parent), "--out", str(tmp_path / "cnn")])
     assert r.returncode == 0, r.stderr
     rnn, cnn = (json.loads((tmp_path / d / "metrics.json").read_text())["CITY/03"]
                 for d in ("res", "cnn"))
@@ -171,13 +170,13 @@ def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
     # The thermal input blanked to its background: the same frames, other poses; blanking
     # is refused for poses that another estimator already made.
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--run", str(tmp_path / "run"), "--blank",
-                 "lwir", "--data-root", str(mini_copy.parent), "--out", str(tmp_path / "bl")])
+                 "lwir", "--data-root", str(dataset.parent), "--out", str(tmp_path / "bl")])
     assert r.returncode == 0, r.stderr
     blank = json.loads((tmp_path / "bl" / "metrics.json").read_text())["CITY/03"]
     assert blank["frames"] == rnn["frames"] and blank["dt_mean_m"] != rnn["dt_mean_m"]
     r = run_cli(["eval.cli", "--seq", "CITY/03", "--blank", "rgb", "--predictions",
                  str(tmp_path / "res" / "predictions_CITY_03.csv"), "--data-root",
-                 str(mini_copy.parent), "--out", str(tmp_path / "bl2")])
+                 str(dataset.parent), "--out", str(tmp_path / "bl2")])
     assert r.returncode == 2 and "--blank" in r.stderr and not (tmp_path / "bl2").exists()
     r = run_cli(["labkit.apps.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
@@ -202,11 +201,11 @@ def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
     from eval.sequences import trained_on
 
     model = tmp_path / "run" / "model.pt"
-    assert trained_on(model, mini_copy) == ["00", "01", "02"]
-    poses = read_poses(mini_copy / "01" / "poses.csv")
+    assert trained_on(model, dataset) == ["00", "01", "02"]
+    poses = read_poses(dataset / "01" / "poses.csv")
     poses.T_ct[0, 0, 3] += 0.001
-    write_poses(mini_copy / "01" / "poses.csv", poses)
-    assert trained_on(model, mini_copy) is None
+    write_poses(dataset / "01" / "poses.csv", poses)
+    assert trained_on(model, dataset) is None
 
 
 def test_ablation_verdicts_follow_the_numbers():
@@ -288,8 +287,6 @@ def test_compare_pairs_config_changes_with_the_base_by_seed(mini_masked, tmp_pat
     """chinet-ablate --compare: the base and each change trained per seed, a change that
     begins at a later stage continuing from the base's end of the stages they share, and
     the verdict paired by seed.  Bad variants exit 2 with one line."""
-    import shutil
-
     ds = str(shutil.copytree(mini_masked, tmp_path / "CITY"))
     common = ["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,02", "--test",
               "03", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "-q",
