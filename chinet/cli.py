@@ -51,12 +51,12 @@ def build_train_parser() -> argparse.ArgumentParser:
 
 
 def _train(argv: Sequence[str] | None) -> int:
+    args = build_train_parser().parse_args(argv)  # before torch: --help and usage errors
     from chinet.checkpoint import load_config
     from chinet.data import DataOptions
     from chinet.stages import stage_list
     from chinet.train import Trainer
 
-    args = build_train_parser().parse_args(argv)
     configure_logging(args.verbose)
     overrides = parse_overrides(args.set or [])
     if args.device:
@@ -152,9 +152,6 @@ def train_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _export(argv: Sequence[str] | None) -> int:
-    from chinet.checkpoint import build_model, load_checkpoint, lwir_norm
-    from chinet.export import TOLERANCE, export_model
-
     ap = argparse.ArgumentParser(
         prog="chinet-export",
         description="Export a trained ChiNet's streaming step (image, LSTM state -> pose, "
@@ -163,6 +160,9 @@ def _export(argv: Sequence[str] | None) -> int:
     ap.add_argument("--format", default="torchscript", choices=["torchscript", "onnx"])
     ap.add_argument("--out", type=Path, help="default: the checkpoint with .ts or .onnx")
     args = ap.parse_args(argv)
+    from chinet.checkpoint import build_model, load_checkpoint, lwir_norm
+    from chinet.export import TOLERANCE, export_model
+
     ckpt = load_checkpoint(args.checkpoint)
     out = args.out or args.checkpoint.with_suffix(".ts" if args.format == "torchscript"
                                                   else ".onnx")

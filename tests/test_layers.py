@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("labkit", "calib", "chinet", "eval")
 # Bottom to top (DEVELOPERS.md, "Shape"); a module belongs to the longest prefix listed.
@@ -120,7 +122,7 @@ def test_the_checker_sees_an_upward_and_a_circular_import(tmp_path):
 
 
 def _loaded_by(statement: str) -> set[str]:
-    code = f"import sys; {statement}; print('\\n'.join(sys.modules))"
+    code = f"import sys\n{statement}\nprint('\\n'.join(sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT)
     return set(out.stdout.split())
@@ -132,6 +134,23 @@ def test_describing_a_scene_loads_no_renderer():
     loaded = _loaded_by("import labkit.sim, labkit.sim.motion, labkit.render.scene, "
                         "labkit.mocap, calib.pipeline")
     assert "pyrender" not in loaded and "labkit.render.renderer" not in loaded
+
+
+@pytest.mark.parametrize("entry", ["labkit.apps.cli:main", "chinet.cli:train_main",
+                                   "chinet.cli:export_main", "eval.cli:main",
+                                   "eval.ablate:main"])
+def test_help_loads_no_heavy_library(entry):
+    """Each command's --help (pyproject's entry points) answers without torch, trimesh,
+    scipy or the renderer: the commands import them once their arguments are parsed."""
+    module, function = entry.split(":")
+    loaded = _loaded_by("import contextlib, io\n"
+                        f"from {module} import {function}\n"
+                        "with contextlib.redirect_stdout(io.StringIO()), "
+                        "contextlib.suppress(SystemExit):\n"
+                        f"    {function}(['--help'])")
+    heavy = {m.split(".")[0] for m in loaded} & {"torch", "trimesh", "scipy", "pyrender",
+                                                 "matplotlib"}
+    assert not heavy, (entry, heavy)
 
 
 def test_inference_loads_nothing_of_training():
