@@ -549,11 +549,39 @@ def bench_frame_store(data: str) -> dict[str, float]:
     return out
 
 
+def bench_startup(repeats: int = 5) -> dict[str, float]:
+    """Seconds until each command of pyproject.toml's entry points has answered ``--help``, in
+    a fresh interpreter (the median of ``repeats``): wall clock, and the CPU time of the
+    process (what a busy machine pays)."""
+    import resource
+    import subprocess
+    import sys
+
+    entries = {"labkit": "labkit.apps.cli:main", "chinet_train": "chinet.cli:train_main",
+               "chinet_export": "chinet.cli:export_main", "chinet_eval": "eval.cli:main",
+               "chinet_ablate": "eval.ablate:main"}
+    out: dict[str, float] = {}
+    for name, entry in entries.items():
+        module, function = entry.split(":")
+        code = f"import sys; from {module} import {function}; sys.exit({function}(['--help']))"
+        wall, cpu = [], []
+        for _ in range(repeats):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+            wall.append(time.perf_counter() - t0)
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+        out[f"{name}_help_wall_s"] = float(np.median(wall))
+        out[f"{name}_help_cpu_s"] = float(np.median(cpu))
+    return out
+
+
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
     "import": bench_import, "export": bench_export, "accuracy": bench_accuracy,
-    "framestore": bench_frame_store}
+    "framestore": bench_frame_store, "startup": bench_startup}
 
 
 def main(argv=None) -> int:
