@@ -556,13 +556,11 @@ def bench_startup(repeats: int = 5) -> dict[str, float]:
     import resource
     import subprocess
     import sys
+    from importlib.metadata import distribution
 
-    entries = {"labkit": "labkit.apps.cli:main", "chinet_train": "chinet.cli:train_main",
-               "chinet_export": "chinet.cli:export_main", "chinet_eval": "eval.cli:main",
-               "chinet_ablate": "eval.ablate:main"}
     out: dict[str, float] = {}
-    for name, entry in entries.items():
-        module, function = entry.split(":")
+    for entry in distribution("chinet-lab").entry_points.select(group="console_scripts"):
+        name, module, function = entry.name.replace("-", "_"), entry.module, entry.attr
         code = f"import sys; from {module} import {function}; sys.exit({function}(['--help']))"
         wall, cpu = [], []
         for _ in range(repeats):

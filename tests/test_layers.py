@@ -6,6 +6,7 @@ from __future__ import annotations
 import ast
 import subprocess
 import sys
+from importlib.metadata import distribution
 from pathlib import Path
 
 import pytest
@@ -136,13 +137,12 @@ def test_describing_a_scene_loads_no_renderer():
     assert "pyrender" not in loaded and "labkit.render.renderer" not in loaded
 
 
-@pytest.mark.parametrize("entry", ["labkit.apps.cli:main", "chinet.cli:train_main",
-                                   "chinet.cli:export_main", "eval.cli:main",
-                                   "eval.ablate:main"])
+@pytest.mark.parametrize("entry", distribution("chinet-lab").entry_points.select(
+    group="console_scripts"), ids=lambda e: e.name)
 def test_help_loads_no_heavy_library(entry):
     """Each command's --help (pyproject's entry points) answers without torch, trimesh,
     scipy or the renderer: the commands import them once their arguments are parsed."""
-    module, function = entry.split(":")
+    module, function = entry.module, entry.attr
     loaded = _loaded_by("import contextlib, io\n"
                         f"from {module} import {function}\n"
                         "with contextlib.redirect_stdout(io.StringIO()), "

@@ -6,19 +6,19 @@ The names below are imported on first use: a module that needs only the exceptio
 (every package's own error type, every command's ``--help``) does not load trimesh, scipy
 and pandas with them."""
 
+import importlib
+
 from labkit.core.errors import LabError
 
+# name -> the module of labkit.core that defines it
 _LAZY = {"CadModel": "cad", "load_cad": "cad", "Camera": "camera", "PoseTrack": "dataset",
          "RigCalibration": "dataset", "read_calib": "dataset", "read_frames": "dataset",
          "read_poses": "dataset"}
 
-__all__ = ["CadModel", "Camera", "LabError", "PoseTrack", "RigCalibration", "load_cad",
-           "read_calib", "read_frames", "read_poses"]
+__all__ = ["LabError", *_LAZY]
 
 
 def __getattr__(name):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(f"labkit.core.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
