@@ -188,9 +188,14 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.no_rigid_fallback and not args.fit_parts:
         raise LabError("--no-rigid-fallback keeps a part fit whose cameras disagree: add "
                        "--fit-parts")
+    if not 0 <= args.faint_edge < 1:
+        raise LabError(f"--faint-edge is a fraction of the visible camera's median step "
+                       f"across the outline, from 0 (keep every sample) to below 1; got "
+                       f"{args.faint_edge:g}")
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
                               fit_parts=args.fit_parts, reference_part=args.reference_part,
-                              rigid_fallback=not args.no_rigid_fallback)
+                              rigid_fallback=not args.no_rigid_fallback,
+                              faint_edge=args.faint_edge)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
@@ -608,6 +613,12 @@ def _add_register(sub) -> None:
                     help="with --fit-parts: keep the part fit even when its cameras disagree "
                     "(by default the rigid fit is tried then, and kept if its cameras agree "
                     "better)")
+    rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
+                    help="leave out the visible camera's outline samples whose grey step "
+                    "across the outline is below F times its median: a target lit by "
+                    "ambient light only meets the background faintly (0.5 with --fit-parts "
+                    "on full-resolution captures with an eclipse; default 0, keep them all; "
+                    "docs/ingest.md)")
     rg.add_argument("--reference-part", metavar="NAME",
                     help="with --fit-parts: the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")

@@ -92,15 +92,20 @@ def apply_correction(x: np.ndarray, T_ct: np.ndarray) -> np.ndarray:
     return T
 
 
-def edge_gradients(image: np.ndarray, sigma: float = 1.0) -> np.ndarray:
-    """(H, W[, 3]) image -> (H, W, 2) float32 gradient (d/du, d/dv) of the grey image
-    normalised to its 1-99.9 percentile range and blurred by ``sigma`` px."""
+def normalised_grey(image: np.ndarray) -> np.ndarray:
+    """(H, W[, 3]) image -> (H, W) float32 grey levels, 0 at the image's 1st percentile and
+    1 at its 99.9th: the same edges whatever the bit depth, gain or exposure."""
     g = image.astype(np.float32)
     if g.ndim == 3:
         g = cv2.cvtColor(g, cv2.COLOR_BGR2GRAY)
     lo, hi = np.percentile(g, (1, 99.9))
-    g = ((g - lo) / max(hi - lo, 1e-6)).astype(np.float32)
-    g = cv2.GaussianBlur(g, (0, 0), sigma)
+    return ((g - lo) / max(hi - lo, 1e-6)).astype(np.float32)
+
+
+def edge_gradients(image: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """(H, W[, 3]) image -> (H, W, 2) float32 gradient (d/du, d/dv) of its
+    :func:`normalised_grey` levels blurred by ``sigma`` px."""
+    g = cv2.GaussianBlur(normalised_grey(image), (0, 0), sigma)
     return np.dstack([cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
                       cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)])
 

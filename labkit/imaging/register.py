@@ -55,7 +55,13 @@ from labkit.core.fileio import dataset_lock, read_image, write_json
 from labkit.core.options import CadSpec, RunOptions, StepReport
 from labkit.core.parallel import FramePool
 from labkit.core.trajectory import write_tum
-from labkit.imaging.refine import contour_samples, edge_gradients, match_edges, soft_l1
+from labkit.imaging.refine import (
+    contour_samples,
+    edge_gradients,
+    match_edges,
+    normalised_grey,
+    soft_l1,
+)
 from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 
 
@@ -85,7 +91,12 @@ class RegisterOptions:
     cameras disagree (``camera_note``), register rigidly too and keep whichever fit's
     cameras agree better (:func:`_fall_back`).  Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
-    such as solar cells in their frame, has edges biased by a pixel or more."""
+    such as solar cells in their frame, has edges biased by a pixel or more.
+    faint_edge: the visible camera's outline samples whose grey step across the rendered
+    outline is below this fraction of that camera's median step (over every frame of the
+    round) are left out (:func:`_leave_out_faint`); 0 keeps them all.  Not the default: it
+    mends a part fit that an eclipse's faint outline turns (city seed 3), but at half
+    resolution it takes away evidence the fit needs (docs/ingest.md)."""
 
     frames: int = 24
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
@@ -104,6 +115,7 @@ class RegisterOptions:
     part_prior_mm: float = 2.0
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
+    faint_edge: float = 0.0
 
     def floor_deg(self) -> float:
         """systematic_deg, or its default for the model fitted (class docstring)."""
@@ -115,9 +127,11 @@ class RegisterOptions:
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
     mock-up's scale against the CAD, the edge distances before and after, the frames used
-    and dropped, how far each camera's own solution is from the pooled one and the most it
-    may be (a warning, ``camera_note``, beyond that: :func:`_camera_limit`), which fit was kept
-    (``fit``; ``rigid_fallback``: both fits, when the part fit's cameras disagreed), and
+    and dropped, the fraction of the visible camera's outline samples left out as faint
+    (:func:`_leave_out_faint`), how far each camera's own solution is from the pooled one
+    and the most it may be (a warning, ``camera_note``, beyond that:
+    :func:`_camera_limit`), which fit was kept (``fit``; ``rigid_fallback``: both fits,
+    when the part fit's cameras disagreed), and
     each sequence's new ground-truth error budget."""
 
     def summary(self) -> str:
@@ -127,6 +141,9 @@ class RegisterReport(StepReport):
                  f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
+        if r.get("faint_visible_fraction"):
+            lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
+                          "outline samples left out as faint (--faint-edge)")
         if len(r["per_camera_offset"]) > 1:
             lines.append("each camera alone, from both: " + "; ".join(
                 f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg (limit {o['limit_mm']:.2f} mm, "
@@ -184,7 +201,7 @@ def _init(cfg: dict) -> None:
     for r in renderers:
         for k, mesh in enumerate(cad.parts.values()):
             r.add_object(f"part{k}", mesh, part_id_offset=k)
-    _W.update(cfg=cfg, renderers=renderers, grads={})
+    _W.update(cfg=cfg, renderers=renderers, images={})
 
 
 def _close() -> None:
@@ -192,16 +209,31 @@ def _close() -> None:
         r.close()
 
 
-def _gradient(path: str, camera) -> np.ndarray:
-    grads = _W["grads"]
-    if path not in grads:
+def _image(path: str, camera) -> tuple[np.ndarray, np.ndarray]:
+    """An image's edge gradients (H, W, 2) and normalised grey levels (H, W), kept for the
+    later rounds."""
+    images = _W["images"]
+    if path not in images:
         flags = cv2.IMREAD_COLOR if camera is _W["cfg"]["cameras"][0] else cv2.IMREAD_UNCHANGED
         img = read_image(path, flags)
         if img.shape[:2] != (camera.height, camera.width):
             raise LabError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, calib.yaml "
                            f"says {camera.width}x{camera.height}")
-        grads[path] = edge_gradients(img)
-    return grads[path]
+        images[path] = edge_gradients(img), normalised_grey(img)
+    return images[path]
+
+
+def outline_steps(grey: np.ndarray, outline: np.ndarray, normals: np.ndarray,
+                  reach_px: float) -> np.ndarray:
+    """(N,) the grey step across an outline: |grey| ``reach_px`` inside each point of
+    ``outline`` (N, 2) px, against ``normals`` (N, 2), less |grey| as far outside, bilinear;
+    points whose reach leaves the image get 0."""
+    def at(p):
+        return cv2.remap(grey, p[None, :, 0].astype(np.float32),
+                         p[None, :, 1].astype(np.float32), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)[0]
+    step = np.abs(at(outline - reach_px * normals) - at(outline + reach_px * normals))
+    return np.nan_to_num(step.astype(np.float64), nan=0.0)
 
 
 def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
@@ -241,7 +273,7 @@ def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
 
 def _match_frame(task: dict) -> list:
     """Per camera (points (N, 3) m nominal CAD frame, normals (N, 2), edges (N, 2) px,
-    part index (N,))."""
+    part index (N,), grey step across the rendered outline (N,), :func:`outline_steps`)."""
     cfg = _W["cfg"]
     out = []
     s, offsets = task["scale"], task["part_offsets"]
@@ -266,7 +298,8 @@ def _match_frame(task: dict) -> list:
             pts, uv, n, part = pts[pick], uv[pick], n[pick], part[pick]
         pts = (pts - offsets[part]) / s  # nominal CAD frame: the residuals move them again
         scale = camera.K[0, 0] / cfg["cameras"][0].K[0, 0]
-        edges, ok = match_edges(_gradient(path, camera), uv, n, task["search"] * scale)
+        grad, grey = _image(path, camera)
+        edges, ok = match_edges(grad, uv, n, task["search"] * scale)
         # The rendered outline goes through the same edge search: the sample sits on a
         # pixel centre inside the outline, the outline between pixels, by an amount that
         # changes with the outline's direction.  Measuring the image edge against the
@@ -275,7 +308,9 @@ def _match_frame(task: dict) -> list:
                                     2.0)
         edges = edges - (outline - uv)
         ok &= ok_r
-        out.append((pts[ok], n[ok], edges[ok], part[ok]))
+        # 2.5 visible pixels: beyond the optics' blur of the edge, within most parts.
+        step = outline_steps(grey, outline, n, 2.5 * scale)
+        out.append((pts[ok], n[ok], edges[ok], part[ok], step[ok]))
     return out
 
 
@@ -643,6 +678,7 @@ def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
     with FramePool(_init, work, run.workers, _close, len(frames)) as pool:
         for k, search in enumerate(cfg.search_px):
             _match(frames, x, search, pool, f"register (round {k + 1})", u, run.progress)
+            _leave_out_faint(frames, cfg.faint_edge)
             if before is None:
                 before = _median_distance(_residuals(x, frames, cameras, u))
             sol = _solve(frames, cameras, x, u, cfg)
@@ -702,6 +738,26 @@ def _match(frames: list, x: np.ndarray, search: float, pool: FramePool, desc: st
         f["evidence"] = ev
 
 
+def _leave_out_faint(frames: list, fraction: float) -> None:
+    """Leave the visible camera's outline samples whose grey step across the outline is
+    below ``fraction`` of that camera's median step (over all ``frames``) out of each
+    frame's evidence, and the steps with them; each frame's ``faint`` counts them.  Lit by
+    ambient light only (the floodlight on a wall, an eclipse), the mock-up meets the
+    background with little contrast, and the strongest edge near its outline is the
+    shading inside: on city seed 3 a part fit matched there turned T_body_cad 0.1 deg
+    about the turntable axis (docs/ingest.md).  The thermal camera keeps every sample: its
+    contrast is the parts' emission, which the lighting does not change, and leaving its
+    faint samples out as well made that fit worse.  ``fraction`` 0 leaves none out."""
+    visible = [f["evidence"][0][4] for f in frames]
+    steps = np.concatenate(visible) if visible else np.zeros(0)
+    cut = fraction * float(np.median(steps)) if steps.size else 0.0
+    for f, step in zip(frames, visible, strict=True):
+        keep = step >= cut
+        f["evidence"] = [tuple(a[keep] for a in f["evidence"][0][:4]),
+                         *(ev[:4] for ev in f["evidence"][1:])]
+        f["faint"] = (int((~keep).sum()), len(keep))
+
+
 def _drop_outliers(frames: list, x: np.ndarray, cameras, u: Unknowns) -> tuple[list, int]:
     """Frames whose median edge distance is far above the others' (a bad exposure, an
     occlusion, a frame the mocap got wrong) stay out of the solve."""
@@ -758,6 +814,7 @@ def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, droppe
                 f"than 3 sigma, {100 * scale_std:.3f} %): check the CAD's units or the "
                 "mock-up's build scale")
     offsets, part_notes = _part_report(x, sd, u, names)
+    faint, samples = np.sum([f["faint"] for f in frames], axis=0)
     return {"shift_mm": float(1000 * np.linalg.norm(x[3:6])),
             "turn_deg": float(np.degrees(np.linalg.norm(x[:3]))),
             "correction": {"omega_rad": x[:3].tolist(), "v_m": x[3:6].tolist()},
@@ -768,4 +825,5 @@ def _report(x, cov, u: Unknowns, names: list[str], before, after, frames, droppe
             "scale_note": note, **offsets, "part_notes": part_notes,
             "edge_bias_px": u.bias(x).tolist(),
             "edge_px_before": before, "edge_px_after": after,
-            "frames_used": len(frames), "frames_dropped": dropped, "error_budget": {}}
+            "frames_used": len(frames), "frames_dropped": dropped,
+            "faint_visible_fraction": float(faint / max(samples, 1)), "error_budget": {}}

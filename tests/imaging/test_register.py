@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from labkit.core.dataset import read_calib, write_calib
+from labkit.core.dataset import read_calib, read_frames, read_poses, write_calib
 from labkit.imaging import register
 from labkit.imaging.register import RegisterOptions, silhouette_samples
 from labkit.sim.score import body_cad_normalised_errors, score
@@ -25,6 +25,7 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert r.returncode == 0, r.stderr
     assert "T_body_cad registered from" in r.stdout and "mock-up scale" in r.stdout
     assert "each camera alone, from both: rgb" in r.stdout
+    assert "faint" not in r.stdout  # --faint-edge is off by default
     registered = score(mini_copy)
     rep = json.loads((mini_copy / "register_report.json").read_text())
     # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
@@ -232,6 +233,8 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     for option in (["--reference-part", "dish"], ["--no-rigid-fallback"]):
         r = run_cli([*args, *option])
         assert r.returncode == 2 and "add --fit-parts" in r.stderr, r.stderr
+    r = run_cli([*args, "--faint-edge", "1.5"])
+    assert r.returncode == 2 and "--faint-edge" in r.stderr and "got 1.5" in r.stderr, r.stderr
 
 
 def test_silhouette_samples_keep_a_part_only_where_its_own_surface_is_behind():
@@ -246,6 +249,78 @@ def test_silhouette_samples_keep_a_part_only_where_its_own_surface_is_behind():
     normals = np.array([[-1.0, 0.0], [0.0, -1.0]])  # outward
     assert silhouette_samples(depth, uv, normals, 4.0).tolist() == [True, True]
     assert silhouette_samples(depth, uv, normals, 4.0, parts=parts).tolist() == [False, True]
+
+
+def test_outline_steps_are_the_grey_step_across_the_outline():
+    """A disc of grey 0.8 on 0.2, faint (0.25) over its left half: the step across its
+    outline is 0.6 on the right and 0.05 on the left, and 0 where the reach leaves the
+    image."""
+    h = w = 101
+    v, u = np.mgrid[0:h, 0:w]
+    r = np.hypot(u - 50, v - 50)
+    grey = np.where(r < 30, np.where(u < 50, 0.25, 0.8), 0.2).astype(np.float32)
+    angles = np.radians([0.0, 30.0, -30.0, 150.0, 180.0, 210.0])
+    normals = np.c_[np.cos(angles), np.sin(angles)]
+    outline = 50 + 30 * normals
+    steps = register.outline_steps(grey, outline, normals, 2.5)
+    np.testing.assert_allclose(steps, [0.6] * 3 + [0.05] * 3, atol=1e-6)
+    assert register.outline_steps(grey, np.array([[1.0, 50.0]]), np.array([[-1.0, 0.0]]),
+                                  2.5).tolist() == [0.0]
+
+
+def test_faint_visible_samples_are_left_out_and_thermal_ones_kept():
+    def evidence(steps):
+        n = len(steps)
+        return (np.zeros((n, 3)), np.ones((n, 2)), np.arange(2 * n, dtype=float).reshape(n, 2),
+                np.zeros(n, int), np.asarray(steps, float))
+    # The visible steps' median over both frames is 0.4: below 0.2 goes.
+    frames = [{"evidence": [evidence([0.1, 0.4, 0.5]), evidence([0.01, 0.02])]},
+              {"evidence": [evidence([0.19, 0.45, 0.6, 0.3]), evidence([0.0])]}]
+    register._leave_out_faint(frames, 0.5)
+    assert [f["faint"] for f in frames] == [(1, 3), (1, 4)]
+    assert all(len(ev) == 4 for f in frames for ev in f["evidence"])
+    np.testing.assert_array_equal(frames[0]["evidence"][0][2], [[2.0, 3.0], [4.0, 5.0]])
+    assert len(frames[1]["evidence"][0][0]) == 3
+    assert [len(f["evidence"][1][0]) for f in frames] == [2, 1]  # thermal: all kept
+    frames = [{"evidence": [evidence([0.1, 0.4]), evidence([])]}]
+    register._leave_out_faint(frames, 0.0)
+    assert frames[0]["faint"] == (0, 2)
+
+
+def test_the_visible_outline_is_faint_in_eclipse_and_the_thermal_one_is_not(mini):
+    """At the true poses of sequence 01 (1.1 m, lit for its first half: truth's
+    lighting.csv), the visible camera's step across the CAD's outline falls in the
+    eclipsed frames and far more of its samples are faint; the thermal camera's does not
+    change with the lighting."""
+    from labkit.core.options import CadSpec
+
+    calib = read_calib(mini / "truth" / "calib.yaml")
+    truth = [read_poses(mini / "truth" / "01" / f) for f in ("poses.csv",
+                                                                      "poses_lwir.csv")]
+    frames = read_frames(mini / "01" / "frames.csv")
+    sunlit = np.loadtxt(mini / "truth" / "01" / "lighting.csv", delimiter=",",
+                        skiprows=1)[:, 1].astype(bool)
+    cad = CadSpec().resolve(mini)
+    register._init({"cad": cad, "cameras": (calib.rgb, calib.lwir), "max_points": 200,
+                    "min_width_px": 4.0})
+    n_parts = len(cad.load().parts)
+    steps = {True: [[], []], False: [[], []]}
+    try:
+        for r in np.linspace(2, len(frames.frame) - 3, 12).round().astype(int):
+            task = {"images": tuple(str(mini / "01" / f) for f in (frames.rgb_file[r],
+                                                                   frames.lwir_file[r])),
+                    "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
+                    "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)),
+                    "fit_parts": False, "search": 2.0}
+            for c, ev in enumerate(register._match_frame(task)):
+                steps[bool(sunlit[r])][c].append(ev[4])
+    finally:
+        register._close()
+    lit, dark = ([np.concatenate(s) for s in steps[k]] for k in (True, False))
+    cut = 0.5 * np.median(np.r_[lit[0], dark[0]])
+    assert np.median(dark[0]) < 0.6 * np.median(lit[0])
+    assert np.mean(dark[0] < cut) > 2 * np.mean(lit[0] < cut)
+    assert 0.8 < np.median(dark[1]) / np.median(lit[1]) < 1.25
 
 
 def test_register_needs_ingest_first(mini_copy):
