@@ -744,8 +744,8 @@ def _leave_out_faint(frames: list, fraction: float) -> None:
     frame's evidence, and the steps with them; each frame's ``faint`` counts them.  Lit by
     ambient light only (the floodlight on a wall, an eclipse), the mock-up meets the
     background with little contrast, and the strongest edge near its outline is the
-    shading inside: on city seed 3 a part fit matched there turned T_body_cad 0.1 deg
-    about the turntable axis (docs/ingest.md).  The thermal camera keeps every sample: its
+    shading inside: matched there, a part fit turns about the turntable axis (city seed
+    3, docs/ingest.md).  The thermal camera keeps every sample: its
     contrast is the parts' emission, which the lighting does not change, and leaving its
     faint samples out as well made that fit worse.  ``fraction`` 0 leaves none out."""
     visible = [f["evidence"][0][4] for f in frames]
