@@ -22,7 +22,9 @@ resolution, the reference part's own edges move it a millimetre or more (docs/in
 When its cameras disagree, a rigid fit is made too, and kept if its cameras and its views
 agree better (:func:`_fall_back`).
 Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
-the first solve.
+the first solve.  On request (``faint_edge``) the visible camera's samples where the mock-up
+meets the background faintly, as when only ambient light reaches it, are left out
+(:func:`_leave_out_faint`).
 
 The correction ``E = (omega, v)`` acts in the CAD frame, T_body_cad' = T_body_cad E, so every
 pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncertainty
