@@ -105,7 +105,13 @@ def normalised_grey(image: np.ndarray) -> np.ndarray:
 def edge_gradients(image: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     """(H, W[, 3]) image -> (H, W, 2) float32 gradient (d/du, d/dv) of its
     :func:`normalised_grey` levels blurred by ``sigma`` px."""
-    g = cv2.GaussianBlur(normalised_grey(image), (0, 0), sigma)
+    return grey_gradients(normalised_grey(image), sigma)
+
+
+def grey_gradients(grey: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """(H, W) float32 grey levels -> (H, W, 2) float32 gradient (d/du, d/dv), blurred by
+    ``sigma`` px."""
+    g = cv2.GaussianBlur(grey, (0, 0), sigma)
     return np.dstack([cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
                       cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)])
 

@@ -60,6 +60,7 @@ from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import (
     contour_samples,
     edge_gradients,
+    grey_gradients,
     match_edges,
     normalised_grey,
     soft_l1,
@@ -221,7 +222,8 @@ def _image(path: str, camera) -> tuple[np.ndarray, np.ndarray]:
         if img.shape[:2] != (camera.height, camera.width):
             raise LabError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, calib.yaml "
                            f"says {camera.width}x{camera.height}")
-        images[path] = edge_gradients(img), normalised_grey(img)
+        grey = normalised_grey(img)
+        images[path] = grey_gradients(grey), grey
     return images[path]
 
 
