@@ -373,27 +373,38 @@ def project_points_torch(p_cam, K, dist=None):
 # Rigid fit
 # ---------------------------------------------------------------------------------------------
 def rigid_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
-              with_scale: bool = False) -> tuple[np.ndarray, float]:
-    """Least-squares T (4, 4) and scale s with dst ~= s R src + t (Kabsch / Umeyama 1991).
+              with_scale: bool = False) -> tuple[np.ndarray, float | np.ndarray]:
+    """Least-squares T (..., 4, 4) and scale s with dst ~= s R src + t (Kabsch / Umeyama
+    1991), one fit per leading index.
 
-    src, dst: (N, 3) corresponding points, N >= 3 not collinear; weights: (N,) >= 0.
-    Rows with NaN in either set are ignored.  Returns (T_dst_src, s); s == 1 unless
-    ``with_scale``.
+    src, dst: (..., N, 3) corresponding points (broadcast against each other), N >= 3 not
+    collinear in each fit; weights: (..., N) >= 0.  Rows with NaN in either set are
+    ignored.  Returns (T_dst_src, s): s is a float for one fit, (...,) for many, and 1
+    unless ``with_scale``.
     """
     src = np.asarray(src, np.float64)
     dst = np.asarray(dst, np.float64)
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, np.float64).copy()
-    ok = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & (w > 0)
-    if ok.sum() < 3:
+    shape = np.broadcast_shapes(src.shape, dst.shape)
+    w = np.ones(shape[:-1]) if weights is None else \
+        np.broadcast_to(np.asarray(weights, np.float64), shape[:-1])
+    ok = np.isfinite(src).all(-1) & np.isfinite(dst).all(-1) & (w > 0)
+    if (ok.sum(-1) < 3).any():
         raise ValueError("rigid fit needs at least 3 finite point pairs")
-    src, dst, w = src[ok], dst[ok], w[ok] / w[ok].sum()
-    mu_s = w @ src
-    mu_d = w @ dst
-    xs, xd = src - mu_s, dst - mu_d
-    cov = (xd * w[:, None]).T @ xs
+    w = np.where(ok, w, 0.0)
+    w = w / w.sum(-1, keepdims=True)
+    src, dst = np.where(ok[..., None], src, 0.0), np.where(ok[..., None], dst, 0.0)
+    mu_s = np.einsum("...n,...nk->...k", w, src)
+    mu_d = np.einsum("...n,...nk->...k", w, dst)
+    xs, xd = src - mu_s[..., None, :], dst - mu_d[..., None, :]
+    cov = np.einsum("...n,...ni,...nj->...ij", w, xd, xs)
     U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (w @ (xs**2).sum(1))) if with_scale else 1.0
-    return make_transform(R, mu_d - s * R @ mu_s), s
+    d = np.ones(S.shape)
+    d[..., 2] = np.sign(np.linalg.det(U @ Vt))
+    d[d == 0] = 1.0
+    R = (U * d[..., None, :]) @ Vt
+    if with_scale:
+        s = (S * d).sum(-1) / np.einsum("...n,...n->...", w, (xs**2).sum(-1))
+    else:
+        s = np.ones(shape[:-2])
+    t = mu_d - s[..., None] * np.einsum("...ij,...j->...i", R, mu_s)
+    return make_transform(R, t), (float(s) if s.ndim == 0 else s)

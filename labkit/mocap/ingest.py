@@ -148,12 +148,11 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
         raise LabError(f"{what}: {len(model_markers)} markers in the model but rigid body "
                           f"{body.name!r} has {pts.shape[1]}")
     perm = mc.match_markers(model_markers, pts[ok[0]])
-    estimates, rms = [], []
-    for i in ok[::stride]:
-        T, _ = geo.rigid_fit(model_markers, pts[i, perm])
-        rms.append(np.sqrt(np.mean(np.sum((geo.transform_points(T, model_markers)
-                                           - pts[i, perm]) ** 2, 1))))
-        estimates.append(geo.invert_transform(T_M_body[i]) @ T)
+    used = ok[::stride]
+    seen = pts[used][:, perm]
+    T, _ = geo.rigid_fit(model_markers, seen)
+    rms = np.sqrt(np.mean(np.sum((geo.transform_points(T, model_markers) - seen) ** 2, -1), -1))
+    estimates = geo.invert_transform(T_M_body[used]) @ T
     fit_rms = float(np.median(rms))
     spread = float(np.linalg.norm(model_markers - model_markers.mean(0), axis=1).mean())
     if fit_rms > 0.05 * spread + 0.003:
@@ -163,7 +162,7 @@ def body_to_model(body: RigidBodyTrack, model_markers: np.ndarray, what: str,
                        f"of {mocap} (RMS {1000 * fit_rms:.1f} mm; the mocap markers are "
                        f"{ratio:.3g}x the model's size): check the Length Units of {mocap} "
                        f"and the units of {what}")
-    T, _ = mc.mean_transform(np.stack(estimates))
+    T, _ = mc.mean_transform(estimates)
     return T, fit_rms
 
 

@@ -227,10 +227,11 @@ def _rigid_body_from_markers(name: str, markers_body: np.ndarray, marker_names: 
     pos = np.full((n, 3), np.nan)
     quat = np.full((n, 4), np.nan)
     expected = np.full_like(measured, np.nan)
-    for i in np.flatnonzero(~occluded):
-        T, _ = geo.rigid_fit(markers_body, measured[i])
-        pos[i], quat[i] = geo.transform_to_pose(T)
-        expected[i] = geo.transform_points(T, markers_body)
+    seen = ~occluded
+    if seen.any():
+        T, _ = geo.rigid_fit(markers_body, measured[seen])
+        pos[seen], quat[seen] = geo.transform_to_pose(T)
+        expected[seen] = geo.transform_points(T, markers_body)
     measured[occluded] = np.nan
     track = RigidBodyTrack(name, pos, quat, {m: expected[:, k] for k, m in
                                              enumerate(marker_names)})

@@ -160,6 +160,28 @@ def test_rigid_fit_recovers_transform_like_scipy(q, t, s):
     np.testing.assert_allclose(T[:3, :3], ref.as_matrix(), atol=1e-8)
 
 
+def test_rigid_fit_of_a_batch_is_each_fit_on_its_own():
+    """Many fits at once (a marker set seen at every mocap sample), each with its own NaN
+    rows and weights: what a fit of each alone gives."""
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(5, 3))
+    q = rng.normal(size=(7, 4))
+    R = geo.quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+    dst = 1.2 * np.einsum("kij,nj->kni", R, src) + rng.normal(size=(7, 1, 3))
+    dst += rng.normal(0, 0.01, dst.shape)
+    dst[2, 1] = np.nan
+    w = rng.uniform(0.5, 2.0, (7, 5))
+    T, s = geo.rigid_fit(src, dst, w, with_scale=True)
+    assert T.shape == (7, 4, 4) and s.shape == (7,)
+    for k in range(7):
+        Tk, sk = geo.rigid_fit(src, dst[k], w[k], with_scale=True)
+        np.testing.assert_allclose(T[k], Tk, atol=1e-12)
+        assert s[k] == pytest.approx(sk, rel=1e-12)
+    dst[4, :3] = np.nan  # one fit of the batch with two points left
+    with pytest.raises(ValueError):
+        geo.rigid_fit(src, dst)
+
+
 def test_rigid_fit_ignores_nan_rows_and_rejects_too_few():
     src = np.random.default_rng(2).normal(size=(6, 3))
     dst = src + [1.0, 2.0, 3.0]
