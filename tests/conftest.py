@@ -122,6 +122,33 @@ def mini_ingested(mini, tmp_path_factory):
     return made_once(tmp_path_factory, "ingested", make)
 
 
+@pytest.fixture(scope="session")
+def mini_truth_ingested(mini, tmp_path_factory):
+    """The mini dataset ingested (SS/poses*.csv, ingest_report.json) on the simulator's
+    exact calib.yaml, so that what comes after ingest is scored on its own, made once per
+    test session; ingest's summary is in ``ingest.txt`` beside it.  Tests only read it; a
+    test that writes works on a copy (``ingested_on_truth``)."""
+    import shutil
+
+    from labkit.core.options import RunOptions
+    from labkit.mocap.ingest import ingest
+
+    def make(folder):
+        ds = Path(shutil.copytree(mini, folder / "CITY"))
+        shutil.copy(ds / "truth" / "calib.yaml", ds / "calib.yaml")
+        (folder / "ingest.txt").write_text(ingest(ds, run=RunOptions(progress=False)).summary())
+        return ds
+
+    return made_once(tmp_path_factory, "truth-ingested", make)
+
+
+@pytest.fixture
+def ingested_on_truth(mini_truth_ingested, tmp_path):
+    import shutil
+
+    return Path(shutil.copytree(mini_truth_ingested, tmp_path / "CITY"))
+
+
 @pytest.fixture
 def mini_copy(mini, tmp_path):
     import shutil
@@ -132,7 +159,7 @@ def mini_copy(mini, tmp_path):
 # Fixtures that synthesize the mini capture (or train on it): a test that uses one is in the
 # integration tier, the rest is the fast tier (`pytest -m "not integration"`).
 INTEGRATION_FIXTURES = {"mini", "mini_copy", "mini_masked", "mini_ingested", "trainable",
-                        "masked"}
+                        "masked", "mini_truth_ingested", "ingested_on_truth"}
 
 
 def pytest_collection_modifyitems(items):

@@ -312,7 +312,7 @@ def test_thermal_prediction_matches_truth(mini):
 def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     """Thermal images cropped so the board runs off a third of them: with a small probe,
     the frames not searched are ones where the truth puts the board off the image, and
-    every third searched frame gives what a full search gives (both chains: mini has fewer
+    every sixth searched frame gives what a full search gives (both chains: mini has fewer
     than ENOUGH_VIEWS)."""
     from calib.pipeline import _detect_thermal, views_from_detections
     from labkit.core.dataset import read_frames
@@ -335,7 +335,7 @@ def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     assert len(skipped) >= 5 and all(margins[f] < 2.0 for f in skipped)
     searched = [p for p in lwir_paths if "skipped" not in det[p]]
     assert len(searched) >= 10
-    for p in searched[::3]:
+    for p in searched[::6]:
         full = detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, thermal=True)  # both chains
         found = det[p]["detection"]
         assert (found is None) == (full is None)

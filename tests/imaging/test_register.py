@@ -14,20 +14,18 @@ from labkit.sim.score import body_cad_normalised_errors, score
 from tests.conftest import run_cli
 
 
-def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, tmp_path):
-    ds = str(mini_copy)
-    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
-    r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
-    assert r.returncode == 0, r.stderr
-    assert "run labkit register" in r.stdout
-    markers = score(mini_copy)
+def test_register_improves_the_marker_fit_and_states_its_uncertainty(
+        mini_truth_ingested, ingested_on_truth, tmp_path):
+    ds = str(ingested_on_truth)
+    assert "run labkit register" in (mini_truth_ingested.parent / "ingest.txt").read_text()
+    markers = score(ingested_on_truth)
     r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
     assert r.returncode == 0, r.stderr
     assert "T_body_cad registered from" in r.stdout and "mock-up scale" in r.stdout
     assert "each camera alone, from both: rgb" in r.stdout
     assert "faint" not in r.stdout  # --faint-edge is off by default
-    registered = score(mini_copy)
-    rep = json.loads((mini_copy / "register_report.json").read_text())
+    registered = score(ingested_on_truth)
+    rep = json.loads((ingested_on_truth / "register_report.json").read_text())
     # Each camera's own solution is a solve of part of the same evidence: near the pooled one.
     for offset in rep["per_camera_offset"].values():
         assert offset["mm"] < 5 * rep["sigma_mm"] and offset["deg"] < 5 * rep["sigma_deg"]
@@ -45,10 +43,11 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
     assert h1["body_cad_rot_err_deg"] < 3 * np.sqrt(3) * rep["sigma_deg"]
     # The mock-up is 0.18 % smaller than its CAD ('typical' realism): the fitted scale finds
     # it, within its stated sigma (rendered at the scale of the last round, not at 1).
-    true_scale = json.loads((mini_copy / "truth" / "lab.json").read_text())["mockup_scale"]
+    lab = json.loads((ingested_on_truth / "truth" / "lab.json").read_text())
+    true_scale = lab["mockup_scale"]
     # score whitens T_body_cad's error with the covariance of the step that wrote it.
-    T_true = read_calib(mini_copy / "truth" / "calib.yaml").T_body_cad
-    ingested = json.loads((mini_copy / "ingest_report.json").read_text())
+    T_true = read_calib(ingested_on_truth / "truth" / "calib.yaml").T_body_cad
+    ingested = json.loads((ingested_on_truth / "ingest_report.json").read_text())
     for h, T, cov in ((h0, ingested["T_body_cad"], ingested["T_body_cad_covariance"]),
                       (h1, rep["T_body_cad"], rep["covariance_T_body_cad"])):
         expected = body_cad_normalised_errors(np.array(T), T_true, np.array(cov))
@@ -63,14 +62,14 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(mini_copy, 
         for poses in ("poses", "poses_lwir"):  # the thermal camera's sigma is rewritten too
             assert 0.3 < registered[poses][seq]["normalised_error_spread_att"] < 2.0
     # A model that is not the mock-up's is refused in one line, and nothing is rewritten.
-    before = (mini_copy / "calib.yaml").read_bytes()
+    before = (ingested_on_truth / "calib.yaml").read_bytes()
     box = tmp_path / "box.obj"
     trimesh.creation.box((0.6, 0.6, 0.6)).export(box)
     r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--cad", str(box), "--frames",
                  "4", "-q"])
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert "wrong model" in r.stderr or "mock-up's model" in r.stderr
-    assert (mini_copy / "calib.yaml").read_bytes() == before
+    assert (ingested_on_truth / "calib.yaml").read_bytes() == before
 
 
 def test_register_says_when_the_cameras_disagree(mini_copy):
@@ -192,23 +191,20 @@ def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
     return out / obj.name
 
 
-def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
+def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path):
     """The CAD's dish 10 mm off the mock-up's, sideways at the bus top (0.6 m from its
     base): --fit-parts finds which way it sits and keeps T_body_cad, which a rigid fit
     tilts."""
-    ds = str(mini_copy)
-    shutil.copy(mini_copy / "truth" / "calib.yaml", mini_copy / "calib.yaml")
-    r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
-    assert r.returncode == 0, r.stderr
+    ds = str(ingested_on_truth)
     shift = np.array([0.0, 0.010, 0.0])
-    cad = _move_part(mini_copy / "cad" / "jason1.obj", tmp_path / "moved", "dish", shift)
-    truth = json.loads((mini_copy / "truth" / "lab.json").read_text())
+    cad = _move_part(ingested_on_truth / "cad" / "jason1.obj", tmp_path / "moved", "dish", shift)
+    truth = json.loads((ingested_on_truth / "truth" / "lab.json").read_text())
     args = ["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q", "--cad",
             str(cad)]
     r = run_cli([*args, "--fit-parts"])
     assert r.returncode == 0, r.stderr
-    rep = json.loads((mini_copy / "register_report.json").read_text())
-    parts = score(mini_copy)["handeye"]
+    rep = json.loads((ingested_on_truth / "register_report.json").read_text())
+    parts = score(ingested_on_truth)["handeye"]
     # The mock-up's dish is truth's offset from its array frame (the simulator's reference,
     # the largest part); the CAD's is 10 mm beside it.  At half resolution a pixel of edge
     # bias is 2.5 mm at 1.15 m, and few of the dish's outline samples have its own surface
@@ -226,7 +222,7 @@ def test_register_finds_a_part_the_cad_has_elsewhere(mini_copy, tmp_path):
     assert np.all(np.abs(found[[0, 2]]) < 3 * sigma[[0, 2]]), (found, sigma)
     r = run_cli(args)
     assert r.returncode == 0, r.stderr
-    rigid = score(mini_copy)["handeye"]
+    rigid = score(ingested_on_truth)["handeye"]
     assert parts["body_cad_rot_err_deg"] < 0.7 * rigid["body_cad_rot_err_deg"], (parts, rigid)
     r = run_cli([*args, "--fit-parts", "--reference-part", "hull"])
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr

@@ -39,10 +39,17 @@ def test_layout_and_frame_counts(mini):
     assert (mini / "calib" / "board.yaml").is_file() and (mini / "cad" / "jason1.obj").is_file()
 
 
-def test_same_seed_same_bytes_whatever_the_workers(mini, tmp_path):
-    again = synthesize(tmp_path, SynthOptions(preset="mini", seed=3),
-                       run=RunOptions(workers=1, progress=False)).dataset
-    assert _digest(again) == _digest(mini)
+@pytest.mark.integration  # synthesizes two captures
+def test_same_seed_same_bytes_whatever_the_workers(tmp_path):
+    """A short capture (calibration and sequences, as the mini preset's but fewer frames)
+    written by one worker and by two: the same bytes."""
+    from labkit import sim
+
+    preset = sim.Preset("bytes", 0.5, 10.0, 0.05, 1.0, max_seconds=0.5)
+    options = SynthOptions(preset=preset, seed=3)
+    one, two = (synthesize(tmp_path / str(w), options,
+                           run=RunOptions(workers=w, progress=False)).dataset for w in (1, 2))
+    assert _digest(one) == _digest(two)
 
 
 def _interp(T, t_src, t_query):
