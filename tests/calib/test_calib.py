@@ -309,14 +309,16 @@ def test_thermal_prediction_matches_truth(mini):
     assert min(expected.values()) < -10 and max(expected.values()) > 10
 
 
-def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
+def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy, monkeypatch):
     """Thermal images cropped so the board runs off a third of them: with a small probe,
     the frames not searched are ones where the truth puts the board off the image, and
-    every sixth searched frame gives what a full search gives (both chains: mini has fewer
-    than ENOUGH_VIEWS)."""
-    from calib.pipeline import _detect_thermal, views_from_detections
+    every sixth searched frame gives what a full search gives.  The fast chain only: the
+    exhaustive one on the misses would search the same frames again, at the most cost
+    (which frames it gets: the next test)."""
+    import calib.pipeline as pipeline
     from labkit.core.dataset import read_frames
 
+    monkeypatch.setattr(pipeline, "ENOUGH_VIEWS", 0)
     cap = mini_copy / "calib"
     for png in (cap / "lwir").glob("*.png"):
         cv2.imwrite(str(png), cv2.imread(str(png), cv2.IMREAD_UNCHANGED)[:, CROP:])
@@ -324,23 +326,41 @@ def test_thermal_frames_skipped_only_where_the_board_runs_off(mini_copy):
     frames = read_frames(cap / "frames.csv")
     cam_rgb = read_calib(mini_copy / "truth" / "calib.yaml").rgb
     rgb_paths = {str(cap / r.rgb_file): int(r.frame) for r in frames.itertuples()}
-    det_rgb = {p: {"detection": detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t)}
+    det_rgb = {p: {"detection": detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, chain="fast")}
                for p in rgb_paths}
-    views_rgb = views_from_detections(t, det_rgb, rgb_paths)
+    views_rgb = pipeline.views_from_detections(t, det_rgb, rgb_paths)
     lwir_file = dict(zip(frames.frame, frames.lwir_file, strict=True))
     lwir_paths = {str(cap / lwir_file[f]): f for f in sorted(views_rgb)}
-    det = _detect_thermal(lwir_paths, t, cam_rgb, views_rgb, 2, False, probe_views=40)
+    det = pipeline._detect_thermal(lwir_paths, t, cam_rgb, views_rgb, 2, False, probe_views=40)
     margins = _truth_margins(mini_copy, t, _cropped_lwir(mini_copy))
     skipped = [f for p, f in lwir_paths.items() if "skipped" in det[p]]
     assert len(skipped) >= 5 and all(margins[f] < 2.0 for f in skipped)
     searched = [p for p in lwir_paths if "skipped" not in det[p]]
     assert len(searched) >= 10
     for p in searched[::6]:
-        full = detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, thermal=True)  # both chains
+        full = detect(cv2.imread(p, cv2.IMREAD_UNCHANGED), t, thermal=True, chain="fast")
         found = det[p]["detection"]
         assert (found is None) == (full is None)
         if found is not None:
             np.testing.assert_array_equal(found.corners, full.corners)
+
+
+def test_the_exhaustive_chain_searches_only_the_misses_that_were_searched(monkeypatch):
+    """After the fast chain: the exhaustive one gets the frames it missed, not the found
+    ones, the unreadable ones or those the thermal probe skipped, and only while fewer
+    than ``enough`` were found."""
+    import calib.pipeline as pipeline
+
+    calls = []
+    monkeypatch.setattr(pipeline, "_detect_pass", lambda paths, *a: calls.append(paths) or {})
+    out = {"found": {"detection": object(), "error": None},
+           "missed": {"detection": None, "error": None},
+           "unreadable": {"detection": None, "error": "cannot read"},
+           "off": {"detection": None, "error": None, "skipped": "runs off"}}
+    board = parse_target("chessboard:9x6:0.03")
+    pipeline._exhaustive_on_misses(out, board, True, 1, "detect", False, 2)
+    pipeline._exhaustive_on_misses(out, board, True, 1, "detect", False, 1)
+    assert calls == [["missed"]]
 
 
 @pytest.mark.integration  # synthesizes its own capture
