@@ -124,12 +124,14 @@ def _offset_poses(ds, x, seqs):
 def test_refine_undoes_a_mocap_offset_and_leaves_true_poses_alone(mini_masked, tmp_path):
     seqs = ["00", "01"]  # 3.8 m and 1.1 m
     ds = shutil.copytree(mini_masked, tmp_path / "CITY")  # aligned on truth poses
-    # Every second frame refined (the CLI run below refines them all): half the renders.
+    # Every fourth frame refined on the true poses, every second on the offset ones (the
+    # CLI run below refines them all): fewer renders.
+    quarter = MaskOptions(refine=True, refine_config=RefineConfig(samples=10))
     half = MaskOptions(refine=True, refine_config=RefineConfig(samples=20))
-    rep = mask_dataset(ds, options=half, run=RunOptions(seqs=seqs, progress=False))
+    rep = mask_dataset(ds, options=quarter, run=RunOptions(seqs=seqs, progress=False))
     s = score(ds)
     for seq in seqs:  # true poses: the images show no error, so nothing moves
-        assert rep[seq]["refine"]["refined_frames"] == min(20, rep[seq]["masked"])
+        assert rep[seq]["refine"]["refined_frames"] == min(10, rep[seq]["masked"])
         assert s["poses_refined"][seq]["trans_err_mm_mean"] < 0.3
         assert s["poses_refined"][seq]["rot_err_deg_mean"] < 0.01
     _offset_poses(ds, np.r_[np.radians([0.15, -0.2, 0.0]), [0.0096, 0.0072, 0.0]], seqs)
