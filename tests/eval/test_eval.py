@@ -181,9 +181,9 @@ def test_whole_pipeline_on_mini(mini_ingested, tmp_path):
     r = run_cli(["labkit.apps.cli", "score", "--data", ds, "--json", str(tmp_path / "s.json")])
     s = json.loads((tmp_path / "s.json").read_text())
     assert s["masks"]["03"]["iou_mean"] > 0.97 and s["sync"]["time_offset_err_ms"] < 1.0
-    # The paper's three comparisons on the same mini split (tiny config): every study
+    # The paper's three comparisons (tiny config, two training sequences): every study
     # writes its table, plot and verdict; S1,S2,S3 continues from S1,S2.
-    r = run_cli(["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,01,02",
+    r = run_cli(["eval.ablate", "--data", ds, "--config", "tiny", "--train", "00,02",
                  "--test", "03", "--epochs-scale", "0.5", "--runs", str(tmp_path / "abl_runs"),
                  "--out", str(tmp_path / "abl"), "-q"])
     assert r.returncode == 0, r.stderr
