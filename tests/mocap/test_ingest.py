@@ -192,7 +192,7 @@ def test_clock_drift_is_simulated_and_fitted(tmp_path):
     from labkit.mocap.ingest import IngestOptions, ingest
     from labkit.sim.synth import SynthOptions, synthesize
 
-    preset = sim.Preset("drift", 0.5, 10.0, 0.05, 12.0, max_seconds=2.0)
+    preset = sim.Preset("drift", 0.5, 10.0, 0.05, 12.0, max_seconds=1.0)
     ds = synthesize(tmp_path, SynthOptions(preset=preset, seed=5, clock_drift_ppm=400),
                     run=RunOptions(workers=2, progress=False)).dataset
     assert read_calib(ds / "truth" / "calib.yaml").time_drift == pytest.approx(400e-6)
