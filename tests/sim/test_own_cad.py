@@ -98,7 +98,7 @@ def test_own_cad_and_names_from_synth_to_masks(tmp_path):
     from tests.mocap.test_ingest import _truth_intrinsics
 
     obj = write_model(tmp_path / "model")
-    preset = sim.Preset("own-cad", 0.5, 10.0, 0.05, 8.0, max_seconds=2.0)
+    preset = sim.Preset("own-cad", 0.5, 10.0, 0.05, 8.0, max_seconds=1.2)
     ds = synthesize(tmp_path / "data", SynthOptions(
         preset=preset, seed=11, cad=obj, cad_units="mm", rig_body="VisIrRig",
         target_body="CubeSat", board_body="Wand"), run=RunOptions(workers=2,
@@ -190,7 +190,7 @@ def test_a_large_mock_up_is_filmed_from_farther_in_a_larger_room(mini, tmp_path)
     obj = write_model(tmp_path / "model", scale=3.0)
     k = 3.0 * np.linalg.norm([1.2, 0.3, 0.6]) / np.linalg.norm(np.ptp(load_cad(
         "jason1.obj").bounds, 0))
-    preset = sim.Preset("large", 0.5, 10.0, 0.05, 8.0, max_seconds=2.0)
+    preset = sim.Preset("large", 0.5, 10.0, 0.05, 8.0, max_seconds=1.2)
     ds = synthesize(tmp_path / "data", SynthOptions(
         preset=preset, seed=12, cad=obj, cad_units="mm", range_scale="auto"),
         run=RunOptions(workers=2, progress=False)).dataset

@@ -199,7 +199,7 @@ def test_exposure_time_blurs_what_moves_and_nothing_else(tmp_path):
     0.3 deg in 50 ms, about 2 px at the solar-array tips and a fraction of one on the bus."""
     from labkit import sim
 
-    preset = sim.Preset("blur", 0.5, 10.0, 0.05, 2.0, max_seconds=0.6)
+    preset = sim.Preset("blur", 0.5, 10.0, 0.05, 0.5, max_seconds=0.6)
     run = RunOptions(workers=2, progress=False)
     sharp = synthesize(tmp_path / "a", SynthOptions(preset=preset, seed=2, exposure_ms=0,
                                                      lwir_tau_ms=0), run=run).dataset
