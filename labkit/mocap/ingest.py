@@ -276,20 +276,27 @@ class _SyncTracks:
         return Tr, Tb, ok_r & ok_b
 
 
+def _mocap_cover(tracks: _SyncTracks, d0: float, what: str):
+    """``tracks.at(d0)``, refused in one line when fewer than 6 of the times (``what``)
+    have motion capture of both bodies around them."""
+    Tr, Tb, ok = tracks.at(d0)
+    t_cam, t_m = tracks.t_cam, tracks.t_m
+    if ok.sum() < 6:
+        raise LabError(f"only {ok.sum()} of the {len(t_cam)} {what} have motion capture of "
+                       "both the rig and the board around them at a time offset of "
+                       f"{1000 * d0:.1f} ms (6 needed): the mocap covers "
+                       f"{t_m.min():.2f}-{t_m.max():.2f} s, the {what} need "
+                       f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
+                       "a wrong --time-offset?")
+    return Tr, Tb, ok
+
+
 def _initial_hand_eye(tracks: _SyncTracks, T_cam_board: np.ndarray, T_bb_board: np.ndarray,
                       d0: float):
     """(T_rig_cam from the views' robust mean, indices of the views that agree with it).
     Views whose single-view hand-eye disagrees with the others' (bad detection, fast
     motion) stay out of the joint solve."""
-    Tr, Tb, ok = tracks.at(d0)
-    t_cam, t_m = tracks.t_cam, tracks.t_m
-    if ok.sum() < 6:
-        raise LabError(f"only {ok.sum()} of the {len(t_cam)} board views have motion "
-                       "capture of both the rig and the board around them at a time offset "
-                       f"of {1000 * d0:.1f} ms (6 needed): the mocap covers "
-                       f"{t_m.min():.2f}-{t_m.max():.2f} s, the views need "
-                       f"{t_cam.min() + d0:.2f}-{t_cam.max() + d0:.2f} s; wrong file, or "
-                       "a wrong --time-offset?")
+    Tr, Tb, ok = _mocap_cover(tracks, d0, "board views")
     X0, inlier = mc.mean_transform(geo.invert_transform(Tr[ok]) @ Tb[ok] @ T_bb_board @
                                    geo.invert_transform(T_cam_board[ok]))
     if np.linalg.norm(X0[:3, 3]) > 2.0:
@@ -503,6 +510,12 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
                                           str(cap / "board.yaml"), mocap=cap / "mocap.csv")
     T_M_rig = mc.smooth_poses(take.time, rig.T_world_body, options.smooth_s)
     T_M_bb = mc.smooth_poses(take.time, board.T_world_body, options.smooth_s)
+    if options.time_offset is not None:  # a given offset is checked before the board search
+        try:
+            _mocap_cover(_SyncTracks(frames.t_rgb.to_numpy(), take.time, T_M_rig, T_M_bb,
+                                     options.max_gap), options.time_offset, "frames")
+        except LabError as e:
+            raise LabError(f"{cap / 'mocap.csv'}: {e}") from None
     rows, views, T_cam_board = _board_views(dataset, calib, target, frames, run)
     t_cam = frames.t_rgb.to_numpy()[rows]
     try:

@@ -174,6 +174,7 @@ def test_mocap_that_misses_frames_or_the_capture_is_named(mini_copy):
                  "30"])
     assert r.returncode == 2 and "calib/mocap.csv: only 0 of the" in r.stderr
     assert "wrong --time-offset" in r.stderr and "Traceback" not in r.stderr
+    assert "frames have motion capture" in r.stderr  # checked before the board search
     blank = np.zeros_like(cv2.imread(str(next((mini_copy / "calib" / "rgb").glob("*.png")))))
     for f in (mini_copy / "calib" / "rgb").glob("*.png"):
         cv2.imwrite(str(f), blank)
