@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import glob
 import logging
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +25,7 @@ from labkit.core.dataset import RigCalibration, read_frames, write_calib
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path, dataset_lock, read_image, write_json
 from labkit.core.options import RunOptions, StepReport
+from labkit.core.parallel import available_cores
 from labkit.core.timing import pair_streams, time_from_name
 
 log = logging.getLogger(__name__)
@@ -97,7 +97,7 @@ def _detect_pass(paths: list[str], target: Target, thermal: bool, workers: int |
     jobs = [(str(p), target, thermal, chain) for p in paths]
     if not jobs:
         return {}
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    workers = max(1, min(workers or available_cores(), len(jobs)))
     out = {}
     bar = tqdm(total=len(jobs), desc=desc, unit="img", disable=not progress)
     if workers == 1:

@@ -292,6 +292,7 @@ def bench_import(pairs: int = 300) -> dict[str, float]:
     from labkit.capture.importer import import_bag, import_lab_folders
     from labkit.core.dataset import LabConfig
     from labkit.core.options import RunOptions
+    from labkit.core.parallel import available_cores
 
     rng = np.random.default_rng(0)
     motive = Path(__file__).resolve().parents[1] / "tests" / "data" / "motive" / \
@@ -311,7 +312,7 @@ def bench_import(pairs: int = 300) -> dict[str, float]:
         lab = LabConfig(rig_body="Left", target_body="Box")
         from labkit.capture.importer import ImportOptions
 
-        run = RunOptions(workers=os.cpu_count(), progress=False)
+        run = RunOptions(workers=available_cores(), progress=False)
         for label, folder in (("png", ir), ("tiff", irt)):
             t0 = time.perf_counter()
             import_lab_folders(tmp / f"DS_{label}", "00", vis, folder, motive, time_unit="us",

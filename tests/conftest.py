@@ -7,6 +7,13 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # Test processes side by side share the cores: torch's OpenMP threads would spin against
     # each other and take CPU time from the other process.  Set before torch is imported.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Each test process on a core of its own: the steps' default pools (every core the
+    # process may run on) are then one worker, this process, instead of processes that
+    # start a renderer each only to share the cores that the other test process is using.
+    _cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(_cores) > 1:
+        _worker = int(os.environ["PYTEST_XDIST_WORKER"].removeprefix("gw"))
+        os.sched_setaffinity(0, {_cores[_worker % len(_cores)]})
 
 from tests.cli_runner import run_cli  # noqa: F401  (the tests import it from here)
 

@@ -336,7 +336,7 @@ def _dataset_args(p: argparse.ArgumentParser, seq: bool = True, cad: bool = Fals
         p.add_argument("--cad-units", default=None, choices=["m", "cm", "mm"],
                        help="unit of the OBJ coordinates (default: m; for the dataset's "
                        "model, lab.yaml's cad_units)")
-    p.add_argument("--workers", type=int, help=f"{workers} (default: all cores)")
+    p.add_argument("--workers", type=int, help=f"{workers} (default: every core it may use)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
 
 
@@ -374,7 +374,7 @@ def _add_synth(sub) -> None:
                    "mini: small, for tests")
     s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     s.add_argument("--name", default="CITY", help="dataset folder name (default CITY)")
-    s.add_argument("--workers", type=int, help="render processes (default: all cores)")
+    s.add_argument("--workers", type=int, help="render processes (default: every core it may use)")
     s.add_argument("--supersample", type=int,
                    help="render the sequences' images at this factor and integrate each "
                    "pixel (1: point-sampled; 2 antialiases edges, 2x slower; default 2 for "
@@ -465,7 +465,8 @@ def _add_calibrate(sub) -> None:
                    help="Kalibr: the largest pixel difference a refitted 4-coefficient lens "
                    "may have from the calibration (default 1.0; beyond it the export is "
                    "refused)")
-    c.add_argument("--workers", type=int, help="detection processes (default: all cores)")
+    c.add_argument("--workers", type=int,
+                   help="detection processes (default: every core it may use)")
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     c.set_defaults(func=cmd_calibrate)
 

@@ -19,8 +19,8 @@ DEFAULT_CAD = "jason1.obj"
 @dataclass(frozen=True)
 class RunOptions:
     """How a step runs, not what it computes.  seqs: the sequences to process (None: every
-    sequence of the dataset); workers: processes (None: all cores); progress: progress
-    bars on stderr."""
+    sequence of the dataset); workers: processes (None: every core it may use); progress:
+    progress bars on stderr."""
 
     seqs: list[str] | None = None
     workers: int | None = None

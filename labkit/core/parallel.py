@@ -19,16 +19,26 @@ from collections.abc import Callable, Iterable
 from tqdm import tqdm
 
 
+def available_cores() -> int:
+    """The cores this process may run on: its CPU affinity (a batch job's share of a node,
+    a ``taskset``), which ``os.cpu_count()`` does not see; at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity on this platform (macOS, Windows)
+        return os.cpu_count() or 1
+
+
 class FramePool:
     """``with FramePool(init, config, workers, close) as pool: pool.map(work, tasks)``.
 
-    workers: processes (None: all cores), no more than ``most_tasks`` (the longest task list
-    it will get, where known); ``close`` frees the in-process state when there is one
-    worker; the pool's state is gone after the ``with``."""
+    workers: processes (None: every core it may run on, :func:`available_cores`), no more
+    than ``most_tasks`` (the longest task list it will get, where known); ``close`` frees the
+    in-process state when there is one worker; the pool's state is gone after the
+    ``with``."""
 
     def __init__(self, init: Callable[[dict], None], config: dict, workers: int | None = None,
                  close: Callable[[], None] | None = None, most_tasks: int | None = None):
-        workers = workers or os.cpu_count() or 1
+        workers = workers or available_cores()
         self.workers = max(1, workers if most_tasks is None else min(workers, most_tasks))
         self._init, self._config, self._close = init, config, close
         self._pool, self._started = None, False
