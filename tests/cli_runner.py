@@ -17,19 +17,24 @@ import sys
 import tempfile
 from pathlib import Path
 
-# The command modules the tests run, and what their steps import only when they run (so that
-# `--help` stays light): torch, matplotlib and each step's module.  Imported once by the
-# server, they are not imported again by every command and every frame pool's worker.
-PRELOAD = ["labkit.apps.cli", "labkit.apps.demo", "chinet.cli", "eval.cli", "eval.ablate",
-           "torch", "matplotlib.pyplot", "calib.pipeline", "labkit.mocap.ingest",
-           "labkit.imaging.align", "labkit.imaging.mask", "labkit.imaging.register",
-           "labkit.sim.synth", "labkit.sim.score", "chinet.train", "eval.report",
-           "eval.sequences"]
+# The command modules the tests run, imported once by the server (and everything they import).
+COMMANDS = ["labkit.apps.cli", "labkit.apps.demo", "chinet.cli", "eval.cli", "eval.ablate"]
+# What their steps import only when a step runs (so that `--help` stays light): worth the
+# server's start where the tests run steps (the integration tier), so that each command and
+# frame-pool worker does not import them again; not for the fast tier's refusals alone.
+STEPS = ["torch", "matplotlib.pyplot", "calib.pipeline", "labkit.mocap.ingest",
+         "labkit.imaging.align", "labkit.imaging.mask", "labkit.imaging.register",
+         "labkit.sim.synth", "labkit.sim.score", "chinet.train", "eval.report", "eval.sequences"]
 TIMEOUT_S = 600
 
 os.environ.setdefault("MPLBACKEND", "Agg")  # what the commands select; the server has no display
 _forkserver = mp.get_context("forkserver")
-_forkserver.set_forkserver_preload(PRELOAD)
+_forkserver.set_forkserver_preload(COMMANDS)
+
+
+def preload_steps() -> None:
+    """Have the server, when it starts, import the steps' modules too (``STEPS``)."""
+    _forkserver.set_forkserver_preload(COMMANDS + STEPS)
 
 
 def _run_module(module: str, argv: list[str], cwd: str, env: dict, out: str, err: str):

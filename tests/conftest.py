@@ -169,6 +169,15 @@ INTEGRATION_FIXTURES = {"mini", "mini_copy", "mini_masked", "mini_ingested", "tr
                         "masked", "mini_truth_ingested", "ingested_on_truth"}
 
 
+def pytest_collection_finish(session):
+    """Before the commands' server starts (``command_server``): a session that runs the
+    integration tier runs steps in it, so it preloads their modules."""
+    if any(item.get_closest_marker("integration") for item in session.items):
+        from tests import cli_runner
+
+        cli_runner.preload_steps()
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
         if INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())):
