@@ -37,10 +37,13 @@ def preload_steps() -> None:
     _forkserver.set_forkserver_preload(COMMANDS + STEPS)
 
 
-def _run_module(module: str, argv: list[str], cwd: str, env: dict, out: str, err: str):
-    """The child: the caller's environment and folder, stdout and stderr to files (by file
-    descriptor, so what the command's own children and C libraries print goes there too),
-    then the module as ``__main__``."""
+def _run_module(module: str, argv: list[str], cwd: str, env: dict, out: str, err: str,
+                cores: set[int] | None):
+    """The child: the caller's environment, folder and cores (the server's may be more),
+    stdout and stderr to files (by file descriptor, so what the command's own children and
+    C libraries print goes there too), then the module as ``__main__``."""
+    if cores:
+        os.sched_setaffinity(0, cores)
     os.environ.clear()
     os.environ.update(env)
     os.chdir(cwd)
@@ -65,7 +68,8 @@ def run_cli(args: list[str], cwd=None, env=None, fresh: bool = False
     with tempfile.TemporaryDirectory(prefix="cli-") as tmp:
         out, err = Path(tmp, "stdout"), Path(tmp, "stderr")
         child = _forkserver.Process(target=_run_module, args=(
-            args[0], list(args[1:]), str(cwd or os.getcwd()), full_env, str(out), str(err)))
+            args[0], list(args[1:]), str(cwd or os.getcwd()), full_env, str(out), str(err),
+            os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None))
         child.start()
         child.join(TIMEOUT_S)
         if child.exitcode is None:

@@ -1,8 +1,10 @@
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
+EVERY_CORE: set[int] | None = None  # a test process's cores before it was held to one
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # Test processes side by side share the cores: torch's OpenMP threads would spin against
     # each other and take CPU time from the other process.  Set before torch is imported.
@@ -14,8 +16,25 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     if len(_cores) > 1:
         _worker = int(os.environ["PYTEST_XDIST_WORKER"].removeprefix("gw"))
         os.sched_setaffinity(0, {_cores[_worker % len(_cores)]})
+        EVERY_CORE = set(_cores)
 
-from tests.cli_runner import run_cli  # noqa: F401  (the tests import it from here)
+from tests.cli_runner import run_cli  # noqa: E402, F401  (the tests import it from here)
+
+
+@contextmanager
+def every_core():
+    """This test process on every core it was given for a while (its pools too): while it
+    makes what the other test processes wait for, their cores are idle."""
+    if EVERY_CORE is None:
+        yield
+        return
+    own = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, EVERY_CORE)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, own)
+
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -25,10 +44,13 @@ TEST_DATA = Path(__file__).parent / "data"
 @pytest.fixture(scope="session", autouse=True)
 def command_server():
     """The commands' forkserver (tests/cli_runner.py), started before any fixture's frame
-    pool would start the process's one server with only that pool's module imported."""
+    pool would start the process's one server with only that pool's module imported.  It
+    may use every core, as the pools' workers it forks may (a forked command is held to
+    its caller's core by cli_runner)."""
     from multiprocessing import forkserver
 
-    forkserver.ensure_running()
+    with every_core():
+        forkserver.ensure_running()
 
 
 @pytest.fixture(scope="session")
@@ -42,7 +64,8 @@ def made_once(tmp_path_factory, name: str, make) -> Path:
     """``make(folder)``'s result (a path in ``folder``), made once per test session however
     many test processes ask for it.  pytest-xdist's workers share their base temporary
     folder's parent: the first to ask makes it there, under a lock, and the others wait and
-    reuse it instead of making their own on the same cores.  A worker that dies while making
+    reuse it instead of making their own on the same cores; the maker has every core
+    meanwhile.  A worker that dies while making
     it leaves no ``.made`` mark, and the next one starts again."""
     import shutil
 
@@ -55,7 +78,8 @@ def made_once(tmp_path_factory, name: str, make) -> Path:
     with FileLock(f"{folder}.lock"):
         if not mark.is_file():
             shutil.rmtree(folder, ignore_errors=True)
-            made = Path(make(folder))
+            with every_core():
+                made = Path(make(folder))
             mark.write_text(str(made.relative_to(folder)))
         return folder / mark.read_text()
 
