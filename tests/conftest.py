@@ -208,8 +208,16 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.integration)
     # The integration tier first (a stable sort: each module's tests keep their order): with
     # the short tests last, pytest-xdist's workers end their queues together instead of one
-    # finishing a long test while the other waits.
-    items.sort(key=lambda item: item.get_closest_marker("integration") is None)
+    # finishing a long test while the other waits.  Its first test makes the mini capture,
+    # and the tests that need no shared capture come next: pytest-xdist hands out the first
+    # tests in turn, so the other worker runs those meanwhile instead of waiting for it.
+    def uses_shared(item):
+        return bool(INTEGRATION_FIXTURES & set(getattr(item, "fixturenames", ())))
+
+    first = next((i for i, item in enumerate(items) if uses_shared(item)), None)
+    order = {id(item): (item.get_closest_marker("integration") is None, i != first,
+                        uses_shared(item)) for i, item in enumerate(items)}
+    items.sort(key=lambda item: order[id(item)])
 
 
 from hypothesis import settings  # noqa: E402

@@ -274,7 +274,7 @@ def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Apply (..., 4, 4) T_a_b to (..., N, 3) points in frame b -> (..., N, 3) in frame a."""
     T = np.asarray(T, np.float64)
     p = np.asarray(p, np.float64)
-    return np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
+    return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
 def pose_to_transform(t: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -85,10 +85,14 @@ class RefineConfig:
 
 
 def apply_correction(x: np.ndarray, T_ct: np.ndarray) -> np.ndarray:
-    """(6,) correction (omega rad, v m; visible camera frame) applied to (..., 4, 4) T_ct."""
-    T = np.array(T_ct, np.float64)
-    T[..., :3, :3] = geo.axis_angle_to_matrix(x[:3]) @ T[..., :3, :3]
-    T[..., :3, 3] = T[..., :3, 3] + x[3:]
+    """(..., 6) corrections (omega rad, v m; visible camera frame) applied to (..., 4, 4)
+    T_ct, the two broadcast against each other."""
+    x = np.asarray(x, np.float64)
+    T_ct = np.asarray(T_ct, np.float64)
+    T = np.array(np.broadcast_to(T_ct, np.broadcast_shapes(x.shape[:-1], T_ct.shape[:-2])
+                                 + (4, 4)))
+    T[..., :3, :3] = geo.axis_angle_to_matrix(x[..., :3]) @ T_ct[..., :3, :3]
+    T[..., :3, 3] = T_ct[..., :3, 3] + x[..., 3:]
     return T
 
 
@@ -202,16 +206,29 @@ class View:
     grad: np.ndarray
 
     def pose(self, x: np.ndarray) -> np.ndarray:
-        """(4, 4) camera-from-target of this view under correction x."""
+        """(..., 4, 4) camera-from-target of this view under corrections x (..., 6)."""
         return self.T_view_rgb @ apply_correction(x, self.T_rgb_target)
 
 
 def edge_residuals(x: np.ndarray, view: View, points: np.ndarray, normals: np.ndarray,
                    edges: np.ndarray) -> np.ndarray:
-    """(N,) signed distances (px) along the normal from each matched edge to its projected
-    contour point (positive: the image edge lies inside the rendered contour)."""
+    """(..., N) signed distances (px) along the normal from each matched edge to its
+    projected contour point (positive: the image edge lies inside the rendered contour),
+    for corrections x (..., 6)."""
     uv = view.camera.project(geo.transform_points(view.pose(x), points))
-    return np.einsum("ij,ij->i", uv - edges, normals)
+    return ((uv - edges) * normals).sum(-1)
+
+
+def forward_difference_jacobian(batch_fun, y: np.ndarray) -> np.ndarray:
+    """(M, P) Jacobian of ``batch_fun`` ((K, P) -> (K, M)) at y (P,) by forward differences,
+    with scipy's default step for them (sqrt(eps) * max(1, |y|), sign of y), all P + 1
+    evaluations in one call: a residual function on a few hundred points costs numpy's
+    per-call overhead far more than its arithmetic."""
+    h = np.sqrt(np.finfo(np.float64).eps) * np.where(y >= 0, 1.0, -1.0) * np.maximum(
+        1.0, np.abs(y))
+    h = (y + h) - y  # the step as represented, as scipy takes it
+    f = batch_fun(np.vstack([y, y + np.diag(h)]))
+    return ((f[1:] - f[0]) / h[:, None]).T
 
 
 def soft_l1(r: np.ndarray) -> np.ndarray:
@@ -278,13 +295,16 @@ def refine_pose(views: list[View], render_depth, cfg: RefineConfig) -> dict:
         if sum(len(p) for _, p, _, _ in ev) < 12:
             break
 
-        def fun(y, ev=ev):
-            r = np.concatenate([edge_residuals(y[:6], v, p, n, e) - y[6 + i]
-                                for i, (v, p, n, e) in enumerate(ev)])
-            return np.concatenate([soft_l1(r / cfg.edge_px), W @ y[:6],
-                                   y[6:] / cfg.edge_bias_px])
+        def residuals(Y, ev=ev):
+            """(K, P) unknowns -> (K, M) residuals."""
+            r = np.concatenate([edge_residuals(Y[:, :6], v, p, n, e) - Y[:, 6 + i, None]
+                                for i, (v, p, n, e) in enumerate(ev)], axis=1)
+            return np.concatenate([soft_l1(r / cfg.edge_px), Y[:, :6] @ W.T,
+                                   Y[:, 6:] / cfg.edge_bias_px], axis=1)
 
-        y = least_squares(fun, y, x_scale=x_scale, method="trf").x
+        y = least_squares(lambda y: residuals(y[None])[0], y,
+                          jac=lambda y: forward_difference_jacobian(residuals, y),
+                          x_scale=x_scale, method="trf").x
     x = y[:6]
     after = distance(x, evidence(x, searches[0]))
     # Any fit lowers the distance a little; a real pose error lowers it a lot.

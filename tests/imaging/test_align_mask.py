@@ -173,3 +173,19 @@ def test_pooling_and_shrinking_of_corrections():
     tiny = np.r_[np.radians(0.1), 0, 0, 0.010, 0, 0]  # the rotation moves the outline 0.1 px
     out = shrink(tiny, cam, T, points, 0.5)
     assert (out[:3] == 0).all() and out[3] > 0
+
+
+def test_the_batched_jacobian_is_the_derivative():
+    """forward_difference_jacobian against the analytic Jacobian of a small nonlinear
+    function, and exact (to rounding) for an affine one."""
+    from labkit.imaging.refine import forward_difference_jacobian
+
+    def f(Y):  # (K, 2) -> (K, 3)
+        return np.stack([np.sin(Y[:, 0]) * Y[:, 1], Y[:, 1] ** 2, np.exp(Y[:, 0])], 1)
+
+    y = np.array([0.3, -1.7])
+    J = np.array([[np.cos(y[0]) * y[1], np.sin(y[0])], [0.0, 2 * y[1]], [np.exp(y[0]), 0.0]])
+    np.testing.assert_allclose(forward_difference_jacobian(f, y), J, atol=1e-6)
+    A = np.random.default_rng(1).normal(size=(5, 4))
+    np.testing.assert_allclose(forward_difference_jacobian(lambda Y: Y @ A.T + 2.0,
+                                                           np.full(4, 1e-3)), A, atol=1e-6)
