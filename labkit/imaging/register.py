@@ -60,6 +60,7 @@ from labkit.core.trajectory import write_tum
 from labkit.imaging.refine import (
     contour_samples,
     edge_gradients,
+    forward_difference_jacobian,
     grey_gradients,
     match_edges,
     normalised_grey,
@@ -347,31 +348,34 @@ class Unknowns:
     def size(self) -> int:
         return self._parts_at + 3 * len(self.free_parts) + self.n_cam
 
+    # Each method takes unknowns x (..., size): one solution, or a batch of them.
     def correction(self, x: np.ndarray) -> np.ndarray:
-        """(4, 4) E, CAD frame."""
-        return geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
+        """(..., 4, 4) E, CAD frame."""
+        return geo.make_transform(geo.axis_angle_to_matrix(x[..., :3]), x[..., 3:6])
 
-    def scale(self, x: np.ndarray) -> float:
-        """The mock-up's scale against its CAD (1 when it is not fitted)."""
-        return 1.0 + (x[6] if self.fit_scale else 0.0)
+    def scale(self, x: np.ndarray) -> np.ndarray:
+        """(...) the mock-up's scale against its CAD (1 when it is not fitted)."""
+        return 1.0 + (x[..., 6] if self.fit_scale else np.zeros(np.shape(x)[:-1]))
 
     def part_offsets(self, x: np.ndarray) -> np.ndarray:
-        """(n_parts, 3) m, CAD frame; the reference part's (and every part's when they
+        """(..., n_parts, 3) m, CAD frame; the reference part's (and every part's when they
         are not fitted) is zero."""
-        d = np.zeros((self.n_parts, 3))
+        d = np.zeros(np.shape(x)[:-1] + (self.n_parts, 3))
         free = self.free_parts
-        d[free] = x[self._parts_at:self._parts_at + 3 * len(free)].reshape(-1, 3)
+        d[..., free, :] = x[..., self._parts_at:self._parts_at + 3 * len(free)].reshape(
+            np.shape(x)[:-1] + (-1, 3))
         return d
 
     def offset_slice(self) -> slice:
         return slice(self._parts_at, self._parts_at + 3 * len(self.free_parts))
 
     def bias(self, x: np.ndarray) -> np.ndarray:
-        return x[self.size - self.n_cam:]
+        return x[..., self.size - self.n_cam:]
 
 
 def _residuals(x: np.ndarray, frames: list, cameras, u: Unknowns) -> list[np.ndarray]:
-    """Per frame, the signed point-to-edge distances (px) under unknowns x."""
+    """Per frame, the signed point-to-edge distances (px) under unknowns x (..., size):
+    (..., N) each."""
     E, s, D, bias = u.correction(x), u.scale(x), u.part_offsets(x), u.bias(x)
     out = []
     for f in frames:
@@ -380,9 +384,10 @@ def _residuals(x: np.ndarray, frames: list, cameras, u: Unknowns) -> list[np.nda
             if not len(pts):
                 continue
             T = f["T_cam_cad"][c] @ E
-            uv = cameras[c].project(geo.transform_points(T, s * pts + D[part]))
-            r.append(np.einsum("ij,ij->i", uv - edges, n) - bias[c])
-        out.append(np.concatenate(r) if r else np.zeros(0))
+            p = s[..., None, None] * pts + D[..., part, :]
+            uv = cameras[c].project(geo.transform_points(T, p))
+            r.append(((uv - edges) * n).sum(-1) - bias[..., c, None])
+        out.append(np.concatenate(r, axis=-1) if r else np.zeros(np.shape(x)[:-1] + (0,)))
     return out
 
 
@@ -391,14 +396,16 @@ def _solve(frames: list, cameras, x0: np.ndarray, u: Unknowns, cfg: RegisterOpti
     last 3 x free parts residuals)."""
     prior = cfg.part_prior_mm / 1000
 
-    def fun(x):
-        edges = soft_l1(np.concatenate(_residuals(x, frames, cameras, u)) / cfg.edge_px)
-        return np.concatenate([edges, x[u.offset_slice()] / prior])
+    def fun(x):  # (..., size) -> (..., M)
+        edges = soft_l1(np.concatenate(_residuals(x, frames, cameras, u), axis=-1)
+                        / cfg.edge_px)
+        return np.concatenate([edges, x[..., u.offset_slice()] / prior], axis=-1)
 
     scale = np.r_[np.full(3, np.radians(0.2)), np.full(3, 0.002),
                   [0.002] if u.fit_scale else [], np.full(3 * len(u.free_parts), 0.001),
                   np.full(u.n_cam, 0.5)]
-    return least_squares(fun, x0, x_scale=scale, method="trf")
+    return least_squares(fun, x0, jac=lambda x: forward_difference_jacobian(fun, x),
+                         x_scale=scale, method="trf")
 
 
 def _solve_each(groups: dict[str, list], cameras, x: np.ndarray, u: Unknowns,
