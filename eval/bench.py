@@ -212,6 +212,34 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
             "align_fps": n / t_align, "mask_fps": n / t_mask}
 
 
+def bench_register(data: str = "data/CITY", seq: str = "01") -> dict[str, float]:
+    """Seconds of ``labkit register`` (the default rigid fit) on a copy of an ingested
+    dataset, and frames per second of ``labkit mask --refine`` on one of its sequences
+    (every frame refined against both cameras' images; aligned first, untimed), all
+    cores."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from labkit.core.options import RunOptions
+    from labkit.imaging.align import align_dataset
+    from labkit.imaging.mask import MaskOptions, mask_dataset
+    from labkit.imaging.register import register_body_cad
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = Path(shutil.copytree(data, Path(tmp) / Path(data).name))
+        n = sum(1 for _ in (ds / seq / "rgb").glob("*.png"))
+        align_dataset(ds, run=RunOptions(seqs=[seq], progress=False))
+        t0 = time.perf_counter()
+        mask_dataset(ds, options=MaskOptions(refine=True),
+                     run=RunOptions(seqs=[seq], progress=False))
+        t_refine = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        register_body_cad(ds, run=RunOptions(progress=False))
+        t_register = time.perf_counter() - t0
+    return {"refine_frames": n, "refine_fps": n / t_refine, "register_s": t_register}
+
+
 def bench_export(data: str = "data/CITY") -> dict[str, float]:
     """Seconds and frames per second of ``labkit export --format bop --modality rgbt`` of a
     masked dataset (every sequence, all cores, undistortion and PNG writing included), and
@@ -579,6 +607,7 @@ def bench_startup(repeats: int = 5) -> dict[str, float]:
 BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
+    "register": bench_register,
     "import": bench_import, "export": bench_export, "accuracy": bench_accuracy,
     "framestore": bench_frame_store, "startup": bench_startup}
 
@@ -592,8 +621,8 @@ def main(argv=None) -> int:
     names = [n for n in BENCHMARKS if n != "accuracy"] if args.name == "all" else [args.name]
     print(f"date: {datetime.date.today().isoformat()}\nmachine: {machine()}")
     for name in names:
-        kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "export",
-                                                 "accuracy", "framestore") else {}
+        kwargs = {"data": args.data} if name in ("calibrate", "align_mask", "register",
+                                                 "export", "accuracy", "framestore") else {}
         for key, value in BENCHMARKS[name](**kwargs).items():
             print(f"{name}.{key}: {value if isinstance(value, str) else f'{value:.2f}'}")
     return 0

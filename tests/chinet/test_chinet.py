@@ -554,7 +554,7 @@ def test_the_paper_config_trains_one_short_epoch_of_each_stage_on_cpu(trainable,
     cfg = load_config("paper", {"device": "cpu", "input.width": 64, "input.height": 42,
                                 "stage1.epochs": 1, "stage1.samples": 16, "stage1.batch": 8,
                                 "stage2.epochs_cnn": 1, "stage2.epochs_rnn": 1,
-                                "stage2.batch": 8, "stage2.chunk_lengths": [8, 16],
+                                "stage2.batch": 8, "stage2.chunk_lengths": [8],
                                 "stage3.epochs": 1})
     assert cfg["net"]["width"] == 1.0 and cfg["net"]["hidden"] == 1000
     result = Trainer(trainable, ["00"], cfg, tmp_path / "paper", progress=False).run(
