@@ -295,15 +295,13 @@ def refine_pose(views: list[View], render_depth, cfg: RefineConfig) -> dict:
         if sum(len(p) for _, p, _, _ in ev) < 12:
             break
 
-        def residuals(Y, ev=ev):
-            """(K, P) unknowns -> (K, M) residuals."""
-            r = np.concatenate([edge_residuals(Y[:, :6], v, p, n, e) - Y[:, 6 + i, None]
-                                for i, (v, p, n, e) in enumerate(ev)], axis=1)
-            return np.concatenate([soft_l1(r / cfg.edge_px), Y[:, :6] @ W.T,
-                                   Y[:, 6:] / cfg.edge_bias_px], axis=1)
+        def residuals(y, ev=ev):  # (..., P) unknowns -> (..., M)
+            r = np.concatenate([edge_residuals(y[..., :6], v, p, n, e) - y[..., 6 + i, None]
+                                for i, (v, p, n, e) in enumerate(ev)], axis=-1)
+            return np.concatenate([soft_l1(r / cfg.edge_px), y[..., :6] @ W.T,
+                                   y[..., 6:] / cfg.edge_bias_px], axis=-1)
 
-        y = least_squares(lambda y: residuals(y[None])[0], y,
-                          jac=lambda y: forward_difference_jacobian(residuals, y),
+        y = least_squares(residuals, y, jac=lambda y: forward_difference_jacobian(residuals, y),
                           x_scale=x_scale, method="trf").x
     x = y[:6]
     after = distance(x, evidence(x, searches[0]))
