@@ -47,14 +47,20 @@ def _image_grid(cam: Camera) -> np.ndarray:
     return np.c_[uu.ravel(), vv.ravel()]
 
 
-def _project(model: str, params: np.ndarray, rays: np.ndarray) -> np.ndarray:
+def _project(model: str, params: np.ndarray, rays: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels of (N, 3) rays through Kalibr's ``model`` with params (fx, fy, cx, cy,
+    4 coefficients), and their (2N, 8) Jacobian in that order (OpenCV's, rows u0, v0, u1,
+    ...)."""
     K = np.array([[params[0], 0, params[2]], [0, params[1], params[3]], [0, 0, 1.0]])
-    if model == "radtan":
-        uv, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, params[4:8])
-    else:  # Kalibr's equidistant is OpenCV's fisheye (Kannala-Brandt k1..k4)
-        uv, _ = cv2.fisheye.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
-                                          params[4:8])
-    return uv.reshape(-1, 2)
+    if model == "radtan":  # columns: rvec, tvec, fx fy, cx cy, the coefficients
+        uv, J = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, params[4:8])
+        return uv.reshape(-1, 2), J[:, 6:14]
+    # Kalibr's equidistant is OpenCV's fisheye (Kannala-Brandt k1..k4); its columns: fx fy,
+    # cx cy, the coefficients, rvec, tvec, skew.
+    uv, J = cv2.fisheye.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K,
+                                      params[4:8])
+    return uv.reshape(-1, 2), J[:, :8]
 
 
 def _minimax_fit(model: str, x0: np.ndarray, rays: np.ndarray, uv: np.ndarray
@@ -64,10 +70,11 @@ def _minimax_fit(model: str, x0: np.ndarray, rays: np.ndarray, uv: np.ndarray
     point's weight grows with its residual), which drives the largest difference down."""
     w, x, best = np.ones(len(uv)), x0, (np.inf, x0)
     for _ in range(_MINIMAX_ROUNDS):
-        sw = np.sqrt(w)[:, None]
-        x = least_squares(lambda p, sw=sw: ((_project(model, p, rays) - uv) * sw).ravel(), x,
-                          x_scale="jac").x
-        r = np.linalg.norm(_project(model, x, rays) - uv, axis=1)
+        sw = np.repeat(np.sqrt(w), 2)
+        x = least_squares(lambda p, sw=sw: (_project(model, p, rays)[0] - uv).ravel() * sw, x,
+                          jac=lambda p, sw=sw: _project(model, p, rays)[1] * sw[:, None],
+                          x_scale="jac", method="lm").x
+        r = np.linalg.norm(_project(model, x, rays)[0] - uv, axis=1)
         if r.max() < best[0]:
             best = (float(r.max()), x)
         w = w * r
@@ -85,7 +92,7 @@ def kalibr_camera(cam: Camera, max_px: float = KALIBR_MAX_PX) -> KalibrCamera:
     rays = np.c_[cam.undistort_pixels(uv), np.ones(len(uv))]
     start = np.r_[cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]]
     dropped = np.r_[start, cam.dist[:4]]
-    d0 = float(np.linalg.norm(_project("radtan", dropped, rays) - uv, axis=1).max())
+    d0 = float(np.linalg.norm(_project("radtan", dropped, rays)[0] - uv, axis=1).max())
     if d0 <= EXACT_PX:
         return KalibrCamera("radtan", tuple(start), tuple(cam.dist[:4]), d0, False)
     fits = {model: _minimax_fit(model, x0, rays, uv)

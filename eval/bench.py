@@ -266,6 +266,23 @@ def bench_export(data: str = "data/CITY") -> dict[str, float]:
     return out
 
 
+def bench_kalibr(repeats: int = 3) -> dict[str, float]:
+    """Seconds to refit a 640x512 thermal lens with k3 (-0.35, 0.2, 0.001, -0.0005, -0.08)
+    into Kalibr's four coefficients, as ``labkit calibrate --export kalibr`` does (both
+    models, the median of ``repeats``), and the largest pixel difference it reports."""
+    from calib.export import kalibr_camera
+    from labkit.core.camera import Camera
+
+    lens = Camera(640, 512, np.array([[700.0, 0, 322], [0, 701, 254], [0, 0, 1]]),
+                  (-0.35, 0.2, 0.001, -0.0005, -0.08))
+    seconds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fit = kalibr_camera(lens)
+        seconds.append(time.perf_counter() - t0)
+    return {"refit_s": float(np.median(seconds)), "refit_max_px": fit.max_px}
+
+
 def bench_accuracy(data: str = "data/CITY", seeds: str = "0,1,2",
                    runs: str = "runs/bench_accuracy") -> dict[str, float]:
     """The demo's training (cpu config, S1-S3, RGBT, DRCNN, on every sequence of ``data``
@@ -608,7 +625,8 @@ BENCHMARKS: dict[str, Callable[..., dict[str, float | str]]] = {
     "render": bench_render, "synth": bench_synth, "calibrate": bench_calibrate,
     "mocap": bench_mocap, "chinet": bench_chinet, "align_mask": bench_align_mask,
     "register": bench_register,
-    "import": bench_import, "export": bench_export, "accuracy": bench_accuracy,
+    "import": bench_import, "export": bench_export, "kalibr": bench_kalibr,
+    "accuracy": bench_accuracy,
     "framestore": bench_frame_store, "startup": bench_startup}
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import yaml
 
-from calib.export import export
+from calib.export import _project, export
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import RigCalibration
@@ -51,6 +51,20 @@ def test_kalibr_refit_of_a_k3_lens_is_reported_and_true(tmp_path):
     err = np.linalg.norm(_kalibr_pixels(chain["cam1"], rays) - uv, axis=1)
     assert err.max() <= reported + 0.02
     np.testing.assert_allclose(chain["cam1"]["T_cn_cnm1"], calib.T_lwir_rgb)
+
+
+@pytest.mark.parametrize("model", ["radtan", "equi"])
+def test_the_refits_jacobian_is_the_derivative_of_its_pixels(model):
+    """OpenCV's Jacobian columns, as the refit picks them, against central differences."""
+    rng = np.random.default_rng(4)
+    rays = np.c_[rng.uniform(-0.5, 0.5, (30, 2)), np.ones(30)]
+    params = np.array([700.0, 701.0, 322.0, 254.0, -0.3, 0.1, 0.001, -0.0005])
+    _, J = _project(model, params, rays)
+    steps = np.maximum(np.abs(params), 1e-3) * 1e-6
+    numeric = np.stack([(_project(model, params + h * e, rays)[0]
+                         - _project(model, params - h * e, rays)[0]).ravel() / (2 * h)
+                        for h, e in zip(steps, np.eye(len(params)), strict=True)], axis=1)
+    np.testing.assert_allclose(J, numeric, rtol=1e-5, atol=1e-4)
 
 
 def test_kalibr_refuses_a_lens_no_four_coefficients_hold(tmp_path):
