@@ -52,15 +52,22 @@ def build_train_parser() -> argparse.ArgumentParser:
 
 def _train(argv: Sequence[str] | None) -> int:
     args = build_train_parser().parse_args(argv)  # before torch: --help and usage errors
+    # The arguments' own mistakes are refused before torch is imported, at once.
+    train = [s.strip() for s in args.train.split(",") if s.strip()]
+    if not train:
+        raise ChiNetError(f"--train {args.train!r}: name at least one sequence, e.g. 00,01,02")
+    if len(set(train)) != len(train):
+        raise ChiNetError(f"--train {args.train!r}: a sequence is named twice")
+    seeds = None if args.seeds is None else parse_seeds(args.seeds)
+    overrides = parse_overrides(args.set or [])
+    if args.device:
+        overrides["device"] = args.device
     from chinet.checkpoint import load_config
     from chinet.data import DataOptions
     from chinet.stages import stage_list
     from chinet.train import Trainer
 
     configure_logging(args.verbose)
-    overrides = parse_overrides(args.set or [])
-    if args.device:
-        overrides["device"] = args.device
     cfg = load_config(args.config, overrides)
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     if distributed:  # started by torchrun: one process per device
@@ -68,14 +75,9 @@ def _train(argv: Sequence[str] | None) -> int:
         import torch.distributed as dist
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    train = [s.strip() for s in args.train.split(",") if s.strip()]
-    if not train:
-        raise ChiNetError(f"--train {args.train!r}: name at least one sequence, e.g. 00,01,02")
-    if len(set(train)) != len(train):
-        raise ChiNetError(f"--train {args.train!r}: a sequence is named twice")
     data = DataOptions(args.workers, None if args.frame_store == "none" else args.frame_store)
-    runs = [(cfg, args.out)] if args.seeds is None else [
-        ({**cfg, "seed": s}, args.out / f"seed{s}") for s in parse_seeds(args.seeds)]
+    runs = [(cfg, args.out)] if seeds is None else [
+        ({**cfg, "seed": s}, args.out / f"seed{s}") for s in seeds]
     try:
         for run_cfg, out in runs:
             trainer = Trainer(args.data, train, run_cfg, out, args.modality, args.arch,
