@@ -9,8 +9,6 @@ import sys
 from importlib.metadata import distribution
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("labkit", "calib", "chinet", "eval")
 # Bottom to top (DEVELOPERS.md, "Shape"); a module belongs to the longest prefix listed.
@@ -122,43 +120,48 @@ def test_the_checker_sees_an_upward_and_a_circular_import(tmp_path):
     assert layer("labkit.apps.cli") > layer("labkit.core.a")
 
 
-def _loaded_by(statement: str) -> set[str]:
-    code = f"import sys\n{statement}\nprint('\\n'.join(sys.modules))"
+def _loaded_by(*statements: str) -> list[set[str]]:
+    """The modules loaded after each statement, run in turn in one fresh interpreter."""
+    code = "import sys\n" + "".join(f"{st}\nprint('\\n'.join(sys.modules))\nprint('--')\n"
+                                    for st in statements)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT)
-    return set(out.stdout.split())
+    return [set(part.split()) for part in out.stdout.split("--\n")[:-1]]
 
 
 def test_describing_a_scene_loads_no_renderer():
     """The simulator's physics, the scene types, motion capture and calibration import no
     GL backend (one interpreter for all: a module that pulls it in fails the test)."""
-    loaded = _loaded_by("import labkit.sim, labkit.sim.motion, labkit.render.scene, "
-                        "labkit.mocap, calib.pipeline")
+    (loaded,) = _loaded_by("import labkit.sim, labkit.sim.motion, labkit.render.scene, "
+                           "labkit.mocap, calib.pipeline")
     assert "pyrender" not in loaded and "labkit.render.renderer" not in loaded
 
 
-@pytest.mark.parametrize("entry", distribution("chinet-lab").entry_points.select(
-    group="console_scripts"), ids=lambda e: e.name)
-def test_help_loads_no_heavy_library(entry):
+def test_help_loads_no_heavy_library():
     """Each command's --help (pyproject's entry points) answers without torch, trimesh,
-    scipy or the renderer: the commands import them once their arguments are parsed."""
-    module, function = entry.module, entry.attr
-    loaded = _loaded_by("import contextlib, io\n"
-                        f"from {module} import {function}\n"
-                        "with contextlib.redirect_stdout(io.StringIO()), "
-                        "contextlib.suppress(SystemExit):\n"
-                        f"    {function}(['--help'])")
-    heavy = {m.split(".")[0] for m in loaded} & {"torch", "trimesh", "scipy", "pyrender",
-                                                 "matplotlib"}
-    assert not heavy, (entry, heavy)
+    scipy or the renderer: the commands import them once their arguments are parsed.  One
+    interpreter answers them in turn; a heavy module is charged to the first that loads it."""
+    entries = sorted(distribution("chinet-lab").entry_points.select(group="console_scripts"),
+                     key=lambda e: e.name)
+    assert len(entries) >= 5
+    loaded = _loaded_by(*(
+        "import contextlib, io\n"
+        f"from {e.module} import {e.attr}\n"
+        "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+        f"    {e.attr}(['--help'])" for e in entries))
+    heavy = [(e.name, {m.split(".")[0] for m in mods - before} & {"torch", "trimesh", "scipy",
+                                                                  "pyrender", "matplotlib"})
+             for e, before, mods in zip(entries, [set(), *loaded[:-1]], loaded, strict=True)]
+    assert not [h for h in heavy if h[1]], heavy
 
 
 def test_inference_loads_nothing_of_training():
     """chinet.predict needs the model and its checkpoint, not the trainer, the augmentation
     or the stages; tqdm and torch.distributed come with torch itself (torch.hub imports
-    tqdm), so they are compared against a plain `import torch`."""
-    loaded = _loaded_by("import chinet.predict")
+    tqdm), so they are compared against a plain `import torch` first in the same
+    interpreter."""
+    plain, loaded = _loaded_by("import torch, numpy, cv2", "import chinet.predict")
     assert not loaded & {"chinet.train", "chinet.stages", "chinet.augment", "chinet.runlog"}
-    extra = loaded - _loaded_by("import torch, numpy, cv2")
+    extra = loaded - plain
     assert not {m for m in extra if m.split(".")[0] == "tqdm" or
                 m.startswith("torch.distributed")}

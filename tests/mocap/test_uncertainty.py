@@ -14,10 +14,11 @@ from labkit.mocap import uncertainty as unc
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
-    """SE(3) exponential of a twist (omega, v) from the 4x4 generator, by scipy's expm."""
-    G = np.zeros((4, 4))
-    G[:3, :3] = geo.skew(xi[:3])
-    G[:3, 3] = xi[3:]
+    """SE(3) exponentials of (..., 6) twists (omega, v) from their 4x4 generators, by
+    scipy's expm: (..., 4, 4)."""
+    G = np.zeros(xi.shape[:-1] + (4, 4))
+    G[..., :3, :3] = geo.skew(xi[..., :3])
+    G[..., :3, 3] = xi[..., 3:]
     return expm(G)
 
 
@@ -42,17 +43,16 @@ def test_body_cad_and_hand_eye_sigma_match_monte_carlo():
     L = rng.normal(size=(6, 6)) * np.r_[[np.radians(0.2)] * 3, [0.001] * 3][:, None]
     cov = L @ L.T / 6
     xi = rng.multivariate_normal(np.zeros(6), cov, 20000)
-    for eta, perturbed in ((unc.body_cad_eta(T_ct, cov), [T_ct[0] @ _exp(x) for x in xi]),
-                           (unc.handeye_eta(T_ct, cov),
-                            [_exp(-x) @ T_ct[0] for x in xi])):
+    for eta, P in ((unc.body_cad_eta(T_ct, cov), T_ct[0] @ _exp(xi)),
+                   (unc.handeye_eta(T_ct, cov), _exp(-xi) @ T_ct[0])):
         pos_var, att_var = unc.camera_errors(T_ct, eta)
-        P = np.stack(perturbed)
         np.testing.assert_allclose(np.std(P[:, :3, 3] - T_ct[0, :3, 3], axis=0),
                                    np.sqrt(pos_var[0]), rtol=0.03)
         rot = geo.matrix_to_axis_angle(P[:, :3, :3] @ T_ct[0, :3, :3].T)
         assert np.sqrt(np.mean(rot**2)) == pytest.approx(np.sqrt(att_var[0]), rel=0.03)
 
 
+@pytest.mark.integration
 def test_a_cameras_sigma_moves_to_the_other_camera_like_monte_carlo():
     """Poses perturbed in the visible camera's frame and moved to the thermal camera
     (T_lwir_rgb Exp(eta) T_ct): their scatter there is what the moved covariance says."""
@@ -63,7 +63,7 @@ def test_a_cameras_sigma_moves_to_the_other_camera_like_monte_carlo():
     L = rng.normal(size=(6, 6)) * np.r_[[np.radians(0.2)] * 3, [0.001] * 3][:, None]
     cov = L @ L.T / 6
     eta = rng.multivariate_normal(np.zeros(6), cov, 20000)
-    P = np.stack([L_ext @ _exp(e) @ T_ct[0] for e in eta])
+    P = L_ext @ _exp(eta) @ T_ct[0]
     T_lwir = L_ext @ T_ct[0]
     pos_var, att_var = unc.camera_errors(T_lwir[None], covariance.moved(cov[None], L_ext))
     np.testing.assert_allclose(np.std(P[:, :3, 3] - T_lwir[:3, 3], axis=0),
@@ -87,6 +87,7 @@ def test_sync_sigma_is_the_motion_during_the_offset_error():
     np.testing.assert_allclose(np.sqrt(3 * att_var[5:-5]), np.radians(6.0) * 0.002, rtol=1e-3)
 
 
+@pytest.mark.integration
 def test_marker_fit_covariance_matches_repeated_fits():
     """The covariance of T_body_model from K noisy markers against the scatter of rigid
     fits (Kabsch, scipy's align_vectors) of many noisy copies."""
@@ -94,14 +95,12 @@ def test_marker_fit_covariance_matches_repeated_fits():
     model = np.array([[0.12, -0.12, 0.52], [-0.12, -0.12, 0.37], [-0.12, 0.12, 0.05],
                       [0.12, 0.05, 0.12], [-0.07, 0.07, 0.65]])
     sigma = 0.0015
-    xis = []
-    for _ in range(4000):
-        meas = model + rng.normal(0, sigma, model.shape)
-        c_m, c_d = model.mean(0), meas.mean(0)
-        rot, _ = Rotation.align_vectors(meas - c_d, model - c_m)
-        T = geo.make_transform(rot.as_matrix(), c_d - rot.as_matrix() @ c_m)  # meas = T model
-        xis.append(np.r_[geo.matrix_to_axis_angle(T[:3, :3]), T[:3, 3]])
-    xis = np.array(xis)
+    meas = model + rng.normal(0, sigma, (4000,) + model.shape)
+    c_m, c_d = model.mean(0), meas.mean(1)
+    R = np.stack([Rotation.align_vectors(m - c, model - c_m)[0].as_matrix()
+                  for m, c in zip(meas, c_d, strict=True)])
+    t = c_d - R @ c_m  # meas = T model
+    xis = np.c_[geo.matrix_to_axis_angle(R), t]
     rms = np.sqrt(np.mean(np.sum((model + rng.normal(0, sigma, (200000, 5, 3))
                                   - model) ** 2, -1)) * (3 * 5 - 6) / (3 * 5))
     cov = unc.marker_fit_covariance(model, rms)
