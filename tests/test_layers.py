@@ -4,10 +4,13 @@ and no two modules import each other (directly or round a longer circle)."""
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 from importlib.metadata import distribution
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("labkit", "calib", "chinet", "eval")
@@ -72,34 +75,40 @@ def imports(name: str, path: Path, known: dict[str, Path]) -> set[str]:
     return found
 
 
-GRAPH = {name: imports(name, path, modules()) for name, path in modules().items()}
+@functools.cache
+def graph() -> dict[str, set[str]]:
+    """Each project module's project imports (read when a test first asks, not at
+    collection)."""
+    known = modules()
+    return {name: imports(name, path, known) for name, path in known.items()}
 
 
 def test_every_module_has_a_layer():
-    for name in GRAPH:
+    for name in graph():
         layer(name)
 
 
 def test_no_module_imports_from_a_layer_above():
     upward = [f"{a} ({LAYERS[layer(a)][0]}) imports {b} ({LAYERS[layer(b)][0]})"
-              for a, deps in GRAPH.items() for b in deps if layer(b) > layer(a)]
+              for a, deps in graph().items() for b in deps if layer(b) > layer(a)]
     assert not upward, "\n".join(upward)
 
 
 def test_no_import_circles():
+    edges = graph()
     state: dict[str, int] = {}
     circles = []
 
     def visit(node, trail):
         state[node] = 1
-        for dep in sorted(GRAPH[node]):
+        for dep in sorted(edges[node]):
             if state.get(dep) == 1:
                 circles.append(" -> ".join([*trail[trail.index(dep):], dep]))
             elif dep not in state:
                 visit(dep, [*trail, dep])
         state[node] = 2
 
-    for node in sorted(GRAPH):
+    for node in sorted(edges):
         if node not in state:
             visit(node, [node])
     assert not circles, "\n".join(circles)
@@ -129,6 +138,7 @@ def _loaded_by(*statements: str) -> list[set[str]]:
     return [set(part.split()) for part in out.stdout.split("--\n")[:-1]]
 
 
+@pytest.mark.integration
 def test_describing_a_scene_loads_no_renderer():
     """The simulator's physics, the scene types, motion capture and calibration import no
     GL backend (one interpreter for all: a module that pulls it in fails the test)."""
@@ -155,6 +165,7 @@ def test_help_loads_no_heavy_library():
     assert not [h for h in heavy if h[1]], heavy
 
 
+@pytest.mark.integration
 def test_inference_loads_nothing_of_training():
     """chinet.predict needs the model and its checkpoint, not the trainer, the augmentation
     or the stages; tqdm and torch.distributed come with torch itself (torch.hub imports

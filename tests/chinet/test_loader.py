@@ -33,6 +33,7 @@ def frames(tmp_path):
     return AugmentedFrames([seq], K, AUGMENT, "rgbt", (6000.0, 2000.0))
 
 
+@pytest.mark.integration
 def test_batches_are_the_same_with_and_without_workers(frames):
     rng = np.random.default_rng(5)
     planned = [plan([(0, int(i)) for i in rng.integers(0, 12, 4)], rng, aug=True)

@@ -105,6 +105,7 @@ def _shader_dir_in_worker(_):
     return _pyrender_compat._exact_light_shader_dir()
 
 
+@pytest.mark.integration
 def test_worker_processes_share_one_shader_folder(tmp_path, monkeypatch):
     """Frame workers leave through os._exit; each used to leave a shader folder in /tmp."""
     import multiprocessing as mp
