@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from calib import CalibError, core
+from calib import CalibError, core, detection_cache
 from calib.detect import Detection, detect
 from calib.targets import Target, parse_target, read_board_yaml
 from labkit.core import geometry as geo
@@ -57,12 +57,19 @@ PROBE_STEREO_VIEWS = 15
 # Detection over many images
 # ---------------------------------------------------------------------------------------------
 def _detect_one(args) -> tuple[str, Detection | None, str | None, tuple[int, int] | None]:
-    path, target, thermal, chain = args
+    path, target, thermal, chain, cache = args
+    key = None if cache is None else detection_cache.detection_key(path, target, thermal, chain)
+    kept = None if key is None else detection_cache.load(cache, key)
+    if kept is not None:
+        return path, kept[0], None, kept[1]
     try:
         img = read_image(path)
     except LabError as e:
         return path, None, str(e), None
-    return path, detect(img, target, thermal, chain), None, (img.shape[1], img.shape[0])
+    found, size = detect(img, target, thermal, chain), (img.shape[1], img.shape[0])
+    if key is not None:
+        detection_cache.store(cache, key, found, size)
+    return path, found, None, size
 
 
 def detect_all(paths: list[str], target: Target, thermal: bool, workers: int | None = None,
@@ -94,7 +101,8 @@ def _exhaustive_on_misses(out: dict, target: Target, thermal: bool, workers: int
 
 def _detect_pass(paths: list[str], target: Target, thermal: bool, workers: int | None,
                  desc: str, progress: bool, chain: str) -> dict:
-    jobs = [(str(p), target, thermal, chain) for p in paths]
+    cache = detection_cache.cache_root()
+    jobs = [(str(p), target, thermal, chain, cache) for p in paths]
     if not jobs:
         return {}
     workers = max(1, min(workers or available_cores(), len(jobs)))

@@ -10,8 +10,10 @@ import argparse
 import datetime
 import os
 import platform
+import tempfile
 import time
 from collections.abc import Callable
+from unittest import mock
 
 import numpy as np
 
@@ -94,7 +96,8 @@ def bench_synth(seconds: float = 8.0) -> dict[str, float]:
 
 def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
     """Seconds for dataset-mode ``labkit calibrate`` (detection on all cores, calibration,
-    report, plots) on an existing capture, by default the city preset's."""
+    report, plots) on an existing capture, by default the city preset's; and for a second
+    run whose board detections come from the cache."""
     from pathlib import Path
 
     from calib.pipeline import calibrate_dataset
@@ -103,10 +106,17 @@ def bench_calibrate(data: str = "data/CITY") -> dict[str, float]:
     if not (Path(data) / "calib").is_dir():
         raise SystemExit(f"{data}: no calibration capture; run `labkit synth --out "
                          f"{Path(data).parent}` first (or pass --data)")
-    t0 = time.perf_counter()
-    report = calibrate_dataset(data, run=RunOptions(progress=False))
-    return {"seconds": time.perf_counter() - t0,
-            "rgb_views": len(report["rgb"]["per_view_rms_px"]),
+    out = {}
+    # The detection itself (the cache off), then a second run that takes it from the cache.
+    with tempfile.TemporaryDirectory(prefix="labkit-bench-cache-") as cache:
+        for name, setting in (("seconds", "off"), ("cached_seconds", cache)):
+            with mock.patch.dict(os.environ, LABKIT_CACHE=setting):
+                if setting == cache:  # fill it
+                    calibrate_dataset(data, run=RunOptions(progress=False))
+                t0 = time.perf_counter()
+                report = calibrate_dataset(data, run=RunOptions(progress=False))
+                out[name] = time.perf_counter() - t0
+    return {**out, "rgb_views": len(report["rgb"]["per_view_rms_px"]),
             "lwir_views": len(report["lwir"]["per_view_rms_px"])}
 
 

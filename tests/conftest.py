@@ -53,6 +53,18 @@ def command_server():
         forkserver.ensure_running()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def detection_cache(tmp_path_factory):
+    """The board detections' cache (calib/detection_cache.py) in this test session's own
+    folder, shared by its test processes: never the user's, and never one kept from another
+    version of the code."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    os.environ["LABKIT_CACHE"] = str(root / "labkit-cache")
+    return root / "labkit-cache"
+
+
 @pytest.fixture(scope="session")
 def jason1():
     from labkit.core.cad import load_cad
