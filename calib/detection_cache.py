@@ -30,11 +30,15 @@ _OFF = {"", "0", "off", "none", "no"}
 
 
 def cache_root() -> Path | None:
-    """The cache folder, or None when ``LABKIT_CACHE`` turns it off."""
+    """The cache folder, or None when ``LABKIT_CACHE`` turns it off (or there is no home
+    folder to keep it in)."""
     value = os.environ.get(ENV)
     if value is not None:
         return None if value.strip().lower() in _OFF else Path(value)
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "labkit"
+    try:
+        return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "labkit"
+    except RuntimeError:  # no home folder to keep it in
+        return None
 
 
 @functools.cache
