@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import calib.pipeline as pipeline
+from calib import detection_cache
 from calib.detect import detect
 from calib.targets import parse_target
 from tests.conftest import TEST_DATA, run_cli
@@ -61,9 +62,12 @@ def test_a_second_run_and_a_copy_take_the_detections_from_the_cache(detections, 
         assert len(detections.searched) == searches
         for a, b in zip(first, again, strict=True):
             _same(a, b)
-    # Another target is another search.
+    # Another target is another search, and so is another version of the detector.
     detections(_copies(tmp_path / "d"), parse_target("chessboard:9x6:0.025"))
     assert len(detections.searched) == 2 * searches
+    monkeypatch.setattr(detection_cache, "_detector_digest", lambda: b"another detector")
+    detections(_copies(tmp_path / "e"))
+    assert len(detections.searched) == 3 * searches
 
 
 def test_a_changed_image_or_a_damaged_entry_is_detected_again(detections, tmp_path,
