@@ -54,7 +54,7 @@ def command_server():
 
 
 @pytest.fixture(scope="session", autouse=True)
-def detection_cache(tmp_path_factory):
+def detection_cache_folder(tmp_path_factory):
     """The board detections' cache (calib/detection_cache.py) in this test session's own
     folder, shared by its test processes: never the user's, and never one kept from another
     version of the code."""
