@@ -165,6 +165,19 @@ def test_help_loads_no_heavy_library():
     assert not [h for h in heavy if h[1]], heavy
 
 
+def test_chinet_train_refuses_its_arguments_mistakes_before_torch():
+    """A repeated seed, a repeated sequence or a --set without a value: refused (exit 2)
+    before torch is imported, so at once."""
+    statements = [
+        "import contextlib, io\n"
+        "from chinet.cli import train_main\n"
+        "with contextlib.redirect_stderr(io.StringIO()):\n"
+        f"    assert train_main(['--data', '.', '--out', 'x', {extra}]) == 2"
+        for extra in ("'--seeds', '0,1,0'", "'--train', '00,00'", "'--set', 'stage1.epochs'")]
+    for mods in _loaded_by(*statements):
+        assert "torch" not in mods
+
+
 @pytest.mark.integration
 def test_inference_loads_nothing_of_training():
     """chinet.predict needs the model and its checkpoint, not the trainer, the augmentation
