@@ -55,13 +55,9 @@ def _detector_digest() -> bytes:
     return h.digest()
 
 
-def detection_key(path: str | Path, target: Target, thermal: bool, chain: str) -> str | None:
-    """The entry's name for this image and search; None if the file cannot be read (the
-    detection then reports it)."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError:
-        return None
+def detection_key(data: np.ndarray, target: Target, thermal: bool, chain: str) -> str:
+    """The entry's name for the image file's bytes ``data`` (``read_image_bytes``) and this
+    search."""
     h = hashlib.blake2b(data, digest_size=20)
     h.update(f"{target!r} thermal={thermal} chain={chain}".encode())
     h.update(_detector_digest())

@@ -23,7 +23,14 @@ from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import RigCalibration, read_frames, write_calib
 from labkit.core.errors import LabError
-from labkit.core.fileio import atomic_path, dataset_lock, read_image, write_json
+from labkit.core.fileio import (
+    atomic_path,
+    dataset_lock,
+    decode_image,
+    read_image,
+    read_image_bytes,
+    write_json,
+)
 from labkit.core.options import RunOptions, StepReport
 from labkit.core.parallel import available_cores
 from labkit.core.timing import pair_streams, time_from_name
@@ -58,12 +65,14 @@ PROBE_STEREO_VIEWS = 15
 # ---------------------------------------------------------------------------------------------
 def _detect_one(args) -> tuple[str, Detection | None, str | None, tuple[int, int] | None]:
     path, target, thermal, chain, cache = args
-    key = None if cache is None else detection_cache.detection_key(path, target, thermal, chain)
-    kept = None if key is None else detection_cache.load(cache, key)
-    if kept is not None:
-        return path, kept[0], None, kept[1]
     try:
-        img = read_image(path)
+        data = read_image_bytes(path)
+        key = None if cache is None else detection_cache.detection_key(data, target, thermal,
+                                                                        chain)
+        kept = None if key is None else detection_cache.load(cache, key)
+        if kept is not None:
+            return path, kept[0], None, kept[1]
+        img = decode_image(data, path)
     except LabError as e:
         return path, None, str(e), None
     found, size = detect(img, target, thermal, chain), (img.shape[1], img.shape[0])

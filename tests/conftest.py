@@ -58,11 +58,16 @@ def detection_cache_folder(tmp_path_factory):
     """The board detections' cache (calib/detection_cache.py) in this test session's own
     folder, shared by its test processes: never the user's, and never one kept from another
     version of the code."""
+    folder = _session_folder(tmp_path_factory) / "labkit-cache"
+    os.environ["LABKIT_CACHE"] = str(folder)
+    return folder
+
+
+def _session_folder(tmp_path_factory) -> Path:
+    """The folder that this test session's processes share: pytest-xdist's workers share
+    their base temporary folder's parent."""
     root = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        root = root.parent
-    os.environ["LABKIT_CACHE"] = str(root / "labkit-cache")
-    return root / "labkit-cache"
+    return root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root
 
 
 @pytest.fixture(scope="session")
@@ -83,9 +88,7 @@ def made_once(tmp_path_factory, name: str, make) -> Path:
 
     from filelock import FileLock
 
-    root = tmp_path_factory.getbasetemp()
-    if os.environ.get("PYTEST_XDIST_WORKER"):
-        root = root.parent
+    root = _session_folder(tmp_path_factory)
     folder, mark = root / f"shared-{name}", root / f"shared-{name}.made"
     with FileLock(f"{folder}.lock"):
         if not mark.is_file():

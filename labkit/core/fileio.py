@@ -171,11 +171,21 @@ def write_image(path: str | Path, image: np.ndarray, atomic: bool = True) -> Non
 
 def read_image(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """Read an image or raise LabError naming the file (missing, unreadable, corrupt)."""
-    path = Path(path)
+    return decode_image(read_image_bytes(path), path, flags)
+
+
+def read_image_bytes(path: str | Path) -> np.ndarray:
+    """An image file's bytes, (n,) uint8, or LabError naming the file."""
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        return np.fromfile(Path(path), dtype=np.uint8)
     except OSError as e:
         raise LabError(f"{path}: cannot read image ({e.strerror})") from None
+
+
+def decode_image(data: np.ndarray, path: str | Path,
+                 flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """The image in an image file's bytes (``read_image_bytes``), or LabError naming
+    ``path`` (empty or corrupt)."""
     image = cv2.imdecode(data, flags) if data.size else None
     if image is None:
         raise LabError(f"{path}: not a readable image (empty or corrupt file)")
