@@ -223,8 +223,8 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
 
 
 def bench_register(data: str = "data/CITY", seq: str = "01") -> dict[str, float]:
-    """Seconds of ``labkit register`` (the default rigid fit) on a copy of an ingested
-    dataset, and frames per second of ``labkit mask --refine`` on one of its sequences
+    """Seconds of ``labkit register`` (the default part fit, and ``--rigid``) on a copy of
+    an ingested dataset, and frames per second of ``labkit mask --refine`` on one of its sequences
     (every frame refined against both cameras' images; aligned first, untimed), all
     cores."""
     import shutil
@@ -234,7 +234,7 @@ def bench_register(data: str = "data/CITY", seq: str = "01") -> dict[str, float]
     from labkit.core.options import RunOptions
     from labkit.imaging.align import align_dataset
     from labkit.imaging.mask import MaskOptions, mask_dataset
-    from labkit.imaging.register import register_body_cad
+    from labkit.imaging.register import RegisterOptions, register_body_cad
 
     with tempfile.TemporaryDirectory() as tmp:
         ds = Path(shutil.copytree(data, Path(tmp) / Path(data).name))
@@ -244,10 +244,13 @@ def bench_register(data: str = "data/CITY", seq: str = "01") -> dict[str, float]
         mask_dataset(ds, options=MaskOptions(refine=True),
                      run=RunOptions(seqs=[seq], progress=False))
         t_refine = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        register_body_cad(ds, run=RunOptions(progress=False))
-        t_register = time.perf_counter() - t0
-    return {"refine_frames": n, "refine_fps": n / t_refine, "register_s": t_register}
+        seconds = {}
+        for name, options in (("register_s", RegisterOptions()),
+                              ("register_rigid_s", RegisterOptions(fit_parts=False))):
+            t0 = time.perf_counter()
+            register_body_cad(ds, options=options, run=RunOptions(progress=False))
+            seconds[name] = time.perf_counter() - t0
+    return {"refine_frames": n, "refine_fps": n / t_refine, **seconds}
 
 
 def bench_export(data: str = "data/CITY") -> dict[str, float]:

@@ -182,18 +182,21 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def cmd_register(args: argparse.Namespace) -> int:
     from labkit.imaging.register import RegisterOptions, register_body_cad
 
-    if args.reference_part and not args.fit_parts:
-        raise LabError("--reference-part names the part whose pose --fit-parts gives: add "
-                       "--fit-parts")
-    if args.no_rigid_fallback and not args.fit_parts:
-        raise LabError("--no-rigid-fallback keeps a part fit whose cameras disagree: add "
-                       "--fit-parts")
+    for given, option in ((args.fit_parts, "--fit-parts"),
+                          (args.reference_part, "--reference-part"),
+                          (args.no_rigid_fallback, "--no-rigid-fallback")):
+        if given and args.rigid:
+            raise LabError(f"{option} is an option of the part fit, which --rigid turns "
+                           "off: drop one of them")
+    if args.frames is not None and args.frames < 1:
+        raise LabError(f"--frames is the number of frames of each sequence to register "
+                       f"from, at least 1; got {args.frames}")
     if not 0 <= args.faint_edge < 1:
         raise LabError(f"--faint-edge is a fraction of the visible camera's median step "
                        f"across the outline, from 0 (keep every sample) to below 1; got "
                        f"{args.faint_edge:g}")
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
-                              fit_parts=args.fit_parts, reference_part=args.reference_part,
+                              fit_parts=not args.rigid, reference_part=args.reference_part,
                               rigid_fallback=not args.no_rigid_fallback,
                               faint_edge=args.faint_edge)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
@@ -596,32 +599,32 @@ def _add_register(sub) -> None:
                         description="After labkit ingest: render the CAD at the ingested poses "
                         "of frames of every sequence in both cameras, match its outline to the "
                         "image edges, and solve the one T_body_cad (and the mock-up's scale "
-                        "against the CAD; with --fit-parts, where each of its parts sits) "
-                        "that fits them all; rewrites calib.yaml, SS/poses.csv, "
+                        "against the CAD, and where each of its parts sits against the "
+                        "largest) that fits them all; rewrites calib.yaml, SS/poses.csv, "
                         "SS/poses_lwir.csv and SS/poses_sigma.csv, writes register_report.json.")
     _dataset_args(rg, seq=False, cad=True)
-    rg.add_argument("--frames", type=int, default=24,
-                    help="frames per sequence (evenly spaced; default 24)")
+    rg.add_argument("--frames", type=int,
+                    help="frames per sequence (evenly spaced; default 48, 24 with --rigid)")
     rg.add_argument("--no-scale", action="store_true",
                     help="do not fit the mock-up's scale against the CAD")
+    rg.add_argument("--rigid", action="store_true",
+                    help="one rigid T_body_cad for the whole CAD, without the parts' offsets: "
+                    "faster, and in position the better fit at half resolution (a CAD of "
+                    "one part is always fitted so; docs/ingest.md)")
     rg.add_argument("--fit-parts", action="store_true",
-                    help="also fit where each part of the mock-up sits against the reference "
-                    "part: finds a part millimetres off its CAD position; with --frames 48 "
-                    "T_body_cad is better on four of five full-resolution captures; when "
-                    "its cameras disagree a rigid fit is tried too, and kept if its images "
-                    "agree better (docs/ingest.md)")
+                    help="the part fit, the default since 2026-12-24 (accepted for the "
+                    "commands written before)")
     rg.add_argument("--no-rigid-fallback", action="store_true",
-                    help="with --fit-parts: keep the part fit even when its cameras disagree "
-                    "(by default the rigid fit is tried then, and kept if its cameras agree "
-                    "better)")
+                    help="keep the part fit even when its cameras disagree (by default the "
+                    "rigid fit is tried then, and kept if its cameras agree better)")
     rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "
-                    "ambient light only meets the background faintly (0.5 with --fit-parts "
-                    "on full-resolution captures with an eclipse; default 0, keep them all; "
+                    "ambient light only meets the background faintly (0.5 on "
+                    "full-resolution captures with an eclipse; default 0, keep them all; "
                     "docs/ingest.md)")
     rg.add_argument("--reference-part", metavar="NAME",
-                    help="with --fit-parts: the CAD part (material) whose pose T_body_cad "
+                    help="the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")
     rg.set_defaults(func=cmd_register)
 

@@ -10,14 +10,15 @@ search), and one correction of T_body_cad, shared by all frames, minimises the r
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
 Each camera has its own edge bias (edges sit a fraction of a pixel inside the outline), and
 the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  On request (``fit_parts``) so is where each of its
-parts sits against the CAD: a dish or an antenna glued on a millimetre off tilts a rigid
-registration (at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference one
-then gets an offset, held near zero by a prior, and the pose is the reference part's, by
-default the CAD's largest by area; the parts share one rotation, so their own outlines fix
-it whatever their offsets.  A part's offset is fitted to samples whose surface behind is
-that part's alone (:func:`silhouette_samples`).  It is not the default: on full-resolution
-captures it gives the better T_body_cad on four of five, but on the fifth, and at half
+mock-up is rarely its CAD's size).  So, unless a rigid fit is asked for (``fit_parts``
+False) or the CAD has one part, is where each of its parts sits against the CAD: a dish or
+an antenna glued on a millimetre off tilts a rigid registration (at 0.6 m from the bus
+base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held near zero
+by a prior, and the pose is the reference part's, by default the CAD's largest by area; the
+parts share one rotation, so their own outlines fix it whatever their offsets.  A part's
+offset is fitted to samples whose surface behind is that part's alone
+(:func:`silhouette_samples`).  On full-resolution captures it gives the better T_body_cad
+on four of five, in rotation by a factor of two; on the fifth, and in position at half
 resolution, the reference part's own edges move it a millimetre or more (docs/ingest.md).
 When its cameras disagree, a rigid fit is made too, and kept if its cameras and its views
 agree better (:func:`_fall_back`).
@@ -71,7 +72,9 @@ from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 
 @dataclass(frozen=True)
 class RegisterOptions:
-    """frames: frames used per sequence (evenly spaced, valid in both cameras).
+    """frames: frames used per sequence (evenly spaced, valid in both cameras); None: 48
+    for the part fit, whose offsets more frames pin down, 24 for a rigid fit, whose error
+    is systematic (:meth:`frames_per_sequence`).
     search_px: half-length of the edge search of each round (visible pixels; the thermal
     one scales with its focal length); the first is wide enough for the marker fit's
     error.  max_points: outline samples per camera and frame.  min_width_px: samples of
@@ -89,9 +92,10 @@ class RegisterOptions:
     correction larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
-    (median).  fit_parts: fit each part's offset against the CAD (module docstring), with
-    a prior of part_prior_mm per axis; reference_part: the part that has none (the pose is
-    its pose); None takes the largest by area.  rigid_fallback: when the part fit's
+    (median).  fit_parts: fit each part's offset against the CAD (module docstring; a CAD
+    of one part is fitted rigidly whatever it says), with a prior of part_prior_mm per
+    axis; reference_part: the part that has none (the pose is its pose); None takes the
+    largest by area.  rigid_fallback: when the part fit's
     cameras disagree (``camera_note``), register rigidly too and keep whichever fit's
     cameras agree better (:func:`_fall_back`).  Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
@@ -102,7 +106,7 @@ class RegisterOptions:
     mends a part fit that an eclipse's faint outline turns (city seed 3), but at half
     resolution it takes away evidence the fit needs (docs/ingest.md)."""
 
-    frames: int = 24
+    frames: int | None = None
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
     max_points: int = 200
     min_width_px: float = 4.0
@@ -114,7 +118,7 @@ class RegisterOptions:
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
-    fit_parts: bool = False
+    fit_parts: bool = True
     rigid_fallback: bool = True
     part_prior_mm: float = 2.0
     reference_part: str | None = None
@@ -126,6 +130,12 @@ class RegisterOptions:
         if self.systematic_deg is not None:
             return self.systematic_deg
         return 0.025 if self.fit_parts else 0.06
+
+    def frames_per_sequence(self) -> int:
+        """frames, or its default for the model fitted (class docstring)."""
+        if self.frames is not None:
+            return self.frames
+        return 48 if self.fit_parts else 24
 
 
 class RegisterReport(StepReport):
@@ -140,7 +150,9 @@ class RegisterReport(StepReport):
 
     def summary(self) -> str:
         r = self.content
-        lines = [f"T_body_cad registered from {r['frames_used']} frames of "
+        fit = (f"parts fitted against {r['reference_part']!r}" if r["fit"] == "parts" else
+               "rigid")
+        lines = [f"T_body_cad registered ({fit}) from {r['frames_used']} frames of "
                  f"{len(r['sequences'])} sequences ({r['frames_dropped']} dropped): moved "
                  f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
@@ -178,7 +190,7 @@ def _fallback_line(fallback: dict) -> str:
                 f"{o['limit_mm']:.2f} mm, {o['limit_deg']:.3f} deg), images +- "
                 f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
     parts, rigid = fallback["part_fit"], fallback["rigid_fit"]
-    line = f"--fit-parts: {said(parts)}; rigid fit: {said(rigid)}: "
+    line = f"part fit: {said(parts)}; rigid fit: {said(rigid)}: "
     if fallback["kept"] == "rigid":
         return line + (f"kept the rigid fit (the part fit's T_body_cad was "
                        f"{parts['shift_mm']:.2f} mm, {parts['turn_deg']:.3f} deg from the "
@@ -515,7 +527,7 @@ def _camera_note(per_camera_offset: dict[str, dict], cfg: RegisterOptions) -> st
     if _disagreement(per_camera_offset) <= 1:
         return None
     name, worst = _worst_camera(per_camera_offset)
-    advice = ("a rigid fit (without --fit-parts) is the safer choice" if cfg.fit_parts else
+    advice = ("a rigid fit (--rigid) is the safer choice" if cfg.fit_parts else
               "check calib.yaml's T_lwir_rgb (labkit calibrate) and that camera's images")
     return (f"the cameras disagree: {name} alone is {worst['mm']:.2f} mm, {worst['deg']:.3f} "
             f"deg from both (more than {worst['limit_mm']:.2f} mm or "
@@ -548,12 +560,14 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         to_markers = geo.invert_transform(calib.T_body_cad) @ Y_markers
         seqs = run.sequences(dataset)
         tracks = {s: _read_tracks(dataset, s, to_markers) for s in seqs}
-        frames = _sample_frames(dataset, tracks, cfg.frames)
+        parts = cad.load().parts
+        if len(parts) < 2:  # nothing to fit against the reference part
+            cfg = replace(cfg, fit_parts=False)
+        frames = _sample_frames(dataset, tracks, cfg.frames_per_sequence())
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
-        capture = _Capture(frames, (calib.rgb, calib.lwir), cad, cad.load().parts, run,
-                           dataset)
+        capture = _Capture(frames, (calib.rgb, calib.lwir), cad, parts, run, dataset)
         fit = capture.fit(cfg)
         if cfg.fit_parts and cfg.rigid_fallback and fit[3]["camera_note"]:
             fit = _fall_back(fit, capture, cfg, Y_markers)

@@ -19,9 +19,10 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(
     ds = str(ingested_on_truth)
     assert "run labkit register" in (mini_truth_ingested.parent / "ingest.txt").read_text()
     markers = score(ingested_on_truth)
-    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
+    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "--rigid",
+                 "-q"])
     assert r.returncode == 0, r.stderr
-    assert "T_body_cad registered from" in r.stdout and "mock-up scale" in r.stdout
+    assert "T_body_cad registered (rigid) from" in r.stdout and "mock-up scale" in r.stdout
     assert "each camera alone, from both: rgb" in r.stdout
     assert "faint" not in r.stdout  # --faint-edge is off by default
     registered = score(ingested_on_truth)
@@ -34,7 +35,7 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(
     # wider than the floors'); the visible camera holds most of the evidence.
     assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
     lwir = rep["per_camera_offset"]["lwir"]
-    assert lwir["limit_deg"] > 2 * RegisterOptions().floor_deg()
+    assert lwir["limit_deg"] > 2 * RegisterOptions(fit_parts=False).floor_deg()
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
@@ -72,20 +73,26 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(
     assert (ingested_on_truth / "calib.yaml").read_bytes() == before
 
 
-def test_register_says_when_the_cameras_disagree(mini_copy):
+def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
     """A thermal camera 6 mm off where calib.yaml has it: its outline evidence wants another
     T_body_cad than the visible camera's, further than its own noise allows, and the
     summary says so (pooling alone would only split the difference).  At half resolution
-    on 8 frames a sequence, 4 mm is about at that limit (docs/ingest.md)."""
+    on 8 frames a sequence, 4 mm is about at that limit (docs/ingest.md).  The CAD here is
+    the mock-up's with its materials merged: a CAD of one part is fitted rigidly without
+    being told, and the advice is then the rig's, not a rigid fit."""
     ds = str(mini_copy)
+    cad = _one_part(mini_copy / "cad" / "jason1.obj", tmp_path / "one_part")
     calib = read_calib(mini_copy / "truth" / "calib.yaml")
     calib.t_lwir_rgb = calib.t_lwir_rgb + np.array([0.006, 0.0, 0.0])
     write_calib(mini_copy / "calib.yaml", calib)
     r = run_cli(["labkit.apps.cli", "ingest", "--data", ds, "-q"])
     assert r.returncode == 0, r.stderr
-    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q"])
+    r = run_cli(["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "--cad",
+                 str(cad), "-q"])
     assert r.returncode == 0, r.stderr
+    assert "T_body_cad registered (rigid) from" in r.stdout
     rep = json.loads((mini_copy / "register_report.json").read_text())
+    assert rep["fit"] == "rigid" and rep["options"]["fit_parts"] is False
     lwir = rep["per_camera_offset"]["lwir"]
     assert lwir["mm"] > lwir["limit_mm"], rep["per_camera_offset"]
     assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
@@ -165,7 +172,7 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     summary = register.RegisterReport(rep).summary()
     assert "kept the rigid fit" in summary and "--no-rigid-fallback" in summary
     part_limit = part_fit[3]["per_camera_offset"]["lwir"]
-    assert (f"--fit-parts: lwir alone 1.25 mm, 0.082 deg from both (limit "
+    assert (f"part fit: lwir alone 1.25 mm, 0.082 deg from both (limit "
             f"{part_limit['limit_mm']:.2f} mm, {part_limit['limit_deg']:.3f} deg)") in summary
     part_fit = _stub_fit(cfg, (1.18, 0.114), (1.05, 0.080))
     x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.43, 0.050), (1.48, 0.223)),
@@ -174,8 +181,9 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     assert "kept the part fit" in register.RegisterReport(rep).summary()
 
 
-def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
-    """Copy an OBJ (with its MTL and json files) with one material's vertices shifted."""
+def _copy_obj(obj: Path, out: Path, edit) -> Path:
+    """Copy an OBJ (with its MTL and json files), each line through edit(line, material
+    of the faces it is among)."""
     out.mkdir()
     for f in obj.parent.iterdir():
         shutil.copy(f, out / f.name)
@@ -183,26 +191,40 @@ def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
     for line in obj.read_text().splitlines():
         if line.startswith("usemtl"):
             current = line.split()[1]
-        if line.startswith("v ") and current == material:
-            v = np.array(line.split()[1:4], float) + shift
-            line = "v " + " ".join(f"{c:.9f}" for c in v)
-        lines.append(line)
+        lines.append(edit(line, current))
     (out / obj.name).write_text("\n".join(lines) + "\n")
     return out / obj.name
 
 
+def _move_part(obj: Path, out: Path, material: str, shift: np.ndarray) -> Path:
+    """A copy of an OBJ with one material's vertices shifted."""
+    def edit(line, current):
+        if line.startswith("v ") and current == material:
+            v = np.array(line.split()[1:4], float) + shift
+            return "v " + " ".join(f"{c:.9f}" for c in v)
+        return line
+    return _copy_obj(obj, out, edit)
+
+
+def _one_part(obj: Path, out: Path) -> Path:
+    """A copy of an OBJ whose faces all have its first material: one part."""
+    first = next(line for line in obj.read_text().splitlines() if line.startswith("usemtl"))
+    return _copy_obj(obj, out, lambda line, _: first if line.startswith("usemtl") else line)
+
+
 def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path):
     """The CAD's dish 10 mm off the mock-up's, sideways at the bus top (0.6 m from its
-    base): --fit-parts finds which way it sits and keeps T_body_cad, which a rigid fit
-    tilts."""
+    base): the default part fit finds which way it sits and keeps T_body_cad, which a
+    rigid fit (--rigid) tilts."""
     ds = str(ingested_on_truth)
     shift = np.array([0.0, 0.010, 0.0])
     cad = _move_part(ingested_on_truth / "cad" / "jason1.obj", tmp_path / "moved", "dish", shift)
     truth = json.loads((ingested_on_truth / "truth" / "lab.json").read_text())
     args = ["labkit.apps.cli", "register", "--data", ds, "--frames", "8", "-q", "--cad",
             str(cad)]
-    r = run_cli([*args, "--fit-parts"])
+    r = run_cli(args)
     assert r.returncode == 0, r.stderr
+    assert "T_body_cad registered (parts fitted against 'array_frame') from" in r.stdout
     rep = json.loads((ingested_on_truth / "register_report.json").read_text())
     parts = score(ingested_on_truth)["handeye"]
     # The mock-up's dish is truth's offset from its array frame (the simulator's reference,
@@ -220,17 +242,18 @@ def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path
     sigma = np.array(rep["part_offsets_sigma_mm"]["dish"])
     assert found[1] < -2 * sigma[1] and expected[1] < -9, (found, sigma, expected)
     assert np.all(np.abs(found[[0, 2]]) < 3 * sigma[[0, 2]]), (found, sigma)
-    r = run_cli(args)
+    r = run_cli([*args, "--rigid"])
     assert r.returncode == 0, r.stderr
     rigid = score(ingested_on_truth)["handeye"]
     assert parts["body_cad_rot_err_deg"] < 0.7 * rigid["body_cad_rot_err_deg"], (parts, rigid)
-    r = run_cli([*args, "--fit-parts", "--reference-part", "hull"])
+    r = run_cli([*args, "--reference-part", "hull"])
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
-    for option in (["--reference-part", "dish"], ["--no-rigid-fallback"]):
-        r = run_cli([*args, *option])
-        assert r.returncode == 2 and "add --fit-parts" in r.stderr, r.stderr
-    r = run_cli([*args, "--faint-edge", "1.5"])
-    assert r.returncode == 2 and "--faint-edge" in r.stderr and "got 1.5" in r.stderr, r.stderr
+    for option in (["--reference-part", "dish"], ["--no-rigid-fallback"], ["--fit-parts"]):
+        r = run_cli([*args, "--rigid", *option])
+        assert r.returncode == 2 and "drop one of them" in r.stderr, r.stderr
+    for option, value in (("--faint-edge", "1.5"), ("--frames", "0")):
+        r = run_cli([*args, option, value])
+        assert r.returncode == 2 and option in r.stderr and f"got {value}" in r.stderr, r.stderr
 
 
 def test_silhouette_samples_keep_a_part_only_where_its_own_surface_is_behind():
