@@ -139,9 +139,9 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
               "images_sigma_mm": images[0], "images_sigma_deg": images[1],
               "per_camera_offset": offsets,
               "camera_note": register._camera_note(offsets, cfg),
-              "reference_part": "array_frame", "part_offsets_mm": {},
-              "part_offsets_sigma_mm": {}, "frames_used": 8, "frames_dropped": 0,
-              "edge_px_before": 0.5, "edge_px_after": 0.2, "scale": None,
+              "fit": "parts" if cfg.fit_parts else "rigid", "reference_part": "array_frame",
+              "part_offsets_mm": {}, "part_offsets_sigma_mm": {}, "frames_used": 8,
+              "frames_dropped": 0, "edge_px_before": 0.5, "edge_px_after": 0.2, "scale": None,
               "sequences": ["00"], "error_budget": {}}
     return x, u, np.eye(u.size), report
 
