@@ -563,7 +563,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         parts = cad.load().parts
         if len(parts) < 2:  # nothing to fit against the reference part
             cfg = replace(cfg, fit_parts=False)
-        frames = _sample_frames(dataset, tracks, cfg.frames_per_sequence())
+        cfg = replace(cfg, frames=cfg.frames_per_sequence())  # the report says which
+        frames = _sample_frames(dataset, tracks, cfg.frames)
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")

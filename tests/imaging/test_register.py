@@ -93,6 +93,7 @@ def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
     assert "T_body_cad registered (rigid) from" in r.stdout
     rep = json.loads((mini_copy / "register_report.json").read_text())
     assert rep["fit"] == "rigid" and rep["options"]["fit_parts"] is False
+    assert rep["options"]["frames"] == 8
     lwir = rep["per_camera_offset"]["lwir"]
     assert lwir["mm"] > lwir["limit_mm"], rep["per_camera_offset"]
     assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
@@ -122,6 +123,16 @@ def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     assert register._camera_note(offsets, cfg) is None
     offsets["lwir"]["mm"] = 1.1 * limit["limit_mm"]
     assert register._camera_note(offsets, cfg).startswith("the cameras disagree: lwir alone")
+
+
+def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
+    """The part fit's offsets need more frames than a rigid fit, whose error is systematic
+    (docs/ingest.md): 48 a sequence against 24, unless told."""
+    assert RegisterOptions().fit_parts
+    assert RegisterOptions().frames_per_sequence() == 48
+    assert RegisterOptions(fit_parts=False).frames_per_sequence() == 24
+    assert RegisterOptions(fit_parts=False, frames=8).frames_per_sequence() == 8
+    assert RegisterOptions().floor_deg() < RegisterOptions(fit_parts=False).floor_deg()
 
 
 def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[float, float]):
