@@ -224,9 +224,9 @@ def bench_align_mask(data: str = "data/CITY", seq: str = "03") -> dict[str, floa
 
 def bench_register(data: str = "data/CITY", seq: str = "01") -> dict[str, float]:
     """Seconds of ``labkit register`` (the default part fit, and ``--rigid``) on a copy of
-    an ingested dataset, and frames per second of ``labkit mask --refine`` on one of its sequences
-    (every frame refined against both cameras' images; aligned first, untimed), all
-    cores."""
+    an ingested dataset, and frames per second of ``labkit mask --refine`` on one of its
+    sequences (every frame refined against both cameras' images; aligned first, untimed),
+    all cores."""
     import shutil
     import tempfile
     from pathlib import Path
