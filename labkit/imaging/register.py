@@ -17,11 +17,11 @@ base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held
 by a prior, and the pose is the reference part's, by default the CAD's largest by area; the
 parts share one rotation, so their own outlines fix it whatever their offsets.  A part's
 offset is fitted to samples whose surface behind is that part's alone
-(:func:`silhouette_samples`).  On full-resolution captures it gives the better T_body_cad
-on four of five, in rotation by a factor of two; on the fifth, and in position at half
-resolution, the reference part's own edges move it a millimetre or more (docs/ingest.md).
-When its cameras disagree, a rigid fit is made too, and kept if its cameras and its views
-agree better (:func:`_fall_back`).
+(:func:`silhouette_samples`).  The part fit holds the scale of a rigid fit of the same
+frames (:func:`_fit`).  On full-resolution captures it gives the better T_body_cad on four
+of five, in rotation by a factor of two; on the fifth the reference part's own edges move
+it (docs/ingest.md).  When its cameras disagree, the rigid fit is kept if its cameras and
+its views agree better (:func:`_fall_back`).
 Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
 the first solve.  On request (``faint_edge``) the visible camera's samples where the mock-up
 meets the background faintly, as when only ambient light reaches it, are left out
@@ -95,9 +95,10 @@ class RegisterOptions:
     (median).  fit_parts: fit each part's offset against the CAD (module docstring; a CAD
     of one part is fitted rigidly whatever it says), with a prior of part_prior_mm per
     axis; reference_part: the part that has none (the pose is its pose); None takes the
-    largest by area.  rigid_fallback: when the part fit's
-    cameras disagree (``camera_note``), register rigidly too and keep whichever fit's
-    cameras agree better (:func:`_fall_back`).  Each part's offset has a floor of its own,
+    largest by area; the part fit holds the scale of a rigid fit of the same frames
+    (:func:`_fit`).  rigid_fallback: when the part fit's cameras disagree
+    (``camera_note``), keep the rigid fit of the same frames if its cameras agree better
+    (:func:`_fall_back`).  Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
     such as solar cells in their frame, has edges biased by a pixel or more.
     faint_edge: the visible camera's outline samples whose grey step across the rendered
@@ -140,7 +141,8 @@ class RegisterOptions:
 
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
-    mock-up's scale against the CAD, the edge distances before and after, the frames used
+    mock-up's scale against the CAD (``scale_from_rigid_fit``: the part fit held the rigid
+    fit's), the edge distances before and after, the frames used
     and dropped, the fraction of the visible camera's outline samples left out as faint
     (:func:`_leave_out_faint`), how far each camera's own solution is from the pooled one
     and the most it may be (a warning, ``camera_note``, beyond that:
@@ -172,7 +174,9 @@ class RegisterReport(StepReport):
             lines.append(r["camera_note"])
         if r["scale"] is not None:
             lines.append(f"mock-up scale against the CAD: {100 * (r['scale'] - 1):+.3f} % "
-                         f"+- {100 * r['scale_std']:.3f} %")
+                         f"+- {100 * r['scale_std']:.3f} %" +
+                         (" (the rigid fit's, held by the part fit)"
+                          if r.get("scale_from_rigid_fit") else ""))
         if r.get("scale_note"):
             lines.append(r["scale_note"])
         lines += r.get("part_notes", [])
@@ -346,6 +350,7 @@ class Unknowns:
     fit_scale: bool
     fit_parts: bool
     n_cam: int
+    held_scale: float = 1.0
 
     @property
     def free_parts(self) -> list[int]:
@@ -366,8 +371,10 @@ class Unknowns:
         return geo.make_transform(geo.axis_angle_to_matrix(x[..., :3]), x[..., 3:6])
 
     def scale(self, x: np.ndarray) -> np.ndarray:
-        """(...) the mock-up's scale against its CAD (1 when it is not fitted)."""
-        return 1.0 + (x[..., 6] if self.fit_scale else np.zeros(np.shape(x)[:-1]))
+        """(...) the mock-up's scale against its CAD (held_scale when it is not fitted)."""
+        if self.fit_scale:
+            return 1.0 + x[..., 6]
+        return np.full(np.shape(x)[:-1], self.held_scale)
 
     def part_offsets(self, x: np.ndarray) -> np.ndarray:
         """(..., n_parts, 3) m, CAD frame; the reference part's (and every part's when they
@@ -569,10 +576,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
         capture = _Capture(frames, (calib.rgb, calib.lwir), cad, parts, run, dataset)
-        fit = capture.fit(cfg)
-        if cfg.fit_parts and cfg.rigid_fallback and fit[3]["camera_note"]:
-            fit = _fall_back(fit, capture, cfg, Y_markers)
-        x, u, cov, report = fit
+        x, u, cov, report = _fit(capture, cfg, Y_markers)
         report.setdefault("rigid_fallback", None)
         report["sequences"] = list(seqs)
         report["options"] = asdict(cfg)
@@ -609,13 +613,18 @@ class _Capture:
     run: RunOptions
     dataset: Path
 
-    def fit(self, cfg: RegisterOptions) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+    def fit(self, cfg: RegisterOptions, scale_from: tuple | None = None
+            ) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
         """One registration, rigid or with the parts' offsets as cfg says: its unknowns x,
         their layout, their covariance (the frames', the sequences' and the cameras'
-        scatter, the floors) and its report."""
+        scatter, the floors) and its report.  scale_from: a fit (as this returns it) whose
+        scale is held instead of fitted; the report then gives that fit's scale and sigma,
+        and the covariance is conditional on it."""
+        held = 1.0 if scale_from is None else float(scale_from[1].scale(scale_from[0]))
         u = Unknowns(len(self.parts), _reference_part(self.parts, cfg.reference_part,
                                                       self.cad),
-                     cfg.fit_scale, cfg.fit_parts, len(self.cameras))
+                     cfg.fit_scale and scale_from is None, cfg.fit_parts, len(self.cameras),
+                     held)
         frames = [dict(f) for f in self.frames]  # each fit matches its own evidence
         sol, frames, dropped, before, after, res = _register(
             frames, self.cameras, self.cad, u, cfg, self.run, self.dataset)
@@ -632,10 +641,13 @@ class _Capture:
         offsets = u.offset_slice()
         cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
             (cfg.systematic_part_mm / 1000) ** 2
-        if cfg.fit_scale:
+        if u.fit_scale:
             cov[6, 6] += (cfg.systematic_scale) ** 2
         report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)
         report["fit"] = "parts" if cfg.fit_parts else "rigid"
+        report["scale_from_rigid_fit"] = scale_from is not None
+        if scale_from is not None:
+            report |= {k: scale_from[3][k] for k in ("scale", "scale_std", "scale_note")}
         report["images_sigma_mm"] = float(1000 * images_sd[3:].max())
         report["images_sigma_deg"] = float(np.degrees(images_sd[:3].max()))
         report["per_sequence_correction"] = {g: s.x.tolist() for g, s in per_sequence.items()}
@@ -648,9 +660,26 @@ class _Capture:
         return x, u, cov, report
 
 
-def _fall_back(part_fit: tuple, capture: _Capture, cfg: RegisterOptions,
-               Y_markers: np.ndarray) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
-    """The part fit's cameras disagree: register rigidly too, and keep the rigid fit when
+def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
+         ) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+    """The registration cfg asks for.  A part fit holds the scale of a rigid fit of the same
+    frames: with the parts free, each part's own size is all that tells the mock-up's scale
+    from the cameras' edge bias, and at half resolution a part is a few pixels across
+    (docs/ingest.md, "Which fit").  When its cameras disagree, the rigid fit may be kept
+    instead (:func:`_fall_back`)."""
+    rigid_cfg = replace(cfg, fit_parts=False)
+    if not cfg.fit_parts:
+        return capture.fit(cfg)
+    rigid = capture.fit(rigid_cfg) if cfg.fit_scale else None
+    fit = capture.fit(cfg, scale_from=rigid)
+    if cfg.rigid_fallback and fit[3]["camera_note"]:
+        fit = _fall_back(fit, rigid or capture.fit(rigid_cfg), Y_markers)
+    return fit
+
+
+def _fall_back(part_fit: tuple, rigid: tuple, Y_markers: np.ndarray
+               ) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+    """The part fit's cameras disagree: keep the rigid fit of the same frames when
     its cameras agree better (each against its own limit, :func:`_disagreement`) and its
     images agree with themselves at least as well, in position and in attitude (the
     1-sigma of the frames and of the sequences' and cameras' scatter, without the floors).
@@ -659,8 +688,6 @@ def _fall_back(part_fit: tuple, capture: _Capture, cfg: RegisterOptions,
     when a part really sits elsewhere, the rigid fit's views disagree (each tilts it its
     own way), and the part fit is kept.  The report keeps both (``rigid_fallback``)."""
     report = part_fit[3]
-    rigid_cfg = replace(cfg, fit_parts=False)
-    rigid = capture.fit(rigid_cfg)
     keep_rigid = (_disagreement(rigid[3]["per_camera_offset"]) <
                   _disagreement(report["per_camera_offset"]) and
                   rigid[3]["images_sigma_mm"] <= report["images_sigma_mm"] and

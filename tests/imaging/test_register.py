@@ -157,15 +157,6 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
     return x, u, np.eye(u.size), report
 
 
-class _StubCapture:
-    def __init__(self, lwir, images):
-        self.lwir, self.images = lwir, images
-
-    def fit(self, cfg):
-        assert not cfg.fit_parts
-        return _stub_fit(cfg, self.lwir, self.images)
-
-
 def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees():
     """City seed 3's numbers: the part fit's thermal camera alone is 1.25 mm from both, the
     rigid fit's 0.46 mm, and the rigid fit's images agree with themselves better: its
@@ -175,8 +166,9 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     cfg = RegisterOptions(fit_parts=True)
     part_fit = _stub_fit(cfg, (1.25, 0.082), (0.65, 0.044))
     assert part_fit[3]["camera_note"]
-    x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.46, 0.031), (0.27, 0.016)),
-                                       cfg, np.eye(4))
+    rigid_cfg = RegisterOptions(fit_parts=False)
+    x, u, _, rep = register._fall_back(part_fit, _stub_fit(rigid_cfg, (0.46, 0.031),
+                                                           (0.27, 0.016)), np.eye(4))
     assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
     assert np.allclose(np.array(rep["rigid_fallback"]["part_fit"]["T_body_cad"])[:3, 3],
                        [0.001, 0, 0])
@@ -186,8 +178,8 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     assert (f"part fit: lwir alone 1.25 mm, 0.082 deg from both (limit "
             f"{part_limit['limit_mm']:.2f} mm, {part_limit['limit_deg']:.3f} deg)") in summary
     part_fit = _stub_fit(cfg, (1.18, 0.114), (1.05, 0.080))
-    x, u, _, rep = register._fall_back(part_fit, _StubCapture((0.43, 0.050), (1.48, 0.223)),
-                                       cfg, np.eye(4))
+    x, u, _, rep = register._fall_back(part_fit, _stub_fit(rigid_cfg, (0.43, 0.050),
+                                                           (1.48, 0.223)), np.eye(4))
     assert u.fit_parts and x[3] == 0.001 and rep["rigid_fallback"]["kept"] == "parts"
     assert "kept the part fit" in register.RegisterReport(rep).summary()
 
