@@ -609,8 +609,8 @@ def _add_register(sub) -> None:
                     help="do not fit the mock-up's scale against the CAD")
     rg.add_argument("--rigid", action="store_true",
                     help="one rigid T_body_cad for the whole CAD, without the parts' offsets: "
-                    "faster, and in position the better fit at half resolution (a CAD of "
-                    "one part is always fitted so; docs/ingest.md)")
+                    "one fit of 24 frames a sequence instead of a rigid and a part fit of 48 "
+                    "(a CAD of one part is always fitted so; docs/ingest.md)")
     rg.add_argument("--fit-parts", action="store_true",
                     help="the part fit, the default since 2026-12-24 (accepted for the "
                     "commands written before)")
