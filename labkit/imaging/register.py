@@ -620,7 +620,7 @@ class _Capture:
         scatter, the floors) and its report.  scale_from: a fit (as this returns it) whose
         scale is held instead of fitted; the report then gives that fit's scale and sigma,
         and the covariance is conditional on it."""
-        held = 1.0 if scale_from is None else float(scale_from[1].scale(scale_from[0]))
+        held = 1.0 if scale_from is None else scale_from[3]["scale"]
         u = Unknowns(len(self.parts), _reference_part(self.parts, cfg.reference_part,
                                                       self.cad),
                      cfg.fit_scale and scale_from is None, cfg.fit_parts, len(self.cameras),
@@ -667,9 +667,9 @@ def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
     from the cameras' edge bias, and at half resolution a part is a few pixels across
     (docs/ingest.md, "Which fit").  When its cameras disagree, the rigid fit may be kept
     instead (:func:`_fall_back`)."""
-    rigid_cfg = replace(cfg, fit_parts=False)
     if not cfg.fit_parts:
         return capture.fit(cfg)
+    rigid_cfg = replace(cfg, fit_parts=False)
     rigid = capture.fit(rigid_cfg) if cfg.fit_scale else None
     fit = capture.fit(cfg, scale_from=rigid)
     if cfg.rigid_fallback and fit[3]["camera_note"]:
