@@ -10,10 +10,10 @@ search), and one correction of T_body_cad, shared by all frames, minimises the r
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
 Each camera has its own edge bias (edges sit a fraction of a pixel inside the outline), and
 the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  So, unless a rigid fit is asked for (``fit_parts``
-False) or the CAD has one part, is where each of its parts sits against the CAD: a dish or
-an antenna glued on a millimetre off tilts a rigid registration (at 0.6 m from the bus
-base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held near zero
+mock-up is rarely its CAD's size).  Unless a rigid fit is asked for (``fit_parts`` False)
+or the CAD has one part, where each of its parts sits against the CAD is fitted as well: a
+dish or an antenna glued on a millimetre off tilts a rigid registration (at 0.6 m from the
+bus base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held near zero
 by a prior, and the pose is the reference part's, by default the CAD's largest by area; the
 parts share one rotation, so their own outlines fix it whatever their offsets.  A part's
 offset is fitted to samples whose surface behind is that part's alone

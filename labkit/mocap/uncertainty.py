@@ -143,10 +143,13 @@ def _fill(cols: dict, pos_total, att_total, per_source) -> None:
         cols[f"{s}_att_deg"] = np.degrees(np.sqrt(att))
 
 
-def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray) -> dict:
+def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray,
+                 body_cad_from: str = "markers") -> dict:
     """One sequence's ground-truth error budget: at its median range (m), each source's
     and the total 1-sigma of the position (mm, RMS over the axes) and of the attitude (deg),
-    medians over the valid frames, and the source that dominates the position."""
+    medians over the valid frames, the source that dominates the position, and where
+    T_body_cad came from (``body_cad_from``: "markers", the marker fit of ingest, or
+    "images", labkit register)."""
     ok = valid & np.isfinite(sigma["sigma_x_mm"].to_numpy())
     if not ok.any():
         return {}
@@ -162,6 +165,7 @@ def error_budget(sigma: pd.DataFrame, T_ct: np.ndarray, valid: np.ndarray) -> di
            "sources_deg": {src: float(np.median(sigma[f"{src}_att_deg"].to_numpy()[ok]))
                            for src in SOURCES}}
     out["dominant"] = max(out["sources_mm"], key=out["sources_mm"].get)
+    out["body_cad_from"] = body_cad_from
     return out
 
 
@@ -174,6 +178,10 @@ ADVICE = {"handeye": "a longer calibration capture with the board closer and mor
           "sync": "hardware-trigger the cameras or give --time-offset",
           "mocap": "more markers, further apart, on the rig and the mock-up",
           "stereo": "more calibration views that both cameras see, closer and tilted"}
+# labkit register has already run: what narrows a T_body_cad registered from the images.
+REGISTERED_BODY_CAD_ADVICE = ("T_body_cad is registered from the images already: sharper "
+                              "images of the mock-up (focus, exposure, full resolution) or a "
+                              "CAD closer to the mock-up narrow it")
 
 
 def budget_lines(budget: dict | None) -> list[str]:
@@ -188,7 +196,9 @@ def budget_lines(budget: dict | None) -> list[str]:
     if budget["total_mm"] > GOAL_MM or budget["total_deg"] > GOAL_DEG:
         worst = budget["dominant"] if budget["total_mm"] > GOAL_MM else \
             max(budget["sources_deg"], key=budget["sources_deg"].get)
-        lines.append(f"    not resolved to {GOAL_MM:g} mm, {GOAL_DEG:g} deg: {ADVICE[worst]}")
+        advice = REGISTERED_BODY_CAD_ADVICE if worst == "body_cad" and \
+            budget.get("body_cad_from") == "images" else ADVICE[worst]
+        lines.append(f"    not resolved to {GOAL_MM:g} mm, {GOAL_DEG:g} deg: {advice}")
     return lines
 
 
@@ -237,7 +247,7 @@ def rewrite_sigma_body_cad(seq_dir: Path, cov_xi: np.ndarray, stem: str = "poses
     out = pd.DataFrame(cols)[SIGMA_COLUMNS]
     out.loc[~track.valid, SIGMA_COLUMNS[1:]] = np.nan
     write_sigma(path, out)
-    return error_budget(out, track.T_ct, track.valid)
+    return error_budget(out, track.T_ct, track.valid, body_cad_from="images")
 
 
 def marker_fit_covariance(model_markers: np.ndarray, fit_rms_m: float) -> np.ndarray:

@@ -2,6 +2,7 @@
 matrix exponentials (scipy), and the robot-world solve's refusals."""
 
 import numpy as np
+import pandas as pd
 import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
@@ -165,3 +166,24 @@ def test_a_sigma_table_from_before_the_stereo_source_still_reads(tmp_path):
                                                                             (len(cols) - 1)))
     with pytest.raises(LabError, match=f"bad.csv: missing column.*{cols[-1]}"):
         unc.read_sigma(tmp_path / "bad.csv")
+
+
+def test_the_advice_for_t_body_cad_follows_where_it_came_from():
+    """A ground truth that T_body_cad keeps above the goals: after ingest (the marker fit)
+    the advice is to register it; after labkit register the budget says it is registered
+    already, and the advice is the images' (a poor-realism capture's summary told the user
+    to run register again after register)."""
+    source_mm = {"handeye": 0.5, "body_cad": 2.7, "sync": 0.0, "mocap": 0.4, "stereo": 0.0}
+    row = {"frame": 0, "sigma_att_deg": 0.2}
+    for s, mm in source_mm.items():
+        row |= {f"{s}_{a}_mm": mm for a in unc.AXES} | {f"{s}_att_deg": 0.2 * (s == "body_cad")}
+    total = np.sqrt(sum(mm ** 2 for mm in source_mm.values()))
+    row |= {f"sigma_{a}_mm": total for a in unc.AXES}
+    sigma = pd.DataFrame([row])[unc.SIGMA_COLUMNS]
+    T = geo.make_transform(np.eye(3), [0.0, 0.0, 3.8])[None]
+    valid = np.ones(1, bool)
+    ingested = unc.budget_lines(unc.error_budget(sigma, T, valid))
+    registered = unc.budget_lines(unc.error_budget(sigma, T, valid, body_cad_from="images"))
+    assert "body_cad dominates" in ingested[0] and "run labkit register" in ingested[1]
+    assert "run labkit register" not in registered[1]
+    assert "registered from the images already" in registered[1]
