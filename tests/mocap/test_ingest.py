@@ -247,3 +247,32 @@ def test_fewer_than_three_markers_is_one_clear_refusal():
                           {"M1": np.zeros((n, 3)), "M2": np.ones((n, 3))})
     with pytest.raises(LabError, match=r"markers.json: 2 marker\(s\).*at least 3 markers"):
         body_to_model(body, np.array([[0.0, 0, 0], [1.0, 1, 1]]), "cad/markers.json")
+
+
+@pytest.mark.integration
+def test_poor_lab_realism_is_reported_as_not_resolved(tmp_path):
+    """A poor lab (markers 4 mm off, a mock-up 0.5 % off its CAD's scale, a Motive glitch
+    every few seconds): ingest runs, every sequence's summary says that its ground truth
+    is not resolved to 1.5 mm and 0.1 deg, which source dominates and what to do, and the
+    sigma it states is honest about errors that large (the simulator's truth).  Its images
+    are point-sampled and unblurred: ingest reads the board's corners and the mocap, and
+    the test is one synth the cheaper."""
+    from labkit.sim.synth import SynthOptions, synthesize
+
+    dataset = synthesize(tmp_path, SynthOptions(preset="mini", seed=3, lab_realism="poor",
+                                                exposure_ms=0, lwir_tau_ms=0,
+                                                calib_supersample=1),
+                         run=RunOptions(workers=1, progress=False)).dataset
+    _truth_intrinsics(dataset)
+    r = run_cli(["labkit.apps.cli", "ingest", "--data", str(dataset), "-q"])
+    assert r.returncode == 0, r.stderr
+    s = score(dataset)
+    for seq in ("00", "01", "02", "03"):
+        block = r.stdout.split(f"{seq}: ")[1].split("\n    not resolved")[0]
+        assert "dominates" in block
+        advice = r.stdout.split(f"{seq}: ")[1].split("not resolved to 1.5 mm, 0.1 deg: ")[1]
+        assert advice.split("\n")[0].strip()
+        poses = s["poses"][seq]
+        assert poses["trans_err_mm_median"] > 1.5 or poses["rot_err_deg_median"] > 0.1
+        assert 0.5 < poses["normalised_error_spread_pos"] < 2.0
+        assert 0.5 < poses["normalised_error_spread_att"] < 2.0
