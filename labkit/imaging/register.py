@@ -575,8 +575,14 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
-        capture = _Capture(frames, (calib.rgb, calib.lwir), cad, parts, run, dataset)
-        x, u, cov, report = _fit(capture, cfg, Y_markers)
+        cameras = (calib.rgb, calib.lwir)
+        work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
+                "min_width_px": cfg.min_width_px}
+        # One pool for every round of every fit: its workers keep their renderers and the
+        # images' gradients.
+        with FramePool(_init, work, run.workers, _close, len(frames)) as pool:
+            capture = _Capture(frames, cameras, cad, parts, run, dataset, pool)
+            x, u, cov, report = _fit(capture, cfg, Y_markers)
         report.setdefault("rigid_fallback", None)
         report["sequences"] = list(seqs)
         report["options"] = asdict(cfg)
@@ -603,8 +609,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
 @dataclass(frozen=True)
 class _Capture:
     """What every fit of one registration shares: the sampled frames (dicts of
-    :func:`_sample_frames`), the cameras, the CAD and its parts, the run options and the
-    dataset."""
+    :func:`_sample_frames`), the cameras, the CAD and its parts, the run options, the
+    dataset and the workers that match the frames."""
 
     frames: list
     cameras: tuple
@@ -612,6 +618,7 @@ class _Capture:
     parts: dict
     run: RunOptions
     dataset: Path
+    pool: FramePool
 
     def fit(self, cfg: RegisterOptions, scale_from: tuple | None = None
             ) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
@@ -627,7 +634,7 @@ class _Capture:
                      held)
         frames = [dict(f) for f in self.frames]  # each fit matches its own evidence
         sol, frames, dropped, before, after, res = _register(
-            frames, self.cameras, self.cad, u, cfg, self.run, self.dataset)
+            frames, self.cameras, self.cad, u, cfg, self.pool, self.run.progress, self.dataset)
         x = sol.x
         cov_frames = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
                                           prior_rows=3 * len(u.free_parts))
@@ -720,26 +727,23 @@ def _reference_part(parts: dict, name: str | None, cad) -> int:
 
 
 def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
-              run: RunOptions, dataset: Path):
-    """The rounds of matching and solving; returns (solution, frames kept, frames dropped,
-    median edge distance px before and after, the kept frames' residuals)."""
+              pool: FramePool, progress: bool, dataset: Path):
+    """The rounds of matching (on ``pool``) and solving; returns (solution, frames kept,
+    frames dropped, median edge distance px before and after, the kept frames'
+    residuals)."""
     x = np.zeros(u.size)
-    work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
-            "min_width_px": cfg.min_width_px}
     before, dropped = None, 0
-    # One pool for every round: its workers keep their renderers and image gradients.
-    with FramePool(_init, work, run.workers, _close, len(frames)) as pool:
-        for k, search in enumerate(cfg.search_px):
-            _match(frames, x, search, pool, f"register (round {k + 1})", u, run.progress)
-            _leave_out_faint(frames, cfg.faint_edge)
-            if before is None:
-                before = _median_distance(_residuals(x, frames, cameras, u))
-            sol = _solve(frames, cameras, x, u, cfg)
-            if k == 0:
-                frames, dropped = _drop_outliers(frames, sol.x, cameras, u)
-                sol = _solve(frames, cameras, sol.x, u, cfg)
-            x = sol.x
-            _check_converging(x, dataset, cad, cfg)
+    for k, search in enumerate(cfg.search_px):
+        _match(frames, x, search, pool, f"register (round {k + 1})", u, progress)
+        _leave_out_faint(frames, cfg.faint_edge)
+        if before is None:
+            before = _median_distance(_residuals(x, frames, cameras, u))
+        sol = _solve(frames, cameras, x, u, cfg)
+        if k == 0:
+            frames, dropped = _drop_outliers(frames, sol.x, cameras, u)
+            sol = _solve(frames, cameras, sol.x, u, cfg)
+        x = sol.x
+        _check_converging(x, dataset, cad, cfg)
     res = _residuals(x, frames, cameras, u)
     after = _median_distance(res)
     if not after <= cfg.max_edge_px:
