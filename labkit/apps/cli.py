@@ -184,7 +184,8 @@ def cmd_register(args: argparse.Namespace) -> int:
 
     for given, option in ((args.fit_parts, "--fit-parts"),
                           (args.reference_part, "--reference-part"),
-                          (args.no_rigid_fallback, "--no-rigid-fallback")):
+                          (args.no_rigid_fallback, "--no-rigid-fallback"),
+                          (args.no_faint_retry, "--no-faint-retry")):
         if given and args.rigid:
             raise LabError(f"{option} is an option of the part fit, which --rigid turns "
                            "off: drop one of them")
@@ -198,7 +199,8 @@ def cmd_register(args: argparse.Namespace) -> int:
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
                               fit_parts=not args.rigid, reference_part=args.reference_part,
                               rigid_fallback=not args.no_rigid_fallback,
-                              faint_edge=args.faint_edge)
+                              faint_edge=args.faint_edge,
+                              **({"faint_retry": 0.0} if args.no_faint_retry else {}))
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
@@ -617,6 +619,11 @@ def _add_register(sub) -> None:
     rg.add_argument("--no-rigid-fallback", action="store_true",
                     help="keep the part fit even when its cameras disagree (by default the "
                     "rigid fit is tried then, and kept if its cameras agree better)")
+    rg.add_argument("--no-faint-retry", action="store_true",
+                    help="keep the visible camera's faint outline samples even when the part "
+                    "fit's cameras disagree (by default the registration is made again "
+                    "without them then, as with --faint-edge 0.5, and kept if its cameras "
+                    "agree)")
     rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "

@@ -98,14 +98,17 @@ class RegisterOptions:
     largest by area; the part fit holds the scale of a rigid fit of the same frames
     (:func:`_fit`).  rigid_fallback: when the part fit's cameras disagree
     (``camera_note``), keep the rigid fit of the same frames if its cameras agree better
-    (:func:`_fall_back`).  Each part's offset has a floor of its own,
+    (:func:`_fall_back`).  faint_retry: before that, with faint_edge 0, register again with
+    faint_edge = faint_retry, kept if its cameras agree (:func:`_retry_faint`; 0: do not).
+    Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
     such as solar cells in their frame, has edges biased by a pixel or more.
     faint_edge: the visible camera's outline samples whose grey step across the rendered
     outline is below this fraction of that camera's median step (over every frame of the
     round) are left out (:func:`_leave_out_faint`); 0 keeps them all.  Not the default: it
     mends a part fit that an eclipse's faint outline turns (city seed 3), but at half
-    resolution it takes away evidence the fit needs (docs/ingest.md)."""
+    resolution it takes away evidence the fit needs (docs/ingest.md); faint_retry uses it
+    where the cameras disagree."""
 
     frames: int | None = None
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
@@ -121,6 +124,7 @@ class RegisterOptions:
     max_edge_px: float = 1.5
     fit_parts: bool = True
     rigid_fallback: bool = True
+    faint_retry: float = 0.5
     part_prior_mm: float = 2.0
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
@@ -146,8 +150,10 @@ class RegisterReport(StepReport):
     and dropped, the fraction of the visible camera's outline samples left out as faint
     (:func:`_leave_out_faint`), how far each camera's own solution is from the pooled one
     and the most it may be (a warning, ``camera_note``, beyond that:
-    :func:`_camera_limit`), which fit was kept (``fit``; ``rigid_fallback``: both fits,
-    when the part fit's cameras disagreed), and
+    :func:`_camera_limit`), which fit was kept (``fit``; ``faint_retry``: the part fit
+    with every sample and with the visible camera's faint ones left out, when the first
+    one's cameras disagreed; ``rigid_fallback``: the part and the rigid fit, when they
+    still disagreed), and
     each sequence's new ground-truth error budget."""
 
     def summary(self) -> str:
@@ -167,6 +173,8 @@ class RegisterReport(StepReport):
                 f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg (limit {o['limit_mm']:.2f} mm, "
                 f"{o['limit_deg']:.3f} deg)" for c, o in
                 r["per_camera_offset"].items()))
+        if r.get("faint_retry"):
+            lines.append(_retry_line(r["faint_retry"]))
         fallback = r.get("rigid_fallback")
         if fallback:
             lines.append(_fallback_line(fallback))
@@ -186,15 +194,29 @@ class RegisterReport(StepReport):
         return "\n".join(lines)
 
 
+def _cameras_said(fit: dict) -> str:
+    """A fit's worst camera against its limit, and its images' own 1-sigma (a _brief)."""
+    name, o = _worst_camera(fit["per_camera_offset"])
+    return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both (limit "
+            f"{o['limit_mm']:.2f} mm, {o['limit_deg']:.3f} deg), images +- "
+            f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
+
+
+def _retry_line(retry: dict) -> str:
+    """The summary's line on a part fit whose cameras disagreed, made again with the
+    visible camera's faint outline left out."""
+    line = (f"part fit: {_cameras_said(retry['every_sample'])}; again with the visible "
+            f"camera's faint outline left out (--faint-edge {retry['faint_edge']:g}): "
+            f"{_cameras_said(retry['faint_left_out'])}: ")
+    if retry["kept"] == "faint_left_out":
+        return line + "kept it (its cameras agree; --no-faint-retry keeps every sample)"
+    return line + "its cameras disagree too, so it is not kept"
+
+
 def _fallback_line(fallback: dict) -> str:
     """The summary's line on a part fit whose cameras disagreed, and the rigid fit tried."""
-    def said(fit):
-        name, o = _worst_camera(fit["per_camera_offset"])
-        return (f"{name} alone {o['mm']:.2f} mm, {o['deg']:.3f} deg from both (limit "
-                f"{o['limit_mm']:.2f} mm, {o['limit_deg']:.3f} deg), images +- "
-                f"{fit['images_sigma_mm']:.2f} mm, {fit['images_sigma_deg']:.3f} deg")
     parts, rigid = fallback["part_fit"], fallback["rigid_fit"]
-    line = f"part fit: {said(parts)}; rigid fit: {said(rigid)}: "
+    line = f"part fit: {_cameras_said(parts)}; rigid fit: {_cameras_said(rigid)}: "
     if fallback["kept"] == "rigid":
         return line + (f"kept the rigid fit (the part fit's T_body_cad was "
                        f"{parts['shift_mm']:.2f} mm, {parts['turn_deg']:.3f} deg from the "
@@ -584,6 +606,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
             capture = _Capture(frames, cameras, cad, parts, run, dataset, pool)
             x, u, cov, report = _fit(capture, cfg, Y_markers)
         report.setdefault("rigid_fallback", None)
+        report.setdefault("faint_retry", None)
         report["sequences"] = list(seqs)
         report["options"] = asdict(cfg)
         E = u.correction(x)
@@ -672,16 +695,53 @@ def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
     """The registration cfg asks for.  A part fit holds the scale of a rigid fit of the same
     frames: with the parts free, each part's own size is all that tells the mock-up's scale
     from the cameras' edge bias, and at half resolution a part is a few pixels across
-    (docs/ingest.md, "Which fit").  When its cameras disagree, the rigid fit may be kept
-    instead (:func:`_fall_back`)."""
+    (docs/ingest.md, "Which fit").  When its cameras disagree, the registration is made
+    again with the visible camera's faint outline left out (:func:`_retry_faint`), and if
+    they still disagree the rigid fit may be kept instead (:func:`_fall_back`)."""
     if not cfg.fit_parts:
         return capture.fit(cfg)
-    rigid_cfg = replace(cfg, fit_parts=False)
-    rigid = capture.fit(rigid_cfg) if cfg.fit_scale else None
-    fit = capture.fit(cfg, scale_from=rigid)
+    rigid, fit = _part_fit(capture, cfg)
+    if fit[3]["camera_note"] and cfg.faint_retry and not cfg.faint_edge:
+        fit = _retry_faint(capture, cfg, fit, Y_markers)
     if cfg.rigid_fallback and fit[3]["camera_note"]:
-        fit = _fall_back(fit, rigid or capture.fit(rigid_cfg), Y_markers)
+        fit = _fall_back(fit, rigid or capture.fit(replace(cfg, fit_parts=False)), Y_markers)
     return fit
+
+
+def _part_fit(capture: _Capture, cfg: RegisterOptions) -> tuple[tuple | None, tuple]:
+    """A rigid fit of cfg's frames for the scale (None with the scale not fitted), and the
+    part fit that holds it."""
+    rigid = capture.fit(replace(cfg, fit_parts=False)) if cfg.fit_scale else None
+    return rigid, capture.fit(cfg, scale_from=rigid)
+
+
+def _retry_faint(capture: _Capture, cfg: RegisterOptions, first: tuple,
+                 Y_markers: np.ndarray) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
+    """The part fit's cameras disagree: register again, the rigid fit for the scale and
+    the part fit, with the visible camera's faint outline samples left out (faint_edge =
+    cfg.faint_retry), and keep that registration if its cameras agree.  Where only ambient
+    light reaches the mock-up (an eclipse) the visible camera finds the shading inside
+    its outline, and the part fit turns about the turntable axis while the thermal camera
+    does not (city seed 3, docs/ingest.md); leaving those samples out of every capture
+    costs a half-resolution one the evidence it needs, so it is done only when the
+    cameras say so.  Both registrations are in the report (``faint_retry``)."""
+    _, retry = _part_fit(capture, replace(cfg, faint_edge=cfg.faint_retry))
+    kept = retry if not retry[3]["camera_note"] else first
+    kept[3]["faint_retry"] = {"faint_edge": cfg.faint_retry,
+                              "kept": "faint_left_out" if kept is retry else "every_sample",
+                              "every_sample": _brief(first, Y_markers),
+                              "faint_left_out": _brief(retry, Y_markers)}
+    return kept
+
+
+def _brief(fit: tuple, Y_markers: np.ndarray, *extra: str) -> dict:
+    """What a report keeps of a fit it did not keep: its correction, sigma, cameras and
+    T_body_cad."""
+    x, u, _, r = fit
+    return {k: r[k] for k in ("shift_mm", "turn_deg", "sigma_mm", "sigma_deg",
+                              "images_sigma_mm", "images_sigma_deg", "per_camera_offset",
+                              "camera_note", *extra)} | \
+        {"T_body_cad": (Y_markers @ u.correction(x)).tolist()}
 
 
 def _fall_back(part_fit: tuple, rigid: tuple, Y_markers: np.ndarray
@@ -699,18 +759,13 @@ def _fall_back(part_fit: tuple, rigid: tuple, Y_markers: np.ndarray
                   _disagreement(report["per_camera_offset"]) and
                   rigid[3]["images_sigma_mm"] <= report["images_sigma_mm"] and
                   rigid[3]["images_sigma_deg"] <= report["images_sigma_deg"])
-
-    def brief(fit, *extra):
-        x, u, _, r = fit
-        return {k: r[k] for k in ("shift_mm", "turn_deg", "sigma_mm", "sigma_deg",
-                                  "images_sigma_mm", "images_sigma_deg",
-                                  "per_camera_offset", "camera_note", *extra)} | \
-            {"T_body_cad": (Y_markers @ u.correction(x)).tolist()}
     fallback = {"kept": "rigid" if keep_rigid else "parts",
-                "part_fit": brief(part_fit, "reference_part", "part_offsets_mm",
-                                  "part_offsets_sigma_mm"),
-                "rigid_fit": brief(rigid)}
+                "part_fit": _brief(part_fit, Y_markers, "reference_part", "part_offsets_mm",
+                                   "part_offsets_sigma_mm"),
+                "rigid_fit": _brief(rigid, Y_markers)}
     kept = rigid if keep_rigid else part_fit
+    if keep_rigid and "faint_retry" in report:
+        kept[3]["faint_retry"] = report["faint_retry"]
     kept[3]["rigid_fallback"] = fallback
     return kept
 

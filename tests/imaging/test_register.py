@@ -184,6 +184,61 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     assert "kept the part fit" in register.RegisterReport(rep).summary()
 
 
+class _StubCapture:
+    """register._Capture's fit, answering with stub fits: the part fit's thermal camera
+    alone lwir_parts (mm, deg) from both with every sample, lwir_faint with the visible
+    camera's faint samples left out; the rigid fit's 0.46 mm, 0.031 deg.  calls: each
+    fit's (fit_parts, faint_edge, whether a scale was held)."""
+
+    def __init__(self, lwir_parts, lwir_faint):
+        self.lwir = {(True, False): lwir_parts, (True, True): lwir_faint,
+                     (False, False): (0.46, 0.031), (False, True): (0.46, 0.031)}
+        self.calls = []
+
+    def fit(self, cfg, scale_from=None):
+        self.calls.append((cfg.fit_parts, cfg.faint_edge, scale_from is not None))
+        fit = _stub_fit(cfg, self.lwir[cfg.fit_parts, cfg.faint_edge > 0],
+                        (0.60, 0.049) if cfg.fit_parts else (0.27, 0.027))
+        if cfg.faint_edge:
+            fit[0][3] = 0.0005  # the retry's T_body_cad 0.5 mm along x
+        return fit
+
+
+def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outline():
+    """City seed 3: the part fit's thermal camera alone is 1.17 mm, 0.094 deg from both,
+    over its limit (the visible camera's eclipsed frames turn it); registered again with
+    the visible camera's faint samples left out, its cameras agree, and that registration
+    is kept, its scale from a rigid fit of its own.  Where they disagree again, the rigid
+    fallback decides between the first part fit and the rigid fit, as before."""
+    capture = _StubCapture((1.17, 0.094), (0.30, 0.020))
+    x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
+    assert capture.calls == [(False, 0.0, False), (True, 0.0, True),
+                             (False, 0.5, False), (True, 0.5, True)]
+    assert u.fit_parts and x[3] == 0.0005 and not rep["camera_note"]
+    retry = rep["faint_retry"]
+    assert retry["kept"] == "faint_left_out" and retry["faint_edge"] == 0.5
+    assert np.allclose(np.array(retry["every_sample"]["T_body_cad"])[:3, 3], [0.001, 0, 0])
+    assert "rigid_fallback" not in rep
+    assert "--faint-edge 0.5" in register._retry_line(retry)
+    assert "kept it" in register._retry_line(retry)
+
+    capture = _StubCapture((1.17, 0.094), (1.20, 0.090))
+    x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
+    assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
+    assert rep["faint_retry"]["kept"] == "every_sample"
+    assert np.allclose(np.array(rep["rigid_fallback"]["part_fit"]["T_body_cad"])[:3, 3],
+                       [0.001, 0, 0])  # the fallback weighs the first part fit
+    summary = register.RegisterReport(rep).summary()
+    assert "its cameras disagree too" in summary and "kept the rigid fit" in summary
+
+    capture = _StubCapture((1.17, 0.094), (0.30, 0.020))
+    register._fit(capture, RegisterOptions(faint_retry=0.0), np.eye(4))
+    assert all(faint == 0.0 for _, faint, _ in capture.calls)
+    capture = _StubCapture((0.30, 0.020), (0.30, 0.020))  # the cameras agree: one fit each
+    x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
+    assert len(capture.calls) == 2 and "faint_retry" not in rep
+
+
 def _copy_obj(obj: Path, out: Path, edit) -> Path:
     """Copy an OBJ (with its MTL and json files), each line through edit(line, material
     of the faces it is among)."""
@@ -254,7 +309,8 @@ def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path
     assert parts["body_cad_rot_err_deg"] < rigid["body_cad_rot_err_deg"], (parts, rigid)
     r = run_cli([*args, "--reference-part", "hull"])
     assert r.returncode == 2 and "no part 'hull'" in r.stderr and "array_frame" in r.stderr
-    for option in (["--reference-part", "dish"], ["--no-rigid-fallback"], ["--fit-parts"]):
+    for option in (["--reference-part", "dish"], ["--no-rigid-fallback"], ["--no-faint-retry"],
+                   ["--fit-parts"]):
         r = run_cli([*args, "--rigid", *option])
         assert r.returncode == 2 and "drop one of them" in r.stderr, r.stderr
     for option, value in (("--faint-edge", "1.5"), ("--frames", "0")):
