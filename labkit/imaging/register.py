@@ -99,7 +99,7 @@ class RegisterOptions:
     (:func:`_fit`).  rigid_fallback: when the part fit's cameras disagree
     (``camera_note``), keep the rigid fit of the same frames if its cameras agree better
     (:func:`_fall_back`).  faint_retry: before that, with faint_edge 0, register again with
-    faint_edge = faint_retry, kept if its cameras agree (:func:`_retry_faint`; 0: do not).
+    faint_edge = faint_retry, kept if it agrees better (:func:`_retry_faint`; 0: do not).
     Each part's offset has a floor of its own,
     systematic_part_mm per axis: a part whose outline is seen mostly beside another part's,
     such as solar cells in their frame, has edges biased by a pixel or more.
@@ -209,8 +209,8 @@ def _retry_line(retry: dict) -> str:
             f"camera's faint outline left out (--faint-edge {retry['faint_edge']:g}): "
             f"{_cameras_said(retry['faint_left_out'])}: ")
     if retry["kept"] == "faint_left_out":
-        return line + "kept it (its cameras agree; --no-faint-retry keeps every sample)"
-    return line + "its cameras disagree too, so it is not kept"
+        return line + "kept it (it agrees better; --no-faint-retry keeps every sample)"
+    return line + "not kept (it does not agree better)"
 
 
 def _fallback_line(fallback: dict) -> str:
@@ -697,7 +697,8 @@ def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
     from the cameras' edge bias, and at half resolution a part is a few pixels across
     (docs/ingest.md, "Which fit").  When its cameras disagree, the registration is made
     again with the visible camera's faint outline left out (:func:`_retry_faint`), and if
-    they still disagree the rigid fit may be kept instead (:func:`_fall_back`)."""
+    the kept part fit's still disagree the rigid fit may be kept instead
+    (:func:`_fall_back`)."""
     if not cfg.fit_parts:
         return capture.fit(cfg)
     rigid, fit = _part_fit(capture, cfg)
@@ -719,19 +720,34 @@ def _retry_faint(capture: _Capture, cfg: RegisterOptions, first: tuple,
                  Y_markers: np.ndarray) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
     """The part fit's cameras disagree: register again, the rigid fit for the scale and
     the part fit, with the visible camera's faint outline samples left out (faint_edge =
-    cfg.faint_retry), and keep that registration if its cameras agree.  Where only ambient
+    cfg.faint_retry), and keep that registration if it agrees better
+    (:func:`_agrees_better`).  Where only ambient
     light reaches the mock-up (an eclipse) the visible camera finds the shading inside
     its outline, and the part fit turns about the turntable axis while the thermal camera
     does not (city seed 3, docs/ingest.md); leaving those samples out of every capture
     costs a half-resolution one the evidence it needs, so it is done only when the
-    cameras say so.  Both registrations are in the report (``faint_retry``)."""
+    cameras say so; at half resolution the fit without them can rest on too little, its
+    images agreeing less (the tests' mini capture).  Both registrations are in the report
+    (``faint_retry``)."""
     _, retry = _part_fit(capture, replace(cfg, faint_edge=cfg.faint_retry))
-    kept = retry if not retry[3]["camera_note"] else first
+    kept = retry if _agrees_better(retry[3], first[3]) else first
     kept[3]["faint_retry"] = {"faint_edge": cfg.faint_retry,
                               "kept": "faint_left_out" if kept is retry else "every_sample",
                               "every_sample": _brief(first, Y_markers),
                               "faint_left_out": _brief(retry, Y_markers)}
     return kept
+
+
+def _agrees_better(candidate: dict, incumbent: dict) -> bool:
+    """Whether a fit's report says its cameras agree better than the incumbent's (each
+    against its own limit, :func:`_disagreement`) and its images agree with themselves at
+    least as well, in position and in attitude (the 1-sigma of the frames and of the
+    sequences' and cameras' scatter, without the floors).  Both: a fit that rests on less
+    evidence has wider limits, and its cameras can agree within them."""
+    return (_disagreement(candidate["per_camera_offset"]) <
+            _disagreement(incumbent["per_camera_offset"]) and
+            candidate["images_sigma_mm"] <= incumbent["images_sigma_mm"] and
+            candidate["images_sigma_deg"] <= incumbent["images_sigma_deg"])
 
 
 def _brief(fit: tuple, Y_markers: np.ndarray, *extra: str) -> dict:
@@ -746,19 +762,14 @@ def _brief(fit: tuple, Y_markers: np.ndarray, *extra: str) -> dict:
 
 def _fall_back(part_fit: tuple, rigid: tuple, Y_markers: np.ndarray
                ) -> tuple[np.ndarray, Unknowns, np.ndarray, dict]:
-    """The part fit's cameras disagree: keep the rigid fit of the same frames when
-    its cameras agree better (each against its own limit, :func:`_disagreement`) and its
-    images agree with themselves at least as well, in position and in attitude (the
-    1-sigma of the frames and of the sequences' and cameras' scatter, without the floors).
-    A part fit whose cameras disagree has let one camera's edge bias move the reference
-    part (docs/ingest.md, city seed 3); a rigid fit is held by every part at once.  But
-    when a part really sits elsewhere, the rigid fit's views disagree (each tilts it its
-    own way), and the part fit is kept.  The report keeps both (``rigid_fallback``)."""
+    """The part fit's cameras disagree: keep the rigid fit of the same frames when it
+    agrees better (:func:`_agrees_better`).  A part fit whose cameras disagree has let
+    one camera's edge bias move the reference part (docs/ingest.md, city seed 3); a rigid
+    fit is held by every part at once.  But when a part really sits elsewhere, the rigid
+    fit's views disagree (each tilts it its own way), and the part fit is kept.  The report
+    keeps both (``rigid_fallback``)."""
     report = part_fit[3]
-    keep_rigid = (_disagreement(rigid[3]["per_camera_offset"]) <
-                  _disagreement(report["per_camera_offset"]) and
-                  rigid[3]["images_sigma_mm"] <= report["images_sigma_mm"] and
-                  rigid[3]["images_sigma_deg"] <= report["images_sigma_deg"])
+    keep_rigid = _agrees_better(rigid[3], report)
     fallback = {"kept": "rigid" if keep_rigid else "parts",
                 "part_fit": _brief(part_fit, Y_markers, "reference_part", "part_offsets_mm",
                                    "part_offsets_sigma_mm"),

@@ -186,19 +186,22 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
 
 class _StubCapture:
     """register._Capture's fit, answering with stub fits: the part fit's thermal camera
-    alone lwir_parts (mm, deg) from both with every sample, lwir_faint with the visible
-    camera's faint samples left out; the rigid fit's 0.46 mm, 0.031 deg.  calls: each
+    alone lwir_parts (mm, deg) from both with every sample (its images +- 0.60 mm,
+    0.049 deg), lwir_faint with the visible camera's faint samples left out (its images
+    faint_images); the rigid fit's 0.46 mm, 0.031 deg (0.27 mm, 0.027 deg).  calls: each
     fit's (fit_parts, faint_edge, whether a scale was held)."""
 
-    def __init__(self, lwir_parts, lwir_faint):
+    def __init__(self, lwir_parts, lwir_faint, faint_images=(0.22, 0.022)):
         self.lwir = {(True, False): lwir_parts, (True, True): lwir_faint,
                      (False, False): (0.46, 0.031), (False, True): (0.46, 0.031)}
+        self.images = {(True, False): (0.60, 0.049), (True, True): faint_images,
+                       (False, False): (0.27, 0.027), (False, True): (0.27, 0.027)}
         self.calls = []
 
     def fit(self, cfg, scale_from=None):
         self.calls.append((cfg.fit_parts, cfg.faint_edge, scale_from is not None))
-        fit = _stub_fit(cfg, self.lwir[cfg.fit_parts, cfg.faint_edge > 0],
-                        (0.60, 0.049) if cfg.fit_parts else (0.27, 0.027))
+        key = (cfg.fit_parts, cfg.faint_edge > 0)
+        fit = _stub_fit(cfg, self.lwir[key], self.images[key])
         if cfg.faint_edge:
             fit[0][3] = 0.0005  # the retry's T_body_cad 0.5 mm along x
         return fit
@@ -207,10 +210,13 @@ class _StubCapture:
 def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outline():
     """City seed 3: the part fit's thermal camera alone is 1.17 mm, 0.094 deg from both,
     over its limit (the visible camera's eclipsed frames turn it); registered again with
-    the visible camera's faint samples left out, its cameras agree, and that registration
-    is kept, its scale from a rigid fit of its own.  Where they disagree again, the rigid
-    fallback decides between the first part fit and the rigid fit, as before."""
-    capture = _StubCapture((1.17, 0.094), (0.30, 0.020))
+    the visible camera's faint samples left out, its cameras agree (0.23 mm, 0.023 deg)
+    and its images too (+- 0.22 mm, 0.022 deg against 0.60 mm, 0.049 deg), and that
+    registration is kept, its scale from a rigid fit of its own.  Where they disagree
+    again, or the images agree less (the tests' mini capture at 8 frames a sequence:
+    1.47 mm against 0.70 mm), the rigid fallback decides between the first part fit and
+    the rigid fit, as before."""
+    capture = _StubCapture((1.17, 0.094), (0.23, 0.023))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert capture.calls == [(False, 0.0, False), (True, 0.0, True),
                              (False, 0.5, False), (True, 0.5, True)]
@@ -222,14 +228,17 @@ def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outli
     assert "--faint-edge 0.5" in register._retry_line(retry)
     assert "kept it" in register._retry_line(retry)
 
-    capture = _StubCapture((1.17, 0.094), (1.20, 0.090))
+    capture = _StubCapture((1.17, 0.094), (1.20, 0.100))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
     assert rep["faint_retry"]["kept"] == "every_sample"
     assert np.allclose(np.array(rep["rigid_fallback"]["part_fit"]["T_body_cad"])[:3, 3],
                        [0.001, 0, 0])  # the fallback weighs the first part fit
     summary = register.RegisterReport(rep).summary()
-    assert "its cameras disagree too" in summary and "kept the rigid fit" in summary
+    assert "not kept" in summary and "kept the rigid fit" in summary
+    capture = _StubCapture((1.17, 0.094), (0.23, 0.023), faint_images=(1.47, 0.146))
+    x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
+    assert rep["faint_retry"]["kept"] == "every_sample" and x[3] in (0.0, 0.001)
 
     capture = _StubCapture((1.17, 0.094), (0.30, 0.020))
     register._fit(capture, RegisterOptions(faint_retry=0.0), np.eye(4))
