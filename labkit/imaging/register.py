@@ -20,8 +20,9 @@ offset is fitted to samples whose surface behind is that part's alone
 (:func:`silhouette_samples`).  The part fit holds the scale of a rigid fit of the same
 frames (:func:`_fit`).  On full-resolution captures it gives the better T_body_cad on four
 of five, in rotation by a factor of two; on the fifth the reference part's own edges move
-it (docs/ingest.md).  When its cameras disagree, the rigid fit is kept if its cameras and
-its views agree better (:func:`_fall_back`).
+it (docs/ingest.md).  When its cameras disagree, the registration is made again with the
+visible camera's faint outline left out (:func:`_retry_faint`), and then the rigid fit is
+kept if its cameras and its views agree better (:func:`_fall_back`).
 Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
 the first solve.  On request (``faint_edge``) the visible camera's samples where the mock-up
 meets the background faintly, as when only ambient light reaches it, are left out
