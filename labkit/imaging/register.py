@@ -722,14 +722,13 @@ def _retry_faint(capture: _Capture, cfg: RegisterOptions, first: tuple,
     """The part fit's cameras disagree: register again, the rigid fit for the scale and
     the part fit, with the visible camera's faint outline samples left out (faint_edge =
     cfg.faint_retry), and keep that registration if it agrees better
-    (:func:`_agrees_better`).  Where only ambient
-    light reaches the mock-up (an eclipse) the visible camera finds the shading inside
-    its outline, and the part fit turns about the turntable axis while the thermal camera
-    does not (city seed 3, docs/ingest.md); leaving those samples out of every capture
-    costs a half-resolution one the evidence it needs, so it is done only when the
-    cameras say so; at half resolution the fit without them can rest on too little, its
-    images agreeing less (the tests' mini capture).  Both registrations are in the report
-    (``faint_retry``)."""
+    (:func:`_agrees_better`).  Where only ambient light reaches the mock-up (an eclipse)
+    the visible camera finds the shading inside its outline, and the part fit turns about
+    the turntable axis while the thermal camera does not (city seed 3, docs/ingest.md).
+    Leaving those samples out of every capture costs a half-resolution one the evidence it
+    needs, so it is done only when the cameras say so, and even then a half-resolution fit
+    without them can rest on too little (the tests' mini capture: its images agree less).
+    Both registrations are in the report (``faint_retry``)."""
     _, retry = _part_fit(capture, replace(cfg, faint_edge=cfg.faint_retry))
     kept = retry if _agrees_better(retry[3], first[3]) else first
     kept[3]["faint_retry"] = {"faint_edge": cfg.faint_retry,
