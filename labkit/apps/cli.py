@@ -622,8 +622,8 @@ def _add_register(sub) -> None:
     rg.add_argument("--no-faint-retry", action="store_true",
                     help="keep the visible camera's faint outline samples even when the part "
                     "fit's cameras disagree (by default the registration is made again "
-                    "without them then, as with --faint-edge 0.5, and kept if its cameras "
-                    "agree)")
+                    "without them then, as with --faint-edge 0.5, and kept if it agrees "
+                    "better: its cameras and its images)")
     rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "
