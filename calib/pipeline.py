@@ -471,7 +471,8 @@ def _solve_capture(capture: _Capture, options: CalibrateOptions, run: RunOptions
     stereo_cov = stereo.cov
     calib = RigCalibration(mono_rgb.camera, lwir_cam, stereo.R, stereo.t,
                            extras={"rgb_rms_px": mono_rgb.rms, "lwir_rms_px": mono_lwir.rms,
-                                   "stereo_rms_px": stereo.rms}, stereo_cov=stereo_cov)
+                                   "stereo_rms_px": stereo.rms}, stereo_cov=stereo_cov,
+                           std_intrinsics={"rgb": mono_rgb.std, "lwir": mono_lwir.std})
     sigma = {} if stereo_cov is None else {
         "std_rot_deg": np.degrees(np.sqrt(np.diag(stereo_cov)[:3])).tolist(),
         "std_trans_mm": (1000 * np.sqrt(np.diag(stereo_cov)[3:])).tolist()}
@@ -624,7 +625,8 @@ def calibrate_generic(cam0: str, target_spec: str, out: str | Path, *, cam1: str
         write_calib(out, RigCalibration(mono0.camera, mono1.camera, stereo.R, stereo.t,
                                         extras={f"{n0}_rms_px": mono0.rms,
                                                 f"{n1}_rms_px": mono1.rms,
-                                                "stereo_rms_px": stereo.rms}),
+                                                "stereo_rms_px": stereo.rms},
+                                        std_intrinsics={"rgb": mono0.std, "lwir": mono1.std}),
                     names=(n0, n1))
     write_json(out.with_name(out.stem + "_report.json"), report)
     return CalibrationReport(report, out)

@@ -216,6 +216,10 @@ class RigCalibration:
     points from the visible camera's optical frame into the CameraRig rigid-body frame;
     T_body_cad (4, 4): takes points from the CAD frame into the Jason1 rigid-body frame.
     lwir_lag (s): thermal exposure minus visible exposure (truth only; software sync).
+    std_intrinsics: camera name ("rgb", "lwir") -> (4 + len(dist),) float64, the standard
+    deviations of fx, fy, cx, cy (px) and of each distortion coefficient, in OpenCV's order
+    (``stdDeviationsIntrinsics`` of cv2.calibrateCameraExtended); a camera without an
+    entry has none stated (an imported calibration).
     """
 
     rgb: Camera
@@ -229,6 +233,7 @@ class RigCalibration:
     lwir_lag: float | None = None
     extras: dict[str, float] = field(default_factory=dict)
     stereo_cov: np.ndarray | None = None
+    std_intrinsics: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def T_lwir_rgb(self) -> np.ndarray:
@@ -250,12 +255,16 @@ def write_calib(path: str | Path, calib: RigCalibration,
     """
     with atomic_path(path) as tmp:
         fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE)
-        for name, cam in zip(names, (calib.rgb, calib.lwir), strict=True):
+        for name, modality, cam in zip(names, MODALITIES, (calib.rgb, calib.lwir),
+                                       strict=True):
             fs.startWriteStruct(name, cv2.FILE_NODE_MAP)
             fs.write("width", cam.width)
             fs.write("height", cam.height)
             fs.write("K", cam.K)
             fs.write("dist", cam.dist.reshape(1, -1))
+            if modality in calib.std_intrinsics:
+                fs.write("std_intrinsics",
+                         np.asarray(calib.std_intrinsics[modality], np.float64).reshape(1, -1))
             fs.endWriteStruct()
         fs.startWriteStruct("stereo", cv2.FILE_NODE_MAP)
         fs.write(f"R_{names[1]}_{names[0]}", np.asarray(calib.R_lwir_rgb, np.float64))
@@ -291,6 +300,14 @@ def read_calib(path: str | Path) -> RigCalibration:
         raise LabError(f"{path}: file not found (run `labkit calibrate` to make it)")
     doc = read_opencv_yaml(path)
     calib = RigCalibration(*(_read_camera(path, doc, name) for name in MODALITIES))
+    for name, cam in zip(MODALITIES, (calib.rgb, calib.lwir), strict=True):
+        std = _read_matrix(path, doc[name], name, "std_intrinsics", (-1,), required=False)
+        if std is not None:
+            if std.size != 4 + cam.dist.size or (std < 0).any():
+                raise LabError(f"{path}: entry {name}.std_intrinsics must be {4 + cam.dist.size} "
+                               "standard deviations (fx, fy, cx, cy and each of dist), none "
+                               "negative")
+            calib.std_intrinsics[name] = std
     stereo = _section(path, doc, "stereo")
     if stereo:
         calib.R_lwir_rgb = _check_rotation(path, "stereo.R_lwir_rgb",

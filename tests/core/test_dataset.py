@@ -58,6 +58,27 @@ def test_calib_yaml_round_trip_and_opencv_readable(tmp_path):
     assert not list(tmp_path.glob(".*tmp*"))  # no temporary left behind
 
 
+def test_intrinsics_std_round_trip_only_where_stated(tmp_path):
+    """std_intrinsics (fx, fy, cx, cy, then dist's order) is written in each camera section
+    that has one and read back to the bit; a camera without it reads without it; one of the
+    wrong length, or negative, is refused naming the file and the entry."""
+    c = _calib()
+    c.std_intrinsics = {"rgb": np.array([0.09, 0.08, 0.12, 0.09, 2e-3, 1e-2, 4e-5, 5e-5, 5e-2])}
+    path = tmp_path / "calib.yaml"
+    write_calib(path, c)
+    back = read_calib(path)
+    assert list(back.std_intrinsics) == ["rgb"]
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    assert np.array_equal(back.std_intrinsics["rgb"],
+                          fs.getNode("rgb").getNode("std_intrinsics").mat().ravel())
+    np.testing.assert_allclose(back.std_intrinsics["rgb"], c.std_intrinsics["rgb"])
+    for bad in (np.full(8, 0.1), np.r_[-0.1, np.full(8, 0.1)]):
+        c.std_intrinsics = {"lwir": bad}
+        write_calib(path, c)
+        with pytest.raises(LabError, match="calib.yaml: entry lwir.std_intrinsics must be 9"):
+            read_calib(path)
+
+
 def test_calib_errors_name_the_file(tmp_path):
     with pytest.raises(LabError, match="labkit calibrate"):
         read_calib(tmp_path / "calib.yaml")
