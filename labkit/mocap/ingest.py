@@ -23,6 +23,7 @@ from scipy.optimize import least_squares
 
 from labkit.core import covariance
 from labkit.core import geometry as geo
+from labkit.core.camera import Camera
 from labkit.core.dataset import (
     PoseTrack,
     read_calib,
@@ -96,12 +97,26 @@ class SyncResult:
     T_bb_board: np.ndarray = field(default_factory=lambda: np.eye(4))
     covariance: np.ndarray = field(default_factory=lambda: np.zeros((12, 12)))
     extras: dict = field(default_factory=dict)
+    # The same unknowns' covariance from the visible camera's intrinsics (calib.yaml's
+    # std_intrinsics), which the solve holds fixed; None: calib.yaml states none.
+    intrinsics_covariance: np.ndarray | None = None
 
     def std_mm_deg(self, block: slice) -> tuple[float, float]:
         """(translation mm, rotation deg): the largest 1-sigma of one transform's unknowns
         (``HAND_EYE`` for T_rig_cam, ``BOARD`` for T_bb_board)."""
-        sd = np.sqrt(np.clip(np.diag(self.covariance)[block], 0, None))
-        return float(1000 * sd[3:].max()), float(np.degrees(sd[:3].max()))
+        return _std_mm_deg(self.covariance[block, block], self.T_rig_cam
+                           if block == HAND_EYE else None)
+
+
+def _std_mm_deg(cov: np.ndarray, X: np.ndarray | None = None) -> tuple[float, float]:
+    """(translation mm, rotation deg): the largest 1-sigma of a transform's 6 unknowns
+    (rotation, translation) of covariance cov (6, 6).  X: the transform, where cov is of
+    its own rotation vector and translation (T_rig_cam's, a half turn, where a rotation
+    vector's components are not angles): then of the twist xi, X' = X Exp(xi)."""
+    if X is not None:
+        cov = covariance.param_to_right_twist(X, cov)
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    return float(1000 * sd[3:].max()), float(np.degrees(sd[:3].max()))
 
 
 def _marker_array(body: RigidBodyTrack) -> np.ndarray:
@@ -200,14 +215,16 @@ MAX_BOARD_STD_MM, MAX_BOARD_STD_DEG = 3.0, 0.3
 
 def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
                t_m: np.ndarray, T_M_rig: np.ndarray, T_M_bb: np.ndarray,
-               T_bb_board: np.ndarray, options: IngestOptions) -> SyncResult:
+               T_bb_board: np.ndarray, options: IngestOptions,
+               camera_std: np.ndarray | None = None) -> SyncResult:
     """Time offset, T_rig_cam and T_bb_board from board views (t_cam (V,), camera-frame
     board poses, detections) against the rig's and the board's rigid-body tracks on the
     mocap clock (t_m): a coarse offset from the board's angular speed, a first hand-eye from
     the views' robust mean, then one joint least-squares solve of the board corners'
     reprojection (a robot-world hand-eye problem: the camera and the board's pattern are
     both unknown against their rigid bodies).  T_bb_board: the start, from the board's
-    measured markers."""
+    measured markers.  camera_std: the camera's intrinsics' standard deviations (calib.yaml's
+    std_intrinsics), propagated into the result's ``intrinsics_covariance``."""
     coarse, curve = _coarse_offset(t_cam, T_cam_board, t_m, T_M_bb, options)
     d0 = coarse if options.time_offset is None else options.time_offset
     tracks = _SyncTracks(t_cam, t_m, T_M_rig, T_M_bb, options.max_gap)
@@ -216,6 +233,9 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
     T_cam_board = T_cam_board[keep]
     views = [views[i] for i in keep]
     sol, free = _joint_sync(tracks, views, camera, X0, T_bb_board, d0, options)
+    intrinsics_cov = None if camera_std is None else _intrinsics_covariance(
+        lambda cam: _sync_residual(tracks, views, cam, T_bb_board, d0, free), camera, sol.x,
+        camera_std, free)
     X = geo.make_transform(geo.axis_angle_to_matrix(sol.x[:3]), sol.x[3:6])
     Y = T_bb_board @ geo.make_transform(geo.axis_angle_to_matrix(sol.x[6:9]), sol.x[9:12])
     d, k = _clock(sol.x, free, d0)
@@ -230,7 +250,7 @@ def solve_sync(t_cam: np.ndarray, views: list, T_cam_board: np.ndarray, camera,
                         float(np.sqrt((r**2).sum(1).mean())), per_view,
                         _cv2_hand_eye(T_cam_board, Tr, Tb @ Y, ok), curve, len(views),
                         time_drift=float(k), time_drift_std=std.get("drift", float("nan")),
-                        T_bb_board=Y, covariance=cov)
+                        T_bb_board=Y, covariance=cov, intrinsics_covariance=intrinsics_cov)
     mm, deg = result.std_mm_deg(BOARD)
     if not (mm <= MAX_BOARD_STD_MM and deg <= MAX_BOARD_STD_DEG):
         raise LabError(f"the calibration capture cannot tell the board's pattern from the "
@@ -315,17 +335,19 @@ def _clock(x: np.ndarray, free: list[str], d0: float) -> tuple[float, float]:
     return d, k
 
 
-def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray,
-                Y0: np.ndarray, d0: float, options: IngestOptions):
-    """scipy least_squares over T_rig_cam (6), a correction of T_bb_board (6, in the board
-    frame: T_bb_board = Y0 exp(x[6:12])) and the free clock terms; returns (solution,
-    names of the free clock terms)."""
+# Unknowns' steps: 1e-6 rad and m for the transforms (scipy scales them by max(1, |x|), and
+# the corrections start at 0), 0.1 ms of offset, 2e-6 (60 us over a 30 s capture) of drift.
+_STEPS = {"transform": 1e-6, "offset": 1e-4, "drift": 2e-6}
+
+
+def _sync_residual(tracks: _SyncTracks, views: list, camera, Y0: np.ndarray, d0: float,
+                   free: list[str]):
+    """The joint solve's residual function of its unknowns x (:func:`_joint_sync`): every
+    board corner's reprojection error (px) through the mocap chain and ``camera``."""
     sizes = np.cumsum([0] + [len(v[0]) for v in views])
     P = np.concatenate([v[0] for v in views]).astype(np.float64)
     uv = np.concatenate([v[1] for v in views]).astype(np.float64)
     view_of = np.repeat(np.arange(len(views)), np.diff(sizes))
-    free = [k for k, f in (("offset", options.time_offset is None),
-                           ("drift", options.fit_drift)) if f]
 
     def residual(x):
         X = geo.make_transform(geo.axis_angle_to_matrix(x[:3]), x[3:6])
@@ -338,14 +360,54 @@ def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray,
         res[~ok_[view_of]] = 0.0  # views that lost their mocap at this offset
         return res.ravel()
 
+    return residual
+
+
+def _joint_sync(tracks: _SyncTracks, views: list, camera, X0: np.ndarray,
+                Y0: np.ndarray, d0: float, options: IngestOptions):
+    """scipy least_squares over T_rig_cam (6), a correction of T_bb_board (6, in the board
+    frame: T_bb_board = Y0 exp(x[6:12])) and the free clock terms; returns (solution,
+    names of the free clock terms)."""
+    free = [k for k, f in (("offset", options.time_offset is None),
+                           ("drift", options.fit_drift)) if f]
     x0 = np.concatenate([geo.matrix_to_axis_angle(X0[:3, :3]), X0[:3, 3], np.zeros(6),
                          np.zeros(len(free))])
-    # Steps (scipy scales them by max(1, |x|), and both start at 0): 0.1 ms of offset,
-    # 2e-6 (60 us over a 30 s capture) of drift.
-    steps = {"offset": 1e-4, "drift": 2e-6}
-    sol = least_squares(residual, x0, loss="soft_l1", f_scale=1.0,
-                        diff_step=np.r_[np.full(12, 1e-6), [steps[k] for k in free]])
+    sol = least_squares(_sync_residual(tracks, views, camera, Y0, d0, free), x0,
+                        loss="soft_l1", f_scale=1.0, diff_step=_diff_steps(free))
     return sol, free
+
+
+def _diff_steps(free: list[str]) -> np.ndarray:
+    return np.r_[np.full(12, _STEPS["transform"]), [_STEPS[k] for k in free]]
+
+
+def _intrinsics_covariance(residual_for, camera, x: np.ndarray, std: np.ndarray,
+                           free: list[str]) -> np.ndarray:
+    """(n, n) covariance of the joint solve's unknowns x (n,) from the camera's intrinsics,
+    which the solve holds fixed: std (4 + len(dist),) the standard deviations of fx, fy,
+    cx, cy (px) and of each distortion coefficient, taken as independent (OpenCV states no
+    correlations).  To first order a change dc of the intrinsics moves the solution by
+    dx = -J_x^+ J_c dc, the least-squares step that the changed residuals ask for (J_x,
+    J_c: the residuals' derivatives, central differences).  A principal point off by d px
+    turns T_rig_cam by about d / f rad, and every target r metres away moves r d / f
+    sideways: the hand-eye absorbs what only perspective tells from a turned camera
+    (docs/ingest.md).  residual_for: camera -> residual function of x; free: the clock
+    terms among x (:func:`_joint_sync`)."""
+    h_x = _diff_steps(free) * np.maximum(1.0, np.abs(x))
+    residual = residual_for(camera)
+    J_x = np.stack([(residual(x + e) - residual(x - e)) / (2 * h)
+                    for e, h in zip(np.diag(h_x), h_x, strict=True)], 1)
+    c0 = np.r_[camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2], camera.dist]
+    h_c = 1e-4 * np.maximum(1.0, np.abs(c0))
+
+    def at(c):
+        K = np.array([[c[0], 0.0, c[2]], [0.0, c[1], c[3]], [0.0, 0.0, 1.0]])
+        return residual_for(Camera(camera.width, camera.height, K, c[4:]))(x)
+
+    J_c = np.stack([(at(c0 + e) - at(c0 - e)) / (2 * h)
+                    for e, h in zip(np.diag(h_c), h_c, strict=True)], 1)
+    A = -np.linalg.lstsq(J_x, J_c, rcond=None)[0]
+    return (A * np.asarray(std, np.float64) ** 2) @ A.T
 
 
 def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
@@ -414,6 +476,14 @@ class IngestReport(StepReport):
             d = r["cv2_hand_eye_difference"]
             lines.append(f"cv2.calibrateRobotWorldHandEye agrees to {d['trans_mm']:.2f} mm, "
                          f"{d['rot_deg']:.3f} deg")
+        from_intrinsics = r.get("T_rig_cam_intrinsics_std_mm_deg")
+        if from_intrinsics is None:
+            lines.append("calib.yaml states no standard deviations of the visible camera's "
+                         "intrinsics (std_intrinsics): their error is not in the sigma below")
+        else:
+            lines.append("the visible camera's intrinsics (calib.yaml's std_intrinsics) leave "
+                         f"T_rig_cam uncertain by +- {from_intrinsics[0]:.2f} mm, "
+                         f"{from_intrinsics[1]:.3f} deg (the 'intrinsics' source below)")
         mm, deg = r["T_bb_board_std_mm_deg"]
         lines.append(f"board pattern against its rigid body (T_bb_board) solved to +- "
                      f"{mm:.2f} mm, {deg:.3f} deg")
@@ -520,7 +590,8 @@ def _solve_calibration_capture(dataset: Path, calib, options: IngestOptions,
     t_cam = frames.t_rgb.to_numpy()[rows]
     try:
         sync = solve_sync(t_cam, [views[r] for r in rows], T_cam_board, calib.rgb, take.time,
-                          T_M_rig, T_M_bb, T_bb_board, options)
+                          T_M_rig, T_M_bb, T_bb_board, options,
+                          calib.std_intrinsics.get("rgb"))
     except LabError as e:
         raise LabError(f"{cap / 'mocap.csv'}: {e}") from None
     return sync, board_fit
@@ -587,6 +658,9 @@ def _sequence_tracks(dataset: Path, s: str, t_m: np.ndarray, rig: RigidBodyTrack
                  for k, v in _error_sources(lwir_in_rgb, sync, body_cad, noise).items()}
     if calib.stereo_cov is not None:
         etas_lwir["stereo"] = np.broadcast_to(calib.stereo_cov, (len(fr), 6, 6)).copy()
+    # The stereo extrinsics were solved from the visible camera's board poses, so they absorb
+    # the turn that its intrinsics give the hand-eye, and the thermal poses lose it again.
+    etas_lwir["intrinsics"] = np.zeros((len(fr), 6, 6))
     return SequenceTracks(
         rgb, lwir,
         unc.sigma_table(rgb.frame, rgb.T_ct, rgb.valid,
@@ -601,12 +675,16 @@ def _error_sources(track: PoseTrack, sync: SyncResult, body_cad: tuple[np.ndarra
     T = np.where(track.valid[:, None, None], track.T_ct, np.eye(4))
     offset_std = sync.time_offset_std if np.isfinite(sync.time_offset_std) else 0.0
     T_body_cad, cov_body_cad = body_cad
+    intrinsics = np.zeros((6, 6)) if sync.intrinsics_covariance is None else \
+        sync.intrinsics_covariance[HAND_EYE, HAND_EYE]
     return {"handeye": unc.handeye_eta(T, covariance.param_to_right_twist(
                 sync.T_rig_cam, sync.covariance[HAND_EYE, HAND_EYE])),
             "body_cad": unc.body_cad_eta(T, cov_body_cad),
             "sync": unc.sync_eta(track.t, T, track.valid, offset_std),
             "mocap": unc.mocap_eta(T, sync.T_rig_cam, T_body_cad, *noise),
-            "stereo": np.zeros((len(T), 6, 6))}
+            "stereo": np.zeros((len(T), 6, 6)),
+            "intrinsics": unc.handeye_eta(T, covariance.param_to_right_twist(
+                sync.T_rig_cam, intrinsics))}
 
 
 def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -> dict:
@@ -622,6 +700,9 @@ def _report(sync: SyncResult, board_fit: float, body_cad: tuple, tracks: dict) -
               "T_rig_cam_cv2_calibrateRobotWorldHandEye":
                   None if sync.T_rig_cam_cv2 is None else sync.T_rig_cam_cv2.tolist(),
               "T_rig_cam_std_mm_deg": [hand_mm, hand_deg],
+              "T_rig_cam_intrinsics_std_mm_deg": None if sync.intrinsics_covariance is None
+              else _std_mm_deg(sync.intrinsics_covariance[HAND_EYE, HAND_EYE],
+                               sync.T_rig_cam),
               "T_bb_board": sync.T_bb_board.tolist(),
               "T_bb_board_std_mm_deg": [board_mm, board_deg],
               "T_body_cad": T_body_cad.tolist(), "T_body_cad_source": "markers",

@@ -13,6 +13,12 @@ adjoint (:func:`geometry.adjoint`), so that T_ct' = Exp(eta) T_ct with eta = (om
 * ``stereo``: the thermal camera's only: T_lwir_rgb' = Exp(eps) T_lwir_rgb (calib.yaml's
   ``stereo.cov_lwir_rgb``) gives eta = eps in the thermal camera's frame; 0 for the visible
   camera, and where calib.yaml has no covariance.
+* ``intrinsics``: the visible camera's only: the turn (and shift) of X that an error of its
+  intrinsics gives the hand-eye solve, which holds them fixed (calib.yaml's
+  ``std_intrinsics``, propagated by :func:`labkit.mocap.ingest.solve_sync`); as
+  ``handeye``.  0 where calib.yaml states no standard deviations, and for the thermal
+  camera, whose stereo extrinsics, solved from the visible camera's board poses, take the
+  same turn back.
 
 The sources are independent to first order, so the covariances add.  The target origin's
 position error is omega x t + v, its attitude error omega.  ``SS/poses_sigma.csv`` (and
@@ -35,7 +41,9 @@ from labkit.core.dataset import read_poses, read_table
 from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path
 
-SOURCES = ("handeye", "body_cad", "sync", "mocap", "stereo")
+SOURCES = ("handeye", "body_cad", "sync", "mocap", "stereo", "intrinsics")
+# Sources that a poses_sigma.csv written before them lacks; such a table reads them as 0.
+LATER_SOURCES = ("stereo", "intrinsics")
 AXES = ("x", "y", "z")
 SIGMA_COLUMNS = ["frame", "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "sigma_att_deg",
                  *[f"{s}_{a}_mm" for s in SOURCES for a in AXES],
@@ -177,7 +185,10 @@ ADVICE = {"handeye": "a longer calibration capture with the board closer and mor
                       "mock-up's markers better",
           "sync": "hardware-trigger the cameras or give --time-offset",
           "mocap": "more markers, further apart, on the rig and the mock-up",
-          "stereo": "more calibration views that both cameras see, closer and tilted"}
+          "stereo": "more calibration views that both cameras see, closer and tilted",
+          "intrinsics": "more calibration views of the visible camera, close, tilted and "
+                        "reaching its image corners, narrow its principal point (labkit "
+                        "calibrate)"}
 # labkit register has already run: what narrows a T_body_cad registered from the images.
 REGISTERED_BODY_CAD_ADVICE = ("T_body_cad is registered from the images already: sharper "
                               "images of the mock-up (focus, exposure, full resolution) or a "
@@ -209,8 +220,9 @@ def write_sigma(path: str | Path, table: pd.DataFrame) -> None:
 
 def read_sigma(path: str | Path) -> pd.DataFrame:
     """poses_sigma.csv (SIGMA_COLUMNS: mm and deg, 1 sigma, camera frame).  A table that
-    ingest wrote before the stereo source existed reads with that source at 0."""
-    table = read_table(Path(path), [c for c in SIGMA_COLUMNS if not c.startswith("stereo_")])
+    ingest wrote before a source of LATER_SOURCES existed reads with that source at 0."""
+    table = read_table(Path(path), [c for c in SIGMA_COLUMNS
+                                    if not c.startswith(tuple(f"{s}_" for s in LATER_SOURCES))])
     for col in SIGMA_COLUMNS:
         if col not in table.columns:
             table[col] = 0.0

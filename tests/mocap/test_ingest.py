@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from labkit.core.camera import Camera
 from labkit.core.dataset import RigCalibration, read_calib, read_poses, write_calib
 from labkit.core.errors import LabError
 from labkit.core.options import RunOptions
@@ -91,6 +92,44 @@ def test_ingest_against_truth(mini_copy):
         assert (mini_copy / seq / "poses_lwir.csv").is_file()
         assert (mini_copy / seq / "poses.tum").is_file()
     assert (mini_copy / "reports" / "ingest" / "offset_search.png").is_file()
+
+
+def test_a_principal_point_off_by_its_stated_std_is_the_intrinsics_source(mini_copy):
+    """The visible camera's cx 1 px off, and calib.yaml saying so (std_intrinsics: cx 1 px,
+    nothing else): the hand-eye absorbs the turn, so each target r metres away is r / fx
+    off sideways (camera x), as the geometry of a principal point says; the intrinsics
+    source that ingest propagates through its solve states the same, and nothing of it
+    for the thermal poses, whose stereo extrinsics (the truth's here) ingest does not
+    solve."""
+    from labkit.mocap.ingest import ingest
+    from labkit.mocap.uncertainty import read_sigma
+
+    _truth_intrinsics(mini_copy)
+    calib = read_calib(mini_copy / "calib.yaml")
+    K = calib.rgb.K.copy()
+    K[0, 2] += 1.0
+    calib.rgb = Camera(calib.rgb.width, calib.rgb.height, K, calib.rgb.dist)
+    calib.std_intrinsics = {"rgb": np.r_[0.0, 0.0, 1.0, 0.0, np.zeros(calib.rgb.dist.size)]}
+    write_calib(mini_copy / "calib.yaml", calib)
+    report = ingest(mini_copy, run=RunOptions(progress=False))
+    mm, deg = report["T_rig_cam_intrinsics_std_mm_deg"]
+    # The turn is mostly about the camera's y axis: its largest component, below 1 / fx.
+    assert 0.8 < deg / np.degrees(1.0 / K[0, 0]) < 1.02
+    for seq in ("00", "03"):
+        est = read_poses(mini_copy / seq / "poses.csv")
+        true = read_poses(mini_copy / "truth" / seq / "poses.csv")
+        ok = est.valid & true.valid
+        r = np.linalg.norm(true.T_ct[ok, :3, 3], axis=1)
+        sideways = 1000 * r / K[0, 0]  # mm
+        err = 1000 * (est.T_ct[ok, :3, 3] - true.T_ct[ok, :3, 3])
+        # The marker-fit T_body_cad adds its own millimetre or two: the medians compare.
+        assert np.median(np.abs(err[:, 0])) == pytest.approx(np.median(sideways), rel=0.35)
+        stated = read_sigma(mini_copy / seq / "poses_sigma.csv")[ok]
+        np.testing.assert_allclose(stated.intrinsics_x_mm, sideways, rtol=0.1)
+        assert (stated.intrinsics_y_mm < 0.2 * sideways).all()
+        lwir = read_sigma(mini_copy / seq / "poses_lwir_sigma.csv")
+        assert np.nanmax(lwir.intrinsics_x_mm) == 0.0
+    assert "leave T_rig_cam uncertain by" in report.summary()
 
 
 def test_takes_that_restart_at_zero_are_placed_by_their_start_times(mini_copy):

@@ -156,12 +156,14 @@ def test_a_board_turned_about_one_axis_is_refused_with_how_to_capture_it():
 
 
 def test_a_sigma_table_from_before_the_stereo_source_still_reads(tmp_path):
-    """poses_sigma.csv as ingest wrote it before the stereo source: the source reads as 0;
-    a table missing any other column is refused, naming the file and the column."""
-    cols = [c for c in unc.SIGMA_COLUMNS if not c.startswith("stereo_")]
+    """poses_sigma.csv as ingest wrote it before the stereo and intrinsics sources: those
+    read as 0; a table missing any other column is refused, naming the file and the
+    column."""
+    cols = [c for c in unc.SIGMA_COLUMNS if not c.startswith(("stereo_", "intrinsics_"))]
     (tmp_path / "old.csv").write_text(",".join(cols) + "\n" + ",".join(["1"] * len(cols)) + "\n")
     table = unc.read_sigma(tmp_path / "old.csv")
     assert table.stereo_att_deg.tolist() == [0.0] and table.sigma_x_mm.tolist() == [1.0]
+    assert table.intrinsics_x_mm.tolist() == [0.0]
     (tmp_path / "bad.csv").write_text(",".join(cols[:-1]) + "\n" + ",".join(["1"] *
                                                                             (len(cols) - 1)))
     with pytest.raises(LabError, match=f"bad.csv: missing column.*{cols[-1]}"):
@@ -173,7 +175,8 @@ def test_the_advice_for_t_body_cad_follows_where_it_came_from():
     the advice is to register it; after labkit register the budget says it is registered
     already, and the advice is the images' (a poor-realism capture's summary told the user
     to run register again after register)."""
-    source_mm = {"handeye": 0.5, "body_cad": 2.7, "sync": 0.0, "mocap": 0.4, "stereo": 0.0}
+    source_mm = {"handeye": 0.5, "body_cad": 2.7, "sync": 0.0, "mocap": 0.4, "stereo": 0.0,
+                 "intrinsics": 0.3}
     row = {"frame": 0, "sigma_att_deg": 0.2}
     for s, mm in source_mm.items():
         row |= {f"{s}_{a}_mm": mm for a in unc.AXES} | {f"{s}_att_deg": 0.2 * (s == "body_cad")}
