@@ -88,7 +88,12 @@ class RegisterOptions:
     images' estimate has the frames' clustered covariance, the sequences' and the
     cameras' scatter (:func:`_scatter`) and this floor.  systematic_deg None: 0.025 deg
     with the parts fitted, 0.06 deg for a rigid fit (whose error includes the parts'
-    tilt): the RMS error per axis of each on the city captures of docs/ingest.md.
+    tilt): the RMS error per axis of each on the city captures of docs/ingest.md, whose
+    frames see reference_footprint_mm per pixel.  An outline's bias is a fraction of a
+    pixel, so every floor (these and systematic_part_mm) grows with the pixel's footprint
+    on the mock-up: footprint_mm, which register measures on the frames it samples
+    (:func:`pixel_footprint_mm`; None: not scaled), over the reference, never below 1 (at
+    a finer pixel the mock-up's parts still differ from its CAD) (:meth:`floor_scale`).
     max_shift_mm, max_turn_deg: a
     correction larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
@@ -130,12 +135,25 @@ class RegisterOptions:
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
     faint_edge: float = 0.0
+    reference_footprint_mm: float = 2.2
+    footprint_mm: float | None = None
+
+    def floor_scale(self) -> float:
+        """How much the floors grow at this capture's pixel footprint (class docstring)."""
+        if self.footprint_mm is None:
+            return 1.0
+        return max(1.0, self.footprint_mm / self.reference_footprint_mm)
+
+    def floor_mm(self) -> float:
+        """systematic_mm at this capture's pixel footprint."""
+        return self.systematic_mm * self.floor_scale()
 
     def floor_deg(self) -> float:
-        """systematic_deg, or its default for the model fitted (class docstring)."""
-        if self.systematic_deg is not None:
-            return self.systematic_deg
-        return 0.025 if self.fit_parts else 0.06
+        """systematic_deg, or its default for the model fitted (class docstring), at this
+        capture's pixel footprint."""
+        deg = self.systematic_deg if self.systematic_deg is not None else \
+            0.025 if self.fit_parts else 0.06
+        return deg * self.floor_scale()
 
     def frames_per_sequence(self) -> int:
         """frames, or its default for the model fitted (class docstring)."""
@@ -166,6 +184,10 @@ class RegisterReport(StepReport):
                  f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
+        if r.get("floor_scale", 1.0) > 1:
+            lines[0] += (f", its floors {r['floor_scale']:.1f} times the full-resolution "
+                         f"ones ({r['options']['footprint_mm']:.1f} mm a pixel on the "
+                         "mock-up)")
         if r.get("faint_visible_fraction"):
             lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
                           "outline samples left out as faint (--faint-edge)")
@@ -507,11 +529,11 @@ _NOISE_99 = float(chi(3).ppf(0.99))
 
 def _camera_limit(cfg: RegisterOptions, noise_mm: float, noise_deg: float) -> dict:
     """The most one camera's own T_body_cad may be from the pooled one (limit_mm,
-    limit_deg): twice the floor of what pooling does not average out (systematic_mm,
+    limit_deg): twice the floor of what pooling does not average out (floor_mm,
     floor_deg), and what that camera's frames leave undetermined, per axis 1-sigma
     noise_mm, noise_deg, at 99 %.  A low-resolution camera, or few frames, has wide noise
     (the tests' half-resolution capture: 0.1-0.2 deg on 8 frames a sequence)."""
-    return {"limit_mm": float(np.hypot(2 * cfg.systematic_mm, _NOISE_99 * noise_mm)),
+    return {"limit_mm": float(np.hypot(2 * cfg.floor_mm(), _NOISE_99 * noise_mm)),
             "limit_deg": float(np.hypot(2 * cfg.floor_deg(), _NOISE_99 * noise_deg))}
 
 
@@ -599,6 +621,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
         cameras = (calib.rgb, calib.lwir)
+        cfg = replace(cfg, footprint_mm=pixel_footprint_mm(frames, cameras))
         work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
                 "min_width_px": cfg.min_width_px}
         # One pool for every round of every fit: its workers keep their renderers and the
@@ -610,6 +633,7 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         report.setdefault("faint_retry", None)
         report["sequences"] = list(seqs)
         report["options"] = asdict(cfg)
+        report["floor_scale"] = cfg.floor_scale()
         E = u.correction(x)
         T_body_cad = Y_markers @ E
         report["T_body_cad"] = T_body_cad.tolist()
@@ -668,12 +692,12 @@ class _Capture:
         cov = cov_frames + _scatter(per_sequence) + _scatter(per_camera)
         images_sd = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
-                                     np.full(3, (cfg.systematic_mm / 1000) ** 2)])
+                                     np.full(3, (cfg.floor_mm() / 1000) ** 2)])
         offsets = u.offset_slice()
         cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
-            (cfg.systematic_part_mm / 1000) ** 2
+            (cfg.systematic_part_mm * cfg.floor_scale() / 1000) ** 2
         if u.fit_scale:
-            cov[6, 6] += (cfg.systematic_scale) ** 2
+            cov[6, 6] += (cfg.systematic_scale * cfg.floor_scale()) ** 2
         report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)
         report["fit"] = "parts" if cfg.fit_parts else "rigid"
         report["scale_from_rigid_fit"] = scale_from is not None
@@ -833,6 +857,17 @@ def _read_tracks(dataset: Path, s: str, to_markers: np.ndarray) -> tuple[PoseTra
         T[track.valid] = T[track.valid] @ to_markers
         out.append(PoseTrack(track.frame, track.t, T, track.valid))
     return out[0], out[1]
+
+
+def pixel_footprint_mm(frames: list, cameras: tuple) -> float:
+    """The millimetres one pixel spans on the mock-up, over the sampled frames (dicts of
+    :func:`_sample_frames`) and both cameras, each view weighted as a pooled estimate
+    weights it: a view at range Z (m) through focal length f (px) sees Z / f per pixel and
+    pins the pose down with weight (f / Z)^2, so the pooled edges' bias is sum(f / Z) /
+    sum((f / Z)^2) per pixel of bias."""
+    px_per_m = np.array([cam.K[0, 0] / f["T_cam_cad"][k][2, 3]
+                         for f in frames for k, cam in enumerate(cameras)])
+    return float(1000 * px_per_m.sum() / (px_per_m ** 2).sum())
 
 
 def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]:

@@ -5,8 +5,11 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 import trimesh
 
+from labkit.core import geometry as geo
+from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib, read_frames, read_poses, write_calib
 from labkit.imaging import register
 from labkit.imaging.register import RegisterOptions, silhouette_samples
@@ -123,6 +126,27 @@ def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     assert register._camera_note(offsets, cfg) is None
     offsets["lwir"]["mm"] = 1.1 * limit["limit_mm"]
     assert register._camera_note(offsets, cfg).startswith("the cameras disagree: lwir alone")
+
+
+def test_the_floors_grow_with_the_pixels_footprint_on_the_mock_up():
+    """Two frames, 2 m and 4 m away, each seen through a 1000 px and a 500 px lens: views of
+    2, 4, 4 and 8 mm a pixel (500, 250, 250, 125 px a metre), each weighing as its px/m
+    squared in a pooled fit, so a pixel of edge bias moves the pose 1125 / 390625 m =
+    2.88 mm.  Each floor grows by the footprint over the reference (the city captures'),
+    and not below the floors measured there."""
+    def frame(z):
+        return {"T_cam_cad": (geo.make_transform(np.eye(3), [0.1, 0.0, z]),) * 2}
+
+    cameras = (Camera(100, 100, np.diag([1000.0, 1000.0, 1.0])),
+               Camera(100, 100, np.diag([500.0, 500.0, 1.0])))
+    assert register.pixel_footprint_mm([frame(2.0), frame(4.0)], cameras) == \
+        pytest.approx(2.88)
+    base = RegisterOptions()
+    coarse = RegisterOptions(footprint_mm=2 * base.reference_footprint_mm)
+    assert coarse.floor_mm() == pytest.approx(2 * base.floor_mm())
+    assert coarse.floor_deg() == pytest.approx(2 * base.floor_deg())
+    fine = RegisterOptions(footprint_mm=0.5 * base.reference_footprint_mm)
+    assert (fine.floor_mm(), fine.floor_deg()) == (base.floor_mm(), base.floor_deg())
 
 
 def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
@@ -298,7 +322,9 @@ def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path
     # the largest part); the CAD's is 10 mm beside it.  At half resolution a pixel of edge
     # bias is 2.5 mm at 1.15 m, and few of the dish's outline samples have its own surface
     # behind them for 4 px, so the offsets' prior (2 mm) keeps about half of the 10 mm: the
-    # moved axis comes out significant, the others not (docs/ingest.md).
+    # moved axis comes out a third of the shift or more, the others not significant, and
+    # the stated sigma (its floor at this footprint) covers the error on every axis
+    # (docs/ingest.md).
     # The cameras disagree about the part fit here (a part 10 mm off at half resolution),
     # but a rigid fit's views disagree more (each tilts it its own way): the part fit stays.
     fallback = rep["rigid_fallback"]
@@ -307,8 +333,9 @@ def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path
     expected = 1000 * (np.array(truth["mockup_part_offsets_m"]["dish"]) - shift)
     found = np.array(rep["part_offsets_mm"]["dish"])
     sigma = np.array(rep["part_offsets_sigma_mm"]["dish"])
-    assert found[1] < -2 * sigma[1] and expected[1] < -9, (found, sigma, expected)
+    assert found[1] < -3.0 and expected[1] < -9, (found, sigma, expected)
     assert np.all(np.abs(found[[0, 2]]) < 3 * sigma[[0, 2]]), (found, sigma)
+    assert np.all(np.abs(found - expected) < 3 * sigma), (found, sigma, expected)
     r = run_cli([*args, "--rigid"])
     assert r.returncode == 0, r.stderr
     rigid = score(ingested_on_truth)["handeye"]
