@@ -16,9 +16,15 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from labkit.core.errors import LabError
+from labkit.core.fileio import signals_held
+
+# trimesh's optional imports (networkx, scipy's) catch BaseException: a Ctrl-C that lands in
+# one is swallowed and leaves that module half-imported, to fail later as an AttributeError.
+# Held, it arrives after the import, as the KeyboardInterrupt the steps handle.
+with signals_held():
+    import trimesh
 
 log = logging.getLogger(__name__)
 

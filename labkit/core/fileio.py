@@ -51,7 +51,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             if path.exists():
                 old = path.with_name(f".{path.name}.old")
                 shutil.rmtree(old, ignore_errors=True)
-                with _signals_held():  # a Ctrl-C between the two renames would lose both
+                with signals_held():  # a Ctrl-C between the two renames would lose both
                     os.replace(path, old)
                     try:
                         os.replace(tmp, path)
@@ -66,20 +66,27 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
 
 
 @contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """SIGINT and SIGTERM wait (in the main thread) until the block is done."""
+def signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM wait until the block is done, then arrive as they would have (a
+    no-op outside the main thread, where Python cannot set handlers).  The signals are
+    recorded by Python handlers, not blocked: a blocked signal goes to another thread of
+    the process (numpy's, OpenCV's), whose C handler has the main thread raise it at once."""
     import signal
     import threading
 
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    held = {signal.SIGINT, signal.SIGTERM}
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    arrived: list[int] = []
+    before = {s: signal.signal(s, lambda signum, _frame: arrived.append(signum))
+              for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        for s, handler in before.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        for s in dict.fromkeys(arrived):
+            signal.raise_signal(s)
 
 
 @contextlib.contextmanager

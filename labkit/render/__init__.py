@@ -9,7 +9,10 @@ __all__ = ["Light", "RenderResult", "Renderer"]
 
 def __getattr__(name):
     if name == "Renderer":
-        from labkit.render.renderer import Renderer
+        from labkit.core.fileio import signals_held
+
+        with signals_held():  # trimesh swallows a Ctrl-C in its imports (labkit.core.cad)
+            from labkit.render.renderer import Renderer
 
         return Renderer
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

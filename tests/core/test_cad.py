@@ -98,3 +98,38 @@ def test_the_dataset_model_comes_from_lab_yaml_with_its_units(tmp_path):
     (tmp_path / "lab.yaml").write_text("cad_units: inches\n")
     with pytest.raises(LabError, match="cad_units must be m, cm or mm"):
         CadSpec().resolve(tmp_path)
+
+
+# A Ctrl-C that lands while networkx is being imported under trimesh (the first import of
+# labkit.core.cad), sent by the interpreter to itself at that moment.
+_CTRL_C_IN_TRIMESH_IMPORT = """
+import importlib.abc, os, signal, sys
+
+class CtrlC(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "networkx.algorithms":
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, CtrlC())
+try:
+    import labkit.core.cad
+except KeyboardInterrupt:
+    print("interrupted")
+import networkx
+print(hasattr(networkx, "bidirectional_shortest_path"))
+"""
+
+
+@pytest.mark.integration  # a fresh interpreter
+def test_a_ctrl_c_during_trimesh_import_arrives_and_leaves_no_half_imported_module():
+    """trimesh's optional imports catch BaseException: a Ctrl-C inside them used to be
+    swallowed, leaving networkx half-imported for pyrender to fail on with an AttributeError
+    (a traceback from labkit mask).  It now arrives after the import, as the interrupt."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _CTRL_C_IN_TRIMESH_IMPORT], capture_output=True,
+                         text=True, timeout=120)
+    assert out.stdout.split() == ["interrupted", "True"], out.stdout + out.stderr
