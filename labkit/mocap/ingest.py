@@ -479,7 +479,8 @@ class IngestReport(StepReport):
         from_intrinsics = r.get("T_rig_cam_intrinsics_std_mm_deg")
         if from_intrinsics is None:
             lines.append("calib.yaml states no standard deviations of the visible camera's "
-                         "intrinsics (std_intrinsics): their error is not in the sigma below")
+                         "intrinsics (std_intrinsics): their error is not in the sigma below "
+                         "(labkit calibrate states them; docs/real_lab.md)")
         else:
             lines.append("the visible camera's intrinsics (calib.yaml's std_intrinsics) leave "
                          f"T_rig_cam uncertain by +- {from_intrinsics[0]:.2f} mm, "
