@@ -393,21 +393,23 @@ def _intrinsics_covariance(residual_for, camera, x: np.ndarray, std: np.ndarray,
     sideways: the hand-eye absorbs what only perspective tells from a turned camera
     (docs/ingest.md).  residual_for: camera -> residual function of x; free: the clock
     terms among x (:func:`_joint_sync`)."""
-    h_x = _diff_steps(free) * np.maximum(1.0, np.abs(x))
-    residual = residual_for(camera)
-    J_x = np.stack([(residual(x + e) - residual(x - e)) / (2 * h)
-                    for e, h in zip(np.diag(h_x), h_x, strict=True)], 1)
+    J_x = _central_jacobian(residual_for(camera), x,
+                            _diff_steps(free) * np.maximum(1.0, np.abs(x)))
     c0 = np.r_[camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2], camera.dist]
-    h_c = 1e-4 * np.maximum(1.0, np.abs(c0))
 
     def at(c):
         K = np.array([[c[0], 0.0, c[2]], [0.0, c[1], c[3]], [0.0, 0.0, 1.0]])
         return residual_for(Camera(camera.width, camera.height, K, c[4:]))(x)
 
-    J_c = np.stack([(at(c0 + e) - at(c0 - e)) / (2 * h)
-                    for e, h in zip(np.diag(h_c), h_c, strict=True)], 1)
+    J_c = _central_jacobian(at, c0, 1e-4 * np.maximum(1.0, np.abs(c0)))
     A = -np.linalg.lstsq(J_x, J_c, rcond=None)[0]
     return (A * np.asarray(std, np.float64) ** 2) @ A.T
+
+
+def _central_jacobian(fun, p: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """(M, n) derivatives of fun: (n,) -> (M,) at p by central differences of steps (n,)."""
+    return np.stack([(fun(p + e) - fun(p - e)) / (2 * h)
+                     for e, h in zip(np.diag(steps), steps, strict=True)], 1)
 
 
 def _cv2_hand_eye(T_cam_board, T_M_rig, T_M_board, ok) -> np.ndarray | None:
