@@ -101,9 +101,12 @@ def test_the_dataset_model_comes_from_lab_yaml_with_its_units(tmp_path):
 
 
 # A Ctrl-C that lands while networkx is being imported under trimesh (the first import of
-# labkit.core.cad), sent by the interpreter to itself at that moment.
+# labkit.core.cad), sent by the interpreter to itself at that moment.  Its SIGINT handler
+# is Python's own, as in a terminal: a test process may have passed it SIGINT ignored.
 _CTRL_C_IN_TRIMESH_IMPORT = """
 import importlib.abc, os, signal, sys
+
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 class CtrlC(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
