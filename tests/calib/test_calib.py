@@ -230,6 +230,12 @@ def test_dataset_mode_against_truth(mini_ingested, tmp_path):
     for png in ("per_view_error", "residuals", "coverage", "rectified_pair"):
         assert (mini_copy / "reports" / "calib" / f"{png}.png").is_file()
     calib = read_calib(mini_copy / "calib.yaml")
+    # Each camera's intrinsics' standard deviations, as the report names them, go into
+    # calib.yaml for ingest to propagate (std_intrinsics, OpenCV's order).
+    for cam in ("rgb", "lwir"):
+        std = report[cam]["std"]
+        assert list(std)[:4] == ["fx", "fy", "cx", "cy"]
+        np.testing.assert_array_equal(calib.std_intrinsics[cam], list(std.values()))
     # The stereo extrinsics' stated sigma against their true error, per component (one
     # capture: a bound, not a spread; an optimistic covariance fails it).
     from labkit.core import geometry as geo
