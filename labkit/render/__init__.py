@@ -11,7 +11,9 @@ def __getattr__(name):
     if name == "Renderer":
         from labkit.core.fileio import signals_held
 
-        with signals_held():  # trimesh swallows a Ctrl-C in its imports (labkit.core.cad)
+        # The backend (trimesh, pyrender, networkx) loads here, under the Ctrl-C guard that
+        # labkit.core.cad explains: every renderer of the steps comes through this import.
+        with signals_held():
             from labkit.render.renderer import Renderer
 
         return Renderer

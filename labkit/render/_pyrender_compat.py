@@ -59,12 +59,9 @@ def install():
 
     if not hasattr(np, "infty"):  # pyrender 0.1.45 (mesh.py) uses the alias numpy 2 removed
         np.infty = np.inf
-    from labkit.core.fileio import signals_held
-
-    with signals_held():  # it imports trimesh and networkx (labkit.core.cad says why)
-        import pyrender
-        from pyrender import renderer as gl_renderer
-        from pyrender.platforms import egl
+    import pyrender
+    from pyrender import renderer as gl_renderer
+    from pyrender.platforms import egl
 
     version = getattr(pyrender, "__version__", "unknown")
     if version != TESTED_VERSION:
