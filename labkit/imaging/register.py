@@ -15,14 +15,16 @@ or the CAD has one part, where each of its parts sits against the CAD is fitted 
 dish or an antenna glued on a millimetre off tilts a rigid registration (at 0.6 m from the
 bus base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held near zero
 by a prior, and the pose is the reference part's, by default the CAD's largest by area; the
-parts share one rotation, so their own outlines fix it whatever their offsets.  A part's
-offset is fitted to samples whose surface behind is that part's alone
-(:func:`silhouette_samples`).  The part fit holds the scale of a rigid fit of the same
-frames (:func:`_fit`).  On full-resolution captures it gives the better T_body_cad on four
-of five, in rotation by a factor of two; on the fifth the reference part's own edges move
-it (docs/ingest.md).  When its cameras disagree, the registration is made again with the
-visible camera's faint outline left out (:func:`_retry_faint`), and then the rigid fit is
-kept if its cameras and its views agree better (:func:`_fall_back`).
+parts share one rotation, so their own outlines fix it whatever their offsets.  Every fit,
+the rigid one too, matches only samples whose surface behind is that part's alone
+(:func:`silhouette_samples`): a part's offset is fitted to them, and where two parts'
+outlines run side by side a mock-up's parts a millimetre off their CAD places grow the
+outline, which a rigid fit's scale took up.  The part fit holds the scale of a rigid fit
+of the same frames (:func:`_fit`).  On full-resolution captures it gives the better
+T_body_cad on four of five, in rotation by a factor of two; on the fifth the reference
+part's own edges move it (docs/ingest.md).  When its cameras disagree, the registration is
+made again with the visible camera's faint outline left out (:func:`_retry_faint`), and
+then the rigid fit is kept if its cameras and its views agree better (:func:`_fall_back`).
 Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
 the first solve.  On request (``faint_edge``) the visible camera's samples where the mock-up
 meets the background faintly, as when only ambient light reaches it, are left out
@@ -350,12 +352,13 @@ def _match_frame(task: dict) -> list:
         T = task["T_cam_cad"][c] @ task["E"]
         poses = {f"part{k}": T @ geo.make_transform(np.eye(3), d) @ np.diag([s, s, s, 1.0])
                  for k, d in enumerate(offsets)}
-        rendered = _W["renderers"][c].render(poses, parts=task["fit_parts"])
+        # The part map in the rigid fit too: where one part's outline runs beside
+        # another's, a mock-up whose parts sit off their CAD places shows an outline grown
+        # by the union of the two, and the rigid fit's scale takes it up (docs/ingest.md).
+        rendered = _W["renderers"][c].render(poses, parts=True)
         depth = rendered.depth
         pts, uv, n = contour_samples(depth, camera, T, 4 * cfg["max_points"])
-        part = np.zeros(len(uv), int)
-        if task["fit_parts"]:
-            part = rendered.parts[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(int) - 1
+        part = rendered.parts[uv[:, 1].astype(int), uv[:, 0].astype(int)].astype(int) - 1
         keep = silhouette_samples(depth, uv, n, cfg["min_width_px"], parts=rendered.parts) & \
             (part >= 0)
         pts, uv, n, part = pts[keep], uv[keep], n[keep], part[keep]
@@ -889,7 +892,7 @@ def _match(frames: list, x: np.ndarray, search: float, pool: FramePool, desc: st
            u: Unknowns, progress: bool) -> None:
     E, scale, offsets = u.correction(x), u.scale(x), u.part_offsets(x)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
-              "part_offsets": offsets, "fit_parts": bool(u.free_parts), "search": search}
+              "part_offsets": offsets, "search": search}
              for f in frames]
     for f, ev in zip(frames, pool.map(_match_frame, tasks, desc, progress=progress),
                      strict=True):

@@ -12,6 +12,7 @@ from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib, read_frames, read_poses, write_calib
 from labkit.imaging import register
+from labkit.imaging.refine import contour_samples
 from labkit.imaging.register import RegisterOptions, silhouette_samples
 from labkit.sim.score import body_cad_normalised_errors, score
 from tests.conftest import run_cli
@@ -428,7 +429,7 @@ def test_the_visible_outline_is_faint_in_eclipse_and_the_thermal_one_is_not(mini
                                                                    frames.lwir_file[r])),
                     "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
                     "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)),
-                    "fit_parts": False, "search": 2.0}
+                    "search": 2.0}
             for c, ev in enumerate(register._match_frame(task)):
                 steps[bool(sunlit[r])][c].append(ev[4])
     finally:
@@ -438,6 +439,48 @@ def test_the_visible_outline_is_faint_in_eclipse_and_the_thermal_one_is_not(mini
     assert np.median(dark[0]) < 0.6 * np.median(lit[0])
     assert np.mean(dark[0] < cut) > 2 * np.mean(lit[0] < cut)
     assert 0.8 < np.median(dark[1]) / np.median(lit[1]) < 1.25
+
+
+def test_the_rigid_fit_matches_only_outline_samples_with_their_own_part_behind(mini):
+    """Where one part's outline runs beside another's, a mock-up whose parts sit off their
+    CAD places shows the union of the two, grown outward, and a rigid fit's scale took it up
+    (+0.15 % on the demo captures, docs/ingest.md).  At the true poses of sequence 02, with
+    the parts at their CAD places (as the rigid fit renders them), every sample matched has
+    its own part's surface for min_width_px behind it on the part map rendered again, and
+    the frames have outline samples beside other parts that are left out."""
+    from labkit.core.options import CadSpec
+
+    calib = read_calib(mini / "truth" / "calib.yaml")
+    truth = [read_poses(mini / "truth" / "02" / f) for f in ("poses.csv", "poses_lwir.csv")]
+    frames = read_frames(mini / "02" / "frames.csv")
+    cad = CadSpec().resolve(mini)
+    cameras = (calib.rgb, calib.lwir)
+    register._init({"cad": cad, "cameras": cameras, "max_points": 400, "min_width_px": 4.0})
+    n_parts = len(cad.load().parts)
+    beside = kept = 0
+    try:
+        for r in np.linspace(2, len(frames.frame) - 3, 4).round().astype(int):
+            task = {"images": tuple(str(mini / "02" / f) for f in (frames.rgb_file[r],
+                                                                   frames.lwir_file[r])),
+                    "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
+                    "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0}
+            for c, (pts, normals, _, part, _) in enumerate(register._match_frame(task)):
+                T = task["T_cam_cad"][c]
+                rendered = register._W["renderers"][c].render(
+                    {f"part{k}": T for k in range(n_parts)}, parts=True)
+                uv = np.rint(cameras[c].project(geo.transform_points(T, pts)))
+                for k in range(1, 5):
+                    q = np.rint(uv - k * normals).astype(int)
+                    assert np.all(rendered.parts[q[:, 1], q[:, 0]] == part + 1)
+                kept += len(pts)
+                # Samples that only the part map leaves out: outlines beside another part.
+                _, uv_all, n_all = contour_samples(rendered.depth, cameras[c], T, 1600)
+                beside += int((silhouette_samples(rendered.depth, uv_all, n_all, 4.0) &
+                               ~silhouette_samples(rendered.depth, uv_all, n_all, 4.0,
+                                                   parts=rendered.parts)).sum())
+    finally:
+        register._close()
+    assert kept > 200 and beside > 20, (kept, beside)
 
 
 def test_register_needs_ingest_first(mini_copy):
