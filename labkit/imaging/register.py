@@ -126,7 +126,7 @@ class RegisterOptions:
     fit_scale: bool = True
     systematic_mm: float = 0.35
     systematic_deg: float | None = None
-    systematic_scale: float = 0.0005
+    systematic_scale: float = 0.0002
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
