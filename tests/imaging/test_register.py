@@ -405,31 +405,40 @@ def test_faint_visible_samples_are_left_out_and_thermal_ones_kept():
     assert frames[0]["faint"] == (0, 2)
 
 
+def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int):
+    """Register's workers started in this process on the mini capture's truth calibration,
+    and matching tasks (row, task) at the true poses of ``n_frames`` frames of ``seq``
+    spread over it, the parts at their CAD places; returns (cameras, n_parts, tasks).  The
+    caller closes the workers (``register._close``)."""
+    from labkit.core.options import CadSpec
+
+    calib = read_calib(mini / "truth" / "calib.yaml")
+    truth = [read_poses(mini / "truth" / seq / f) for f in ("poses.csv", "poses_lwir.csv")]
+    frames = read_frames(mini / seq / "frames.csv")
+    cad = CadSpec().resolve(mini)
+    cameras = (calib.rgb, calib.lwir)
+    register._init({"cad": cad, "cameras": cameras, "max_points": max_points,
+                    "min_width_px": 4.0})
+    n_parts = len(cad.load().parts)
+    tasks = [(r, {"images": tuple(str(mini / seq / f) for f in (frames.rgb_file[r],
+                                                               frames.lwir_file[r])),
+                  "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
+                  "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0})
+             for r in np.linspace(2, len(frames.frame) - 3, n_frames).round().astype(int)]
+    return cameras, n_parts, tasks
+
+
 def test_the_visible_outline_is_faint_in_eclipse_and_the_thermal_one_is_not(mini):
     """At the true poses of sequence 01 (1.1 m, lit for its first half: truth's
     lighting.csv), the visible camera's step across the CAD's outline falls in the
     eclipsed frames and far more of its samples are faint; the thermal camera's does not
     change with the lighting."""
-    from labkit.core.options import CadSpec
-
-    calib = read_calib(mini / "truth" / "calib.yaml")
-    truth = [read_poses(mini / "truth" / "01" / f) for f in ("poses.csv",
-                                                                      "poses_lwir.csv")]
-    frames = read_frames(mini / "01" / "frames.csv")
     sunlit = np.loadtxt(mini / "truth" / "01" / "lighting.csv", delimiter=",",
                         skiprows=1)[:, 1].astype(bool)
-    cad = CadSpec().resolve(mini)
-    register._init({"cad": cad, "cameras": (calib.rgb, calib.lwir), "max_points": 200,
-                    "min_width_px": 4.0})
-    n_parts = len(cad.load().parts)
+    _, _, tasks = _true_pose_tasks(mini, "01", 12, 200)
     steps = {True: [[], []], False: [[], []]}
     try:
-        for r in np.linspace(2, len(frames.frame) - 3, 12).round().astype(int):
-            task = {"images": tuple(str(mini / "01" / f) for f in (frames.rgb_file[r],
-                                                                   frames.lwir_file[r])),
-                    "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
-                    "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)),
-                    "search": 2.0}
+        for r, task in tasks:
             for c, ev in enumerate(register._match_frame(task)):
                 steps[bool(sunlit[r])][c].append(ev[4])
     finally:
@@ -448,22 +457,10 @@ def test_the_rigid_fit_matches_only_outline_samples_with_their_own_part_behind(m
     the parts at their CAD places (as the rigid fit renders them), every sample matched has
     its own part's surface for min_width_px behind it on the part map rendered again, and
     the frames have outline samples beside other parts that are left out."""
-    from labkit.core.options import CadSpec
-
-    calib = read_calib(mini / "truth" / "calib.yaml")
-    truth = [read_poses(mini / "truth" / "02" / f) for f in ("poses.csv", "poses_lwir.csv")]
-    frames = read_frames(mini / "02" / "frames.csv")
-    cad = CadSpec().resolve(mini)
-    cameras = (calib.rgb, calib.lwir)
-    register._init({"cad": cad, "cameras": cameras, "max_points": 400, "min_width_px": 4.0})
-    n_parts = len(cad.load().parts)
+    cameras, n_parts, tasks = _true_pose_tasks(mini, "02", 4, 400)
     beside = kept = 0
     try:
-        for r in np.linspace(2, len(frames.frame) - 3, 4).round().astype(int):
-            task = {"images": tuple(str(mini / "02" / f) for f in (frames.rgb_file[r],
-                                                                   frames.lwir_file[r])),
-                    "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
-                    "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0}
+        for _, task in tasks:
             for c, (pts, normals, _, part, _) in enumerate(register._match_frame(task)):
                 T = task["T_cam_cad"][c]
                 rendered = register._W["renderers"][c].render(
