@@ -1,10 +1,11 @@
-"""Headless rendering: :class:`Renderer` (pyrender through EGL), :class:`Light` and
-:class:`RenderResult`.  The GL backend is imported only when a Renderer is asked for, so
-code that only describes scenes (``labkit.render.scene``) never loads it."""
+"""Headless rendering: :class:`Renderer` (pyrender through EGL), :class:`Light`,
+:class:`RenderResult` and :func:`area_downsample` (a render at a camera's ``scaled``
+resolution integrated over each pixel).  The GL backend is imported only when a Renderer is
+asked for, so code that only describes scenes (``labkit.render.scene``) never loads it."""
 
-from labkit.render.scene import Light, RenderResult
+from labkit.render.scene import Light, RenderResult, area_downsample
 
-__all__ = ["Light", "RenderResult", "Renderer"]
+__all__ = ["Light", "RenderResult", "Renderer", "area_downsample"]
 
 
 def __getattr__(name):

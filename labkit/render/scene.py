@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 
@@ -34,3 +35,13 @@ class Light:
     intensity: float = 3.0
     inner_cone: float = 0.0
     outer_cone: float = np.pi / 4
+
+
+def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
+    """Average ``factor`` x ``factor`` blocks: a render at ``Camera.scaled(factor)`` becomes
+    the sensor image, each pixel integrating the light over its area (edges antialiased,
+    pixel centres kept)."""
+    if factor == 1:
+        return img
+    h, w = img.shape[0] // factor, img.shape[1] // factor
+    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)

@@ -11,7 +11,6 @@ from labkit.sim.appearance import (
     THERMAL,
     VISIBLE_MATERIALS,
     ThermalSensor,
-    area_downsample,
     lighting_schedule,
     planck_band_radiance,
     thermal_image,
@@ -28,7 +27,7 @@ _LAZY = {"synthesize": "labkit.sim.synth", "SynthOptions": "labkit.sim.synth",
 
 __all__ = ["CITY_SEQUENCES", "PRESETS", "ROOM_K", "ROOM_PARTS", "SPIN_RATE", "THERMAL",
            "VISIBLE_MATERIALS", "BoardSpec", "Preset", "Rig", "T_M_cad", "T_M_cam_approach",
-           "ThermalSensor", "area_downsample", "board_motion", "body_frame", "draw_rig",
+           "ThermalSensor", "board_motion", "body_frame", "draw_rig",
            "exposure_times", "lighting_schedule", "planck_band_radiance", "room_parts",
            "sequence_plan", "thermal_image", "visible_image", *_LAZY]
 

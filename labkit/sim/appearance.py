@@ -9,6 +9,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from labkit.render.scene import area_downsample
+
 
 def lighting_schedule(n: int, eclipse_from: float) -> np.ndarray:
     """(n,) bool: frame i is lit by the floodlight on the target (sunlight) when
@@ -88,16 +90,6 @@ def _radius2(height: int, width: int) -> np.ndarray:
     r2 = ((xx - width / 2) ** 2 + (yy - height / 2) ** 2) / ((width / 2) ** 2 + (height / 2) ** 2)
     r2.setflags(write=False)
     return r2
-
-
-def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
-    """Average ``factor`` x ``factor`` blocks: a render at ``Camera.scaled(factor)`` becomes
-    the sensor image, each pixel integrating the light over its area (edges antialiased,
-    pixel centres kept)."""
-    if factor == 1:
-        return img
-    h, w = img.shape[0] // factor, img.shape[1] // factor
-    return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
 
 
 def thermal_image(part_maps: np.ndarray, weights: np.ndarray,

@@ -32,12 +32,11 @@ from labkit.core.fileio import atomic_dir, read_image, write_image, write_json, 
 from labkit.core.options import DEFAULT_CAD, RunOptions, StepReport
 from labkit.core.parallel import run_frames
 from labkit.mocap.motive import RigidBodyTrack, write_motive_csv
-from labkit.render.scene import Light
+from labkit.render.scene import Light, area_downsample
 from labkit.sim.appearance import (
     VISIBLE_MATERIALS,
     ThermalSensor,
     agc_8bit,
-    area_downsample,
     lighting_schedule,
     thermal_image,
     thermal_properties,
