@@ -162,21 +162,27 @@ def contour_samples(depth: np.ndarray, camera: Camera, T_cam_target: np.ndarray,
 
 
 def match_edges(grad: np.ndarray, uv: np.ndarray, normals: np.ndarray, search_px: float,
-                step: float = 0.5, min_strength: float = 0.01, strong: float = 0.5):
+                step: float = 0.5, min_strength: float = 0.01, strong: float = 0.5,
+                interpolation: int = cv2.INTER_LINEAR):
     """Strongest image edge along each normal.
 
     grad: (H, W, 2) from :func:`edge_gradients`.  uv (N, 2), normals (N, 2): contour
     samples.  Along offsets in [-search_px, search_px], the peaks of |grad . n| at least
     ``strong`` times the largest one are candidates and the nearest wins (an interior edge
     of high contrast must not pull a silhouette away), refined to sub-pixel with a parabola.
+    ``interpolation``: how the gradient is sampled along the normal.  Linear interpolation
+    between pixel centres makes a peak that lies between two of them (any sharp edge) a
+    plateau, and the parabola then finds the search's grid, up to a quarter of a pixel off
+    the edge; ``cv2.INTER_CUBIC`` finds it to 0.06 px (``labkit register
+    --subpixel-edges``).
     Returns edge positions (N, 2) px and a (N,) bool mask of samples that found a peak above
     ``min_strength`` inside the range.
     """
     offsets = np.arange(-search_px, search_px + 1e-9, step)
     pos = uv[:, None, :] + offsets[None, :, None] * normals[:, None, :]
     mx, my = pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32)
-    gx = cv2.remap(grad[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    gy = cv2.remap(grad[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    gx = cv2.remap(grad[..., 0], mx, my, interpolation, borderMode=cv2.BORDER_CONSTANT)
+    gy = cv2.remap(grad[..., 1], mx, my, interpolation, borderMode=cv2.BORDER_CONSTANT)
     resp = np.abs(gx * normals[:, None, 0] + gy * normals[:, None, 1]).astype(np.float64)
     peak = np.zeros(resp.shape, bool)
     peak[:, 1:-1] = (resp[:, 1:-1] >= resp[:, :-2]) & (resp[:, 1:-1] >= resp[:, 2:])
