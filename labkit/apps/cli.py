@@ -199,7 +199,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
                               fit_parts=not args.rigid, reference_part=args.reference_part,
                               rigid_fallback=not args.no_rigid_fallback,
-                              faint_edge=args.faint_edge,
+                              faint_edge=args.faint_edge, subpixel_edges=args.subpixel_edges,
                               **({"faint_retry": 0.0} if args.no_faint_retry else {}))
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
@@ -624,6 +624,12 @@ def _add_register(sub) -> None:
                     "fit's cameras disagree (by default the registration is made again "
                     "without them then, as with --faint-edge 0.5, and kept if it agrees "
                     "better: its cameras and its images)")
+    rg.add_argument("--subpixel-edges", action="store_true",
+                    help="measure the edges to a fraction of a pixel: the CAD's outline as "
+                    "each pixel's coverage (rendered at twice the resolution), the gradient "
+                    "sampled bicubically, the last search 1.5 px; T_body_cad 2-4 times "
+                    "closer on full-resolution captures, register about 1.5 times as long "
+                    "(docs/ingest.md)")
     rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "

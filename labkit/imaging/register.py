@@ -8,14 +8,16 @@ down: the CAD is rendered at the ingested pose of many frames in both cameras, i
 contours are matched to the image edges (:mod:`labkit.imaging.refine`'s moving-edges
 search), and one correction of T_body_cad, shared by all frames, minimises the robust
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
-Each camera has its own edge bias (edges sit a fraction of a pixel inside the outline), and
-the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  Unless a rigid fit is asked for (``fit_parts`` False)
-or the CAD has one part, where each of its parts sits against the CAD is fitted as well: a
-dish or an antenna glued on a millimetre off tilts a rigid registration (at 0.6 m from the
-bus base, 1 mm is 0.1 deg).  Each part but a reference one then gets an offset, held near zero
-by a prior, and the pose is the reference part's, by default the CAD's largest by area; the
-parts share one rotation, so their own outlines fix it whatever their offsets.  Every fit,
+Each camera has its own edge bias (its edges can sit a fraction of a pixel off the outline),
+and the mock-up's scale against its CAD is fitted too and reported (a printed or machined
+mock-up is rarely its CAD's size).  The outline the image edges are measured against is the
+CAD's coverage of each pixel (:func:`_coverage`).  Unless a rigid fit is asked for
+(``fit_parts`` False) or the CAD has one part, where each of its parts sits against the CAD
+is fitted as well: a dish or an antenna glued on a millimetre off tilts a rigid registration
+(at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference one then gets an
+offset, held near zero by a prior, and the pose is the reference part's, by default the
+CAD's largest by area; the parts share one rotation, so their own outlines fix it whatever
+their offsets.  Every fit,
 the rigid one too, matches only samples whose surface behind is that part's alone
 (:func:`silhouette_samples`): a part's offset is fitted to them, and where two parts'
 outlines run side by side a mock-up's parts a millimetre off their CAD places grow the
@@ -71,6 +73,7 @@ from labkit.imaging.refine import (
     soft_l1,
 )
 from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
+from labkit.render.scene import area_downsample
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ class RegisterOptions:
     is systematic (:meth:`frames_per_sequence`).
     search_px: half-length of the edge search of each round (visible pixels; the thermal
     one scales with its focal length); the first is wide enough for the marker fit's
-    error.  max_points: outline samples per camera and frame.  min_width_px: samples of
+    error (None: 8, 4, 2, 1; with subpixel_edges the last is 1.5, whose reach the cameras'
+    check needs there).  max_points: outline samples per camera and frame.  min_width_px: samples of
     parts thinner than this behind them are left out (:func:`silhouette_samples`).
     edge_px: soft-L1 scale of the edge residuals.  fit_scale: fit the mock-up's scale
     against the CAD.  systematic_mm, systematic_deg, systematic_scale: per-axis 1-sigma of
@@ -116,7 +120,15 @@ class RegisterOptions:
     round) are left out (:func:`_leave_out_faint`); 0 keeps them all.  Not the default: it
     mends a part fit that an eclipse's faint outline turns (city seed 3), but at half
     resolution it takes away evidence the fit needs (docs/ingest.md); faint_retry uses it
-    where the cameras disagree."""
+    where the cameras disagree.
+    subpixel_edges: measure the edges to a fraction of a pixel (``--subpixel-edges``): the
+    rendered outline the image edges are measured against is the CAD's coverage of each
+    pixel, rendered at twice the cameras' resolution (:func:`_coverage`; otherwise the mask
+    at pixel centres, which moves in whole pixels), and the edge search samples the
+    gradient bicubically (:func:`~labkit.imaging.refine.match_edges`).  Not the default:
+    it finds T_body_cad 2-4 times closer on the city captures, but on the tests'
+    half-resolution capture its cameras' check both misses a thermal camera 6 mm off and
+    flags one that is not (docs/ingest.md, session 41)."""
 
     frames: int | None = None
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
@@ -139,6 +151,13 @@ class RegisterOptions:
     faint_edge: float = 0.0
     reference_footprint_mm: float = 2.2
     footprint_mm: float | None = None
+    subpixel_edges: bool = False
+
+    def searches(self) -> tuple[float, ...]:
+        """The edge search of each round (class docstring)."""
+        if self.search_px is not None:
+            return self.search_px
+        return (8.0, 4.0, 2.0, 1.5 if self.subpixel_edges else 1.0)
 
     def floor_scale(self) -> float:
         """How much the floors grow at this capture's pixel footprint (class docstring)."""
@@ -257,6 +276,7 @@ def _fallback_line(fallback: dict) -> str:
 # Workers: render each sampled frame's CAD in both cameras and match its contours to edges
 # ---------------------------------------------------------------------------------------------
 _W: dict = {}
+_OUTLINE_SUPERSAMPLE = 2  # 4 did no better on an ideal capture (docs/ingest.md, session 41)
 
 
 def _init(cfg: dict) -> None:
@@ -264,16 +284,31 @@ def _init(cfg: dict) -> None:
 
     cad = cfg["cad"].load()
     renderers = [Renderer(cfg["cameras"][0]), Renderer(cfg["cameras"][1])]
+    outline = [Renderer(cam.scaled(_OUTLINE_SUPERSAMPLE)) for cam in cfg["cameras"]] \
+        if cfg["subpixel_edges"] else []
     # One object per part (part id k + 1), so that each is rendered at its own offset.
-    for r in renderers:
+    for r in renderers + outline:
         for k, mesh in enumerate(cad.parts.values()):
             r.add_object(f"part{k}", mesh, part_id_offset=k)
-    _W.update(cfg=cfg, renderers=renderers, images={})
+    _W.update(cfg=cfg, renderers=renderers, outline=outline, images={})
 
 
 def _close() -> None:
-    for r in _W.pop("renderers"):
+    for r in _W.pop("renderers") + _W.pop("outline"):
         r.close()
+
+
+def _coverage(c: int, poses: dict, rendered) -> np.ndarray:
+    """(H, W) float32 the fraction of each pixel of camera c that the CAD covers, from a
+    render at twice the resolution, with ``subpixel_edges``; otherwise ``rendered``'s mask.
+    A mask sampled at pixel centres moves in whole pixels while the image's outline moves
+    continuously: measured against it, a fraction of a pixel of misregistration goes
+    unseen, and the later rounds' short searches leave the correction where the earlier
+    rounds put it (docs/ingest.md, session 41)."""
+    if not _W["outline"]:
+        return rendered.mask.astype(np.float32)
+    return area_downsample(_W["outline"][c].render(poses).mask.astype(np.float32),
+                           _OUTLINE_SUPERSAMPLE)
 
 
 def _image(path: str, camera) -> tuple[np.ndarray, np.ndarray]:
@@ -368,13 +403,14 @@ def _match_frame(task: dict) -> list:
         pts = (pts - offsets[part]) / s  # nominal CAD frame: the residuals move them again
         scale = camera.K[0, 0] / cfg["cameras"][0].K[0, 0]
         grad, grey = _image(path, camera)
-        edges, ok = match_edges(grad, uv, n, task["search"] * scale)
         # The rendered outline goes through the same edge search: the sample sits on a
         # pixel centre inside the outline, the outline between pixels, by an amount that
         # changes with the outline's direction.  Measuring the image edge against the
         # rendered one, not against the sample, leaves no such bias.
-        outline, ok_r = match_edges(edge_gradients((depth > 0).astype(np.float32)), uv, n,
-                                    2.0)
+        how = cv2.INTER_CUBIC if cfg["subpixel_edges"] else cv2.INTER_LINEAR
+        outline, ok_r = match_edges(edge_gradients(_coverage(c, poses, rendered)), uv, n, 2.0,
+                                    interpolation=how)
+        edges, ok = match_edges(grad, uv, n, task["search"] * scale, interpolation=how)
         edges = edges - (outline - uv)
         ok &= ok_r
         # 2.5 visible pixels: beyond the optics' blur of the edge, within most parts.
@@ -618,7 +654,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         parts = cad.load().parts
         if len(parts) < 2:  # nothing to fit against the reference part
             cfg = replace(cfg, fit_parts=False)
-        cfg = replace(cfg, frames=cfg.frames_per_sequence())  # the report says which
+        # The report says which.
+        cfg = replace(cfg, frames=cfg.frames_per_sequence(), search_px=cfg.searches())
         frames = _sample_frames(dataset, tracks, cfg.frames)
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
@@ -626,7 +663,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         cameras = (calib.rgb, calib.lwir)
         cfg = replace(cfg, footprint_mm=pixel_footprint_mm(frames, cameras))
         work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
-                "min_width_px": cfg.min_width_px}
+                "min_width_px": cfg.min_width_px,
+                "subpixel_edges": cfg.subpixel_edges}
         # One pool for every round of every fit: its workers keep their renderers and the
         # images' gradients.
         with FramePool(_init, work, run.workers, _close, len(frames)) as pool:
@@ -826,7 +864,7 @@ def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
     residuals)."""
     x = np.zeros(u.size)
     before, dropped = None, 0
-    for k, search in enumerate(cfg.search_px):
+    for k, search in enumerate(cfg.searches()):
         _match(frames, x, search, pool, f"register (round {k + 1})", u, progress)
         _leave_out_faint(frames, cfg.faint_edge)
         if before is None:

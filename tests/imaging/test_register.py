@@ -11,6 +11,7 @@ import trimesh
 from labkit.core import geometry as geo
 from labkit.core.camera import Camera
 from labkit.core.dataset import read_calib, read_frames, read_poses, write_calib
+from labkit.core.options import CadSpec
 from labkit.imaging import register
 from labkit.imaging.refine import contour_samples
 from labkit.imaging.register import RegisterOptions, silhouette_samples
@@ -405,20 +406,19 @@ def test_faint_visible_samples_are_left_out_and_thermal_ones_kept():
     assert frames[0]["faint"] == (0, 2)
 
 
-def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int):
+def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int,
+                     subpixel_edges: bool = False):
     """Register's workers started in this process on the mini capture's truth calibration,
     and matching tasks (row, task) at the true poses of ``n_frames`` frames of ``seq``
     spread over it, the parts at their CAD places; returns (cameras, n_parts, tasks).  The
     caller closes the workers (``register._close``)."""
-    from labkit.core.options import CadSpec
-
     calib = read_calib(mini / "truth" / "calib.yaml")
     truth = [read_poses(mini / "truth" / seq / f) for f in ("poses.csv", "poses_lwir.csv")]
     frames = read_frames(mini / seq / "frames.csv")
     cad = CadSpec().resolve(mini)
     cameras = (calib.rgb, calib.lwir)
     register._init({"cad": cad, "cameras": cameras, "max_points": max_points,
-                    "min_width_px": 4.0})
+                    "min_width_px": 4.0, "subpixel_edges": subpixel_edges})
     n_parts = len(cad.load().parts)
     tasks = [(r, {"images": tuple(str(mini / seq / f) for f in (frames.rgb_file[r],
                                                                frames.lwir_file[r])),
@@ -431,23 +431,35 @@ def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int):
 def test_the_visible_outline_is_faint_in_eclipse_and_the_thermal_one_is_not(mini):
     """At the true poses of sequence 01 (1.1 m, lit for its first half: truth's
     lighting.csv), the visible camera's step across the CAD's outline falls in the
-    eclipsed frames and far more of its samples are faint; the thermal camera's does not
-    change with the lighting."""
+    eclipsed frames and far more of its samples are faint; the thermal camera's step on
+    each part does not change with the lighting.  Per part: the parts differ in
+    temperature, the views of the two halves show them in other proportions, and the
+    median of all thermal samples jumps between the bus's step and the arrays'."""
     sunlit = np.loadtxt(mini / "truth" / "01" / "lighting.csv", delimiter=",",
                         skiprows=1)[:, 1].astype(bool)
     _, _, tasks = _true_pose_tasks(mini, "01", 12, 200)
     steps = {True: [[], []], False: [[], []]}
+    parts = {True: [], False: []}
     try:
         for r, task in tasks:
-            for c, ev in enumerate(register._match_frame(task)):
+            evidence = register._match_frame(task)
+            for c, ev in enumerate(evidence):
                 steps[bool(sunlit[r])][c].append(ev[4])
+            parts[bool(sunlit[r])].append(evidence[1][3])
     finally:
         register._close()
     lit, dark = ([np.concatenate(s) for s in steps[k]] for k in (True, False))
     cut = 0.5 * np.median(np.r_[lit[0], dark[0]])
     assert np.median(dark[0]) < 0.6 * np.median(lit[0])
     assert np.mean(dark[0] < cut) > 2 * np.mean(lit[0] < cut)
-    assert 0.8 < np.median(dark[1]) / np.median(lit[1]) < 1.25
+    lit_part, dark_part = (np.concatenate(parts[k]) for k in (True, False))
+    compared = 0
+    for p in np.unique(lit_part):
+        on_lit, on_dark = lit[1][lit_part == p], dark[1][dark_part == p]
+        if min(len(on_lit), len(on_dark)) >= 30:
+            assert 0.8 < np.median(on_dark) / np.median(on_lit) < 1.25, p
+            compared += 1
+    assert compared >= 2
 
 
 def test_the_rigid_fit_matches_only_outline_samples_with_their_own_part_behind(mini):
@@ -478,6 +490,70 @@ def test_the_rigid_fit_matches_only_outline_samples_with_their_own_part_behind(m
     finally:
         register._close()
     assert kept > 200 and beside > 20, (kept, beside)
+
+
+def _image_shift_px(cameras, task, evidence) -> np.ndarray:
+    """Per camera, the shift along the image's u axis (px) that the edge evidence of one
+    frame asks of the CAD's outline: least squares of the signed point-to-edge distances."""
+    out = []
+    for c, (pts, normals, edges, _, _) in enumerate(evidence):
+        uv = cameras[c].project(geo.transform_points(task["T_cam_cad"][c], pts))
+        r = ((uv - edges) * normals).sum(-1)
+        out.append(-(normals[:, 0] @ r) / (normals[:, 0] @ normals[:, 0]))
+    return np.array(out)
+
+
+def test_the_edges_see_a_fraction_of_a_pixel_of_misregistration(mini, monkeypatch):
+    """Against images that integrate the light over each pixel, as a sensor does (here the
+    CAD at its true pose, rendered at 4 times the resolution, area-averaged and blurred),
+    the CAD rendered a quarter of a pixel beside its true place (along u, in each camera)
+    makes a 1 px edge search with ``subpixel_edges`` ask for that shift back.  Without
+    (a mask sampled at pixel centres, which moves in whole pixels, and the gradient sampled
+    bilinearly) the thermal camera asks for 0.58 of it, and the rounds of short searches
+    leave T_body_cad where the wide ones put it (1.4 mm, 0.12 deg off on an ideal capture,
+    docs/ingest.md)."""
+    import cv2
+
+    from labkit.imaging.refine import grey_gradients
+    from labkit.render import Renderer
+
+    cameras, n_parts, tasks = _true_pose_tasks(mini, "02", 6, 200, subpixel_edges=True)
+    parts = CadSpec().resolve(mini).load().parts
+    sensors = [Renderer(cam.scaled(4)) for cam in cameras]
+    for r in sensors:
+        for k, mesh in enumerate(parts.values()):
+            r.add_object(f"part{k}", mesh)
+    at = {path: (c, T) for _, task in tasks
+          for c, (path, T) in enumerate(zip(task["images"], task["T_cam_cad"], strict=True))}
+
+    def sensor_image(path, camera):
+        c, T = at[path]
+        cover = sensors[c].render({f"part{k}": T for k in range(n_parts)}).mask
+        small = cv2.resize(cover.astype(np.float32), (camera.width, camera.height),
+                           interpolation=cv2.INTER_AREA)
+        grey = cv2.GaussianBlur(small, (0, 0), 0.6)
+        return grey_gradients(grey), grey
+
+    monkeypatch.setattr(register, "_image", sensor_image)
+    shift = 0.25
+    asked = []
+    try:
+        for _, task in tasks:
+            moved = []
+            for c, T in enumerate(task["T_cam_cad"]):
+                S = np.eye(4)
+                S[0, 3] = shift * T[2, 3] / cameras[c].K[0, 0]
+                moved.append(S @ T)
+            task = {**task, "search": 1.0}
+            away = {**task, "T_cam_cad": tuple(moved)}
+            asked.append(_image_shift_px(cameras, away, register._match_frame(away)) -
+                         _image_shift_px(cameras, task, register._match_frame(task)))
+    finally:
+        register._close()
+        for r in sensors:
+            r.close()
+    back = -np.mean(asked, axis=0)
+    assert np.all(back > 0.7 * shift) and np.all(back < 1.3 * shift), back
 
 
 def test_register_needs_ingest_first(mini_copy):
