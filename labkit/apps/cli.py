@@ -627,9 +627,8 @@ def _add_register(sub) -> None:
     rg.add_argument("--subpixel-edges", action="store_true",
                     help="measure the edges to a fraction of a pixel: the CAD's outline as "
                     "each pixel's coverage (rendered at twice the resolution), the gradient "
-                    "sampled bicubically, the last search 1.5 px; T_body_cad 2-4 times "
-                    "closer on full-resolution captures, register about 1.5 times as long "
-                    "(docs/ingest.md)")
+                    "sampled bicubically, the last search 1.5 px: T_body_cad closer on "
+                    "full-resolution captures, a second render a frame (docs/ingest.md)")
     rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "

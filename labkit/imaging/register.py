@@ -10,27 +10,26 @@ search), and one correction of T_body_cad, shared by all frames, minimises the r
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
 Each camera has its own edge bias (its edges can sit a fraction of a pixel off the outline),
 and the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  The outline the image edges are measured against is the
-CAD's coverage of each pixel (:func:`_coverage`).  Unless a rigid fit is asked for
-(``fit_parts`` False) or the CAD has one part, where each of its parts sits against the CAD
-is fitted as well: a dish or an antenna glued on a millimetre off tilts a rigid registration
-(at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference one then gets an
-offset, held near zero by a prior, and the pose is the reference part's, by default the
-CAD's largest by area; the parts share one rotation, so their own outlines fix it whatever
-their offsets.  Every fit,
-the rigid one too, matches only samples whose surface behind is that part's alone
-(:func:`silhouette_samples`): a part's offset is fitted to them, and where two parts'
-outlines run side by side a mock-up's parts a millimetre off their CAD places grow the
-outline, which a rigid fit's scale took up.  The part fit holds the scale of a rigid fit
-of the same frames (:func:`_fit`).  On full-resolution captures it gives the better
-T_body_cad on four of five, in rotation by a factor of two; on the fifth the reference
-part's own edges move it (docs/ingest.md).  When its cameras disagree, the registration is
-made again with the visible camera's faint outline left out (:func:`_retry_faint`), and
-then the rigid fit is kept if its cameras and its views agree better (:func:`_fall_back`).
-Frames whose edges disagree with the rest (a bad exposure, an occlusion) are dropped after
-the first solve.  On request (``faint_edge``) the visible camera's samples where the mock-up
-meets the background faintly, as when only ambient light reaches it, are left out
-(:func:`_leave_out_faint`).
+mock-up is rarely its CAD's size).  With ``subpixel_edges`` the outline the image edges are
+measured against is the CAD's coverage of each pixel (:func:`_coverage`).  Unless a rigid fit
+is asked for (``fit_parts`` False) or the CAD has one part, where each of its parts sits
+against the CAD is fitted as well: a dish or an antenna glued on a millimetre off tilts a
+rigid registration (at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference
+one then gets an offset, held near zero by a prior, and the pose is the reference part's, by
+default the CAD's largest by area; the parts share one rotation, so their own outlines fix
+it whatever their offsets.  Every fit, the rigid one too, matches only samples whose surface
+behind is that part's alone (:func:`silhouette_samples`): a part's offset is fitted to them,
+and where two parts' outlines run side by side a mock-up's parts a millimetre off their CAD
+places grow the outline, which a rigid fit's scale took up.  The part fit holds the scale of
+a rigid fit of the same frames (:func:`_fit`).  On full-resolution captures it gives the
+better T_body_cad on four of five, in rotation by a factor of two; on the fifth the
+reference part's own edges move it (docs/ingest.md).  When its cameras disagree, the
+registration is made again with the visible camera's faint outline left out
+(:func:`_retry_faint`), and then the rigid fit is kept if its cameras and its views agree
+better (:func:`_fall_back`). Frames whose edges disagree with the rest (a bad exposure, an
+occlusion) are dropped after the first solve.  On request (``faint_edge``) the visible
+camera's samples where the mock-up meets the background faintly, as when only ambient light
+reaches it, are left out (:func:`_leave_out_faint`).
 
 The correction ``E = (omega, v)`` acts in the CAD frame, T_body_cad' = T_body_cad E, so every
 pose of every sequence becomes T_ct E: poses.csv, poses_lwir.csv and their uncertainty
@@ -126,9 +125,9 @@ class RegisterOptions:
     pixel, rendered at twice the cameras' resolution (:func:`_coverage`; otherwise the mask
     at pixel centres, which moves in whole pixels), and the edge search samples the
     gradient bicubically (:func:`~labkit.imaging.refine.match_edges`).  Not the default:
-    it finds T_body_cad 2-4 times closer on the city captures, but on the tests'
-    half-resolution capture its cameras' check both misses a thermal camera 6 mm off and
-    flags one that is not (docs/ingest.md, session 41)."""
+    it finds T_body_cad closer on the city captures (in rotation 2-3 times), but on the
+    tests' half-resolution capture its cameras' check flags a thermal camera that is right
+    (docs/ingest.md, session 41)."""
 
     frames: int | None = None
     search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
