@@ -26,7 +26,7 @@ better T_body_cad on four of five, in rotation by a factor of two; on the fifth 
 reference part's own edges move it (docs/ingest.md).  When its cameras disagree, the
 registration is made again with the visible camera's faint outline left out
 (:func:`_retry_faint`), and then the rigid fit is kept if its cameras and its views agree
-better (:func:`_fall_back`). Frames whose edges disagree with the rest (a bad exposure, an
+better (:func:`_fall_back`).  Frames whose edges disagree with the rest (a bad exposure, an
 occlusion) are dropped after the first solve.  On request (``faint_edge``) the visible
 camera's samples where the mock-up meets the background faintly, as when only ambient light
 reaches it, are left out (:func:`_leave_out_faint`).
@@ -304,7 +304,7 @@ def _coverage(c: int, poses: dict, rendered) -> np.ndarray:
     continuously: measured against it, a fraction of a pixel of misregistration goes
     unseen, and the later rounds' short searches leave the correction where the earlier
     rounds put it (docs/ingest.md, session 41)."""
-    if not _W["outline"]:
+    if not _W["cfg"]["subpixel_edges"]:
         return rendered.mask.astype(np.float32)
     return area_downsample(_W["outline"][c].render(poses).mask.astype(np.float32),
                            _OUTLINE_SUPERSAMPLE)
