@@ -82,24 +82,25 @@ class RegisterOptions:
     is systematic (:meth:`frames_per_sequence`).
     search_px: half-length of the edge search of each round (visible pixels; the thermal
     one scales with its focal length); the first is wide enough for the marker fit's
-    error (None: 8, 4, 2, 1; with subpixel_edges the last is 1.5, whose reach the cameras'
-    check needs there).  max_points: outline samples per camera and frame.  min_width_px: samples of
-    parts thinner than this behind them are left out (:func:`silhouette_samples`).
+    error (None: 8, 4, 2, 1; with subpixel_edges the last is 1.5, where the tests' mini
+    capture's rigid fit comes out closer than at 1).  max_points: outline samples per
+    camera and frame.  min_width_px: samples of parts thinner than this behind them are
+    left out (:func:`silhouette_samples`).
     edge_px: soft-L1 scale of the edge residuals.  fit_scale: fit the mock-up's scale
     against the CAD.  systematic_mm, systematic_deg, systematic_scale: per-axis 1-sigma of
     what pooling frames, sequences and cameras does not average out: image edges sit off
     the true outline by amounts that follow the model's shading and its parts (and a
     mock-up's parts are not where its CAD has them), the same way in every sequence.  The
     images' estimate has the frames' clustered covariance, the sequences' and the
-    cameras' scatter (:func:`_scatter`) and this floor.  systematic_deg None: 0.025 deg
-    with the parts fitted, 0.06 deg for a rigid fit (whose error includes the parts'
-    tilt): the RMS error per axis of each on the city captures of docs/ingest.md, whose
-    frames see reference_footprint_mm per pixel.  An outline's bias is a fraction of a
-    pixel, so every floor (these and systematic_part_mm) grows with the pixel's footprint
-    on the mock-up: footprint_mm, which register measures on the frames it samples
-    (:func:`pixel_footprint_mm`; None: not scaled), over the reference, never below 1 (at
-    a finer pixel the mock-up's parts still differ from its CAD) (:meth:`floor_scale`).
-    max_shift_mm, max_turn_deg: a
+    cameras' scatter (:func:`_scatter`) and this floor.  systematic_mm, systematic_deg
+    None: 0.21 mm and 0.025 deg with the parts fitted, 0.35 mm and 0.06 deg for a rigid
+    fit (whose error includes the parts' tilt): the RMS error per axis of each on the city
+    captures of docs/ingest.md, whose frames see reference_footprint_mm per pixel.  An
+    outline's bias is a fraction of a pixel, so every floor (these and
+    systematic_part_mm) grows with the pixel's footprint on the mock-up: footprint_mm,
+    which register measures on the frames it samples (:func:`pixel_footprint_mm`; None:
+    not scaled), over the reference, never below 1 (at a finer pixel the mock-up's parts
+    still differ from its CAD) (:meth:`floor_scale`).  max_shift_mm, max_turn_deg: a
     correction larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
@@ -125,17 +126,18 @@ class RegisterOptions:
     pixel, rendered at twice the cameras' resolution (:func:`_coverage`; otherwise the mask
     at pixel centres, which moves in whole pixels), and the edge search samples the
     gradient bicubically (:func:`~labkit.imaging.refine.match_edges`).  Not the default:
-    it finds T_body_cad closer on the city captures (in rotation 2-3 times), but on the
-    tests' half-resolution capture its cameras' check flags a thermal camera that is right
-    (docs/ingest.md, session 41)."""
+    it finds T_body_cad closer on the city captures (in rotation 2-3 times), but at half
+    resolution (the tests' mini capture) the thermal camera registered alone is 3-4 mm and
+    0.3-0.4 deg from both, and the part fit turns more than the rigid one (docs/ingest.md,
+    session 42)."""
 
     frames: int | None = None
-    search_px: tuple[float, ...] = (8.0, 4.0, 2.0, 1.0)
+    search_px: tuple[float, ...] | None = None
     max_points: int = 200
     min_width_px: float = 4.0
     edge_px: float = 0.5
     fit_scale: bool = True
-    systematic_mm: float = 0.35
+    systematic_mm: float | None = None
     systematic_deg: float | None = None
     systematic_scale: float = 0.0002
     max_shift_mm: float = 25.0
@@ -165,8 +167,11 @@ class RegisterOptions:
         return max(1.0, self.footprint_mm / self.reference_footprint_mm)
 
     def floor_mm(self) -> float:
-        """systematic_mm at this capture's pixel footprint."""
-        return self.systematic_mm * self.floor_scale()
+        """systematic_mm, or its default for the model fitted (class docstring), at this
+        capture's pixel footprint."""
+        mm = self.systematic_mm if self.systematic_mm is not None else \
+            0.21 if self.fit_parts else 0.35
+        return mm * self.floor_scale()
 
     def floor_deg(self) -> float:
         """systematic_deg, or its default for the model fitted (class docstring), at this
@@ -375,11 +380,16 @@ def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
 
 def _match_frame(task: dict) -> list:
     """Per camera (points (N, 3) m nominal CAD frame, normals (N, 2), edges (N, 2) px,
-    part index (N,), grey step across the rendered outline (N,), :func:`outline_steps`)."""
+    part index (N,), grey step across the rendered outline (N,), :func:`outline_steps`);
+    empty for the cameras not in task["cameras"]."""
     cfg = _W["cfg"]
     out = []
     s, offsets = task["scale"], task["part_offsets"]
     for c, (camera, path) in enumerate(zip(cfg["cameras"], task["images"], strict=True)):
+        if c not in task["cameras"]:
+            out.append((np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)),
+                        np.zeros(0, int), np.zeros(0)))
+            continue
         # Rendered at the current scale and part offsets too: the later rounds' edge
         # searches are shorter than the outline moves when a mock-up is a percent off its
         # CAD's size.
@@ -543,14 +553,6 @@ def _inverse_information(sol) -> np.ndarray:
 
 def _by_sequence(frames: list) -> dict[str, list]:
     return {s: [f for f in frames if f["seq"] == s] for s in sorted({f["seq"] for f in frames})}
-
-
-def _by_camera(frames: list, names: tuple[str, ...]) -> dict[str, list]:
-    """Each camera's evidence alone (the others' emptied)."""
-    def only(f, c):
-        return {**f, "evidence": [ev if k == c else tuple(a[:0] for a in ev)
-                                  for k, ev in enumerate(f["evidence"])]}
-    return {name: [only(f, c) for f in frames] for c, name in enumerate(names)}
 
 
 def _offset_from(x: np.ndarray, x_other: np.ndarray, u: Unknowns) -> dict[str, float]:
@@ -727,8 +729,7 @@ class _Capture:
         cov_frames = clustered_covariance(sol.jac, sol.fun, np.cumsum([0, *map(len, res)]),
                                           prior_rows=3 * len(u.free_parts))
         per_sequence = _solve_each(_by_sequence(frames), self.cameras, x, u, cfg)
-        camera_frames = _by_camera(frames, ("rgb", "lwir"))
-        per_camera = _solve_each(camera_frames, self.cameras, x, u, cfg)
+        per_camera = self.each_camera(frames, x, u, cfg)
         cov = cov_frames + _scatter(per_sequence) + _scatter(per_camera)
         images_sd = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
         cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
@@ -753,6 +754,26 @@ class _Capture:
             for c, s in per_camera.items()}
         report["camera_note"] = _camera_note(report["per_camera_offset"], cfg)
         return x, u, cov, report
+
+    def each_camera(self, frames: list, x: np.ndarray, u: Unknowns, cfg: RegisterOptions
+                    ) -> dict:
+        """Each camera registered alone (name -> its last solve), from the pooled x, on the
+        pooled fit's frames: matched again at its own estimate in each round but the first.
+        A camera whose extrinsics are off, or whose edges are biased, wants a T_body_cad
+        further from the pooled one than the last round's search reaches, and a solve of the
+        evidence matched at the pooled estimate sees only what lies within it
+        (docs/ingest.md, session 42)."""
+        out = {}
+        for c, name in enumerate(("rgb", "lwir")):
+            own, x_own = [dict(f) for f in frames], x
+            for search in cfg.searches()[1:] or cfg.searches():
+                _match(own, x_own, search, self.pool, f"register ({name} alone)", u,
+                       self.run.progress, (c,))
+                _leave_out_faint(own, cfg.faint_edge)
+                sol = _solve(own, self.cameras, x_own, u, cfg)
+                x_own = sol.x
+            out[name] = sol
+        return out
 
 
 def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
@@ -926,10 +947,11 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
 
 
 def _match(frames: list, x: np.ndarray, search: float, pool: FramePool, desc: str,
-           u: Unknowns, progress: bool) -> None:
+           u: Unknowns, progress: bool, cameras: tuple[int, ...] = (0, 1)) -> None:
+    """Each frame's evidence, matched at x (in ``cameras`` only; the others' empty)."""
     E, scale, offsets = u.correction(x), u.scale(x), u.part_offsets(x)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
-              "part_offsets": offsets, "search": search}
+              "part_offsets": offsets, "search": search, "cameras": cameras}
              for f in frames]
     for f, ev in zip(frames, pool.map(_match_frame, tasks, desc, progress=progress),
                      strict=True):

@@ -81,8 +81,11 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(
 def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
     """A thermal camera 6 mm off where calib.yaml has it: its outline evidence wants another
     T_body_cad than the visible camera's, further than its own noise allows, and the
-    summary says so (pooling alone would only split the difference).  At half resolution
-    on 8 frames a sequence, 4 mm is about at that limit (docs/ingest.md).  The CAD here is
+    summary says so (pooling alone would only split the difference).  Each camera is
+    registered alone, matched again at its own estimate: a solve of the evidence matched
+    at the pooled estimate saw only what lay within the last search, 1.3 times the limit
+    here.  At half resolution on 8 frames a sequence, 2 mm is twice the limit
+    (docs/ingest.md).  The CAD here is
     the mock-up's with its materials merged: a CAD of one part is fitted rigidly without
     being told, and the advice is then the rig's, not a rigid fit."""
     ds = str(mini_copy)
@@ -100,7 +103,7 @@ def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
     assert rep["fit"] == "rigid" and rep["options"]["fit_parts"] is False
     assert rep["options"]["frames"] == 8
     lwir = rep["per_camera_offset"]["lwir"]
-    assert lwir["mm"] > lwir["limit_mm"], rep["per_camera_offset"]
+    assert lwir["mm"] > 3 * lwir["limit_mm"], rep["per_camera_offset"]
     assert rep["camera_note"].startswith("the cameras disagree: lwir alone is")
     assert rep["camera_note"] in r.stdout and "T_lwir_rgb" in r.stdout
 
@@ -122,7 +125,7 @@ def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     limit = register._camera_limit(cfg, noise_mm, noise_deg)
     assert np.mean(mm > limit["limit_mm"]) < 0.01 and np.mean(deg > limit["limit_deg"]) < 0.01
     assert register._camera_limit(cfg, 0.0, 0.0) == {
-        "limit_mm": 2 * cfg.systematic_mm, "limit_deg": 2 * cfg.floor_deg()}
+        "limit_mm": 2 * cfg.floor_mm(), "limit_deg": 2 * cfg.floor_deg()}
     offsets = {"rgb": {"mm": 0.1, "deg": 0.01} | register._camera_limit(cfg, 0.0, 0.0),
                "lwir": {"mm": 1.5, "deg": 0.01} | limit}
     assert register._camera_note(offsets, cfg) is None
@@ -423,7 +426,8 @@ def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int,
     tasks = [(r, {"images": tuple(str(mini / seq / f) for f in (frames.rgb_file[r],
                                                                frames.lwir_file[r])),
                   "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
-                  "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0})
+                  "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0,
+                  "cameras": (0, 1)})
              for r in np.linspace(2, len(frames.frame) - 3, n_frames).round().astype(int)]
     return cameras, n_parts, tasks
 
