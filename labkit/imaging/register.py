@@ -92,10 +92,12 @@ class RegisterOptions:
     the true outline by amounts that follow the model's shading and its parts (and a
     mock-up's parts are not where its CAD has them), the same way in every sequence.  The
     images' estimate has the frames' clustered covariance, the sequences' and the
-    cameras' scatter (:func:`_scatter`) and this floor.  systematic_mm, systematic_deg
-    None: 0.21 mm and 0.025 deg with the parts fitted, 0.35 mm and 0.06 deg for a rigid
-    fit (whose error includes the parts' tilt): the RMS error per axis of each on the city
-    captures of docs/ingest.md, whose frames see reference_footprint_mm per pixel.  An
+    cameras' scatter (:func:`_scatter`) and this floor.  systematic_deg None: 0.025 deg
+    with the parts fitted, 0.06 deg for a rigid fit (whose error includes the parts'
+    tilt): the RMS error per axis of each on the city captures of docs/ingest.md, whose
+    frames see reference_footprint_mm per pixel (systematic_mm is an older
+    registration's, pessimistic at full resolution but not at half, docs/ingest.md,
+    session 42).  An
     outline's bias is a fraction of a pixel, so every floor (these and
     systematic_part_mm) grows with the pixel's footprint on the mock-up: footprint_mm,
     which register measures on the frames it samples (:func:`pixel_footprint_mm`; None:
@@ -137,7 +139,7 @@ class RegisterOptions:
     min_width_px: float = 4.0
     edge_px: float = 0.5
     fit_scale: bool = True
-    systematic_mm: float | None = None
+    systematic_mm: float = 0.35
     systematic_deg: float | None = None
     systematic_scale: float = 0.0002
     max_shift_mm: float = 25.0
@@ -167,11 +169,8 @@ class RegisterOptions:
         return max(1.0, self.footprint_mm / self.reference_footprint_mm)
 
     def floor_mm(self) -> float:
-        """systematic_mm, or its default for the model fitted (class docstring), at this
-        capture's pixel footprint."""
-        mm = self.systematic_mm if self.systematic_mm is not None else \
-            0.21 if self.fit_parts else 0.35
-        return mm * self.floor_scale()
+        """systematic_mm at this capture's pixel footprint."""
+        return self.systematic_mm * self.floor_scale()
 
     def floor_deg(self) -> float:
         """systematic_deg, or its default for the model fitted (class docstring), at this
