@@ -97,8 +97,7 @@ class RegisterOptions:
     tilt): the RMS error per axis of each on the city captures of docs/ingest.md, whose
     frames see reference_footprint_mm per pixel (systematic_mm is an older
     registration's, pessimistic at full resolution but not at half, docs/ingest.md,
-    session 42).  An
-    outline's bias is a fraction of a pixel, so every floor (these and
+    session 42).  An outline's bias is a fraction of a pixel, so every floor (these and
     systematic_part_mm) grows with the pixel's footprint on the mock-up: footprint_mm,
     which register measures on the frames it samples (:func:`pixel_footprint_mm`; None:
     not scaled), over the reference, never below 1 (at a finer pixel the mock-up's parts
