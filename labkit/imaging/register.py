@@ -379,12 +379,12 @@ def silhouette_samples(depth: np.ndarray, uv: np.ndarray, normals: np.ndarray,
 def _match_frame(task: dict) -> list:
     """Per camera (points (N, 3) m nominal CAD frame, normals (N, 2), edges (N, 2) px,
     part index (N,), grey step across the rendered outline (N,), :func:`outline_steps`);
-    empty for the cameras not in task["cameras"]."""
+    empty for the cameras whose index is not in task["camera_ids"]."""
     cfg = _W["cfg"]
     out = []
     s, offsets = task["scale"], task["part_offsets"]
     for c, (camera, path) in enumerate(zip(cfg["cameras"], task["images"], strict=True)):
-        if c not in task["cameras"]:
+        if c not in task["camera_ids"]:
             out.append((np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 2)),
                         np.zeros(0, int), np.zeros(0)))
             continue
@@ -766,8 +766,7 @@ class _Capture:
             own, x_own = [dict(f) for f in frames], x
             for search in cfg.searches()[1:] or cfg.searches():
                 _match(own, x_own, search, self.pool, f"register ({name} alone)", u,
-                       self.run.progress, (c,))
-                _leave_out_faint(own, cfg.faint_edge)
+                       self.run.progress, cfg.faint_edge, camera_ids=(c,))
                 sol = _solve(own, self.cameras, x_own, u, cfg)
                 x_own = sol.x
             out[name] = sol
@@ -883,8 +882,8 @@ def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
     x = np.zeros(u.size)
     before, dropped = None, 0
     for k, search in enumerate(cfg.searches()):
-        _match(frames, x, search, pool, f"register (round {k + 1})", u, progress)
-        _leave_out_faint(frames, cfg.faint_edge)
+        _match(frames, x, search, pool, f"register (round {k + 1})", u, progress,
+               cfg.faint_edge)
         if before is None:
             before = _median_distance(_residuals(x, frames, cameras, u))
         sol = _solve(frames, cameras, x, u, cfg)
@@ -945,15 +944,18 @@ def _sample_frames(dataset: Path, tracks: dict, per_sequence: int) -> list[dict]
 
 
 def _match(frames: list, x: np.ndarray, search: float, pool: FramePool, desc: str,
-           u: Unknowns, progress: bool, cameras: tuple[int, ...] = (0, 1)) -> None:
-    """Each frame's evidence, matched at x (in ``cameras`` only; the others' empty)."""
+           u: Unknowns, progress: bool, faint_edge: float,
+           camera_ids: tuple[int, ...] = (0, 1)) -> None:
+    """Each frame's evidence, matched at x in the cameras of ``camera_ids`` (the others'
+    empty), the faint visible samples left out (:func:`_leave_out_faint`)."""
     E, scale, offsets = u.correction(x), u.scale(x), u.part_offsets(x)
     tasks = [{"images": f["images"], "T_cam_cad": f["T_cam_cad"], "E": E, "scale": scale,
-              "part_offsets": offsets, "search": search, "cameras": cameras}
+              "part_offsets": offsets, "search": search, "camera_ids": camera_ids}
              for f in frames]
     for f, ev in zip(frames, pool.map(_match_frame, tasks, desc, progress=progress),
                      strict=True):
         f["evidence"] = ev
+    _leave_out_faint(frames, faint_edge)
 
 
 def _leave_out_faint(frames: list, fraction: float) -> None:

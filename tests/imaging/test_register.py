@@ -427,7 +427,7 @@ def _true_pose_tasks(mini: Path, seq: str, n_frames: int, max_points: int,
                                                                frames.lwir_file[r])),
                   "T_cam_cad": (truth[0].T_ct[r], truth[1].T_ct[r]), "E": np.eye(4),
                   "scale": 1.0, "part_offsets": np.zeros((n_parts, 3)), "search": 2.0,
-                  "cameras": (0, 1)})
+                  "camera_ids": (0, 1)})
              for r in np.linspace(2, len(frames.frame) - 3, n_frames).round().astype(int)]
     return cameras, n_parts, tasks
 
