@@ -567,12 +567,14 @@ _NOISE_99 = float(chi(3).ppf(0.99))
 
 def _camera_limit(cfg: RegisterOptions, noise_mm: float, noise_deg: float) -> dict:
     """The most one camera's own T_body_cad may be from the pooled one (limit_mm,
-    limit_deg): twice the floor of what pooling does not average out (floor_mm,
-    floor_deg), and what that camera's frames leave undetermined, per axis 1-sigma
-    noise_mm, noise_deg, at 99 %.  A low-resolution camera, or few frames, has wide noise
-    (the tests' half-resolution capture: 0.1-0.2 deg on 8 frames a sequence)."""
-    return {"limit_mm": float(np.hypot(2 * cfg.floor_mm(), _NOISE_99 * noise_mm)),
-            "limit_deg": float(np.hypot(2 * cfg.floor_deg(), _NOISE_99 * noise_deg))}
+    limit_deg), 99 times in 100 where the cameras agree: per axis, the difference has the
+    floor of what pooling does not average out (floor_mm, floor_deg: each camera's edges
+    are biased their own way, and the pooled estimate splits the two) and what that
+    camera's frames leave undetermined (1-sigma noise_mm, noise_deg), added in
+    quadrature.  A low-resolution camera, or few frames, has wide noise (the tests'
+    half-resolution capture: 0.1-0.2 deg on 8 frames a sequence)."""
+    return {"limit_mm": float(_NOISE_99 * np.hypot(cfg.floor_mm(), noise_mm)),
+            "limit_deg": float(_NOISE_99 * np.hypot(cfg.floor_deg(), noise_deg))}
 
 
 def _camera_offset(x: np.ndarray, cov: np.ndarray, info_inv: np.ndarray,

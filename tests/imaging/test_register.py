@@ -84,7 +84,7 @@ def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
     summary says so (pooling alone would only split the difference).  Each camera is
     registered alone, matched again at its own estimate: a solve of the evidence matched
     at the pooled estimate saw only what lay within the last search, 1.3 times the limit
-    here.  At half resolution on 8 frames a sequence, 2 mm is twice the limit
+    here.  At half resolution on 8 frames a sequence, 2 mm is flagged too
     (docs/ingest.md).  The CAD here is
     the mock-up's with its materials merged: a CAD of one part is fitted rigidly without
     being told, and the advice is then the rig's, not a rigid fit."""
@@ -111,8 +111,9 @@ def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
 def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     """A camera alone whose T_body_cad differs from the pooled one by noise alone (Gaussian,
     per axis the 1-sigma its frames leave, here a half-resolution camera on few frames) is
-    within its limit 99 times in 100; with no noise the limit is twice the floors, and an
-    offset beyond it names the camera."""
+    within its limit 99 times in 100, and so is one whose offset is the floors' systematic
+    error alone (per axis 1-sigma the floor); an offset beyond the limit names the
+    camera."""
     rng = np.random.default_rng(0)
     noise_mm, noise_deg = 0.5, 0.06
     mm = np.linalg.norm(rng.normal(0, noise_mm, (20000, 3)), axis=1)
@@ -124,8 +125,11 @@ def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     cfg = RegisterOptions()
     limit = register._camera_limit(cfg, noise_mm, noise_deg)
     assert np.mean(mm > limit["limit_mm"]) < 0.01 and np.mean(deg > limit["limit_deg"]) < 0.01
-    assert register._camera_limit(cfg, 0.0, 0.0) == {
-        "limit_mm": 2 * cfg.floor_mm(), "limit_deg": 2 * cfg.floor_deg()}
+    no_noise = register._camera_limit(cfg, 0.0, 0.0)
+    mm = np.linalg.norm(rng.normal(0, cfg.floor_mm(), (20000, 3)), axis=1)
+    deg = np.linalg.norm(rng.normal(0, cfg.floor_deg(), (20000, 3)), axis=1)
+    assert 0.008 < np.mean(mm > no_noise["limit_mm"]) < 0.012
+    assert 0.008 < np.mean(deg > no_noise["limit_deg"]) < 0.012
     offsets = {"rgb": {"mm": 0.1, "deg": 0.01} | register._camera_limit(cfg, 0.0, 0.0),
                "lwir": {"mm": 1.5, "deg": 0.01} | limit}
     assert register._camera_note(offsets, cfg) is None
@@ -171,7 +175,8 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
     x = np.zeros(u.size)
     x[3] = 0.001 if cfg.fit_parts else 0.0  # the part fit's T_body_cad 1 mm along x
     # Full resolution, 48 frames a sequence: the cameras' own noise is small against the
-    # floors, so each limit is twice the floor.
+    # floors, so each limit is the floors' alone (1.18 mm; 0.084 deg for the part fit,
+    # 0.20 deg for a rigid one).
     limit = register._camera_limit(cfg, 0.0, 0.0)
     offsets = {"rgb": {"mm": 0.1, "deg": 0.005} | limit,
                "lwir": {"mm": lwir[0], "deg": lwir[1]} | limit}
@@ -187,13 +192,14 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
 
 
 def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees():
-    """City seed 3's numbers: the part fit's thermal camera alone is 1.25 mm from both, the
-    rigid fit's 0.46 mm, and the rigid fit's images agree with themselves better: its
-    T_body_cad is kept.  The mini capture with a dish 10 mm off in the CAD: the rigid fit's
-    cameras agree, but its sequences scatter 0.22 deg (each view tilts it its own way)
-    against the part fit's 0.08 deg: the part fit is kept."""
+    """City seed 3's numbers: the part fit's thermal camera alone is 2.03 mm from both
+    (session 42), the rigid fit's 0.46 mm (session 27), and the rigid fit's images agree
+    with themselves better: its T_body_cad is kept.  The mini capture with a dish 10 mm
+    off in the CAD: the rigid fit's cameras agree, but its sequences scatter 0.22 deg
+    (each view tilts it its own way) against the part fit's 0.08 deg: the part fit is
+    kept."""
     cfg = RegisterOptions(fit_parts=True)
-    part_fit = _stub_fit(cfg, (1.25, 0.082), (0.65, 0.044))
+    part_fit = _stub_fit(cfg, (2.03, 0.145), (1.04, 0.067))
     assert part_fit[3]["camera_note"]
     rigid_cfg = RegisterOptions(fit_parts=False)
     x, u, _, rep = register._fall_back(part_fit, _stub_fit(rigid_cfg, (0.46, 0.031),
@@ -204,7 +210,7 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
     summary = register.RegisterReport(rep).summary()
     assert "kept the rigid fit" in summary and "--no-rigid-fallback" in summary
     part_limit = part_fit[3]["per_camera_offset"]["lwir"]
-    assert (f"part fit: lwir alone 1.25 mm, 0.082 deg from both (limit "
+    assert (f"part fit: lwir alone 2.03 mm, 0.145 deg from both (limit "
             f"{part_limit['limit_mm']:.2f} mm, {part_limit['limit_deg']:.3f} deg)") in summary
     part_fit = _stub_fit(cfg, (1.18, 0.114), (1.05, 0.080))
     x, u, _, rep = register._fall_back(part_fit, _stub_fit(rigid_cfg, (0.43, 0.050),
@@ -215,15 +221,15 @@ def test_a_part_fit_whose_cameras_disagree_falls_back_to_a_rigid_fit_that_agrees
 
 class _StubCapture:
     """register._Capture's fit, answering with stub fits: the part fit's thermal camera
-    alone lwir_parts (mm, deg) from both with every sample (its images +- 0.60 mm,
-    0.049 deg), lwir_faint with the visible camera's faint samples left out (its images
+    alone lwir_parts (mm, deg) from both with every sample (its images +- 1.04 mm,
+    0.067 deg), lwir_faint with the visible camera's faint samples left out (its images
     faint_images); the rigid fit's 0.46 mm, 0.031 deg (0.27 mm, 0.027 deg).  calls: each
     fit's (fit_parts, faint_edge, whether a scale was held)."""
 
-    def __init__(self, lwir_parts, lwir_faint, faint_images=(0.22, 0.022)):
+    def __init__(self, lwir_parts, lwir_faint, faint_images=(0.41, 0.022)):
         self.lwir = {(True, False): lwir_parts, (True, True): lwir_faint,
                      (False, False): (0.46, 0.031), (False, True): (0.46, 0.031)}
-        self.images = {(True, False): (0.60, 0.049), (True, True): faint_images,
+        self.images = {(True, False): (1.04, 0.067), (True, True): faint_images,
                        (False, False): (0.27, 0.027), (False, True): (0.27, 0.027)}
         self.calls = []
 
@@ -237,15 +243,15 @@ class _StubCapture:
 
 
 def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outline():
-    """City seed 3: the part fit's thermal camera alone is 1.17 mm, 0.094 deg from both,
-    over its limit (the visible camera's eclipsed frames turn it); registered again with
-    the visible camera's faint samples left out, its cameras agree (0.23 mm, 0.023 deg)
-    and its images too (+- 0.22 mm, 0.022 deg against 0.60 mm, 0.049 deg), and that
-    registration is kept, its scale from a rigid fit of its own.  Where they disagree
+    """City seed 3 (session 42): the part fit's thermal camera alone is 2.03 mm, 0.145 deg
+    from both, over its limit (the visible camera's eclipsed frames turn it); registered
+    again with the visible camera's faint samples left out, its cameras agree (0.63 mm,
+    0.032 deg) and its images too (+- 0.41 mm, 0.022 deg against 1.04 mm, 0.067 deg), and
+    that registration is kept, its scale from a rigid fit of its own.  Where they disagree
     again, or the images agree less (the tests' mini capture at 8 frames a sequence:
     1.47 mm against 0.70 mm), the rigid fallback decides between the first part fit and
     the rigid fit, as before."""
-    capture = _StubCapture((1.17, 0.094), (0.23, 0.023))
+    capture = _StubCapture((2.03, 0.145), (0.63, 0.032))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert capture.calls == [(False, 0.0, False), (True, 0.0, True),
                              (False, 0.5, False), (True, 0.5, True)]
@@ -257,7 +263,7 @@ def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outli
     assert "--faint-edge 0.5" in register._retry_line(retry)
     assert "kept it" in register._retry_line(retry)
 
-    capture = _StubCapture((1.17, 0.094), (1.20, 0.100))
+    capture = _StubCapture((2.03, 0.145), (2.00, 0.150))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
     assert rep["faint_retry"]["kept"] == "every_sample"
@@ -265,11 +271,11 @@ def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outli
                        [0.001, 0, 0])  # the fallback weighs the first part fit
     summary = register.RegisterReport(rep).summary()
     assert "not kept" in summary and "kept the rigid fit" in summary
-    capture = _StubCapture((1.17, 0.094), (0.23, 0.023), faint_images=(1.47, 0.146))
+    capture = _StubCapture((2.03, 0.145), (0.63, 0.032), faint_images=(1.47, 0.146))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert rep["faint_retry"]["kept"] == "every_sample" and x[3] in (0.0, 0.001)
 
-    capture = _StubCapture((1.17, 0.094), (0.30, 0.020))
+    capture = _StubCapture((2.03, 0.145), (0.30, 0.020))
     register._fit(capture, RegisterOptions(faint_retry=0.0), np.eye(4))
     assert all(faint == 0.0 for _, faint, _ in capture.calls)
     capture = _StubCapture((0.30, 0.020), (0.30, 0.020))  # the cameras agree: one fit each
@@ -330,8 +336,9 @@ def test_register_finds_a_part_the_cad_has_elsewhere(ingested_on_truth, tmp_path
     # moved axis comes out a third of the shift or more, the others not significant, and
     # the stated sigma (its floor at this footprint) covers the error on every axis
     # (docs/ingest.md).
-    # The cameras disagree about the part fit here (a part 10 mm off at half resolution),
-    # but a rigid fit's views disagree more (each tilts it its own way): the part fit stays.
+    # The thermal camera alone is near its limit here (a part 10 mm off at half
+    # resolution); where it is flagged, a rigid fit's views disagree more (each tilts it
+    # its own way): the part fit stays.
     fallback = rep["rigid_fallback"]
     assert rep["fit"] == "parts" and (fallback is None or fallback["kept"] == "parts"), fallback
     assert rep["reference_part"] == "array_frame"
