@@ -42,6 +42,11 @@ from labkit.core.errors import LabError
 from labkit.core.fileio import atomic_path
 
 SOURCES = ("handeye", "body_cad", "sync", "mocap", "stereo", "intrinsics")
+# The sources whose error changes from frame to frame (Motive's noise, what the smoothing
+# leaves of it); every other one is one error for the whole capture: a calibration, a
+# transform, a time offset.  A sequence's normalised errors are then far from independent
+# (labkit.sim.score.honest_spread_band).
+PER_FRAME_SOURCES = ("mocap",)
 # Sources that a poses_sigma.csv written before them lacks; such a table reads them as 0.
 LATER_SOURCES = ("stereo", "intrinsics")
 AXES = ("x", "y", "z")

@@ -73,6 +73,18 @@ def align_errors(dataset: Path, seq: str, truth) -> dict:
     return {"err_px_median": float(np.median(e)), "err_px_p95": float(np.percentile(e, 95))}
 
 
+# The central 90 % of the spreads an honest sigma gives (honest_spread_band).
+SPREAD_BAND_KEYS = ("normalised_error_spread_pos_p05", "normalised_error_spread_pos_p95",
+                    "normalised_error_spread_att_p05", "normalised_error_spread_att_p95")
+
+
+def _scored_rows(est, sigma) -> np.ndarray:
+    """(N,) bool: the frames valid and with a stated sigma, which the spreads are over."""
+    sig_p = sigma[["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]].to_numpy()
+    sig_a = sigma["sigma_att_deg"].to_numpy()
+    return est.valid & np.isfinite(sig_p).all(1) & (sig_p > 0).all(1) & (sig_a > 0)
+
+
 def normalised_error_spread(est, true, sigma) -> tuple[float, float] | tuple[None, None]:
     """(position, attitude) RMS of the errors divided by their stated 1-sigma, over the
     camera axes and the frames both valid and with a sigma: about 1 when the uncertainty
@@ -80,13 +92,48 @@ def normalised_error_spread(est, true, sigma) -> tuple[float, float] | tuple[Non
     PoseTrack; sigma: the poses_sigma.csv table (mm, deg)."""
     sig_p = sigma[["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]].to_numpy() / 1000
     sig_a = np.radians(sigma["sigma_att_deg"].to_numpy())
-    ok = est.valid & np.isfinite(sig_p).all(1) & (sig_p > 0).all(1) & (sig_a > 0)
+    ok = _scored_rows(est, sigma)
     if not ok.any():
         return None, None
     e_p = (est.T_ct[ok, :3, 3] - true.T_ct[ok, :3, 3]) / sig_p[ok]
     e_a = geo.matrix_to_axis_angle(est.T_ct[ok, :3, :3] @ np.swapaxes(true.T_ct[ok, :3, :3],
                                                                        1, 2)) / sig_a[ok, None]
     return float(np.sqrt(np.mean(e_p**2))), float(np.sqrt(np.mean(e_a**2)))
+
+
+def honest_spread_band(sigma, probability: float = 0.9, draws: int = 2000, seed: int = 0
+                       ) -> tuple[float, float, float, float]:
+    """(position low, high, attitude low, high): the central ``probability`` interval of
+    :func:`normalised_error_spread` that an honest sigma gives on one sequence.  sigma: its
+    poses_sigma.csv rows (the frames scored; per-source columns, mm and deg).  Most sources
+    are one error for the whole capture (``uncertainty.PER_FRAME_SOURCES`` are not), so
+    the spread is not near 1 but one draw: with a single such source it is chi with 3
+    degrees of freedom over sqrt(3), 0.34-1.62 at 90 %.  Drawn (Monte Carlo, ``draws``,
+    fixed ``seed``): each capture-wide source one standard normal per camera axis, shared
+    by every frame, weighted by its share of that frame's sigma (exact where a source's
+    sigma is the same on the three axes, as a constant error turning with the target
+    keeps its length); each per-frame source independent per frame and axis."""
+    from labkit.mocap.uncertainty import AXES, PER_FRAME_SOURCES, SOURCES
+
+    rng = np.random.default_rng(seed)
+    tail = (1 - probability) / 2
+    out = []
+    for total, source_columns in (
+            ([f"sigma_{a}_mm" for a in AXES], lambda s: [f"{s}_{a}_mm" for a in AXES]),
+            (["sigma_att_deg"] * 3, lambda s: [f"{s}_att_deg"] * 3)):
+        sig = sigma[total].to_numpy(float)  # (N, 3)
+        share = {s: sigma[source_columns(s)].to_numpy(float) / sig for s in SOURCES}
+        shared = np.stack([share[s] for s in SOURCES if s not in PER_FRAME_SOURCES])  # (K, N, 3)
+        own = np.sqrt(sum(share[s] ** 2 for s in PER_FRAME_SOURCES))  # (N, 3)
+        shared, own = shared.astype(np.float32), own.astype(np.float32)
+        spreads = []
+        for chunk in np.array_split(np.arange(draws), max(1, draws // 250)):
+            z = rng.standard_normal((len(chunk), shared.shape[0], 3), dtype=np.float32)
+            e = np.einsum("knd,bkd->bnd", shared, z) + own * rng.standard_normal(
+                (len(chunk), *own.shape), dtype=np.float32)
+            spreads.append(np.sqrt(np.mean(e ** 2, axis=(1, 2))))
+        out += list(np.quantile(np.concatenate(spreads), [tail, 1 - tail]))
+    return tuple(float(v) for v in out)
 
 
 def body_cad_normalised_errors(T_est: np.ndarray, T_true: np.ndarray, cov: np.ndarray
@@ -127,7 +174,7 @@ def _pose_errors(est_path: Path, true_path: Path) -> dict:
     row = dict.fromkeys(("trans_err_mm_mean", "trans_err_mm_median", "trans_err_mm_max",
                          "rot_err_deg_mean", "rot_err_deg_median", "rot_err_deg_max",
                          "invalid_frames", "normalised_error_spread_pos",
-                         "normalised_error_spread_att"))
+                         "normalised_error_spread_att", *SPREAD_BAND_KEYS))
     if not est_path.is_file():
         return row
     est_p, true_p = read_poses(est_path), read_poses(true_path)
@@ -144,8 +191,12 @@ def _pose_errors(est_path: Path, true_path: Path) -> dict:
     if sigma_path.is_file():
         from labkit.mocap.uncertainty import read_sigma
 
-        pos, att = normalised_error_spread(est_p, true_p, read_sigma(sigma_path))
+        sigma = read_sigma(sigma_path)
+        pos, att = normalised_error_spread(est_p, true_p, sigma)
         row.update(normalised_error_spread_pos=pos, normalised_error_spread_att=att)
+        scored = _scored_rows(est_p, sigma)
+        if scored.any():
+            row.update(zip(SPREAD_BAND_KEYS, honest_spread_band(sigma[scored]), strict=True))
     return row
 
 
