@@ -192,7 +192,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.frames is not None and args.frames < 1:
         raise LabError(f"--frames is the number of frames of each sequence to register "
                        f"from, at least 1; got {args.frames}")
-    if not 0 <= args.faint_edge < 1:
+    if args.faint_edge is not None and not 0 <= args.faint_edge < 1:
         raise LabError(f"--faint-edge is a fraction of the visible camera's median step "
                        f"across the outline, from 0 (keep every sample) to below 1; got "
                        f"{args.faint_edge:g}")
@@ -627,14 +627,14 @@ def _add_register(sub) -> None:
     rg.add_argument("--subpixel-edges", action="store_true",
                     help="measure the edges to a fraction of a pixel: the CAD's outline as "
                     "each pixel's coverage (rendered at twice the resolution), the gradient "
-                    "sampled bicubically, the last search 1.5 px: T_body_cad closer on "
-                    "full-resolution captures, a second render a frame (docs/ingest.md)")
-    rg.add_argument("--faint-edge", type=float, default=0.0, metavar="F",
+                    "sampled bicubically, the last search 1.5 px, the faint outline left "
+                    "out (--faint-edge 0.5): T_body_cad closer on full-resolution "
+                    "captures, a second render a frame (docs/ingest.md)")
+    rg.add_argument("--faint-edge", type=float, default=None, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "
-                    "ambient light only meets the background faintly (0.5 on "
-                    "full-resolution captures with an eclipse; default 0, keep them all; "
-                    "docs/ingest.md)")
+                    "ambient light only meets the background faintly (default 0, keep "
+                    "them all; 0.5 with --subpixel-edges; docs/ingest.md)")
     rg.add_argument("--reference-part", metavar="NAME",
                     help="the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")

@@ -118,10 +118,14 @@ class RegisterOptions:
     such as solar cells in their frame, has edges biased by a pixel or more.
     faint_edge: the visible camera's outline samples whose grey step across the rendered
     outline is below this fraction of that camera's median step (over every frame of the
-    round) are left out (:func:`_leave_out_faint`); 0 keeps them all.  Not the default: it
-    mends a part fit that an eclipse's faint outline turns (city seed 3), but at half
-    resolution it takes away evidence the fit needs (docs/ingest.md); faint_retry uses it
-    where the cameras disagree.
+    round) are left out (:func:`_leave_out_faint`); 0 keeps them all; None: 0.5 with
+    subpixel_edges, 0 without (:meth:`faint_fraction`).  It mends a part fit that an
+    eclipse's faint outline turns (city seed 3), but at half resolution it takes away
+    evidence the fit needs (docs/ingest.md); faint_retry uses it where the cameras
+    disagree.  With subpixel_edges the eclipse's turn is there too, but the cameras'
+    check does not see it (the thermal camera alone is wider: city seed 3, 1.14 mm from
+    both against a limit of 1.66 mm), so the faint samples are left out from the start
+    (docs/ingest.md, session 43).
     subpixel_edges: measure the edges to a fraction of a pixel (``--subpixel-edges``): the
     rendered outline the image edges are measured against is the CAD's coverage of each
     pixel, rendered at twice the cameras' resolution (:func:`_coverage`; otherwise the mask
@@ -150,7 +154,7 @@ class RegisterOptions:
     part_prior_mm: float = 2.0
     reference_part: str | None = None
     systematic_part_mm: float = 1.3
-    faint_edge: float = 0.0
+    faint_edge: float | None = None
     reference_footprint_mm: float = 2.2
     footprint_mm: float | None = None
     subpixel_edges: bool = False
@@ -160,6 +164,12 @@ class RegisterOptions:
         if self.search_px is not None:
             return self.search_px
         return (8.0, 4.0, 2.0, 1.5 if self.subpixel_edges else 1.0)
+
+    def faint_fraction(self) -> float:
+        """faint_edge, or its default with or without subpixel_edges (class docstring)."""
+        if self.faint_edge is not None:
+            return self.faint_edge
+        return 0.5 if self.subpixel_edges else 0.0
 
     def floor_scale(self) -> float:
         """How much the floors grow at this capture's pixel footprint (class docstring)."""
@@ -211,6 +221,11 @@ class RegisterReport(StepReport):
             lines[0] += (f", its floors {r['floor_scale']:.1f} times the full-resolution "
                          f"ones ({r['options']['footprint_mm']:.1f} mm a pixel on the "
                          "mock-up)")
+        if r.get("options", {}).get("subpixel_edges") and r.get("floor_scale", 1.0) > 1.5:
+            lines.append(f"--subpixel-edges at {r['options']['footprint_mm']:.1f} mm a pixel "
+                         "on the mock-up: it registers closer than without only on "
+                         "full-resolution captures, and worse at half resolution "
+                         "(docs/ingest.md)")
         if r.get("faint_visible_fraction"):
             lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
                           "outline samples left out as faint (--faint-edge)")
@@ -656,7 +671,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         if len(parts) < 2:  # nothing to fit against the reference part
             cfg = replace(cfg, fit_parts=False)
         # The report says which.
-        cfg = replace(cfg, frames=cfg.frames_per_sequence(), search_px=cfg.searches())
+        cfg = replace(cfg, frames=cfg.frames_per_sequence(), search_px=cfg.searches(),
+                      faint_edge=cfg.faint_fraction())
         frames = _sample_frames(dataset, tracks, cfg.frames)
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
@@ -768,7 +784,7 @@ class _Capture:
             own, x_own = [dict(f) for f in frames], x
             for search in cfg.searches()[1:] or cfg.searches():
                 _match(own, x_own, search, self.pool, f"register ({name} alone)", u,
-                       self.run.progress, cfg.faint_edge, camera_ids=(c,))
+                       self.run.progress, cfg.faint_fraction(), camera_ids=(c,))
                 sol = _solve(own, self.cameras, x_own, u, cfg)
                 x_own = sol.x
             out[name] = sol
@@ -787,7 +803,7 @@ def _fit(capture: _Capture, cfg: RegisterOptions, Y_markers: np.ndarray
     if not cfg.fit_parts:
         return capture.fit(cfg)
     rigid, fit = _part_fit(capture, cfg)
-    if fit[3]["camera_note"] and cfg.faint_retry and not cfg.faint_edge:
+    if fit[3]["camera_note"] and cfg.faint_retry and not cfg.faint_fraction():
         fit = _retry_faint(capture, cfg, fit, Y_markers)
     if cfg.rigid_fallback and fit[3]["camera_note"]:
         fit = _fall_back(fit, rigid or capture.fit(replace(cfg, fit_parts=False)), Y_markers)
@@ -885,7 +901,7 @@ def _register(frames: list, cameras, cad, u: Unknowns, cfg: RegisterOptions,
     before, dropped = None, 0
     for k, search in enumerate(cfg.searches()):
         _match(frames, x, search, pool, f"register (round {k + 1})", u, progress,
-               cfg.faint_edge)
+               cfg.faint_fraction())
         if before is None:
             before = _median_distance(_residuals(x, frames, cameras, u))
         sol = _solve(frames, cameras, x, u, cfg)

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +169,24 @@ def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
     assert RegisterOptions().floor_deg() < RegisterOptions(fit_parts=False).floor_deg()
 
 
+def test_subpixel_edges_leave_the_faint_outline_out_unless_told():
+    """With subpixel edges an eclipse's faint visible outline turns the fit as it does
+    without, but the cameras' check does not see it (city seed 3, docs/ingest.md, session
+    43): its faint samples are left out unless --faint-edge says otherwise."""
+    assert RegisterOptions().faint_fraction() == 0.0
+    assert RegisterOptions(subpixel_edges=True).faint_fraction() == 0.5
+    assert RegisterOptions(subpixel_edges=True, faint_edge=0.0).faint_fraction() == 0.0
+    assert RegisterOptions(faint_edge=0.3).faint_fraction() == 0.3
+    # At half resolution (a footprint twice the reference's) the summary says it is worse.
+    cfg = RegisterOptions(subpixel_edges=True)
+    rep = _stub_fit(cfg, (0.3, 0.02), (0.2, 0.02))[3]
+    rep["options"] = asdict(replace(cfg, footprint_mm=2 * cfg.reference_footprint_mm))
+    rep["floor_scale"] = 2.0
+    assert "worse at half resolution" in register.RegisterReport(rep).summary()
+    rep["floor_scale"] = 1.0
+    assert "--subpixel-edges at" not in register.RegisterReport(rep).summary()
+
+
 def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[float, float]):
     """A fit as register._Capture.fit returns it, with the thermal camera alone lwir (mm,
     deg) from the pooled answer and the images' own 1-sigma (mm, deg)."""
@@ -234,10 +253,10 @@ class _StubCapture:
         self.calls = []
 
     def fit(self, cfg, scale_from=None):
-        self.calls.append((cfg.fit_parts, cfg.faint_edge, scale_from is not None))
-        key = (cfg.fit_parts, cfg.faint_edge > 0)
+        self.calls.append((cfg.fit_parts, cfg.faint_fraction(), scale_from is not None))
+        key = (cfg.fit_parts, cfg.faint_fraction() > 0)
         fit = _stub_fit(cfg, self.lwir[key], self.images[key])
-        if cfg.faint_edge:
+        if cfg.faint_fraction():
             fit[0][3] = 0.0005  # the retry's T_body_cad 0.5 mm along x
         return fit
 
