@@ -221,14 +221,14 @@ class RegisterReport(StepReport):
             lines[0] += (f", its floors {r['floor_scale']:.1f} times the full-resolution "
                          f"ones ({r['options']['footprint_mm']:.1f} mm a pixel on the "
                          "mock-up)")
+        if r.get("faint_visible_fraction"):
+            lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
+                          "outline samples left out as faint (--faint-edge)")
         if r.get("options", {}).get("subpixel_edges") and r.get("floor_scale", 1.0) > 1.5:
             lines.append(f"--subpixel-edges at {r['options']['footprint_mm']:.1f} mm a pixel "
                          "on the mock-up: it registers closer than without only on "
                          "full-resolution captures, and worse at half resolution "
                          "(docs/ingest.md)")
-        if r.get("faint_visible_fraction"):
-            lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
-                          "outline samples left out as faint (--faint-edge)")
         if len(r["per_camera_offset"]) > 1:
             lines.append("each camera alone, from both: " + "; ".join(
                 f"{c} {o['mm']:.2f} mm, {o['deg']:.3f} deg (limit {o['limit_mm']:.2f} mm, "

@@ -181,8 +181,10 @@ def test_subpixel_edges_leave_the_faint_outline_out_unless_told():
     cfg = RegisterOptions(subpixel_edges=True)
     rep = _stub_fit(cfg, (0.3, 0.02), (0.2, 0.02))[3]
     rep["options"] = asdict(replace(cfg, footprint_mm=2 * cfg.reference_footprint_mm))
-    rep["floor_scale"] = 2.0
-    assert "worse at half resolution" in register.RegisterReport(rep).summary()
+    rep["floor_scale"], rep["faint_visible_fraction"] = 2.0, 0.2
+    lines = register.RegisterReport(rep).summary().splitlines()
+    assert lines[1].startswith("edges:") and "20 % of the visible" in lines[1]
+    assert "worse at half resolution" in lines[2]
     rep["floor_scale"] = 1.0
     assert "--subpixel-edges at" not in register.RegisterReport(rep).summary()
 
