@@ -91,18 +91,22 @@ class RegisterOptions:
     what pooling frames, sequences and cameras does not average out: image edges sit off
     the true outline by amounts that follow the model's shading and its parts (and a
     mock-up's parts are not where its CAD has them), the same way in every sequence.  The
-    images' estimate has the frames' clustered covariance, the sequences' and the
-    cameras' scatter (:func:`_scatter`) and this floor.  systematic_deg None: 0.025 deg
-    with the parts fitted, 0.06 deg for a rigid fit (whose error includes the parts'
-    tilt): the RMS error per axis of each on the city captures of docs/ingest.md, whose
-    frames see reference_footprint_mm per pixel (systematic_mm is an older
-    registration's, pessimistic at full resolution but not at half, docs/ingest.md,
-    session 42).  An outline's bias is a fraction of a pixel, so every floor (these and
-    systematic_part_mm) grows with the pixel's footprint on the mock-up: footprint_mm,
-    which register measures on the frames it samples (:func:`pixel_footprint_mm`; None:
-    not scaled), over the reference, never below 1 (at a finer pixel the mock-up's parts
-    still differ from its CAD) (:meth:`floor_scale`).  max_shift_mm, max_turn_deg: a
-    correction larger than this is not a registration but a wrong model (or wrong units)
+    images' estimate has the frames' clustered covariance, the sequences' scatter
+    (:func:`_scatter`) and this floor, widened where the cameras' scatter exceeds it
+    (:func:`_systematic`).  systematic_mm, systematic_deg None: 0.18 mm, 0.022 deg with
+    the parts fitted, 0.35 mm, 0.035 deg for a rigid fit (whose error includes the parts'
+    offsets): per axis, the RMS error of each on the city captures of docs/ingest.md
+    (sessions 43 and 44), whose frames see reference_footprint_mm per pixel.  An outline's
+    bias is a fraction of a pixel, so every floor grows with the pixel's footprint on the
+    mock-up: footprint_mm, which register measures on the frames it samples
+    (:func:`pixel_footprint_mm`; None: not scaled), over the reference, never below 1 (at
+    a finer pixel the mock-up's parts still differ from its CAD) (:meth:`floor_scale`),
+    raised to footprint_power (position, attitude; None: 2 and 1.5 with the parts fitted,
+    1 and 1.5 for a rigid fit): the part fit's error grows faster than the pixel, and the
+    same way on every capture of a model, while a rigid fit's position error is mostly the
+    parts' offsets, which do not grow (docs/ingest.md, session 44).  systematic_part_mm
+    and systematic_scale grow as the footprint.  max_shift_mm, max_turn_deg: a correction
+    larger than this is not a registration but a wrong model (or wrong units)
     and is refused.  max_edge_px:
     after registration the CAD's outline must lie this close to the image edges
     (median).  fit_parts: fit each part's offset against the CAD (module docstring; a CAD
@@ -142,8 +146,9 @@ class RegisterOptions:
     min_width_px: float = 4.0
     edge_px: float = 0.5
     fit_scale: bool = True
-    systematic_mm: float = 0.35
+    systematic_mm: float | None = None
     systematic_deg: float | None = None
+    footprint_power: tuple[float, float] | None = None
     systematic_scale: float = 0.0002
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
@@ -171,22 +176,31 @@ class RegisterOptions:
             return self.faint_edge
         return 0.5 if self.subpixel_edges else 0.0
 
-    def floor_scale(self) -> float:
-        """How much the floors grow at this capture's pixel footprint (class docstring)."""
+    def floor_scale(self, power: float = 1.0) -> float:
+        """How much a floor grows at this capture's pixel footprint (class docstring)."""
         if self.footprint_mm is None:
             return 1.0
-        return max(1.0, self.footprint_mm / self.reference_footprint_mm)
+        return max(1.0, self.footprint_mm / self.reference_footprint_mm) ** power
+
+    def floor_powers(self) -> tuple[float, float]:
+        """footprint_power, or its default for the model fitted (class docstring)."""
+        if self.footprint_power is not None:
+            return self.footprint_power
+        return (2.0, 1.5) if self.fit_parts else (1.0, 1.5)
 
     def floor_mm(self) -> float:
-        """systematic_mm at this capture's pixel footprint."""
-        return self.systematic_mm * self.floor_scale()
+        """systematic_mm, or its default for the model fitted, at this capture's pixel
+        footprint (class docstring)."""
+        mm = self.systematic_mm if self.systematic_mm is not None else \
+            0.18 if self.fit_parts else 0.35
+        return mm * self.floor_scale(self.floor_powers()[0])
 
     def floor_deg(self) -> float:
-        """systematic_deg, or its default for the model fitted (class docstring), at this
-        capture's pixel footprint."""
+        """systematic_deg, or its default for the model fitted, at this capture's pixel
+        footprint (class docstring)."""
         deg = self.systematic_deg if self.systematic_deg is not None else \
-            0.025 if self.fit_parts else 0.06
-        return deg * self.floor_scale()
+            0.022 if self.fit_parts else 0.035
+        return deg * self.floor_scale(self.floor_powers()[1])
 
     def frames_per_sequence(self) -> int:
         """frames, or its default for the model fitted (class docstring)."""
@@ -218,9 +232,10 @@ class RegisterReport(StepReport):
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
                  f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
         if r.get("floor_scale", 1.0) > 1:
-            lines[0] += (f", its floors {r['floor_scale']:.1f} times the full-resolution "
-                         f"ones ({r['options']['footprint_mm']:.1f} mm a pixel on the "
-                         "mock-up)")
+            lines[0] += (f", its floors {r['floor_mm']:.2f} mm, {r['floor_deg']:.3f} deg "
+                         f"per axis at {r['options']['footprint_mm']:.1f} mm a pixel on the "
+                         f"mock-up ({r['options']['reference_footprint_mm']:.1f} mm at full "
+                         "resolution)")
         if r.get("faint_visible_fraction"):
             lines[-1] += (f"; {100 * r['faint_visible_fraction']:.0f} % of the visible "
                           "outline samples left out as faint (--faint-edge)")
@@ -553,6 +568,35 @@ def _scatter(solutions: dict) -> np.ndarray:
     return np.cov(X.T, ddof=1) / len(X)
 
 
+def _floors(cfg: RegisterOptions, u: Unknowns, n: int) -> np.ndarray:
+    """(n, n) the floors' covariance of the unknowns (the pose's, each part offset's and the
+    scale's; RegisterOptions), diagonal; the cameras' edge biases have none."""
+    floor = np.zeros(n)
+    floor[:6] = np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
+                      np.full(3, (cfg.floor_mm() / 1000) ** 2)]
+    floor[u.offset_slice()] = (cfg.systematic_part_mm * cfg.floor_scale() / 1000) ** 2
+    if u.fit_scale:
+        floor[6] = (cfg.systematic_scale * cfg.floor_scale()) ** 2
+    return np.diag(floor)
+
+
+def _systematic(floors: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """What pooling does not average out, from the floors (diagonal) and the cameras'
+    scatter (each (n, n)): where the floors are 0 (the edge biases), the scatter; where they
+    are not, the larger of the two in every direction, measured in units of the floors (so
+    whatever the unknowns' units).  Both measure the same error: the floors are the RMS
+    error of registrations whose cameras' edges were biased their own way, so adding the
+    scatter counted it twice where it is as large as the floors (docs/ingest.md, session
+    44), while a capture whose cameras disagree by more than the floors allow still gets
+    the wider sigma."""
+    out = cameras.copy()
+    floored = np.flatnonzero(np.diag(floors) > 0)
+    root = np.sqrt(np.diag(floors)[floored])
+    w, V = np.linalg.eigh(cameras[np.ix_(floored, floored)] / np.outer(root, root))
+    out[np.ix_(floored, floored)] = np.outer(root, root) * ((V * np.maximum(w, 1.0)) @ V.T)
+    return out
+
+
 def _inverse_information(sol) -> np.ndarray:
     """(J^T J)^-1 of a solve: what its evidence leaves undetermined, per unit residual.
     Unknowns its evidence does not touch (one camera's own solve leaves the other's edge
@@ -746,17 +790,13 @@ class _Capture:
                                           prior_rows=3 * len(u.free_parts))
         per_sequence = _solve_each(_by_sequence(frames), self.cameras, x, u, cfg)
         per_camera = self.each_camera(frames, x, u, cfg)
-        cov = cov_frames + _scatter(per_sequence) + _scatter(per_camera)
-        images_sd = np.sqrt(np.clip(np.diag(cov)[:6], 0, None))
-        cov[:6, :6] += np.diag(np.r_[np.full(3, np.radians(cfg.floor_deg()) ** 2),
-                                     np.full(3, (cfg.floor_mm() / 1000) ** 2)])
-        offsets = u.offset_slice()
-        cov[offsets, offsets] += np.eye(offsets.stop - offsets.start) * \
-            (cfg.systematic_part_mm * cfg.floor_scale() / 1000) ** 2
-        if u.fit_scale:
-            cov[6, 6] += (cfg.systematic_scale * cfg.floor_scale()) ** 2
+        cov = cov_frames + _scatter(per_sequence)
+        cameras = _scatter(per_camera)
+        images_sd = np.sqrt(np.clip(np.diag(cov + cameras)[:6], 0, None))
+        cov += _systematic(_floors(cfg, u, len(x)), cameras)
         report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)
         report["fit"] = "parts" if cfg.fit_parts else "rigid"
+        report["floor_mm"], report["floor_deg"] = cfg.floor_mm(), cfg.floor_deg()
         report["scale_from_rigid_fit"] = scale_from is not None
         if scale_from is not None:
             report |= {k: scale_from[3][k] for k in ("scale", "scale_std", "scale_note")}

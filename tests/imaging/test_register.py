@@ -143,7 +143,9 @@ def test_the_floors_grow_with_the_pixels_footprint_on_the_mock_up():
     2, 4, 4 and 8 mm a pixel (500, 250, 250, 125 px a metre), each weighing as its px/m
     squared in a pooled fit, so a pixel of edge bias moves the pose 1125 / 390625 m =
     2.88 mm.  Each floor grows by the footprint over the reference (the city captures'),
-    and not below the floors measured there."""
+    and not below the floors measured there: the part fit's as its square in position and
+    its 1.5th power in attitude, a rigid fit's as the footprint in position (docs/ingest.md,
+    session 44)."""
     def frame(z):
         return {"T_cam_cad": (geo.make_transform(np.eye(3), [0.1, 0.0, z]),) * 2}
 
@@ -151,12 +153,39 @@ def test_the_floors_grow_with_the_pixels_footprint_on_the_mock_up():
                Camera(100, 100, np.diag([500.0, 500.0, 1.0])))
     assert register.pixel_footprint_mm([frame(2.0), frame(4.0)], cameras) == \
         pytest.approx(2.88)
-    base = RegisterOptions()
-    coarse = RegisterOptions(footprint_mm=2 * base.reference_footprint_mm)
-    assert coarse.floor_mm() == pytest.approx(2 * base.floor_mm())
-    assert coarse.floor_deg() == pytest.approx(2 * base.floor_deg())
-    fine = RegisterOptions(footprint_mm=0.5 * base.reference_footprint_mm)
-    assert (fine.floor_mm(), fine.floor_deg()) == (base.floor_mm(), base.floor_deg())
+    for fit_parts, (p_mm, p_deg) in ((True, (2.0, 1.5)), (False, (1.0, 1.5))):
+        base = RegisterOptions(fit_parts=fit_parts)
+        coarse = replace(base, footprint_mm=2 * base.reference_footprint_mm)
+        assert coarse.floor_mm() == pytest.approx(2 ** p_mm * base.floor_mm())
+        assert coarse.floor_deg() == pytest.approx(2 ** p_deg * base.floor_deg())
+        fine = replace(base, footprint_mm=0.5 * base.reference_footprint_mm)
+        assert (fine.floor_mm(), fine.floor_deg()) == (base.floor_mm(), base.floor_deg())
+    told = RegisterOptions(footprint_power=(1.0, 1.0), footprint_mm=4.4, systematic_mm=0.5)
+    assert told.floor_mm() == pytest.approx(1.0)
+
+
+def test_the_cameras_scatter_counts_only_where_it_exceeds_the_floors():
+    """The floors and the cameras' scatter measure one error (docs/ingest.md, session 44):
+    a scatter within the floors in every direction leaves the floors; one that exceeds
+    them along a direction is kept there, so the result bounds the scatter and, over the
+    floored unknowns, the floors (in the Loewner order), and is no larger than their sum;
+    an unknown without a floor (an edge bias) keeps its scatter; and the answer does not
+    depend on the unknowns' units."""
+    floors = np.diag([4.0, 1.0, 0.0])
+    within = np.outer([1.0, 0.5, 0.3], [1.0, 0.5, 0.3])  # (0.25 + 0.25) of the floors
+    out = register._systematic(floors, within)
+    assert np.allclose(out[:2, :2], floors[:2, :2]) and out[2, 2] == within[2, 2]
+    beyond = np.outer([4.0, 1.0, 2.0], [4.0, 1.0, 2.0])
+    out = register._systematic(floors, beyond)
+    assert np.linalg.eigvalsh(out - beyond).min() > -1e-9
+    assert np.linalg.eigvalsh(out[:2, :2] - floors[:2, :2]).min() > -1e-9
+    assert np.linalg.eigvalsh(floors + beyond - out).min() > -1e-9
+    # Along the scatter's direction in units of the floors, it is the scatter's.
+    along = np.linalg.solve(floors[:2, :2], beyond[:2, 0])
+    assert along @ out[:2, :2] @ along == pytest.approx(along @ beyond[:2, :2] @ along)
+    units = np.diag([1000.0, 1.0, 1.0])  # the first unknown in other units
+    assert np.allclose(register._systematic(units @ floors @ units, units @ beyond @ units),
+                       units @ out @ units)
 
 
 def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
@@ -182,7 +211,9 @@ def test_subpixel_edges_leave_the_faint_outline_out_unless_told():
     rep = _stub_fit(cfg, (0.3, 0.02), (0.2, 0.02))[3]
     rep["options"] = asdict(replace(cfg, footprint_mm=2 * cfg.reference_footprint_mm))
     rep["floor_scale"], rep["faint_visible_fraction"] = 2.0, 0.2
+    rep["floor_mm"], rep["floor_deg"] = 0.72, 0.062
     lines = register.RegisterReport(rep).summary().splitlines()
+    assert "its floors 0.72 mm, 0.062 deg per axis at 4.4 mm a pixel" in lines[0]
     assert lines[1].startswith("edges:") and "20 % of the visible" in lines[1]
     assert "worse at half resolution" in lines[2]
     rep["floor_scale"] = 1.0
@@ -195,12 +226,12 @@ def _stub_fit(cfg: RegisterOptions, lwir: tuple[float, float], images: tuple[flo
     u = register.Unknowns(3, 0, False, cfg.fit_parts, 2)
     x = np.zeros(u.size)
     x[3] = 0.001 if cfg.fit_parts else 0.0  # the part fit's T_body_cad 1 mm along x
-    # Full resolution, 48 frames a sequence: the cameras' own noise is small against the
-    # floors, so each limit is the floors' alone (1.18 mm; 0.084 deg for the part fit,
-    # 0.20 deg for a rigid one).
-    limit = register._camera_limit(cfg, 0.0, 0.0)
-    offsets = {"rgb": {"mm": 0.1, "deg": 0.005} | limit,
-               "lwir": {"mm": lwir[0], "deg": lwir[1]} | limit}
+    # Full resolution, 48 frames a sequence: the thermal camera's own noise is city seed
+    # 0's (0.19 mm, 0.011 deg), so its limit is 0.88 mm, 0.083 deg for the part fit
+    # (1.34 mm, 0.12 deg for a rigid one); the visible camera's noise is left out.
+    offsets = {"rgb": {"mm": 0.1, "deg": 0.005} | register._camera_limit(cfg, 0.0, 0.0),
+               "lwir": {"mm": lwir[0], "deg": lwir[1]} |
+               register._camera_limit(cfg, 0.19, 0.011)}
     report = {"shift_mm": 1.0, "turn_deg": 0.1, "sigma_mm": 0.5, "sigma_deg": 0.05,
               "images_sigma_mm": images[0], "images_sigma_deg": images[1],
               "per_camera_offset": offsets,
@@ -284,7 +315,7 @@ def test_a_part_fit_whose_cameras_disagree_is_made_again_without_the_faint_outli
     assert "--faint-edge 0.5" in register._retry_line(retry)
     assert "kept it" in register._retry_line(retry)
 
-    capture = _StubCapture((2.03, 0.145), (2.00, 0.150))
+    capture = _StubCapture((2.03, 0.145), (2.10, 0.150))
     x, u, _, rep = register._fit(capture, RegisterOptions(), np.eye(4))
     assert not u.fit_parts and rep["rigid_fallback"]["kept"] == "rigid"
     assert rep["faint_retry"]["kept"] == "every_sample"
