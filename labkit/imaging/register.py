@@ -95,8 +95,9 @@ class RegisterOptions:
     (:func:`_scatter`) and this floor, widened where the cameras' scatter exceeds it
     (:func:`_systematic`).  systematic_mm, systematic_deg None: 0.18 mm, 0.022 deg with
     the parts fitted, 0.35 mm, 0.035 deg for a rigid fit (whose error includes the parts'
-    offsets): per axis, the RMS error of each on the city captures of docs/ingest.md
-    (sessions 43 and 44), whose frames see reference_footprint_mm per pixel.  An outline's
+    offsets): per axis, what makes each one's normalised error RMS 1 on top of the frames'
+    and sequences' part, on the city captures of docs/ingest.md (session 44), whose frames
+    see reference_footprint_mm per pixel.  An outline's
     bias is a fraction of a pixel, so every floor grows with the pixel's footprint on the
     mock-up: footprint_mm, which register measures on the frames it samples
     (:func:`pixel_footprint_mm`; None: not scaled), over the reference, never below 1 (at
@@ -584,8 +585,8 @@ def _systematic(floors: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     """What pooling does not average out, from the floors (diagonal) and the cameras'
     scatter (each (n, n)): where the floors are 0 (the edge biases), the scatter; where they
     are not, the larger of the two in every direction, measured in units of the floors (so
-    whatever the unknowns' units).  Both measure the same error: the floors are the RMS
-    error of registrations whose cameras' edges were biased their own way, so adding the
+    whatever the unknowns' units).  Both measure the same error: the floors were measured
+    on registrations whose cameras' edges were biased each its own way, so adding the
     scatter counted it twice where it is as large as the floors (docs/ingest.md, session
     44), while a capture whose cameras disagree by more than the floors allow still gets
     the wider sigma."""
