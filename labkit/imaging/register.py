@@ -212,8 +212,10 @@ class RegisterOptions:
 
 class RegisterReport(StepReport):
     """register_report.json: the correction of T_body_cad (mm, deg), its 1-sigma, the
-    mock-up's scale against the CAD (``scale_from_rigid_fit``: the part fit held the rigid
-    fit's), the edge distances before and after, the frames used
+    floors in it (``floor_mm``, ``floor_deg``: per axis, at this capture's pixel footprint,
+    :meth:`RegisterOptions.floor_mm`), the mock-up's scale against the CAD
+    (``scale_from_rigid_fit``: the part fit held the rigid fit's), the edge distances
+    before and after, the frames used
     and dropped, the fraction of the visible camera's outline samples left out as faint
     (:func:`_leave_out_faint`), how far each camera's own solution is from the pooled one
     and the most it may be (a warning, ``camera_note``, beyond that:
