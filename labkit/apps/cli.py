@@ -9,12 +9,16 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from labkit.core.clitools import configure_logging, run_cli
 from labkit.core.errors import LabError
 from labkit.core.options import CadSpec, RunOptions
+
+if TYPE_CHECKING:
+    from labkit.sim.presets import Preset
 
 
 def _parse_floats(text: str, n: int, what: str) -> np.ndarray:
@@ -92,11 +96,12 @@ def _cad(args: argparse.Namespace) -> CadSpec:
     return CadSpec(args.cad, args.cad_units)
 
 
-def cmd_synth(args: argparse.Namespace) -> int:
+def synth_preset(args: argparse.Namespace) -> Preset:
+    """The preset ``labkit synth`` simulates: --preset with what --calib-seconds,
+    --approach-phases, --resolution and --rate-hz change."""
     import dataclasses
 
     from labkit.sim import PRESETS
-    from labkit.sim.synth import SynthOptions, synthesize
 
     preset = PRESETS[args.preset]
     if args.calib_seconds is not None:
@@ -108,6 +113,22 @@ def cmd_synth(args: argparse.Namespace) -> int:
             raise LabError(f"--approach-phases {args.approach_phases}: give 1 (City's "
                            "capture) to 12")
         preset = dataclasses.replace(preset, approach_phases=args.approach_phases)
+    if args.resolution is not None:
+        if not 0.25 <= args.resolution <= 2.0:
+            raise LabError(f"--resolution {args.resolution:g}: give 0.25 to 2 (1: the "
+                           "cameras' full resolution)")
+        preset = dataclasses.replace(preset, scale=args.resolution)
+    if args.rate_hz is not None:
+        if not 1.0 <= args.rate_hz <= 30.0:
+            raise LabError(f"--rate-hz {args.rate_hz:g}: give 1 to 30 frames a second")
+        preset = dataclasses.replace(preset, rate_hz=args.rate_hz)
+    return preset
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from labkit.sim.synth import SynthOptions, synthesize
+
+    preset = synth_preset(args)
     options = SynthOptions(preset=preset, seed=args.seed, name=args.name,
                            supersample=args.supersample,
                            calib_supersample=args.calib_supersample,
@@ -393,6 +414,13 @@ def _add_synth(sub) -> None:
                    help="fly the training approach 02 at N turntable phases 360/N deg apart, "
                    "the repeats as sequences 04, 05, ... (default: the preset's, 4 for demo, "
                    "1 = City's capture otherwise)")
+    s.add_argument("--resolution", type=float, metavar="F",
+                   help="both cameras' image size against their full resolution (visible "
+                   "744x490, thermal 640x512; default: the preset's, 1 for city, 0.5 for "
+                   "demo and mini): register's error grows with the pixel's footprint on "
+                   "the mock-up (docs/ingest.md)")
+    s.add_argument("--rate-hz", type=float, metavar="HZ",
+                   help="the cameras' frame rate (default: the preset's, 10 Hz, 5 for demo)")
     s.add_argument("--eclipse-from", type=float, default=0.5, metavar="F",
                    help="fraction of each sequence in sunlight before the eclipse (default "
                    "0.5; 1: all sunlight, 0: all eclipse)")

@@ -1,6 +1,7 @@
 """Console commands: help, rendering a picture, and one-line errors without tracebacks."""
 
 import cv2
+import numpy as np
 import pytest
 
 from tests.conftest import run_cli
@@ -37,6 +38,27 @@ def test_bad_input_is_one_line_no_traceback(tmp_path, extra, message):
     assert not out.exists()
 
 
+def test_synth_makes_a_capture_at_the_resolution_and_rate_asked_for():
+    """--resolution scales both cameras' images against their sensors (visible 744x490,
+    thermal 640x512) and --rate-hz sets the frame rate, over the preset's: the city
+    sequences at 0.7 resolution and 5 Hz, as docs/ingest.md (session 44) made them."""
+    from labkit.apps.cli import build_parser, synth_preset
+    from labkit.sim.synth import SynthOptions, plan_synthesis
+
+    args = build_parser().parse_args(["synth", "--preset", "city", "--resolution", "0.7",
+                                      "--rate-hz", "5", "--calib-seconds", "2"])
+    plan = plan_synthesis(SynthOptions(preset=synth_preset(args), seed=0))
+    assert (plan.rig.rgb.width, plan.rig.rgb.height) == (round(744 * 0.7), round(490 * 0.7))
+    assert (plan.rig.lwir.width, plan.rig.lwir.height) == (448, round(512 * 0.7))
+    sequences = {c.name: c for c in plan.captures}
+    times = sequences["00"].frames["t_rgb"].to_numpy()
+    assert np.median(np.diff(times)) == pytest.approx(0.2, abs=0.002)
+    assert len(times) == 120 * 5  # City's 00 lasts 120 s
+    default = plan_synthesis(SynthOptions(preset=synth_preset(build_parser().parse_args(
+        ["synth", "--preset", "mini"])), seed=0))
+    assert default.rig.rgb.width == round(744 * 0.5)
+
+
 def test_corrupt_obj(tmp_path):
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"\x00\x01garbage")
@@ -45,7 +67,8 @@ def test_corrupt_obj(tmp_path):
 
 
 @pytest.mark.parametrize("flag, value", [("--calib-seconds", "1"),
-                                         ("--approach-phases", "0")])
+                                         ("--approach-phases", "0"),
+                                         ("--resolution", "0.1"), ("--rate-hz", "100")])
 def test_synth_refuses_an_implausible_capture_plan(tmp_path, flag, value):
     r = run_cli(["labkit.apps.cli", "synth", "--out", str(tmp_path), "--preset", "mini",
                  flag, value])
