@@ -96,6 +96,16 @@ def _cad(args: argparse.Namespace) -> CadSpec:
     return CadSpec(args.cad, args.cad_units)
 
 
+# labkit synth's options that change its preset: argument, the Preset field it sets, its
+# range and what to give.
+_SYNTH_PRESET_ARGS = (
+    ("calib_seconds", "calib_seconds", 2.0, 600.0, "give 2 to 600 s"),
+    ("approach_phases", "approach_phases", 1, 12, "give 1 (City's capture) to 12"),
+    ("resolution", "scale", 0.25, 2.0, "give 0.25 to 2 (1: the cameras' full resolution)"),
+    ("rate_hz", "rate_hz", 1.0, 30.0, "give 1 to 30 frames a second"),
+)
+
+
 def synth_preset(args: argparse.Namespace) -> Preset:
     """The preset ``labkit synth`` simulates: --preset with what --calib-seconds,
     --approach-phases, --resolution and --rate-hz change."""
@@ -104,24 +114,13 @@ def synth_preset(args: argparse.Namespace) -> Preset:
     from labkit.sim import PRESETS
 
     preset = PRESETS[args.preset]
-    if args.calib_seconds is not None:
-        if not 2.0 <= args.calib_seconds <= 600.0:
-            raise LabError(f"--calib-seconds {args.calib_seconds:g}: give 2 to 600 s")
-        preset = dataclasses.replace(preset, calib_seconds=args.calib_seconds)
-    if args.approach_phases is not None:
-        if not 1 <= args.approach_phases <= 12:
-            raise LabError(f"--approach-phases {args.approach_phases}: give 1 (City's "
-                           "capture) to 12")
-        preset = dataclasses.replace(preset, approach_phases=args.approach_phases)
-    if args.resolution is not None:
-        if not 0.25 <= args.resolution <= 2.0:
-            raise LabError(f"--resolution {args.resolution:g}: give 0.25 to 2 (1: the "
-                           "cameras' full resolution)")
-        preset = dataclasses.replace(preset, scale=args.resolution)
-    if args.rate_hz is not None:
-        if not 1.0 <= args.rate_hz <= 30.0:
-            raise LabError(f"--rate-hz {args.rate_hz:g}: give 1 to 30 frames a second")
-        preset = dataclasses.replace(preset, rate_hz=args.rate_hz)
+    for name, field, low, high, hint in _SYNTH_PRESET_ARGS:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if not low <= value <= high:
+            raise LabError(f"--{name.replace('_', '-')} {value:g}: {hint}")
+        preset = dataclasses.replace(preset, **{field: value})
     return preset
 
 

@@ -183,31 +183,31 @@ class RegisterOptions:
             return 1.0
         return max(1.0, self.footprint_mm / self.reference_footprint_mm) ** power
 
+    def _told_or_default(self, told, parts, rigid):
+        """An option as told, or else its default for the model fitted."""
+        if told is not None:
+            return told
+        return parts if self.fit_parts else rigid
+
     def floor_powers(self) -> tuple[float, float]:
         """footprint_power, or its default for the model fitted (class docstring)."""
-        if self.footprint_power is not None:
-            return self.footprint_power
-        return (2.0, 1.5) if self.fit_parts else (1.0, 1.5)
+        return self._told_or_default(self.footprint_power, (2.0, 1.5), (1.0, 1.5))
 
     def floor_mm(self) -> float:
         """systematic_mm, or its default for the model fitted, at this capture's pixel
         footprint (class docstring)."""
-        mm = self.systematic_mm if self.systematic_mm is not None else \
-            0.18 if self.fit_parts else 0.35
+        mm = self._told_or_default(self.systematic_mm, 0.18, 0.35)
         return mm * self.floor_scale(self.floor_powers()[0])
 
     def floor_deg(self) -> float:
         """systematic_deg, or its default for the model fitted, at this capture's pixel
         footprint (class docstring)."""
-        deg = self.systematic_deg if self.systematic_deg is not None else \
-            0.022 if self.fit_parts else 0.035
+        deg = self._told_or_default(self.systematic_deg, 0.022, 0.035)
         return deg * self.floor_scale(self.floor_powers()[1])
 
     def frames_per_sequence(self) -> int:
         """frames, or its default for the model fitted (class docstring)."""
-        if self.frames is not None:
-            return self.frames
-        return 48 if self.fit_parts else 24
+        return self._told_or_default(self.frames, 48, 24)
 
 
 class RegisterReport(StepReport):
@@ -795,7 +795,7 @@ class _Capture:
         per_camera = self.each_camera(frames, x, u, cfg)
         cov = cov_frames + _scatter(per_sequence)
         cameras = _scatter(per_camera)
-        images_sd = np.sqrt(np.clip(np.diag(cov + cameras)[:6], 0, None))
+        images_sd = np.sqrt(np.clip((np.diag(cov) + np.diag(cameras))[:6], 0, None))
         cov += _systematic(_floors(cfg, u, len(x)), cameras)
         report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)
         report["fit"] = "parts" if cfg.fit_parts else "rigid"
