@@ -199,8 +199,9 @@ def cmd_ingest(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_register(args: argparse.Namespace) -> int:
-    from labkit.imaging.register import RegisterOptions, register_body_cad
+def register_options(args: argparse.Namespace):
+    """labkit register's RegisterOptions from its arguments, refusing contradictory ones."""
+    from labkit.imaging.register import RegisterOptions
 
     for given, option in ((args.fit_parts, "--fit-parts"),
                           (args.reference_part, "--reference-part"),
@@ -216,11 +217,17 @@ def cmd_register(args: argparse.Namespace) -> int:
         raise LabError(f"--faint-edge is a fraction of the visible camera's median step "
                        f"across the outline, from 0 (keep every sample) to below 1; got "
                        f"{args.faint_edge:g}")
-    options = RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
-                              fit_parts=not args.rigid, reference_part=args.reference_part,
-                              rigid_fallback=not args.no_rigid_fallback,
-                              faint_edge=args.faint_edge, subpixel_edges=args.subpixel_edges,
-                              **({"faint_retry": 0.0} if args.no_faint_retry else {}))
+    return RegisterOptions(frames=args.frames, fit_scale=not args.no_scale,
+                           fit_parts=not args.rigid, reference_part=args.reference_part,
+                           rigid_fallback=not args.no_rigid_fallback,
+                           faint_edge=args.faint_edge, subpixel_edges=args.subpixel_edges,
+                           **({"faint_retry": 0.0} if args.no_faint_retry else {}))
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from labkit.imaging.register import register_body_cad
+
+    options = register_options(args)
     print(register_body_cad(args.data, options=options, cad=_cad(args), run=_run(args)).summary())
     return 0
 
@@ -651,17 +658,19 @@ def _add_register(sub) -> None:
                     "fit's cameras disagree (by default the registration is made again "
                     "without them then, as with --faint-edge 0.5, and kept if it agrees "
                     "better: its cameras and its images)")
-    rg.add_argument("--subpixel-edges", action="store_true",
+    rg.add_argument("--subpixel-edges", action=argparse.BooleanOptionalAction, default=None,
                     help="measure the edges to a fraction of a pixel: the CAD's outline as "
                     "each pixel's coverage (rendered at twice the resolution), the gradient "
                     "sampled bicubically, the last search 1.5 px, the faint outline left "
-                    "out (--faint-edge 0.5): T_body_cad closer on full-resolution "
-                    "captures, a second render a frame (docs/ingest.md)")
+                    "out (--faint-edge 0.5). By default on where a pixel sees at most 1.5 "
+                    "times what it sees at full resolution on the mock-up (about 3.3 mm), "
+                    "where it registers T_body_cad closer; off on coarser captures, where "
+                    "it registers worse (docs/ingest.md)")
     rg.add_argument("--faint-edge", type=float, default=None, metavar="F",
                     help="leave out the visible camera's outline samples whose grey step "
                     "across the outline is below F times its median: a target lit by "
                     "ambient light only meets the background faintly (default 0, keep "
-                    "them all; 0.5 with --subpixel-edges; docs/ingest.md)")
+                    "them all; 0.5 with subpixel edges; docs/ingest.md)")
     rg.add_argument("--reference-part", metavar="NAME",
                     help="the CAD part (material) whose pose T_body_cad "
                     "gives (default: the largest by area)")

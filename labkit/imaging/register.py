@@ -10,8 +10,10 @@ search), and one correction of T_body_cad, shared by all frames, minimises the r
 point-to-edge distances; rounds with shrinking searches re-render at the current estimate.
 Each camera has its own edge bias (its edges can sit a fraction of a pixel off the outline),
 and the mock-up's scale against its CAD is fitted too and reported (a printed or machined
-mock-up is rarely its CAD's size).  With ``subpixel_edges`` the outline the image edges are
-measured against is the CAD's coverage of each pixel (:func:`_coverage`).  Unless a rigid fit
+mock-up is rarely its CAD's size).  Where a pixel sees little enough of the mock-up (about
+full resolution; ``subpixel_edges``) the outline the image edges are measured against is the
+CAD's coverage of each pixel (:func:`_coverage`), and the edges are found to a fraction of a
+pixel.  Unless a rigid fit
 is asked for (``fit_parts`` False) or the CAD has one part, where each of its parts sits
 against the CAD is fitted as well: a dish or an antenna glued on a millimetre off tilts a
 rigid registration (at 0.6 m from the bus base, 1 mm is 0.1 deg).  Each part but a reference
@@ -74,6 +76,11 @@ from labkit.imaging.refine import (
 from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 from labkit.render.scene import area_downsample
 
+# The part fit's floors (mm, deg per axis at the reference footprint), by whether the edges
+# are found to a fraction of a pixel (docs/ingest.md, session 45).
+_FLOOR_MM = {False: 0.18, True: 0.06}
+_FLOOR_DEG = {False: 0.022, True: 0.003}
+
 
 @dataclass(frozen=True)
 class RegisterOptions:
@@ -93,11 +100,16 @@ class RegisterOptions:
     mock-up's parts are not where its CAD has them), the same way in every sequence.  The
     images' estimate has the frames' clustered covariance, the sequences' scatter
     (:func:`_scatter`) and this floor, widened where the cameras' scatter exceeds it
-    (:func:`_systematic`).  systematic_mm, systematic_deg None: 0.18 mm, 0.022 deg with
-    the parts fitted, 0.35 mm, 0.035 deg for a rigid fit (whose error includes the parts'
-    offsets): per axis, what makes each one's normalised error RMS 1 on top of the frames'
-    and sequences' part, on the city captures of docs/ingest.md (session 44), whose frames
-    see reference_footprint_mm per pixel.  An outline's
+    (:func:`_systematic`).  systematic_mm, systematic_deg None: with the parts fitted
+    0.18 mm, 0.022 deg (_FLOOR_MM, _FLOOR_DEG; 0.06 mm, 0.003 deg with subpixel edges),
+    for a rigid fit (whose error includes the parts' offsets) 0.35 mm, 0.035 deg: per
+    axis, what makes each one's normalised error RMS 1 on top of the frames', sequences'
+    and cameras' part, on the city captures of docs/ingest.md (sessions 44 and 45), whose
+    frames see reference_footprint_mm per pixel.  camera_bias_mm, camera_bias_deg: per-axis
+    1-sigma of one camera's own bias, in its limit (:func:`_camera_limit`); None: 0.18 mm,
+    0.022 deg with the parts fitted, 0.35 mm, 0.035 deg for a rigid fit (the floors that
+    held it until session 45, measured when the cameras' unweighted scatter was in them),
+    grown as the floors.  An outline's
     bias is a fraction of a pixel, so every floor grows with the pixel's footprint on the
     mock-up: footprint_mm, which register measures on the frames it samples
     (:func:`pixel_footprint_mm`; None: not scaled), over the reference, never below 1 (at
@@ -135,11 +147,13 @@ class RegisterOptions:
     rendered outline the image edges are measured against is the CAD's coverage of each
     pixel, rendered at twice the cameras' resolution (:func:`_coverage`; otherwise the mask
     at pixel centres, which moves in whole pixels), and the edge search samples the
-    gradient bicubically (:func:`~labkit.imaging.refine.match_edges`).  Not the default:
-    it finds T_body_cad closer on the city captures (in rotation 2-3 times), but at half
-    resolution (the tests' mini capture) the thermal camera registered alone is 3-4 mm and
-    0.3-0.4 deg from both, and the part fit turns more than the rigid one (docs/ingest.md,
-    session 42)."""
+    gradient bicubically (:func:`~labkit.imaging.refine.match_edges`).  None: on where the
+    pixel's footprint on the mock-up is at most subpixel_max_footprint times
+    reference_footprint_mm (:meth:`subpixel`).  There it finds T_body_cad 2-3 times
+    closer in rotation (city captures at full and 0.7 resolution), but at half resolution
+    (the tests' mini capture) the thermal camera registered alone is 3-4 mm and 0.3-0.4
+    deg from both, and the part fit turns more than the rigid one (docs/ingest.md,
+    sessions 42 and 45)."""
 
     frames: int | None = None
     search_px: tuple[float, ...] | None = None
@@ -151,6 +165,8 @@ class RegisterOptions:
     systematic_deg: float | None = None
     footprint_power: tuple[float, float] | None = None
     systematic_scale: float = 0.0002
+    camera_bias_mm: float | None = None
+    camera_bias_deg: float | None = None
     max_shift_mm: float = 25.0
     max_turn_deg: float = 3.0
     max_edge_px: float = 1.5
@@ -163,19 +179,28 @@ class RegisterOptions:
     faint_edge: float | None = None
     reference_footprint_mm: float = 2.2
     footprint_mm: float | None = None
-    subpixel_edges: bool = False
+    subpixel_edges: bool | None = None
+    subpixel_max_footprint: float = 1.5
 
     def searches(self) -> tuple[float, ...]:
         """The edge search of each round (class docstring)."""
         if self.search_px is not None:
             return self.search_px
-        return (8.0, 4.0, 2.0, 1.5 if self.subpixel_edges else 1.0)
+        return (8.0, 4.0, 2.0, 1.5 if self.subpixel() else 1.0)
 
     def faint_fraction(self) -> float:
         """faint_edge, or its default with or without subpixel_edges (class docstring)."""
         if self.faint_edge is not None:
             return self.faint_edge
-        return 0.5 if self.subpixel_edges else 0.0
+        return 0.5 if self.subpixel() else 0.0
+
+    def subpixel(self) -> bool:
+        """subpixel_edges, or its default at this capture's pixel footprint (class
+        docstring); with the footprint not measured, off."""
+        if self.subpixel_edges is not None:
+            return self.subpixel_edges
+        return self.footprint_mm is not None and \
+            self.footprint_mm <= self.subpixel_max_footprint * self.reference_footprint_mm
 
     def floor_scale(self, power: float = 1.0) -> float:
         """How much a floor grows at this capture's pixel footprint (class docstring)."""
@@ -194,16 +219,24 @@ class RegisterOptions:
         return self._told_or_default(self.footprint_power, (2.0, 1.5), (1.0, 1.5))
 
     def floor_mm(self) -> float:
-        """systematic_mm, or its default for the model fitted, at this capture's pixel
-        footprint (class docstring)."""
-        mm = self._told_or_default(self.systematic_mm, 0.18, 0.35)
+        """systematic_mm, or its default for the model fitted and the edges, at this
+        capture's pixel footprint (class docstring)."""
+        mm = self._told_or_default(self.systematic_mm, _FLOOR_MM[self.subpixel()], 0.35)
         return mm * self.floor_scale(self.floor_powers()[0])
 
     def floor_deg(self) -> float:
-        """systematic_deg, or its default for the model fitted, at this capture's pixel
-        footprint (class docstring)."""
-        deg = self._told_or_default(self.systematic_deg, 0.022, 0.035)
+        """systematic_deg, or its default for the model fitted and the edges, at this
+        capture's pixel footprint (class docstring)."""
+        deg = self._told_or_default(self.systematic_deg, _FLOOR_DEG[self.subpixel()], 0.035)
         return deg * self.floor_scale(self.floor_powers()[1])
+
+    def camera_bias(self) -> tuple[float, float]:
+        """(mm, deg) camera_bias_mm and camera_bias_deg, or their defaults for the model
+        fitted, at this capture's pixel footprint (class docstring)."""
+        mm = self._told_or_default(self.camera_bias_mm, 0.18, 0.35)
+        deg = self._told_or_default(self.camera_bias_deg, 0.022, 0.035)
+        p_mm, p_deg = self.floor_powers()
+        return mm * self.floor_scale(p_mm), deg * self.floor_scale(p_deg)
 
     def frames_per_sequence(self) -> int:
         """frames, or its default for the model fitted (class docstring)."""
@@ -229,11 +262,14 @@ class RegisterReport(StepReport):
         r = self.content
         fit = (f"parts fitted against {r['reference_part']!r}" if r["fit"] == "parts" else
                "rigid")
+        subpixel = " (to a fraction of a pixel)" if r.get("options", {}).get("subpixel_edges") \
+            else ""
         lines = [f"T_body_cad registered ({fit}) from {r['frames_used']} frames of "
                  f"{len(r['sequences'])} sequences ({r['frames_dropped']} dropped): moved "
                  f"{r['shift_mm']:.2f} mm, {r['turn_deg']:.3f} deg from the marker fit; now +- "
                  f"{r['sigma_mm']:.2f} mm, {r['sigma_deg']:.3f} deg (1 sigma)",
-                 f"edges: median {r['edge_px_before']:.2f} px -> {r['edge_px_after']:.2f} px"]
+                 f"edges{subpixel}: median {r['edge_px_before']:.2f} px -> "
+                 f"{r['edge_px_after']:.2f} px"]
         if r.get("floor_scale", 1.0) > 1:
             lines[0] += (f", its floors {r['floor_mm']:.2f} mm, {r['floor_deg']:.3f} deg "
                          f"per axis at {r['options']['footprint_mm']:.1f} mm a pixel on the "
@@ -557,18 +593,33 @@ def _solve_each(groups: dict[str, list], cameras, x: np.ndarray, u: Unknowns,
     return {g: _solve(f, cameras, x, u, cfg) for g, f in groups.items()}
 
 
-def _scatter(solutions: dict) -> np.ndarray:
-    """Covariance of the pooled estimate from how the estimates of independent subsets of
-    the evidence scatter (the squared standard error of their mean).  What the edges get
-    wrong changes with the view (range, the side the target shows, the lighting) and with
-    the camera (the thermal and visible edges of one outline follow different contrasts),
-    so the spread of the sequences' and of the cameras' own estimates measures what the
-    frames' residuals alone do not."""
+def _scatter(solutions: dict, u: Unknowns, x: np.ndarray) -> np.ndarray:
+    """Covariance of the pooled estimate ``x`` from how the estimates of independent subsets
+    of the evidence scatter.  What the edges get wrong changes with the view (range, the
+    side the target shows, the lighting) and with the camera (the thermal and visible edges
+    of one outline follow different contrasts), so the spread of the sequences' and of the
+    cameras' own estimates measures what the frames' residuals alone do not.
+
+    It is the cluster-robust (sandwich) covariance with each subset a cluster: subset i
+    pulls the pooled estimate by H^-1 H_i (x_i - x) (H_i = J_i^T J_i of its own solve, the
+    parts' prior left out; H their sum plus the prior; exact for a linear problem), and the
+    covariance is n / (n - 1) times the sum of those pulls' outer products.  Each subset
+    counts by its share of the information: a sequence at three times the range, whose
+    edges scatter most, moves the pooled estimate least, and the thermal camera, which
+    sees the mock-up in fewer pixels, less than the visible one (docs/ingest.md, session
+    45).  Equal information gives the squared standard error of the subsets' mean."""
     if len(solutions) < 2:
-        n = len(next(iter(solutions.values())).x)
-        return np.zeros((n, n))
-    X = np.stack([sol.x for sol in solutions.values()])
-    return np.cov(X.T, ddof=1) / len(X)
+        return np.zeros((len(x), len(x)))
+    prior_rows = 3 * len(u.free_parts)
+    pulls, information = [], []
+    for sol in solutions.values():
+        J = np.asarray(sol.jac.toarray() if hasattr(sol.jac, "toarray") else sol.jac)
+        data, prior = J[:len(J) - prior_rows], J[len(J) - prior_rows:]
+        information.append(data.T @ data)
+        pulls.append(information[-1] @ (sol.x - x))
+    H_inv = np.linalg.pinv(sum(information) + prior.T @ prior)  # the prior is in each
+    D = np.stack(pulls) @ H_inv.T
+    return D.T @ D * len(D) / (len(D) - 1)
 
 
 def _floors(cfg: RegisterOptions, u: Unknowns, n: int) -> np.ndarray:
@@ -629,14 +680,15 @@ _NOISE_99 = float(chi(3).ppf(0.99))
 
 def _camera_limit(cfg: RegisterOptions, noise_mm: float, noise_deg: float) -> dict:
     """The most one camera's own T_body_cad may be from the pooled one (limit_mm,
-    limit_deg), 99 times in 100 where the cameras agree: per axis, the difference has the
-    floor of what pooling does not average out (floor_mm, floor_deg: each camera's edges
-    are biased their own way, and the pooled estimate splits the two) and what that
-    camera's frames leave undetermined (1-sigma noise_mm, noise_deg), added in
-    quadrature.  A low-resolution camera, or few frames, has wide noise (the tests'
-    half-resolution capture: 0.1-0.2 deg on 8 frames a sequence)."""
-    return {"limit_mm": float(_NOISE_99 * np.hypot(cfg.floor_mm(), noise_mm)),
-            "limit_deg": float(_NOISE_99 * np.hypot(cfg.floor_deg(), noise_deg))}
+    limit_deg), 99 times in 100 where the cameras agree: per axis, the difference has
+    that camera's own bias (RegisterOptions.camera_bias: each camera's edges are biased
+    their own way, and the pooled estimate splits the two) and what that camera's frames
+    leave undetermined (1-sigma noise_mm, noise_deg), added in quadrature.  A
+    low-resolution camera, or few frames, has wide noise (the tests' half-resolution
+    capture: 0.1-0.2 deg on 8 frames a sequence)."""
+    bias_mm, bias_deg = cfg.camera_bias()
+    return {"limit_mm": float(_NOISE_99 * np.hypot(bias_mm, noise_mm)),
+            "limit_deg": float(_NOISE_99 * np.hypot(bias_deg, noise_deg))}
 
 
 def _camera_offset(x: np.ndarray, cov: np.ndarray, info_inv: np.ndarray,
@@ -717,15 +769,16 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         parts = cad.load().parts
         if len(parts) < 2:  # nothing to fit against the reference part
             cfg = replace(cfg, fit_parts=False)
-        # The report says which.
-        cfg = replace(cfg, frames=cfg.frames_per_sequence(), search_px=cfg.searches(),
-                      faint_edge=cfg.faint_fraction())
+        cfg = replace(cfg, frames=cfg.frames_per_sequence())
         frames = _sample_frames(dataset, tracks, cfg.frames)
         if len(frames) < 6:
             raise LabError(f"{dataset}: only {len(frames)} frames with poses in both cameras "
                            "(6 needed to register T_body_cad)")
         cameras = (calib.rgb, calib.lwir)
         cfg = replace(cfg, footprint_mm=pixel_footprint_mm(frames, cameras))
+        # The report says which.
+        cfg = replace(cfg, subpixel_edges=cfg.subpixel())
+        cfg = replace(cfg, search_px=cfg.searches(), faint_edge=cfg.faint_fraction())
         work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
                 "min_width_px": cfg.min_width_px,
                 "subpixel_edges": cfg.subpixel_edges}
@@ -793,8 +846,8 @@ class _Capture:
                                           prior_rows=3 * len(u.free_parts))
         per_sequence = _solve_each(_by_sequence(frames), self.cameras, x, u, cfg)
         per_camera = self.each_camera(frames, x, u, cfg)
-        cov = cov_frames + _scatter(per_sequence)
-        cameras = _scatter(per_camera)
+        cov = cov_frames + _scatter(per_sequence, u, x)
+        cameras = _scatter(per_camera, u, x)
         images_sd = np.sqrt(np.clip((np.diag(cov) + np.diag(cameras))[:6], 0, None))
         cov += _systematic(_floors(cfg, u, len(x)), cameras)
         report = _report(x, cov, u, list(self.parts), before, after, frames, dropped)

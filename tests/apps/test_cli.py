@@ -59,6 +59,19 @@ def test_synth_makes_a_capture_at_the_resolution_and_rate_asked_for():
     assert default.rig.rgb.width == round(744 * 0.5)
 
 
+def test_register_chooses_subpixel_edges_unless_told():
+    """labkit register leaves subpixel edges to the capture's pixel footprint unless
+    --subpixel-edges or --no-subpixel-edges says (docs/ingest.md, session 45)."""
+    from labkit.apps.cli import build_parser, register_options
+
+    def told(*flags):
+        args = build_parser().parse_args(["register", "--data", "D", *flags])
+        return register_options(args).subpixel_edges
+
+    assert (told(), told("--subpixel-edges"), told("--no-subpixel-edges")) == \
+        (None, True, False)
+
+
 def test_corrupt_obj(tmp_path):
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"\x00\x01garbage")

@@ -41,7 +41,7 @@ def test_register_improves_the_marker_fit_and_states_its_uncertainty(
     # wider than the floors'); the visible camera holds most of the evidence.
     assert rep["camera_note"] is None and "cameras disagree" not in r.stdout
     lwir = rep["per_camera_offset"]["lwir"]
-    assert lwir["limit_deg"] > 2 * RegisterOptions(fit_parts=False).floor_deg()
+    assert lwir["limit_deg"] > 2 * RegisterOptions(fit_parts=False).camera_bias()[1]
     h0, h1 = markers["handeye"], registered["handeye"]
     # The marker fit is off by tenths of a degree (markers 1.5 mm off on a 30 cm body);
     # the images of both cameras pull it in.
@@ -112,14 +112,14 @@ def test_register_says_when_the_cameras_disagree(mini_copy, tmp_path):
 def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     """A camera alone whose T_body_cad differs from the pooled one by noise alone (Gaussian,
     per axis the 1-sigma its frames leave, here a half-resolution camera on few frames) is
-    within its limit 99 times in 100, and so is one whose offset is the floors' systematic
-    error alone (per axis 1-sigma the floor); an offset beyond the limit names the
+    within its limit 99 times in 100, and so is one whose offset is its own bias alone
+    (per axis 1-sigma RegisterOptions.camera_bias); an offset beyond the limit names the
     camera."""
     rng = np.random.default_rng(0)
     noise_mm, noise_deg = 0.5, 0.06
     mm = np.linalg.norm(rng.normal(0, noise_mm, (20000, 3)), axis=1)
     deg = np.linalg.norm(rng.normal(0, noise_deg, (20000, 3)), axis=1)
-    no_floor = register._camera_limit(RegisterOptions(systematic_mm=0.0, systematic_deg=0.0),
+    no_floor = register._camera_limit(RegisterOptions(camera_bias_mm=0.0, camera_bias_deg=0.0),
                                       noise_mm, noise_deg)
     assert 0.008 < np.mean(mm > no_floor["limit_mm"]) < 0.012
     assert 0.008 < np.mean(deg > no_floor["limit_deg"]) < 0.012
@@ -127,8 +127,8 @@ def test_a_camera_whose_own_fit_is_only_noisy_is_not_flagged():
     limit = register._camera_limit(cfg, noise_mm, noise_deg)
     assert np.mean(mm > limit["limit_mm"]) < 0.01 and np.mean(deg > limit["limit_deg"]) < 0.01
     no_noise = register._camera_limit(cfg, 0.0, 0.0)
-    mm = np.linalg.norm(rng.normal(0, cfg.floor_mm(), (20000, 3)), axis=1)
-    deg = np.linalg.norm(rng.normal(0, cfg.floor_deg(), (20000, 3)), axis=1)
+    mm = np.linalg.norm(rng.normal(0, cfg.camera_bias()[0], (20000, 3)), axis=1)
+    deg = np.linalg.norm(rng.normal(0, cfg.camera_bias()[1], (20000, 3)), axis=1)
     assert 0.008 < np.mean(mm > no_noise["limit_mm"]) < 0.012
     assert 0.008 < np.mean(deg > no_noise["limit_deg"]) < 0.012
     offsets = {"rgb": {"mm": 0.1, "deg": 0.01} | register._camera_limit(cfg, 0.0, 0.0),
@@ -154,7 +154,7 @@ def test_the_floors_grow_with_the_pixels_footprint_on_the_mock_up():
     assert register.pixel_footprint_mm([frame(2.0), frame(4.0)], cameras) == \
         pytest.approx(2.88)
     for fit_parts, (p_mm, p_deg) in ((True, (2.0, 1.5)), (False, (1.0, 1.5))):
-        base = RegisterOptions(fit_parts=fit_parts)
+        base = RegisterOptions(fit_parts=fit_parts, subpixel_edges=False)
         coarse = replace(base, footprint_mm=2 * base.reference_footprint_mm)
         assert coarse.floor_mm() == pytest.approx(2 ** p_mm * base.floor_mm())
         assert coarse.floor_deg() == pytest.approx(2 ** p_deg * base.floor_deg())
@@ -188,6 +188,32 @@ def test_the_cameras_scatter_counts_only_where_it_exceeds_the_floors():
                        units @ out @ units)
 
 
+def test_the_subsets_scatter_is_the_cluster_robust_covariance_of_the_pooled_fit():
+    """The sequences' and the cameras' scatter is the sandwich covariance with each subset
+    a cluster (docs/ingest.md, session 45): on a linear least-squares problem it is
+    clustered_covariance's over the pooled residuals, whatever the subsets' information,
+    and the squared standard error of the subsets' mean only when their information is
+    equal (a sequence at a third of the range has about ten times the others')."""
+    from types import SimpleNamespace
+
+    from labkit.core.covariance import clustered_covariance
+
+    rng = np.random.default_rng(3)
+    u = register.Unknowns(n_parts=1, reference=0, fit_scale=False, fit_parts=False, n_cam=2)
+    A = rng.normal(size=(40, u.size))
+    for gain in (1.0, 10.0):
+        designs = [A * (gain if i == 1 else 1.0) for i in range(4)]
+        targets = [D @ rng.normal(size=u.size) + rng.normal(size=len(D)) for D in designs]
+        solutions = {str(i): SimpleNamespace(x=np.linalg.lstsq(D, b, rcond=None)[0], jac=D)
+                     for i, (D, b) in enumerate(zip(designs, targets, strict=True))}
+        J, b = np.vstack(designs), np.concatenate(targets)
+        pooled = np.linalg.lstsq(J, b, rcond=None)[0]
+        sandwich = clustered_covariance(J, J @ pooled - b, np.arange(0, 161, 40))
+        assert np.allclose(register._scatter(solutions, u, pooled), sandwich)
+        X = np.stack([sol.x for sol in solutions.values()])
+        assert np.allclose(sandwich, np.cov(X.T, ddof=1) / 4) == (gain == 1.0)
+
+
 def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
     """The part fit's offsets need more frames than a rigid fit, whose error is systematic
     (docs/ingest.md): 48 a sequence against 24, unless told."""
@@ -196,6 +222,22 @@ def test_the_part_fit_is_the_default_on_more_frames_than_a_rigid_one():
     assert RegisterOptions(fit_parts=False).frames_per_sequence() == 24
     assert RegisterOptions(fit_parts=False, frames=8).frames_per_sequence() == 8
     assert RegisterOptions().floor_deg() < RegisterOptions(fit_parts=False).floor_deg()
+
+
+def test_subpixel_edges_by_default_where_a_pixel_sees_little_of_the_mock_up():
+    """Subpixel edges register closer at full and 0.7 resolution and worse at half
+    (docs/ingest.md, session 45): by default they are on up to 1.5 times the reference
+    footprint, off beyond it or with the footprint not measured, and as told otherwise;
+    the searches and the faint outline follow."""
+    base = RegisterOptions()
+    at = {f: replace(base, footprint_mm=f * base.reference_footprint_mm)
+          for f in (0.9, 1.4, 1.6, 2.0)}
+    assert [cfg.subpixel() for cfg in at.values()] == [True, True, False, False]
+    assert not base.subpixel()
+    assert not replace(at[0.9], subpixel_edges=False).subpixel()
+    assert replace(at[2.0], subpixel_edges=True).subpixel()
+    assert at[0.9].searches()[-1] == 1.5 and at[2.0].searches()[-1] == 1.0
+    assert (at[0.9].faint_fraction(), at[2.0].faint_fraction()) == (0.5, 0.0)
 
 
 def test_subpixel_edges_leave_the_faint_outline_out_unless_told():
@@ -214,7 +256,8 @@ def test_subpixel_edges_leave_the_faint_outline_out_unless_told():
     rep["floor_mm"], rep["floor_deg"] = 0.72, 0.062
     lines = register.RegisterReport(rep).summary().splitlines()
     assert "its floors 0.72 mm, 0.062 deg per axis at 4.4 mm a pixel" in lines[0]
-    assert lines[1].startswith("edges:") and "20 % of the visible" in lines[1]
+    assert lines[1].startswith("edges (to a fraction of a pixel):")
+    assert "20 % of the visible" in lines[1]
     assert "worse at half resolution" in lines[2]
     rep["floor_scale"] = 1.0
     assert "--subpixel-edges at" not in register.RegisterReport(rep).summary()
