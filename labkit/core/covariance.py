@@ -10,6 +10,11 @@ import numpy as np
 from labkit.core import geometry as geo
 
 
+def dense_jacobian(jac) -> np.ndarray:
+    """A least-squares Jacobian (scipy's sparse or dense) as a dense array."""
+    return np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
+
+
 def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray,
                          prior_rows: int = 0) -> np.ndarray:
     """Covariance of a least-squares solution whose residuals come in correlated clusters
@@ -18,7 +23,7 @@ def clustered_covariance(jac, fun: np.ndarray, bounds: np.ndarray,
     C / (C - 1), H = J^T J, g_c = J_c^T r_c.  The last ``prior_rows`` rows, after the
     clusters, are a whitened Gaussian prior: in H, and in the middle as their own
     information J_p^T J_p.  Unknowns the data do not determine get infinite variance."""
-    J = np.asarray(jac.todense() if hasattr(jac, "todense") else jac)
+    J = dense_jacobian(jac)
     H = J.T @ J
     scale = np.sqrt(np.clip(np.diag(H), 1e-300, None))
     w, V = np.linalg.eigh(H / np.outer(scale, scale))

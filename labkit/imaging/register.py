@@ -50,7 +50,7 @@ from scipy.optimize import least_squares
 from scipy.stats import chi
 
 from labkit.core import geometry as geo
-from labkit.core.covariance import clustered_covariance
+from labkit.core.covariance import clustered_covariance, dense_jacobian
 from labkit.core.dataset import (
     PoseTrack,
     read_calib,
@@ -76,10 +76,10 @@ from labkit.imaging.refine import (
 from labkit.mocap.uncertainty import budget_lines, rewrite_sigma_body_cad
 from labkit.render.scene import area_downsample
 
-# The part fit's floors (mm, deg per axis at the reference footprint), by whether the edges
-# are found to a fraction of a pixel (docs/ingest.md, session 45).
-_FLOOR_MM = {False: 0.18, True: 0.06}
-_FLOOR_DEG = {False: 0.022, True: 0.003}
+# The floors (mm, deg per axis at the reference footprint): the part fit's by whether the
+# edges are found to a fraction of a pixel, and a rigid fit's (docs/ingest.md, session 45).
+_PART_FLOORS = {False: (0.18, 0.022), True: (0.06, 0.003)}
+_RIGID_FLOORS = (0.35, 0.035)
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,7 @@ class RegisterOptions:
     images' estimate has the frames' clustered covariance, the sequences' scatter
     (:func:`_scatter`) and this floor, widened where the cameras' scatter exceeds it
     (:func:`_systematic`).  systematic_mm, systematic_deg None: with the parts fitted
-    0.18 mm, 0.022 deg (_FLOOR_MM, _FLOOR_DEG; 0.06 mm, 0.003 deg with subpixel edges),
+    0.18 mm, 0.022 deg (_PART_FLOORS; 0.06 mm, 0.003 deg with subpixel edges),
     for a rigid fit (whose error includes the parts' offsets) 0.35 mm, 0.035 deg: per
     axis, what makes each one's normalised error RMS 1 on top of the frames', sequences'
     and cameras' part, on the city captures of docs/ingest.md (sessions 44 and 45), whose
@@ -218,25 +218,29 @@ class RegisterOptions:
         """footprint_power, or its default for the model fitted (class docstring)."""
         return self._told_or_default(self.footprint_power, (2.0, 1.5), (1.0, 1.5))
 
+    def _at_footprint(self, told: tuple, subpixel: bool) -> tuple[float, float]:
+        """(mm, deg) as told (each None: the floor of the model fitted, with or without
+        subpixel edges), grown to this capture's pixel footprint (class docstring)."""
+        default = _PART_FLOORS[subpixel] if self.fit_parts else _RIGID_FLOORS
+        mm, deg = (d if t is None else t for t, d in zip(told, default, strict=True))
+        p_mm, p_deg = self.floor_powers()
+        return mm * self.floor_scale(p_mm), deg * self.floor_scale(p_deg)
+
     def floor_mm(self) -> float:
         """systematic_mm, or its default for the model fitted and the edges, at this
         capture's pixel footprint (class docstring)."""
-        mm = self._told_or_default(self.systematic_mm, _FLOOR_MM[self.subpixel()], 0.35)
-        return mm * self.floor_scale(self.floor_powers()[0])
+        return self._at_footprint((self.systematic_mm, None), self.subpixel())[0]
 
     def floor_deg(self) -> float:
         """systematic_deg, or its default for the model fitted and the edges, at this
         capture's pixel footprint (class docstring)."""
-        deg = self._told_or_default(self.systematic_deg, _FLOOR_DEG[self.subpixel()], 0.035)
-        return deg * self.floor_scale(self.floor_powers()[1])
+        return self._at_footprint((None, self.systematic_deg), self.subpixel())[1]
 
     def camera_bias(self) -> tuple[float, float]:
-        """(mm, deg) camera_bias_mm and camera_bias_deg, or their defaults for the model
-        fitted, at this capture's pixel footprint (class docstring)."""
-        mm = self._told_or_default(self.camera_bias_mm, 0.18, 0.35)
-        deg = self._told_or_default(self.camera_bias_deg, 0.022, 0.035)
-        p_mm, p_deg = self.floor_powers()
-        return mm * self.floor_scale(p_mm), deg * self.floor_scale(p_deg)
+        """(mm, deg) camera_bias_mm and camera_bias_deg, or their defaults (the floors with
+        the edges at pixel centres) for the model fitted, at this capture's pixel footprint
+        (class docstring)."""
+        return self._at_footprint((self.camera_bias_mm, self.camera_bias_deg), False)
 
     def frames_per_sequence(self) -> int:
         """frames, or its default for the model fitted (class docstring)."""
@@ -613,7 +617,7 @@ def _scatter(solutions: dict, u: Unknowns, x: np.ndarray) -> np.ndarray:
     prior_rows = 3 * len(u.free_parts)
     pulls, information = [], []
     for sol in solutions.values():
-        J = np.asarray(sol.jac.toarray() if hasattr(sol.jac, "toarray") else sol.jac)
+        J = dense_jacobian(sol.jac)
         data, prior = J[:len(J) - prior_rows], J[len(J) - prior_rows:]
         information.append(data.T @ data)
         pulls.append(information[-1] @ (sol.x - x))
@@ -655,7 +659,7 @@ def _inverse_information(sol) -> np.ndarray:
     """(J^T J)^-1 of a solve: what its evidence leaves undetermined, per unit residual.
     Unknowns its evidence does not touch (one camera's own solve leaves the other's edge
     bias where it was) get infinite variance, and do not make the rest so."""
-    J = np.asarray(sol.jac.toarray() if hasattr(sol.jac, "toarray") else sol.jac)
+    J = dense_jacobian(sol.jac)
     live = np.flatnonzero(np.abs(J).sum(axis=0) > 0)
     out = np.diag(np.full(J.shape[1], np.inf))
     out[np.ix_(live, live)] = np.linalg.pinv(J[:, live].T @ J[:, live])
@@ -777,8 +781,8 @@ def register_body_cad(dataset: str | Path, *, options: RegisterOptions | None = 
         cameras = (calib.rgb, calib.lwir)
         cfg = replace(cfg, footprint_mm=pixel_footprint_mm(frames, cameras))
         # The report says which.
-        cfg = replace(cfg, subpixel_edges=cfg.subpixel())
-        cfg = replace(cfg, search_px=cfg.searches(), faint_edge=cfg.faint_fraction())
+        cfg = replace(cfg, subpixel_edges=cfg.subpixel(), search_px=cfg.searches(),
+                      faint_edge=cfg.faint_fraction())
         work = {"cad": cad, "cameras": cameras, "max_points": cfg.max_points,
                 "min_width_px": cfg.min_width_px,
                 "subpixel_edges": cfg.subpixel_edges}
